@@ -1,0 +1,89 @@
+"""Record types: frozen dataclasses that leave the stream with their absolute index and time.
+
+Every record has ``type`` (a string naming the record family, the first key of its JSON
+form), ``sample`` (absolute sample index at the *capture's input rate* of the event's first
+sample), ``time_s`` (seconds since capture start, sample clock) and ``utc`` (POSIX seconds or
+None). Protocol records (``gen2``, ``sensor``, ...) are defined beside their decoders and
+subclass :class:`Record`; the generic ones live here.
+
+``to_dict()`` gives a JSON-ready dict (NaN/Inf -> None, numpy scalars -> Python, bytes -> hex),
+which is what every sink writes, so JSON Lines, CSV and SQLite hold the same values.
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Any, ClassVar, Dict, Optional
+
+import numpy as np
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, (np.generic,)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (bytes, bytearray)):
+        return v.hex().upper()
+    if isinstance(v, np.ndarray):
+        return [_plain(x) for x in v.tolist()]
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    return v
+
+
+def utc_iso(utc: Optional[float]) -> Optional[str]:
+    """POSIX seconds -> ISO 8601 UTC string with microseconds and a trailing Z (None stays None)."""
+    if utc is None:
+        return None
+    return datetime.fromtimestamp(utc, tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+@dataclass(frozen=True)
+class Record:
+    """Base of every record. Subclasses set the class attribute ``TYPE``."""
+
+    TYPE: ClassVar[str] = "record"
+    sample: int
+    time_s: float
+    utc: Optional[float] = None
+
+    @property
+    def type(self) -> str:
+        return self.TYPE
+
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-ready dict: ``type`` first, ``utc`` as ISO 8601 text, NaN -> None."""
+        d: Dict[str, Any] = {"type": self.TYPE}
+        for f in dataclasses.fields(self):
+            d[f.name] = _plain(getattr(self, f.name))
+        d["utc"] = utc_iso(self.utc)
+        return d
+
+
+@dataclass(frozen=True)
+class StreamHealth(Record):
+    """Stream accounting, emitted by sources on events (overflow, drop, gap) and at the end.
+
+    ``event``: "overflow" | "queue_drop" | "gap" | "timeout" | "nonfinite" | "clipping" |
+    "no_carrier" | "summary" | ... ; ``lost_samples``: samples lost in this event;
+    ``total_lost``: lost so far in the run; ``detail``: free text for humans.
+    """
+
+    TYPE: ClassVar[str] = "health"
+    event: str = "summary"
+    lost_samples: int = 0
+    total_lost: int = 0
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class WarningRecord(Record):
+    """A condition worth a user's attention that is not a loss of samples (e.g. no carrier)."""
+
+    TYPE: ClassVar[str] = "warning"
+    code: str = ""
+    message: str = ""

@@ -1,0 +1,360 @@
+"""Streaming runtime: chunks, blocks, flowgraphs and the single-threaded scheduler.
+
+The model (see README "Architecture" and ``../shared/docs/architecture.md``):
+
+* A **Chunk** is a contiguous run of samples of one stream with the absolute index of its
+  first sample, the stream's :class:`~sdr_reader.timebase.TimeAnchor`, and
+  ``lost_before``, the number of samples lost immediately before it (a discontinuity when
+  > 0: stateful blocks are reset, and a new time anchor starts).
+* A **Block** declares typed ports (``Stream(dtype)`` for sample streams, ``Messages(type)``
+  for records and bursts), learns its input rates in :meth:`Block.start` and processes whole
+  chunks or messages in :meth:`Block.process`, emitting with :meth:`Block.emit`.
+* A **Flowgraph** connects output ports to input ports (fan-out allowed) and runs every
+  block in one thread, in topological order, one source chunk at a time: deterministic,
+  low-latency, and the same for files and live devices.
+* Bursts leave the stream domain as messages that carry their own absolute index and time.
+
+Blocks never share mutable state; everything flows through ports.
+"""
+
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple
+
+import numpy as np
+
+from .timebase import TimeAnchor, as_rate
+
+
+# --------------------------------------------------------------------------- ports
+@dataclass(frozen=True)
+class Stream:
+    """A sample-stream port of numpy dtype ``dtype``."""
+
+    dtype: Any
+
+    def accepts(self, other: "Port") -> bool:
+        return isinstance(other, Stream) and np.dtype(other.dtype) == np.dtype(self.dtype)
+
+
+@dataclass(frozen=True)
+class Messages:
+    """A message port carrying instances of ``type`` (records, bursts, ...)."""
+
+    type: Any = object
+
+    def accepts(self, other: "Port") -> bool:
+        return isinstance(other, Messages) and (
+            self.type is object or (isinstance(other.type, type) and issubclass(other.type, self.type))
+        )
+
+
+Port = Any  # Stream | Messages
+
+
+# --------------------------------------------------------------------------- chunk
+@dataclass
+class Chunk:
+    """Contiguous samples of one stream.
+
+    ``start``: absolute index of ``data[0]`` (lost samples are counted, see timebase).
+    ``anchor``: maps indices of this stream to seconds/UTC.
+    ``lost_before``: samples lost immediately before ``data[0]`` (0 = contiguous).
+    """
+
+    data: np.ndarray
+    start: int
+    anchor: TimeAnchor
+    lost_before: int = 0
+
+    @property
+    def end(self) -> int:
+        """Absolute index one past the last sample."""
+        return self.start + len(self.data)
+
+    @property
+    def rate(self) -> Fraction:
+        return self.anchor.rate
+
+    def time_s(self, offset: int = 0) -> float:
+        """Seconds since capture start of ``data[offset]``."""
+        return self.anchor.seconds(self.start + offset)
+
+
+# --------------------------------------------------------------------------- blocks
+class Block:
+    """Base class. Subclasses set ``inputs`` / ``outputs`` (dicts name -> port).
+
+    Lifecycle: ``start(rates)`` once before data with the sample rate of every stream input
+    (Fraction, samples/s; message inputs get ``None``) and returns the rates of its stream
+    outputs; then ``process(port, item)`` for every chunk or message; ``reset()`` after a
+    discontinuity; ``finish()`` at end of stream (flush held data with ``emit``).
+    """
+
+    inputs: Dict[str, Port] = {}
+    outputs: Dict[str, Port] = {}
+    name: str = ""
+
+    def __init__(self):
+        self._emit: Callable[[str, Any], None] = self._unconnected_emit
+        if not self.name:
+            self.name = type(self).__name__
+
+    # -- overridable
+    def start(self, rates: Dict[str, Optional[Fraction]]) -> Dict[str, Fraction]:
+        """Learn input rates; return output stream rates. Default: same rate on every output."""
+        stream_rates = [r for r in rates.values() if r is not None]
+        rate = stream_rates[0] if stream_rates else None
+        return {p: rate for p, kind in self.outputs.items() if isinstance(kind, Stream)}
+
+    def process(self, port: str, item: Any) -> None:
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget carried state (called on a discontinuity)."""
+
+    def finish(self) -> None:
+        """End of stream: emit whatever is still held."""
+
+    # -- framework
+    def emit(self, port: str, item: Any) -> None:
+        """Send ``item`` (a Chunk on stream ports, any message on message ports) downstream."""
+        self._emit(port, item)
+
+    def _unconnected_emit(self, port, item):  # replaced by the flowgraph
+        raise RuntimeError(f"{self.name}: emit() before the flowgraph started")
+
+
+class SyncBlock(Block):
+    """A stream block with a fixed rate ratio whose work is a stateful kernel.
+
+    Subclasses implement ``work(x) -> y`` (numpy in, numpy out) and ``reset_state()``; ``ratio``
+    is ``out_rate / in_rate`` (e.g. ``Fraction(1, 5)`` for decimation by 5). The framework
+    assigns the output's absolute indices: after a reset at input index ``i0`` the first output
+    sample is index ``ceil(i0 * ratio)``, each later output follows the previous one, and the
+    output anchor is the input anchor rescaled by ``ratio`` (time-exact, no drift).
+    """
+
+    inputs = {"in": Stream(np.complex64)}
+    outputs = {"out": Stream(np.complex64)}
+    ratio: Fraction = Fraction(1)
+
+    def __init__(self):
+        super().__init__()
+        self._next_out: Optional[int] = None
+        self._anchor: Optional[TimeAnchor] = None
+
+    def work(self, x: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def reset_state(self) -> None:
+        """Reset the kernel's carried history."""
+
+    def reset(self) -> None:
+        self.reset_state()
+        self._next_out = None
+
+    def process(self, port: str, chunk: Chunk) -> None:
+        ratio = Fraction(self.ratio)
+        if chunk.lost_before:
+            self.reset()
+        lost_out = 0
+        if self._next_out is None:
+            first = -((-chunk.start * ratio.numerator) // ratio.denominator)  # ceil(start*ratio)
+            if chunk.lost_before:
+                lost_out = first - (-((-(chunk.start - chunk.lost_before) * ratio.numerator) // ratio.denominator))
+            self._next_out = first
+            self._anchor = chunk.anchor.rescaled(ratio)
+        elif chunk.anchor is not self._last_in_anchor:
+            self._anchor = chunk.anchor.rescaled(ratio)
+        self._last_in_anchor = chunk.anchor
+        y = self.work(chunk.data)
+        out = Chunk(y, self._next_out, self._anchor, lost_out)
+        self._next_out += len(y)
+        if len(y) or lost_out:
+            self.emit("out", out)
+
+    _last_in_anchor = None
+
+
+class FunctionSink(Block):
+    """Calls ``fn(item)`` for every item on its single input (stream or message)."""
+
+    def __init__(self, fn: Callable[[Any], None], port: Port = Messages(object)):
+        self.inputs = {"in": port}
+        self.outputs = {}
+        super().__init__()
+        self._fn = fn
+
+    def process(self, port, item):
+        self._fn(item)
+
+
+class Collector(FunctionSink):
+    """Keeps every item it receives in ``items`` (tests, small offline runs)."""
+
+    def __init__(self, port: Port = Messages(object)):
+        self.items: List[Any] = []
+        super().__init__(self.items.append, port)
+
+    def concatenated(self) -> np.ndarray:
+        """The data of all collected chunks, concatenated (stream collectors)."""
+        return np.concatenate([c.data for c in self.items]) if self.items else np.zeros(0)
+
+
+# --------------------------------------------------------------------------- sources
+class Source:
+    """A sample source: ``rate`` (Fraction), ``dtype``, and ``chunks()`` yielding Chunks.
+
+    Sources may also yield messages (e.g. StreamHealth records) through ``messages()``; the
+    flowgraph forwards them to the ``"health"`` destinations connected to the source.
+    """
+
+    rate: Fraction
+    dtype: Any = np.complex64
+
+    def chunks(self) -> Iterator[Chunk]:
+        raise NotImplementedError
+
+    def health(self) -> Iterable[Any]:
+        """Health records accumulated since the last call (overflows, drops)."""
+        return ()
+
+    def close(self) -> None:
+        pass
+
+
+# --------------------------------------------------------------------------- flowgraph
+@dataclass
+class _Edge:
+    dst: Block
+    dst_port: str
+
+
+class Flowgraph:
+    """Blocks and the connections between them; runs single-threaded.
+
+    >>> fg = Flowgraph(source)
+    >>> fg.connect(fg.SOURCE, dc, "out", "in")     # or fg.chain(dc, decim, gate)
+    >>> fg.run()
+    """
+
+    SOURCE = "source"
+
+    def __init__(self, source: Optional[Source] = None):
+        self.source = source
+        self.blocks: List[Block] = []
+        self._edges: Dict[Tuple[Any, str], List[_Edge]] = {}
+        self._started = False
+
+    # -- building
+    def add(self, block: Block) -> Block:
+        if block not in self.blocks:
+            self.blocks.append(block)
+        return block
+
+    def connect(self, src, dst: Block, src_port: str = "out", dst_port: str = "in") -> "Flowgraph":
+        """Connect ``src.src_port`` (``Flowgraph.SOURCE`` for the source) to ``dst.dst_port``."""
+        if src is not self.SOURCE:
+            self.add(src)
+            if src_port not in src.outputs:
+                raise ValueError(f"{src.name} has no output port {src_port!r}")
+        self.add(dst)
+        if dst_port not in dst.inputs:
+            raise ValueError(f"{dst.name} has no input port {dst_port!r}")
+        if src is not self.SOURCE:
+            have, want = src.outputs[src_port], dst.inputs[dst_port]
+            if not want.accepts(have):
+                raise TypeError(f"{src.name}.{src_port} ({have}) cannot feed {dst.name}.{dst_port} ({want})")
+        self._edges.setdefault((src, src_port), []).append(_Edge(dst, dst_port))
+        return self
+
+    def chain(self, *blocks: Block, src=SOURCE) -> Block:
+        """Connect ``src`` -> blocks[0] -> blocks[1] ... on the default ports; returns the last."""
+        prev = src
+        for b in blocks:
+            self.connect(prev, b)
+            prev = b
+        return prev
+
+    # -- running
+    def _order(self) -> List[Block]:
+        indeg = {b: 0 for b in self.blocks}
+        for (src, _), edges in self._edges.items():
+            for e in edges:
+                if src is not self.SOURCE:
+                    indeg[e.dst] += 1
+        ready = [b for b in self.blocks if indeg[b] == 0]
+        order = []
+        while ready:
+            b = ready.pop(0)
+            order.append(b)
+            for port in b.outputs:
+                for e in self._edges.get((b, port), []):
+                    indeg[e.dst] -= 1
+                    if indeg[e.dst] == 0:
+                        ready.append(e.dst)
+        if len(order) != len(self.blocks):
+            raise ValueError("flowgraph has a cycle")
+        return order
+
+    def _make_emitter(self, block: Block):
+        edges = {p: self._edges.get((block, p), []) for p in block.outputs}
+
+        def emit(port, item):
+            try:
+                targets = edges[port]
+            except KeyError:
+                raise ValueError(f"{block.name} has no output port {port!r}") from None
+            for e in targets:
+                e.dst.process(e.dst_port, item)
+
+        return emit
+
+    def start(self) -> None:
+        """Propagate rates through the graph in topological order and wire emitters."""
+        rates: Dict[Tuple[Any, str], Optional[Fraction]] = {}
+        if self.source is not None:
+            rates[(self.SOURCE, "out")] = as_rate(self.source.rate)
+        incoming: Dict[Block, Dict[str, Optional[Fraction]]] = {b: {} for b in self.blocks}
+        for (src, sport), edges in self._edges.items():
+            for e in edges:
+                incoming[e.dst].setdefault(e.dst_port, None)
+        for b in self._order():
+            ins = {}
+            for (src, sport), edges in self._edges.items():
+                for e in edges:
+                    if e.dst is b:
+                        ins[e.dst_port] = rates.get((src, sport))
+            out_rates = b.start(ins) or {}
+            for p, r in out_rates.items():
+                rates[(b, p)] = r
+            b._emit = self._make_emitter(b)
+        self._started = True
+
+    def push(self, item: Any, port: str = "out") -> None:
+        """Deliver one source item (Chunk or message) to everything connected to the source."""
+        for e in self._edges.get((self.SOURCE, port), []):
+            e.dst.process(e.dst_port, item)
+
+    def finish(self) -> None:
+        """Flush every block in topological order (upstream first)."""
+        for b in self._order():
+            b.finish()
+
+    def run(self, progress: Optional[Callable[[Chunk], None]] = None) -> None:
+        """Run the source to its end (or until it raises), then flush every block."""
+        if not self._started:
+            self.start()
+        try:
+            for chunk in self.source.chunks():
+                for h in self.source.health():
+                    self.push(h, "health")
+                self.push(chunk)
+                if progress is not None:
+                    progress(chunk)
+            for h in self.source.health():
+                self.push(h, "health")
+        finally:
+            self.source.close()
+        self.finish()
