@@ -1,0 +1,1 @@
+"""Backscatter sensor tags: profiles, deployments, decoders and records."""
