@@ -56,10 +56,16 @@ class Record:
         return self.TYPE
 
     def to_dict(self) -> Dict[str, Any]:
-        """JSON-ready dict: ``type`` first, ``utc`` as ISO 8601 text, NaN -> None."""
+        """JSON-ready dict: ``type`` first, ``utc`` as ISO 8601 text, NaN -> None.
+
+        A dataclass field named ``fields`` holding (name, value) pairs becomes a JSON object.
+        """
         d: Dict[str, Any] = {"type": self.TYPE}
         for f in dataclasses.fields(self):
-            d[f.name] = _plain(getattr(self, f.name))
+            v = getattr(self, f.name)
+            if f.name == "fields":  # raw decoded fields: a tuple of (name, value) pairs
+                v = dict(v)
+            d[f.name] = _plain(v)
         d["utc"] = utc_iso(self.utc)
         return d
 

@@ -17,9 +17,9 @@ Conventions
 """
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Dict, Optional, Tuple
+from typing import Any, ClassVar, Optional, Tuple
 
-from ..records import Record, _plain, utc_iso
+from ..records import Record
 
 
 @dataclass(frozen=True)
@@ -47,8 +47,3 @@ class SensorRead(Record):
             if k == key:
                 return v
         return default
-
-    def to_dict(self) -> Dict[str, Any]:
-        d = super().to_dict()
-        d["fields"] = {k: _plain(v) for k, v in self.fields}
-        return d
