@@ -342,19 +342,33 @@ class Flowgraph:
         for b in self._order():
             b.finish()
 
-    def run(self, progress: Optional[Callable[[Chunk], None]] = None) -> None:
-        """Run the source to its end (or until it raises), then flush every block."""
+    def run(self, progress: Optional[Callable[[Chunk], None]] = None,
+            should_stop: Optional[Callable[[], bool]] = None,
+            on_health: Optional[Callable[[Any], None]] = None) -> None:
+        """Run the source to its end, until ``should_stop()`` is true (checked between chunks,
+        e.g. set by a SIGINT handler), or until it raises; then flush every block.
+
+        The source's health records go to blocks connected to its ``"health"`` port and to
+        ``on_health`` (e.g. the output sink).
+        """
         if not self._started:
             self.start()
+
+        def drain_health():
+            for h in self.source.health():
+                self.push(h, "health")
+                if on_health is not None:
+                    on_health(h)
+
         try:
             for chunk in self.source.chunks():
-                for h in self.source.health():
-                    self.push(h, "health")
+                drain_health()
                 self.push(chunk)
                 if progress is not None:
                     progress(chunk)
-            for h in self.source.health():
-                self.push(h, "health")
+                if should_stop is not None and should_stop():
+                    break
+            drain_health()
         finally:
             self.source.close()
         self.finish()
