@@ -98,7 +98,7 @@ class BufferedDeviceSource(Source):
 
     def _driver(self) -> None:
         index = 0  # absolute index of the next sample the device delivers
-        pending_drop = 0
+        pending_drop = 0  # samples lost (overflow or queue drop) since the last chunk handed over
         t0_ns = None
         timeouts = 0
         try:
@@ -122,12 +122,14 @@ class BufferedDeviceSource(Source):
                     expect = int(round((res.time_ns - t0_ns) * float(self.rate) / 1e9))
                     if expect > index:
                         lost = expect - index
-                if res.overflow and lost == 0:
-                    lost = 1  # loss of unknown size: mark the discontinuity
-                if lost:
+                if res.overflow and lost == 0 and t0_ns is None:
+                    lost = 1  # loss of unknown size and no clock to measure it: mark the discontinuity
+                if res.overflow or lost:
                     self.overflows += 1
+                if lost:
                     self._note("overflow", index + lost, lost, "device reported lost samples")
                     index += lost
+                    pending_drop += lost
                 if res.n == 0:
                     if have_buf:
                         self._pool.put(buf)
@@ -145,7 +147,7 @@ class BufferedDeviceSource(Source):
                     self._note("queue_drop", index, res.n, "DSP fell behind: samples dropped")
                     index += res.n
                     continue
-                self._q.put((buf, res.n, index, lost + pending_drop))
+                self._q.put((buf, res.n, index, pending_drop))
                 pending_drop = 0
                 index += res.n
                 if res.end:

@@ -41,12 +41,17 @@ def available_protocols():
 
 def add_capture_arguments(p) -> None:
     """Options shared by every command that reads a capture."""
-    p.add_argument("capture", help="capture file: .sigmf-meta/.sigmf-data, or raw .cf32/.cfile/.cs16/.cs8/.cu8")
+    p.add_argument("capture", help="capture file (.sigmf-meta/.sigmf-data, raw .cf32/.cfile/.cs16/.cs8/.cu8)"
+                                   " or a live device: soapy:ARGS (e.g. soapy:driver=lime) or uhd:ARGS")
     p.add_argument("--rate", type=float, help="sample rate of a raw file, samples/s")
     p.add_argument("--freq", type=float, help="RF centre frequency of a raw file, Hz")
     p.add_argument("--datatype", help="override the raw datatype (e.g. ci16_le)")
     p.add_argument("--nonfinite", choices=("error", "zero"), default="error",
                    help="NaN/Inf samples: stop with an error (default) or zero them and report the count")
+    live = p.add_argument_group("live device options")
+    live.add_argument("--gain", type=float, help="RX gain, dB (live devices)")
+    live.add_argument("--duration", type=float, help="stop after this many seconds (live devices; default: Ctrl-C)")
+    live.add_argument("--tx-carrier", action="store_true", help="transmit the carrier from the same SDR (monostatic)")
 
 
 def add_arguments(p) -> None:
@@ -61,11 +66,15 @@ def add_arguments(p) -> None:
 
 
 def open_source(args):
-    """Open the capture named in ``args`` (InputError on any problem)."""
+    """Open the capture or live device named in ``args`` (InputError on any problem)."""
     from drivers.capture import open_capture
+    from drivers.live import is_device_uri, open_device
 
     if args.chunk <= 0:
         raise InputError(f"--chunk must be positive (got {args.chunk})")
+    if is_device_uri(args.capture):
+        return open_device(args.capture, args.rate, args.freq, gain=args.gain, duration_s=args.duration,
+                           chunk_samples=args.chunk, tx_carrier=args.tx_carrier)
     return open_capture(args.capture, rate=args.rate, freq=args.freq, datatype=args.datatype,
                         chunk_samples=args.chunk, nonfinite=args.nonfinite)
 
