@@ -10,7 +10,8 @@ Scaling convention (the usual one for SDR captures; full scale maps to about +-1
 * unsigned N-bit integers: ``(x - (2**N - 1) / 2) / 2**(N-1)`` (cu8: ``(x - 127.5) / 128``).
 
 Real datatypes become complex64 with a zero imaginary part. Every conversion is vectorized
-and, for integer types, exactly invertible: ``to_raw(from_raw(b)) == b``.
+and, for integer types of up to 16 bits, exactly invertible: ``to_raw(from_raw(b)) == b``
+(32-bit integer types keep the 24-bit precision of complex64).
 """
 
 import math

@@ -186,10 +186,7 @@ class SigMFMeta:
     @property
     def utc_start(self) -> Optional[float]:
         """UTC of file sample 0 (from the first segment's datetime), or None."""
-        if not self.plans or self.plans[0].utc is None:
-            return None
-        p = self.plans[0]
-        return p.utc - float(Fraction(p.segment.sample_start) / self.rate)
+        return self.plans[0].utc if self.plans else None  # plans[0] starts at file index 0
 
     @property
     def lost_samples(self) -> int:
