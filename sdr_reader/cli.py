@@ -25,11 +25,15 @@ COMMANDS = {
 }
 
 
+class UsageError(InputError):
+    """A command-line usage error; the message starts with the (sub)command's name."""
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that reports usage errors as one line and exit code 2."""
 
     def error(self, message):
-        raise InputError(f"{self.prog}: {message}")
+        raise UsageError(f"{self.prog}: error: {message} (see {self.prog} --help)")
 
 
 def common_options() -> argparse.ArgumentParser:
@@ -83,6 +87,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             return 2
         ui = UI(quiet=args.quiet, verbose=args.verbose)
         return int(args._module.run(args, ui) or 0)
+    except UsageError as e:
+        print(str(e), file=sys.stderr)
+        return 2
     except InputError as e:
         print(f"sdr-reader: error: {e}", file=sys.stderr)
         return 2
