@@ -293,9 +293,13 @@ def read_mapping(path: Union[str, Path]) -> Dict[str, Any]:
     return data
 
 
-def load_deployment(path: Union[str, Path]) -> Deployment:
-    """Read and validate a deployment file (TOML, or JSON by suffix)."""
-    return parse_deployment(read_mapping(path), str(path))
+def load_deployment(path: Union[str, Path], tag_defaults: Optional[Mapping[str, Any]] = None) -> Deployment:
+    """Read and validate a deployment file (TOML, or JSON by suffix).
+
+    ``tag_defaults``: defaults from a profile (e.g. an analog profile's R2/Cp/Cs, band width
+    and guard), applied under the file's own ``[defaults]``.
+    """
+    return parse_deployment(read_mapping(path), str(path), tag_defaults)
 
 
 def _num(v: Any, key: str, where: str, *, positive=False, nonneg=False, integer=False) -> float:
@@ -420,13 +424,20 @@ def _parse_tag(raw: Any, defaults: Dict[str, Any], index: int, src: str) -> TagS
     return tag
 
 
-def parse_deployment(data: Mapping[str, Any], source: str = "deployment") -> Deployment:
-    """Validate a parsed deployment mapping (see the module docstring for the schema)."""
+def parse_deployment(data: Mapping[str, Any], source: str = "deployment",
+                     tag_defaults: Optional[Mapping[str, Any]] = None) -> Deployment:
+    """Validate a parsed deployment mapping (see the module docstring for the schema).
+
+    ``tag_defaults`` (keys of ``[defaults]``) sit under the file's own ``[defaults]``.
+    """
     _check_keys(data, _TOP_KEYS, source)
-    defaults = data.get("defaults", {})
-    if not isinstance(defaults, dict):
+    file_defaults = data.get("defaults", {})
+    if not isinstance(file_defaults, dict):
         raise InputError(f"{source}: defaults must be a table")
-    _check_keys(defaults, _DEFAULT_KEYS, f"{source}: defaults")
+    _check_keys(file_defaults, _DEFAULT_KEYS, f"{source}: defaults")
+    defaults = dict(tag_defaults or {})
+    _check_keys(defaults, _DEFAULT_KEYS, f"{source}: profile defaults")
+    defaults.update(file_defaults)
     raw_tags = data.get("tag", [])
     if isinstance(raw_tags, dict):
         raw_tags = [raw_tags]

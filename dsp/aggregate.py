@@ -1,0 +1,124 @@
+"""Robust aggregation of many per-window estimates (frequency, capacitance, value) into one.
+
+Two methods, compared in ``benchmarks/analog_aggregation.py``:
+
+* :func:`densest_histogram_sg` -- the TU Crete group's receiver (phy-reference section 5):
+  histogram the estimates, keep those in the densest bin (and its neighbours), smooth them in
+  time order with a Savitzky-Golay filter and average.
+* :func:`robust_mean` -- the project's default: median/MAD outlier rejection (Hampel rule,
+  ``|x - median| <= k * 1.4826 * MAD``), then the (optionally inverse-variance weighted) mean
+  of the inliers, re-centred once. It keeps every inlier instead of one histogram bin, so its
+  variance is close to the plain mean's on clean data, while outliers (wrong peaks, an
+  interferer, a fade) are rejected like by the histogram.
+
+Inputs are 1-D sequences in time order; NaN entries are ignored. Each function returns an
+:class:`Aggregate` (``value`` NaN when nothing is usable).
+"""
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """``value``: the aggregate; ``std_err``: its standard error estimate (NaN if unknown);
+    ``n_used`` of ``n_total`` finite inputs entered it."""
+
+    value: float
+    std_err: float
+    n_used: int
+    n_total: int
+
+
+def _finite(values, weights=None):
+    v = np.asarray(values, float).ravel()
+    w = None if weights is None else np.asarray(weights, float).ravel()
+    ok = np.isfinite(v)
+    if w is not None:
+        if w.shape != v.shape:
+            raise ValueError("weights must have the shape of values")
+        ok &= np.isfinite(w) & (w > 0)
+        w = w[ok]
+    return v[ok], w
+
+
+def weighted_median(values, weights=None) -> float:
+    """Weighted median (lower weighted median at exact ties); NaN for no finite values."""
+    v, w = _finite(values, weights)
+    if v.size == 0:
+        return float("nan")
+    if w is None:
+        return float(np.median(v))
+    o = np.argsort(v)
+    v, w = v[o], w[o]
+    c = np.cumsum(w)
+    return float(v[int(np.searchsorted(c, 0.5 * c[-1]))])
+
+
+def robust_mean(values, weights=None, k: float = 3.5, min_scale: float = 0.0) -> Aggregate:
+    """Hampel-rule outlier rejection around the (weighted) median, then the (weighted) mean.
+
+    ``k``: rejection threshold in robust standard deviations (1.4826 MAD); ``min_scale``: lower
+    bound on that scale (same unit as ``values``), so that quantized or constant data do not
+    reject everything but the median. ``weights``: e.g. inverse variances (larger = better).
+    """
+    v, w = _finite(values, weights)
+    n = v.size
+    if n == 0:
+        return Aggregate(float("nan"), float("nan"), 0, 0)
+    ww = np.ones(n) if w is None else w
+    center = weighted_median(v, ww)
+    for _ in range(2):  # reject around the median, then once more around the inlier mean
+        scale = max(MAD_TO_SIGMA * float(np.median(np.abs(v - center))), min_scale)
+        keep = np.abs(v - center) <= k * scale if scale > 0 else v == center
+        if not keep.any():
+            keep = np.abs(v - center) == np.min(np.abs(v - center))
+        center = float(np.sum(ww[keep] * v[keep]) / np.sum(ww[keep]))
+    vk, wk = v[keep], ww[keep]
+    m = int(keep.sum())
+    if m > 1:
+        wn = wk / wk.sum()
+        var = float(np.sum(wn * (vk - center) ** 2)) / max(1.0 - float(np.sum(wn * wn)), 1e-12)
+        se = float(np.sqrt(var * np.sum(wn * wn)))
+    else:
+        se = float("nan")
+    return Aggregate(center, se, m, n)
+
+
+def densest_histogram_sg(values, bin_width: Optional[float] = None, neighbours: int = 1,
+                         sg_window: int = 11, sg_order: int = 2) -> Aggregate:
+    """The group's method: densest histogram bin (+- ``neighbours`` bins), SG-smooth, average.
+
+    ``bin_width`` defaults to the Freedman-Diaconis width ``2 IQR n^(-1/3)``. The kept values
+    (in time order) are smoothed by a Savitzky-Golay filter of ``sg_window`` points (shrunk to
+    the largest odd length available) and order ``sg_order``, then averaged.
+    """
+    v, _ = _finite(values)
+    n = v.size
+    if n == 0:
+        return Aggregate(float("nan"), float("nan"), 0, 0)
+    if n < 3:
+        return Aggregate(float(np.mean(v)), float("nan"), n, n)
+    if bin_width is None:
+        q75, q25 = np.percentile(v, [75, 25])
+        bin_width = 2.0 * (q75 - q25) * n ** (-1.0 / 3.0)
+    if not bin_width > 0:
+        return Aggregate(float(np.median(v)), 0.0, n, n)
+    lo = float(v.min())
+    idx = np.floor((v - lo) / bin_width).astype(np.int64)
+    counts = np.bincount(idx)
+    best = int(np.argmax(counts))
+    keep = np.abs(idx - best) <= neighbours
+    kept = v[keep]
+    m = kept.size
+    win = min(sg_window, m if m % 2 == 1 else m - 1)
+    if win > sg_order:
+        kept = savgol_filter(kept, win, sg_order, mode="interp")
+    value = float(np.mean(kept))
+    se = float(np.std(v[keep], ddof=1) / np.sqrt(m)) if m > 1 else float("nan")
+    return Aggregate(value, se, m, n)
