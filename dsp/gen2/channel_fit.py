@@ -1,0 +1,129 @@
+"""Channel, leakage and noise estimates for a backscatter reply; phase/RSSI/SNR conventions.
+
+Signal model over one reply, after the carrier leakage measured before the reply has been
+subtracted (x in full-scale units, ``|x| = 1`` is a full-scale complex sinusoid)::
+
+    x(t) = d + h * b(t) + n(t)
+
+``b`` is the tag's +-1 waveform (``dsp.gen2.tag_encoding``), ``h`` the complex backscatter
+channel ("+1" state minus the mean of the two states), ``d`` the residual DC during the reply
+(the difference between the tag's idle state and the mean of its two modulated states, plus
+any leakage drift) and ``n`` white complex noise of variance ``sigma^2`` per sample.
+
+Chip-level form used here: ``z_k`` = integral (sum of samples) of ``x`` over chip ``k`` of
+length ``ell`` samples, so ``z_k = ell * (d + h c_k) + noise``. The least-squares fit of
+``(d, h)`` over all chips of a frame is unbiased with ``var(h) = sigma^2 / sum_k ell (c_k - mean c)^2``,
+i.e. the phase error variance reaches the Cramer-Rao bound ``1 / (2 N SNR)`` for N samples.
+
+Phase convention: ``phase = arg(h)`` wrapped to [0, 2 pi) (records.py "-" convention).
+RSSI: ``10 log10 |h|^2`` dBFS. SNR: ``|h|^2 / sigma^2`` per input sample.
+"""
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+LN2 = float(np.log(2.0))
+
+
+@dataclass(frozen=True)
+class ChannelFit:
+    """Least-squares channel fit over a frame.
+
+    ``h``: complex channel per input sample; ``d``: residual DC per sample;
+    ``residual_var``: mean |z_k - ell (d + h c_k)|^2 per chip integral (same units as chip
+    integrals); ``n_chips``: chips used; ``ell``: samples per chip.
+    """
+
+    h: complex
+    d: complex
+    residual_var: float
+    n_chips: int
+    ell: float
+
+
+def fit_channel(z: np.ndarray, chips: np.ndarray, ell: float) -> ChannelFit:
+    """LS fit of ``z_k = ell (d + h c_k)`` over chips ``c`` (+-1); see module docstring."""
+    z = np.asarray(z, dtype=np.complex128)
+    c = np.asarray(chips, dtype=np.float64)
+    n = z.size
+    if n < 2 or c.size != n:
+        raise ValueError("fit_channel needs >= 2 chips and one statistic per chip")
+    cm = c.mean()
+    cc = c - cm
+    den = float(np.dot(cc, cc))
+    if den <= 0:
+        h = 0j
+        d = complex(z.mean() / ell)
+    else:
+        h = complex(np.dot(cc, z) / (ell * den))
+        d = complex(z.mean() / ell - h * cm)
+    r = z - ell * (d + h * c)
+    rv = float(np.vdot(r, r).real / max(n - 2, 1))
+    return ChannelFit(h=h, d=d, residual_var=rv, n_chips=n, ell=float(ell))
+
+
+def robust_noise_var(x: np.ndarray) -> float:
+    """Complex noise variance of ``x`` around its median (median |x - med|^2 / ln 2).
+
+    For circular Gaussian noise |n|^2 is exponential, whose median is ln2 times its mean; the
+    median ignores a few outliers (a command tail, a spike). Returns NaN for fewer than 8 samples.
+    """
+    x = np.asarray(x)
+    if x.size < 8:
+        return float("nan")
+    med = np.median(x.real) + 1j * np.median(x.imag)
+    return float(np.median(np.abs(x - med) ** 2) / LN2)
+
+
+def block_sum_noise_var(x: np.ndarray, length: float) -> float:
+    """Robust variance of sums of ``length`` consecutive samples of the noise record ``x``.
+
+    This is the noise variance of one chip integral of that length, and stays right for
+    coloured noise (e.g. a capture already boxcar-filtered before decimation). Non-integer
+    lengths are interpolated between floor and ceil. NaN when ``x`` is shorter than 4 lengths.
+    """
+    x = np.asarray(x, dtype=np.complex128)
+    L0 = int(np.floor(length))
+    if L0 < 1 or x.size < 4 * (L0 + 1):
+        return float("nan")
+    cs = np.concatenate(([0j], np.cumsum(x - x.mean())))
+    out = []
+    for L in (L0, L0 + 1):
+        s = cs[L:] - cs[:-L]
+        out.append(robust_noise_var(s))
+    w = length - L0
+    return float((1 - w) * out[0] + w * out[1])
+
+
+def phase_rad(h: complex) -> float:
+    """arg(h) wrapped to [0, 2 pi)."""
+    p = float(np.angle(h)) % (2 * np.pi)
+    return 0.0 if p >= 2 * np.pi else p
+
+
+def rssi_dbfs(h: complex) -> float:
+    """10 log10 |h|^2 relative to a full-scale complex sinusoid (-inf dB for h = 0 -> NaN)."""
+    p = abs(h) ** 2
+    return float(10 * np.log10(p)) if p > 0 else float("nan")
+
+
+def snr_db(h: complex, noise_var: Optional[float]) -> float:
+    """Per-sample SNR |h|^2 / sigma^2 in dB (NaN when the noise variance is unknown)."""
+    if noise_var is None or not np.isfinite(noise_var) or noise_var <= 0:
+        return float("nan")
+    return float(10 * np.log10(abs(h) ** 2 / noise_var)) if abs(h) > 0 else float("nan")
+
+
+def phase_crb(n_samples: float, snr_linear: float) -> float:
+    """Cramer-Rao bound on the phase-error variance (rad^2): 1 / (2 N SNR)."""
+    return 1.0 / (2.0 * n_samples * snr_linear)
+
+
+def circular_mean(phases) -> float:
+    """Circular mean of angles in radians, wrapped to [0, 2 pi) (NaN for an empty input)."""
+    p = np.asarray(list(phases), dtype=np.float64)
+    if p.size == 0:
+        return float("nan")
+    return phase_rad(complex(np.exp(1j * p).sum()))

@@ -1,0 +1,576 @@
+"""Gen2 tag-reply detection and decoding from a window of carrier-removed IQ.
+
+Entry point: :func:`decode_reply`. Input is the complex baseband that follows a reader
+command (index 0 = the command's end), with the carrier leakage measured before the reply
+already subtracted, at any sample rate (fractional samples per chip are fine), plus the link
+parameters taken from the Query (encoding, TRext, nominal BLF, RTcal).
+
+Algorithm (all loops are over grid candidates, chips or bits, never over samples):
+
+1. **Integrate-and-dump primitive.** The window is boxcar-decimated by ``D`` (only when
+   more than 24 samples per chip remain; the block upstream already decimated the stream)
+   and its cumulative sum, interpolated linearly, gives the
+   integral of x between any two fractional sample positions; a chip's matched-filter output
+   is the difference at its two edges (``chip_integrals``).
+2. **Presence detection + coarse search.** The pilot+preamble template is correlated over a
+   grid of reply starts (step 1/6 chip) covering T1's full range plus margin and BLF over
+   +-``blf_range`` (default +-22 %, step <= 0.25 / template chips), then refined on a finer
+   local grid. The statistic ``S = |sum c_k z_k|^2 / (sum c_k^2 var(z))`` is exponential
+   with mean 1 per candidate under noise alone, so the threshold ``ln(N_candidates / pfa)``
+   bounds the per-window false-alarm probability by ``pfa`` (union bound; default 1e-3).
+3. **Coherent sequence detection.** h and the residual DC d are fitted on the template; the
+   half-symbol statistics ``Re((H - ell d sum q) conj h)`` feed the FM0 / Miller Viterbi
+   decoder (``viterbi.py``). Decoding grows in segments (8, 16, 32, ... bits): after each
+   segment the reply start and BLF are re-estimated from the whole known-so-far waveform
+   (decision-directed, 2-D search around the centre of the span) and h, d are refitted,
+   so timing is tracked through the frame and a BLF error of several percent costs nothing.
+4. **Final refit.** Timing, BLF and (d, h) are refitted by least squares over the complete
+   frame (pilot, preamble, data, dummy), the Viterbi pass is repeated with the refit channel,
+   and the frame's bits are parsed: RN16, or PC (+ XPC_W1/W2 when XI/XEB are set) + EPC of
+   the length given in the PC + CRC-16.
+5. **Validity.** A frame-level test (the mean decision-directed "eye" over all half-symbols,
+   in noise standard deviations, must exceed a threshold that noise alone reaches with
+   probability < 1e-4 given stage 2) rejects noise that slipped past step 2. A collision is
+   flagged when the residual power after the refit exceeds the noise measured before the
+   reply both significantly and by more than 10 % of the tag's own chip energy (an
+   interferer within 10 dB of the tag). Only a CRC-passing, non-collided, complete frame
+   yields ``epc``; an RN16 is reported only when detected, complete and not collided.
+
+Positions are fractional *input* sample indices relative to the window's first sample.
+"""
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..crc import bits_to_int, crc16_gen2_ok
+from . import tag_encoding as te
+from .channel_fit import (ChannelFit, block_sum_noise_var, fit_channel, phase_rad,
+                          robust_noise_var, rssi_dbfs, snr_db)
+from .viterbi import viterbi_decode
+
+#: (DR, BLF upper bound Hz, FT) rows of the Gen2 tag BLF tolerance table (phy-reference.md s.2)
+_FT_TABLE_DR8 = ((107e3, 0.04), (160e3, 0.07), (256e3, 0.10), (320e3, 0.12), (465e3, 0.19))
+_FT_TABLE_DR643 = ((107e3, 0.05), (160e3, 0.07), (256e3, 0.10), (320e3, 0.12), (640e3, 0.22))
+
+SAMPLES_PER_CHIP_TARGET = 24.0
+
+
+def blf_tolerance(blf_hz: float, dr: Optional[float] = None) -> float:
+    """Gen2 tag BLF tolerance FT (fraction) for a nominal BLF and divide ratio (8 or 64/3)."""
+    table = _FT_TABLE_DR643 if (dr is not None and dr > 10) else _FT_TABLE_DR8
+    for upper, ft in table:
+        if blf_hz <= upper:
+            return ft
+    return table[-1][1]
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    """Tag link parameters from the Query: ``encoding`` "FM0"/"M2"/"M4"/"M8", ``trext``,
+    nominal ``blf_hz`` = DR / TRcal, and ``rtcal_s`` (None: unknown, T1 uses 10/BLF only)."""
+
+    encoding: str
+    trext: bool
+    blf_hz: float
+    rtcal_s: Optional[float] = None
+    dr: Optional[float] = None
+
+    def t1_nominal_s(self) -> float:
+        """Nominal T1 = max(RTcal, 10 Tpri) in seconds."""
+        return max(self.rtcal_s or 0.0, 10.0 / self.blf_hz)
+
+
+def t1_search_range_s(link: LinkParams, ft: float = 0.22, margin: float = 0.1) -> Tuple[float, float]:
+    """Reply-start search range (seconds after the command end): T1 = max(RTcal, 10 Tpri)
+    x (1 +- ft) +- 2 us, widened by ``margin`` x nominal T1 on both sides."""
+    t1 = link.t1_nominal_s()
+    lo = t1 * (1 - ft) - 2e-6 - margin * t1
+    hi = t1 * (1 + ft) + 2e-6 + margin * t1
+    return max(lo, 0.0), hi
+
+
+# --------------------------------------------------------------------------- result
+@dataclass
+class ReplyDecode:
+    """Outcome of :func:`decode_reply` (positions in input samples from the window start).
+
+    ``status``: "ok" (complete frame decoded), "no_reply", "truncated" (window ended inside
+    the reply) or "rejected" (stage-2 test failed). ``valid`` is True only for a complete,
+    detected, non-collided frame that passes its CRC (EPC) or an RN16 that passes the tests.
+    """
+
+    status: str
+    kind: str
+    encoding: str
+    trext: bool
+    detect_stat: float = float("nan")
+    detect_threshold: float = float("nan")
+    start: float = float("nan")          # preamble's first chip (pilot excluded)
+    reply_start: float = float("nan")    # first chip of the reply (pilot included)
+    end: float = float("nan")            # one past the dummy bit
+    blf_hz: float = float("nan")
+    h: complex = complex("nan")
+    d: complex = complex("nan")
+    noise_var: float = float("nan")      # per input sample
+    eye: float = float("nan")
+    eye_threshold: float = float("nan")
+    residual_ratio: float = float("nan")
+    collided: bool = False
+    bits: Optional[np.ndarray] = None    # payload bits (dummy excluded)
+    rn16: Optional[str] = None
+    pc: Optional[str] = None
+    xpc: Optional[str] = None
+    epc: Optional[str] = None
+    crc_ok: Optional[bool] = None
+    n_samples: float = float("nan")      # samples spanned by the frame (for the CRB)
+
+    @property
+    def valid(self) -> bool:
+        if self.status != "ok" or self.collided:
+            return False
+        if self.kind == "epc":
+            return bool(self.crc_ok) and self.epc is not None
+        return self.rn16 is not None
+
+    @property
+    def phase_rad(self) -> float:
+        return phase_rad(self.h) if np.isfinite(abs(self.h)) else float("nan")
+
+    @property
+    def rssi_dbfs(self) -> float:
+        return rssi_dbfs(self.h) if np.isfinite(abs(self.h)) else float("nan")
+
+    @property
+    def snr_db(self) -> float:
+        return snr_db(self.h, self.noise_var) if np.isfinite(abs(self.h)) else float("nan")
+
+
+# --------------------------------------------------------------------------- primitive
+class Primitive:
+    """Integral of a sampled signal between fractional sample positions.
+
+    ``x`` (input rate) is boxcar-decimated by ``decim``; ``value(u)`` is the sum of x over
+    [0, u) samples, exact at multiples of ``decim`` and linear in between. ``limit`` is the
+    last position covered (``len(x)`` rounded down to a multiple of ``decim``).
+    """
+
+    def __init__(self, x: np.ndarray, decim: int):
+        d = max(int(decim), 1)
+        n = len(x) // d
+        y = np.asarray(x[: n * d], dtype=np.complex64).reshape(n, d).sum(axis=1, dtype=np.complex128)
+        self.decim = d
+        self.n = n
+        self.y = np.concatenate((y, [0j]))
+        self.c = np.concatenate(([0j], np.cumsum(y)))
+        self.limit = float(n * d)
+
+    def value(self, u: np.ndarray) -> np.ndarray:
+        v = np.clip(np.asarray(u, dtype=np.float64) / self.decim, 0.0, float(self.n))
+        i = v.astype(np.int64)
+        return self.c[i] + (v - i) * self.y[i]
+
+    def chip_integrals(self, start: float, ell: float, k0: int, k: int) -> np.ndarray:
+        """Integrals over chips k0 .. k0+k-1 of length ``ell`` samples starting at ``start``."""
+        edges = start + ell * (k0 + np.arange(k + 1))
+        return np.diff(self.value(edges))
+
+
+def _edge_weights(chips: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """sum_k c_k (P(u_{k+1}) - P(u_k)) = sum_k w_k P(u_k): returns (edge indices, w) with w != 0."""
+    c = np.asarray(chips, dtype=np.float64)
+    w = np.concatenate(([-c[0]], c[:-1] - c[1:], [c[-1]]))
+    nz = np.nonzero(w)[0]
+    return nz, w[nz]
+
+
+# --------------------------------------------------------------------------- decoder
+class _Frame:
+    """Decoding state of one reply candidate (see module docstring, steps 3-5)."""
+
+    def __init__(self, prim: Primitive, link: LinkParams, rate: float, start: float, blf: float,
+                 sigma_z2_per_sample: float):
+        self.prim = prim
+        self.rate = float(rate)
+        self.enc = link.encoding
+        self.trext = link.trext
+        self.m = te.miller_m(link.encoding)
+        self.q = te.half_symbol_pattern(link.encoding).astype(np.float64)
+        self.start = start          # reply start (first template chip), samples
+        self.blf = blf
+        pil = te.pilot_levels(link.encoding, link.trext)
+        self.tmpl_levels = np.concatenate((pil, te.preamble_levels(link.encoding))).astype(np.int8)
+        self.n_pilot_chips = len(pil) * self.m
+        self.tmpl_chips = te.levels_to_chips(link.encoding, self.tmpl_levels).astype(np.float64)
+        self.kt = len(self.tmpl_chips)
+        self.s2 = sigma_z2_per_sample     # chip-integral noise variance per sample of chip length
+        self.fit: Optional[ChannelFit] = None
+        self.levels = np.zeros(0, dtype=np.int8)   # decided data half-symbol levels
+        self.bits = np.zeros(0, dtype=np.uint8)
+
+    def ell(self, blf: Optional[float] = None) -> float:
+        return self.rate / (2.0 * (blf if blf is not None else self.blf))
+
+    def chips_all(self) -> np.ndarray:
+        return np.concatenate((self.tmpl_chips, te.levels_to_chips(self.enc, self.levels).astype(np.float64)))
+
+    def end_pos(self, n_chips: int) -> float:
+        return self.start + self.ell() * n_chips
+
+    # -- estimation
+    def refit_channel(self) -> None:
+        c = self.chips_all()
+        z = self.prim.chip_integrals(self.start, self.ell(), 0, len(c))
+        self.fit = fit_channel(z, c, self.ell())
+
+    def refine_timing(self, rounds: int = 3) -> None:
+        """Decision-directed 2-D search of (start, BLF) maximizing |sum c'_k z_k|^2 over the span."""
+        c = self.chips_all()
+        c = c - c.mean()
+        k = len(c)
+        idx, w = _edge_weights(c)
+        centre = self.start + self.ell() * k / 2.0
+        rel = 0.0
+        half_t = 0.25 * self.ell()
+        half_f = 0.5 / k
+        for _ in range(rounds):
+            dt = np.linspace(-half_t, half_t, 7)
+            df = np.linspace(-half_f, half_f, 7)
+            blfs = self.blf * (1.0 + rel + df)
+            ells = self.rate / (2.0 * blfs)                       # (F,)
+            centres = centre + dt                                 # (T,)
+            starts = centres[None, :] - ells[:, None] * (k / 2.0)  # (F, T)
+            u = starts[:, :, None] + ells[:, None, None] * idx[None, None, :]
+            corr = self.prim.value(u) @ w
+            s = np.abs(corr) ** 2 / ells[:, None]
+            fi, ti = np.unravel_index(int(np.argmax(s)), s.shape)
+            rel = rel + df[fi]
+            centre = centres[ti]
+            half_t /= 3.0
+            half_f /= 3.0
+        self.blf = self.blf * (1.0 + rel)
+        self.start = centre - self.ell() * k / 2.0
+
+    # -- detection
+    def half_stats(self, n_bits: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Viterbi inputs (a, b) for the first ``n_bits`` data bits."""
+        ell = self.ell()
+        m = self.m
+        z = self.prim.chip_integrals(self.start, ell, self.kt, 2 * m * n_bits)
+        hs = (z.reshape(-1, m) * self.q).sum(axis=1) - ell * self.fit.d * self.q.sum()
+        y = (hs * np.conj(self.fit.h)).real
+        return y[0::2], y[1::2]
+
+    def decode(self, n_bits: int, final: bool) -> None:
+        a, b = self.half_stats(n_bits)
+        bits, levels, _ = viterbi_decode(a, b, self.enc, last_bit_one=final)
+        self.bits = bits
+        self.levels = levels
+
+    def needed_end(self, n_bits: int) -> float:
+        return self.end_pos(self.kt + 2 * self.m * n_bits) + 2.0 * self.prim.decim
+
+    def grow(self, n_bits: int, final: bool, seg: int) -> int:
+        """Decode ``n_bits`` data bits, refining timing/channel on doubling segments from ``seg``."""
+        while True:
+            nb = min(n_bits, seg)
+            self.decode(nb, final and nb == n_bits)
+            if nb == n_bits:
+                return seg
+            self.refine_timing()
+            self.refit_channel()
+            seg *= 2
+
+    def stats(self) -> Tuple[float, float]:
+        """(eye in noise std, residual power ratio) over the whole frame (template + data)."""
+        ell = self.ell()
+        m = self.m
+        lv = np.concatenate((self.tmpl_levels, self.levels)).astype(np.float64)
+        z = self.prim.chip_integrals(self.start, ell, 0, len(lv) * m)
+        hs = (z.reshape(-1, m) * self.q).sum(axis=1) - ell * self.fit.d * self.q.sum()
+        h = self.fit.h
+        if abs(h) == 0:
+            return 0.0, float("inf")
+        y = (hs * np.conj(h) / abs(h)).real
+        sig_h = np.sqrt(m * self.s2 * ell / 2.0)
+        eye = float(np.mean(lv * y) / sig_h)
+        ratio = self.fit.residual_var / (self.s2 * ell)
+        return eye, float(ratio)
+
+
+def _noise_estimates(noise: Optional[np.ndarray], ell0: float) -> Tuple[float, float]:
+    """(per-sample noise variance, chip-integral variance per sample of chip length).
+
+    The second is ``kappa * sigma^2`` where ``kappa`` is the noise colouring factor measured
+    from block sums of one chip length; kappa is taken as 1 unless it differs from 1 by more
+    than 1.5 dB (white noise, the estimate's own scatter), e.g. for pre-filtered captures.
+    """
+    if noise is None or len(noise) < 16:
+        return float("nan"), float("nan")
+    s2 = robust_noise_var(noise)
+    bs = block_sum_noise_var(noise, ell0)
+    kappa = 1.0
+    if np.isfinite(bs) and s2 > 0 and len(noise) >= 12 * ell0:
+        k = bs / (ell0 * s2)
+        if abs(10 * np.log10(max(k, 1e-12))) > 1.5:
+            kappa = k
+    return s2, kappa * s2
+
+
+def _eye_threshold(n_half: int) -> float:
+    """Stage-2 threshold: the decision-directed eye of pure noise is about 0.85 with a
+    spread of about 0.65 / sqrt(n); 1.0 + 4.5 * 0.65 / sqrt(n) keeps noise below it with
+    probability < 1e-4 (measured in benchmarks/gen2_false_reads.py)."""
+    return 1.0 + 4.5 * 0.65 / np.sqrt(max(n_half, 1))
+
+
+def _collided(ratio: float, h: complex, s2: float, n_frame: float, n_noise: int) -> bool:
+    """Residual power ``ratio`` (per sample, relative to the pre-reply noise ``s2``) reveals a
+    second reply when it is significant (beyond 4 standard deviations of both variance
+    estimates) and the excess exceeds 10 % of the tag's own power |h|^2."""
+    if not np.isfinite(ratio):
+        return False
+    excess = (ratio - 1.0) * s2
+    significant = ratio > 1.0 + 4.0 * np.sqrt(1.0 / max(n_frame, 1.0)) + 4.0 * 1.3 / np.sqrt(max(n_noise, 1))
+    return bool(significant and excess > 0.1 * abs(h) ** 2)
+
+
+def _sample_level_fit(x: np.ndarray, rate: float, fr: "_Frame") -> Optional[ChannelFit]:
+    """Final LS fit of x = d + h b(t) at the input rate over the frame's samples (exact
+    waveform model with the estimated start and BLF, no decimation smear)."""
+    chips = fr.chips_all()
+    i0 = max(int(np.floor(fr.start)), 0)
+    i1 = min(int(np.ceil(fr.end_pos(len(chips)))), len(x))
+    if i1 - i0 < 4:
+        return None
+    wv = te.chips_to_waveform(chips, rate, fr.blf, i1 - i0, t0_s=(fr.start - i0) / rate)
+    return fit_channel(np.asarray(x[i0:i1], dtype=np.complex128), wv, 1.0)
+
+
+def _epc_frame_bits(bits: np.ndarray, max_words: int) -> Tuple[int, int]:
+    """(payload bits incl. CRC, XPC words) of an ACK reply from its first decoded bits:
+    PC bits 0-4 = EPC length L in words, bit 6 = XI (XPC_W1 follows), XPC_W1's MSB = XEB."""
+    n_words = min(bits_to_int(bits[:5]), max_words)
+    n_x = 0
+    if bits[6]:
+        n_x = 2 if (len(bits) > 16 and bits[16]) else 1
+    return 16 + 16 * n_x + 16 * n_words + 16, n_x
+
+
+def _hex(bits: np.ndarray) -> str:
+    n = len(bits)
+    return format(bits_to_int(bits), "0{}X".format((n + 3) // 4)) if n else ""
+
+
+def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16",
+                 search_s: Optional[Tuple[float, float]] = None,
+                 noise: Optional[np.ndarray] = None, pfa: float = 1e-3,
+                 blf_range: float = 0.22, max_epc_words: int = 31,
+                 max_candidates: int = 4) -> ReplyDecode:
+    """Detect and decode one tag reply in ``x`` (see module docstring).
+
+    ``x``: complex IQ at ``rate`` samples/s, index 0 = end of the command, carrier leakage
+    removed. ``kind``: "rn16" (after Query/QueryRep/QueryAdjust) or "epc" (after ACK:
+    PC + [XPC] + EPC + CRC-16) or "rn16crc" (after Req_RN: 16 bits + CRC-16).
+    ``search_s``: (earliest, latest) reply start in seconds after ``x[0]``; default T1's full
+    range plus margin (:func:`t1_search_range_s`). ``noise``: noise-only samples at the same
+    rate and scale (e.g. the gap before the reply), used for the thresholds, the SNR and the
+    collision test; by default the part of ``x`` before the earliest reply start.
+    ``pfa``: per-window false-alarm bound of the presence detector. ``blf_range``: BLF search
+    half-width (fraction of the nominal BLF). ``max_candidates``: distinct correlation peaks
+    (timing/BLF hypotheses) decoded when the strongest does not give a valid frame.
+    """
+    if kind not in ("rn16", "epc", "rn16crc"):
+        raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
+    rate = float(rate)
+    out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext)
+    ell0 = rate / (2.0 * link.blf_hz)
+    if search_s is None:
+        search_s = t1_search_range_s(link)
+    u_lo, u_hi = search_s[0] * rate, search_s[1] * rate
+    if noise is None:
+        noise = x[: max(int(u_lo) - 1, 0)]
+    s2, s2c = _noise_estimates(noise, ell0)
+    if not np.isfinite(s2c) or s2c <= 0:
+        raise ValueError("decode_reply needs >= 16 noise-only samples (pass noise= or a window "
+                         "that starts well before the reply)")
+    out.noise_var = s2
+    decim = max(int(ell0 // SAMPLES_PER_CHIP_TARGET), 1)
+    prim = Primitive(x, decim)
+    cands, threshold, best_stat = _search(prim, rate, link, u_lo, u_hi, s2c, pfa, blf_range,
+                                          max_candidates)
+    out.detect_stat = best_stat
+    out.detect_threshold = threshold
+    if best_stat < threshold or not cands:
+        out.status = "truncated" if cands is None else "no_reply"
+        return out
+    best: Optional[ReplyDecode] = None
+    for stat, start, blf in cands:
+        r = _decode_candidate(x, rate, prim, link, kind, start, blf, s2, s2c, len(noise),
+                              max_epc_words)
+        r.detect_stat, r.detect_threshold = best_stat, threshold
+        if r.valid and (kind != "rn16" or r.eye > 2.0 * r.eye_threshold):
+            return r
+        if best is None or _rank(r) > _rank(best):
+            best = r
+    return best
+
+
+def _rank(r: ReplyDecode) -> Tuple[int, float]:
+    order = {"ok": 3, "rejected": 2, "truncated": 1, "no_reply": 0}
+    return (int(r.valid), order.get(r.status, 0), r.eye if np.isfinite(r.eye) else -1.0)
+
+
+def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: float,
+            s2c: float, pfa: float, blf_range: float, max_candidates: int):
+    """Step 2: template correlation over (BLF, start); returns (candidates, threshold, best).
+
+    Candidates are ``(stat, start, blf)`` for up to ``max_candidates`` distinct peaks (more
+    than one chip or two BLF steps apart) with at least half the strongest statistic, each
+    refined on a local grid; ``None`` when the window is too short for any template.
+    """
+    m = te.miller_m(link.encoding)
+    pil = te.pilot_levels(link.encoding, link.trext)
+    chips = te.levels_to_chips(link.encoding, np.concatenate((pil, te.preamble_levels(link.encoding))))
+    c = chips.astype(np.float64) - chips.mean()
+    kt = len(c)
+    ec = float(np.dot(c, c))
+    idx, w = _edge_weights(c)
+    ell0 = rate / (2.0 * link.blf_hz)
+    step_f = min(0.02, 0.25 / kt)
+    nf = int(np.ceil(blf_range / step_f))
+    rels = np.arange(-nf, nf + 1) * step_f
+    blfs = link.blf_hz * (1.0 + rels)
+    ells = rate / (2.0 * blfs)
+    step_t = ell0 / 6.0
+    taus = np.arange(u_lo, u_hi + step_t / 2, step_t)
+    taus = taus[taus + kt * ells.min() <= prim.limit]
+    if taus.size == 0:
+        return None, float("inf"), float("nan")
+    stat = np.empty((len(blfs), len(taus)))
+    chunk = max(1, int(2_000_000 // max(len(taus) * len(idx), 1)))
+    for f0 in range(0, len(blfs), chunk):
+        el = ells[f0:f0 + chunk]
+        u = taus[None, :, None] + el[:, None, None] * idx[None, None, :]
+        corr = prim.value(u) @ w
+        stat[f0:f0 + chunk] = np.abs(corr) ** 2 / (ec * s2c * el[:, None])
+    threshold = float(np.log(stat.size / pfa))
+    cands = []
+    work = stat.copy()
+    top = float(work.max())
+    dts = np.linspace(-step_t, step_t, 9)
+    dfs = np.linspace(-step_f, step_f, 9)
+    for _ in range(max_candidates):
+        fi, ti = np.unravel_index(int(np.argmax(work)), work.shape)
+        peak = float(work[fi, ti])
+        if peak < 0.5 * top or peak < 0.7 * threshold:
+            break
+        work[max(fi - 2, 0):fi + 3, max(ti - 6, 0):ti + 7] = -1.0
+        bl2 = blfs[fi] * (1.0 + dfs)
+        el2 = rate / (2.0 * bl2)
+        u = (taus[ti] + dts)[None, :, None] + el2[:, None, None] * idx[None, None, :]
+        s = np.abs(prim.value(u) @ w) ** 2 / (ec * s2c * el2[:, None])
+        a, b = np.unravel_index(int(np.argmax(s)), s.shape)
+        cands.append((float(s[a, b]), float(taus[ti] + dts[b]), float(bl2[a])))
+    cands.sort(key=lambda t: -t[0])
+    best = cands[0][0] if cands else top
+    return cands, threshold, best
+
+
+def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str,
+                      start: float, blf: float, s2: float, s2c: float, n_noise: int,
+                      max_epc_words: int) -> ReplyDecode:
+    """Steps 3-5 for one timing/BLF hypothesis."""
+    out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
+                      noise_var=s2)
+    fr = _Frame(prim, link, rate, start, blf, s2c)
+    fr.refit_channel()
+    seg = 8
+    n_x = 0
+    n_total = 32 if kind == "rn16crc" else 16
+    if prim.limit < fr.needed_end(n_total if kind != "epc" else 16):
+        return _truncated(out, fr)
+    seg = fr.grow(n_total, final=(kind != "epc"), seg=seg)
+    if kind == "epc":
+        if fr.bits[6]:  # XI: XPC_W1 follows the PC
+            if prim.limit < fr.needed_end(32):
+                return _truncated(out, fr)
+            seg = fr.grow(32, final=False, seg=seg)
+        n_total, n_x = _epc_frame_bits(fr.bits, max_epc_words)
+        if prim.limit < fr.needed_end(n_total + 1):
+            return _truncated(out, fr)
+        fr.grow(n_total, final=True, seg=seg)
+    else:
+        if prim.limit < fr.needed_end(n_total + 1):
+            return _truncated(out, fr)
+        fr.decode(n_total + 1, final=True)
+
+    # ---- step 4: whole-frame refit, repeat detection (an EPC frame's length follows its PC)
+    for _ in range(3):
+        fr.refine_timing()
+        fr.refit_channel()
+        prev = fr.bits.copy()
+        fr.decode(n_total + 1, final=True)
+        if kind == "epc":
+            n_new, n_x_new = _epc_frame_bits(fr.bits, max_epc_words)
+            if n_new != n_total and prim.limit >= fr.needed_end(n_new + 1):
+                n_total, n_x = n_new, n_x_new
+                fr.decode(n_total + 1, final=True)
+                continue
+        if np.array_equal(prev, fr.bits):
+            break
+    fr.refit_channel()
+    fine = _sample_level_fit(x, rate, fr)
+
+    # ---- step 5: validity
+    eye, _ = fr.stats()
+    ratio = fine.residual_var / s2 if fine is not None else float("nan")
+    if fine is not None:
+        fr.fit = ChannelFit(h=fine.h, d=fine.d, residual_var=fine.residual_var * fr.ell(),
+                            n_chips=fr.fit.n_chips, ell=fr.ell())
+    n_half = len(fr.tmpl_levels) + len(fr.levels)
+    out.eye = eye
+    out.eye_threshold = float(_eye_threshold(n_half))
+    out.residual_ratio = ratio
+    _fill_geometry(out, fr)
+    out.collided = _collided(ratio, fr.fit.h, s2, out.n_samples, n_noise)
+    if eye < out.eye_threshold:
+        out.status = "rejected"
+        return out
+    out.status = "ok"
+    bits = fr.bits[:n_total].copy()
+    out.bits = bits
+    if kind == "rn16":
+        if not out.collided:
+            out.rn16 = _hex(bits)
+    elif kind == "rn16crc":
+        out.crc_ok = bool(crc16_gen2_ok(bits))
+        if out.crc_ok and not out.collided:
+            out.rn16 = _hex(bits[:16])
+    else:
+        out.pc = _hex(bits[:16])
+        if n_x:
+            out.xpc = _hex(bits[16:16 + 16 * n_x])
+        out.crc_ok = bool(crc16_gen2_ok(bits))
+        if out.crc_ok and not out.collided:
+            out.epc = _hex(bits[16 + 16 * n_x:n_total - 16])
+    return out
+
+
+def _fill_geometry(out: ReplyDecode, fr: _Frame) -> None:
+    out.reply_start = fr.start
+    out.start = fr.start + fr.ell() * fr.n_pilot_chips
+    n_chips = fr.kt + len(fr.levels) * fr.m
+    out.end = fr.end_pos(n_chips)
+    out.n_samples = fr.ell() * n_chips
+    out.blf_hz = fr.blf
+    if fr.fit is not None:
+        out.h = fr.fit.h
+        out.d = fr.fit.d
+
+
+def _truncated(out: ReplyDecode, fr: _Frame) -> ReplyDecode:
+    _fill_geometry(out, fr)
+    out.status = "truncated"
+    return out
