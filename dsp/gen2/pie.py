@@ -1,0 +1,516 @@
+"""PIE (pulse-interval encoding) for EPC Gen2 reader commands: waveform synthesis and decoding.
+
+Conventions
+-----------
+* A PIE symbol is carrier **high** then a **low** pulse of width PW; its length is measured
+  between the falling edges (or the rising edges) of consecutive low pulses. data-0 = Tari,
+  data-1 = ``data1_tari`` x Tari (1.5-2.0), RTcal = data-0 + data-1, TRcal = DR / BLF.
+* A command starts with the **delimiter** (a low of 12.5 us). Query is preceded by the
+  *preamble* delimiter, data-0, RTcal, TRcal; every other command by the *frame-sync*
+  delimiter, data-0, RTcal. The command ends with the rising edge that closes the low pulse
+  of its last data symbol ("end" below; T1 is measured from there).
+* Envelope amplitude: 1 when high, ``1 - depth`` when low (depth 0.8-1.0).
+* Times in the encoder are seconds; positions in the decoder are **fractional sample
+  indices** of the envelope given to it (index 0 = first sample pushed after a reset,
+  offset by ``start_index``). An edge's position is where the envelope crosses the level
+  ``low + 0.42 (high - low)``, linearly interpolated between samples.
+
+Decoder (``PieDecoder``): the carrier level adapts per block of ``block_s`` seconds aligned
+on absolute indices (max and min over the block and its two neighbours), so a long run of
+data-0 at 80 % depth (whose mean sits far below the carrier) does not move the threshold,
+and the result is identical for any chunking of the input. A Schmitt trigger (fall below
+``low + 0.30 d``, rise above ``low + 0.45 d``, d = high - low, only where d >= ``min_depth``
+x high) finds low pulses; the parser groups pulses into commands from their delimiter,
+measures Tari (delimiter rise -> data-0 rise), RTcal, TRcal, PW, and decides each bit by
+comparing the symbol length with RTcal / 2 (the pivot).
+"""
+
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy.ndimage import maximum_filter1d
+
+from .commands import BitsLike, as_bits, bits_str
+
+DELIMITER_S = 12.5e-6
+# Schmitt trigger and edge levels as fractions of (high - low) above the local low level.
+# Kept low so that a tag reply that raises the local maximum above the carrier (seen in
+# real captures) does not lift the rise threshold over short data-0 highs.
+FALL_FRAC, RISE_FRAC, EDGE_FRAC = 0.30, 0.45, 0.42
+
+
+# =========================================================================== encoder
+@dataclass(frozen=True)
+class PieTiming:
+    """Reader-to-tag timing (seconds). ``pw_s`` None -> 0.5 Tari (clipped to the spec range
+    max(0.265 Tari, 2 us) .. 0.525 Tari); ``rtcal_s`` None -> Tari x (1 + data1_tari);
+    ``trcal_s`` is needed for the Query preamble (see :meth:`with_blf`). ``rise_s``: 0 for
+    ideal edges, else the full duration of a raised-cosine edge (centred on the edge time)."""
+
+    tari_s: float = 12.5e-6
+    data1_tari: float = 2.0
+    pw_s: Optional[float] = None
+    rtcal_s: Optional[float] = None
+    trcal_s: Optional[float] = None
+    delimiter_s: float = DELIMITER_S
+    depth: float = 0.9
+    rise_s: float = 0.0
+
+    @staticmethod
+    def with_blf(tari_s: float, dr: float, blf_hz: float, **kw) -> "PieTiming":
+        """Timing whose TRcal = DR / BLF (e.g. DR 8, BLF 40 kHz -> TRcal 200 us)."""
+        return PieTiming(tari_s=tari_s, trcal_s=float(dr) / float(blf_hz), **kw)
+
+    @property
+    def pw(self) -> float:
+        if self.pw_s is not None:
+            return float(self.pw_s)
+        return float(np.clip(0.5 * self.tari_s, max(0.265 * self.tari_s, 2e-6), 0.525 * self.tari_s))
+
+    @property
+    def data1_s(self) -> float:
+        return self.data1_tari * self.tari_s
+
+    @property
+    def rtcal(self) -> float:
+        return float(self.rtcal_s) if self.rtcal_s is not None else self.tari_s + self.data1_s
+
+    def problems(self) -> List[str]:
+        """Departures from the Gen2 limits (empty when the timing is in spec)."""
+        p = []
+        t = self.tari_s
+        if not 6.25e-6 * (1 - 1e-9) <= t <= 25e-6 * (1 + 1e-9):
+            p.append(f"Tari {t * 1e6:.3g} us outside 6.25-25 us")
+        if not 1.5 - 1e-9 <= self.data1_tari <= 2.0 + 1e-9:
+            p.append(f"data-1 {self.data1_tari:.3g} Tari outside 1.5-2.0")
+        if not max(0.265 * t, 2e-6) * (1 - 1e-6) <= self.pw <= 0.525 * t * (1 + 1e-6):
+            p.append(f"PW {self.pw * 1e6:.3g} us outside max(0.265 Tari, 2 us)..0.525 Tari")
+        if not 2.5 * t * (1 - 1e-9) <= self.rtcal <= 3.0 * t * (1 + 1e-9):
+            p.append(f"RTcal {self.rtcal / t:.3g} Tari outside 2.5-3.0")
+        if self.trcal_s is not None and not 1.1 * self.rtcal * (1 - 1e-9) <= self.trcal_s <= 3.0 * self.rtcal * (1 + 1e-9):
+            p.append(f"TRcal {self.trcal_s / self.rtcal:.3g} RTcal outside 1.1-3.0")
+        if not 0.8 - 1e-9 <= self.depth <= 1.0 + 1e-9:
+            p.append(f"depth {self.depth:.3g} outside 0.8-1.0")
+        if abs(self.delimiter_s - DELIMITER_S) > 0.05 * DELIMITER_S + 1e-12:
+            p.append(f"delimiter {self.delimiter_s * 1e6:.3g} us outside 12.5 us +-5 %")
+        return p
+
+
+def pie_symbol_lengths(bits: BitsLike, timing: PieTiming, preamble: bool) -> np.ndarray:
+    """Symbol lengths (s) after the delimiter: data-0, RTcal, [TRcal], then one per bit."""
+    b = as_bits(bits)
+    head = [timing.tari_s, timing.rtcal]
+    if preamble:
+        if timing.trcal_s is None:
+            raise ValueError("a Query preamble needs trcal_s (use PieTiming.with_blf)")
+        head.append(float(timing.trcal_s))
+    return np.concatenate([head, np.where(b == 1, timing.data1_s, timing.tari_s)])
+
+
+def pie_edges(bits: BitsLike, timing: PieTiming, preamble: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """Low intervals (fall times, rise times) in seconds from the delimiter's falling edge.
+
+    Pulse 0 is the delimiter [0, delimiter); each symbol of length L ending at cumulative
+    time T has its low pulse [T - PW, T). Times are cumulative sums (no per-symbol rounding).
+    """
+    lengths = pie_symbol_lengths(bits, timing, preamble)
+    ends = timing.delimiter_s + np.cumsum(lengths)
+    falls = np.concatenate([[0.0], ends - timing.pw])
+    rises = np.concatenate([[timing.delimiter_s], ends])
+    return falls, rises
+
+
+@dataclass(frozen=True)
+class PieWaveform:
+    """A synthesised command envelope. ``samples``: float64 amplitude (1 high, 1-depth low) at
+    ``rate``; ``start``/``end``: fractional sample positions (index 0 = samples[0]) of the
+    delimiter's falling edge and of the last symbol's end; ``falls``/``rises``: every low
+    pulse's edges, same units."""
+
+    samples: np.ndarray
+    rate: float
+    start: float
+    end: float
+    falls: np.ndarray
+    rises: np.ndarray
+
+
+def _step(x: np.ndarray) -> np.ndarray:
+    """Raised-cosine step from 0 (x <= -1/2) to 1 (x >= 1/2), 0.5 at x = 0."""
+    return np.where(x <= -0.5, 0.0, np.where(x >= 0.5, 1.0, 0.5 * (1.0 + np.sin(np.pi * np.clip(x, -0.5, 0.5)))))
+
+
+def pie_waveform(bits: BitsLike, rate: float, timing: PieTiming, preamble: bool,
+                 lead_s: float = 50e-6, tail_s: float = 50e-6, t0_s: Optional[float] = None,
+                 edges: str = "area") -> PieWaveform:
+    """Envelope of one command at ``rate`` samples/s (any rate, fractional samples per symbol).
+
+    ``t0_s``: time of the delimiter's falling edge after samples[0] (default ``lead_s``; may
+    be fractional in samples). Edge times are exact cumulative sums; how they reach the
+    samples (sample n is at time n / rate):
+
+    * ``rise_s`` > 0: each edge is a raised cosine of that duration centred on its time;
+    * ``edges="area"`` (default): sample n holds the fraction of [n - 1/2, n + 1/2) / rate
+      that is low (an ideal edge, band-limited by the sample hold; the mid-level crossing
+      is at the exact edge time);
+    * ``edges="hard"``: sample n is low when fall <= n / rate < rise (two levels only; each
+      edge is rounded up to the next sample).
+    """
+    if edges not in ("area", "hard"):
+        raise ValueError(f"edges must be 'area' or 'hard', got {edges!r}")
+    rate = float(rate)
+    t0 = lead_s if t0_s is None else float(t0_s)
+    falls, rises = pie_edges(bits, timing, preamble)
+    falls = falls + t0
+    rises = rises + t0
+    t_end = rises[-1] + tail_s
+    n = int(np.ceil(t_end * rate)) + 1  # +1: the sample straddling the final edge
+    low = np.zeros(n)
+    half = 0.5 * timing.rise_s
+    for tf, tr in zip(falls, rises):  # loop over pulses, vectorized over their samples
+        i0 = max(0, int(np.floor((tf - half) * rate)))
+        i1 = min(n, int(np.ceil((tr + half) * rate)) + 1)
+        t = np.arange(i0, i1) / rate
+        if timing.rise_s > 0:
+            g = _step((t - tf) / timing.rise_s) - _step((t - tr) / timing.rise_s)
+        elif edges == "area":
+            n_idx = np.arange(i0, i1, dtype=float)
+            g = np.clip(np.minimum(n_idx + 0.5, tr * rate) - np.maximum(n_idx - 0.5, tf * rate), 0.0, 1.0)
+        else:
+            g = ((t >= tf) & (t < tr)).astype(float)
+        low[i0:i1] = np.maximum(low[i0:i1], g)
+    env = 1.0 - timing.depth * low
+    return PieWaveform(samples=env, rate=rate, start=t0 * rate, end=rises[-1] * rate,
+                       falls=falls * rate, rises=rises * rate)
+
+
+def pie_command_waveform(command, rate: float, timing: PieTiming, **kw) -> PieWaveform:
+    """Waveform of a command builder from :mod:`dsp.gen2.commands` (Query gets the preamble)."""
+    return pie_waveform(command.bits(), rate, timing, preamble=(command.NAME == "Query"), **kw)
+
+
+# =========================================================================== decoder
+@dataclass(frozen=True)
+class PieCommand:
+    """One decoded PIE frame. Positions are fractional envelope sample indices (see module doc):
+    ``start`` delimiter falling edge, ``end`` rising edge ending the last symbol. Durations in
+    samples: ``delimiter`` (low width), ``tari`` (data-0 length), ``rtcal``, ``trcal`` (None
+    without preamble), ``pw`` (median low-pulse width of the symbols). ``high``/``low``:
+    envelope levels; ``depth`` = 1 - low / high. ``symbols``: each data symbol's length."""
+
+    start: float
+    end: float
+    bits: str
+    preamble: bool
+    delimiter: float
+    tari: float
+    rtcal: float
+    trcal: Optional[float]
+    pw: float
+    high: float
+    low: float
+    depth: float
+    symbols: Tuple[float, ...] = field(default=(), repr=False)
+
+
+# pulse tuple fields
+_TF, _TR, _LOW, _HIGH = 0, 1, 2, 3
+_NEED_MORE = object()
+
+
+class PieDecoder:
+    """Streaming PIE decoder over a real envelope (|x| of the carrier) at ``rate`` samples/s.
+
+    ``push(env)`` takes the next contiguous envelope samples and returns the commands that
+    are complete; ``flush()`` ends the stream; ``reset(start_index)`` forgets everything and
+    numbers the next sample ``start_index``. Output is identical for any chunking.
+
+    Options: ``min_depth``: minimum (high - low) / high for a pulse (0.5; Gen2 requires 0.8);
+    ``block_s``: level-tracking block (100 us); ``tari_range_s``: accepted Tari (5-30 us,
+    i.e. 6.25-25 us with 20 % margin); ``check_absolute``: False to accept any Tari (a file
+    of unknown sample rate: pass ``rate=1`` and ``block_samples``); ``floor_frac``: a block
+    counts as carrier only if its maximum exceeds this fraction of the largest block maximum
+    of the last ~25 ms (rejects noise when the carrier is off).
+    """
+
+    HISTORY_BLOCKS = 256
+
+    def __init__(self, rate: float, min_depth: float = 0.5, block_s: float = 100e-6,
+                 tari_range_s: Tuple[float, float] = (5e-6, 30e-6), check_absolute: bool = True,
+                 block_samples: Optional[int] = None, floor_frac: float = 0.2, start_index: int = 0):
+        self.rate = float(rate)
+        self.min_depth = float(min_depth)
+        self.B = int(block_samples) if block_samples else max(4, int(round(block_s * self.rate)))
+        self.check_absolute = bool(check_absolute)
+        self.tari_lo = tari_range_s[0] * self.rate
+        self.tari_hi = tari_range_s[1] * self.rate
+        self.floor_frac = float(floor_frac)
+        # longest wait for the data-0 / RTcal pulses after a delimiter (samples)
+        self.max_head_wait = (12.5e-6 * 1.2 + 4.5 * tari_range_s[1]) * self.rate if check_absolute else 4.0 * self.B
+        self.reset(start_index)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, start_index: int = 0) -> None:
+        """Forget all state; the next pushed sample has index ``start_index``."""
+        self._s0 = int(start_index)
+        self._buf = np.zeros(0, dtype=np.float64)
+        self._buf0 = self._s0
+        self._next_block = self._s0 // self.B        # first block whose stats are not known
+        self._bfirst = self._next_block               # block number of _bmax[0]
+        self._bmax = np.zeros(0)
+        self._bmin = np.zeros(0)
+        self._scan = self._s0                          # next sample to run the trigger on
+        self._state = 1                                # +1 high, -1 low
+        self._open: Optional[Tuple[float, int]] = None  # (fall position, fall index) of a pulse in progress
+        self._last_rise_k: Optional[int] = None
+        self._pulses: List[tuple] = []
+        self._prev_rise: Optional[float] = None        # rise of the pulse before _pulses[0]
+
+    # ------------------------------------------------------------------ public
+    def push(self, env: np.ndarray) -> List[PieCommand]:
+        env = np.asarray(env, dtype=np.float64).ravel()
+        if env.size:
+            self._buf = np.concatenate([self._buf, env]) if self._buf.size else env.copy()
+        end = self._buf0 + self._buf.size
+        self._update_blocks(end // self.B)
+        ready = max(self._scan, min(end, (self._next_block - 1) * self.B))
+        self._run_trigger(ready, final=False)
+        out = self._parse(final=False)
+        self._trim()
+        return out
+
+    def flush(self) -> List[PieCommand]:
+        end = self._buf0 + self._buf.size
+        if end > self._next_block * self.B:
+            self._update_blocks(-(-end // self.B), partial_end=end)
+        self._run_trigger(end, final=True)
+        out = self._parse(final=True)
+        self.reset(end)
+        return out
+
+    # ------------------------------------------------------------------ level tracking
+    def _update_blocks(self, upto_block: int, partial_end: Optional[int] = None) -> None:
+        """Compute max/min of blocks [next_block, upto_block) (the last may end at partial_end)."""
+        nb = self._next_block
+        if upto_block <= nb:
+            return
+        lo = max(nb * self.B, self._s0)
+        hi = min(upto_block * self.B, partial_end if partial_end is not None else upto_block * self.B)
+        seg = self._buf[lo - self._buf0:hi - self._buf0]
+        # block boundaries inside seg
+        edges = np.arange(nb + 1, upto_block) * self.B - lo
+        starts = np.concatenate([[0], edges]).astype(np.int64)
+        if seg.size == 0:
+            return
+        bmax = np.maximum.reduceat(seg, starts)
+        bmin = np.minimum.reduceat(seg, starts)
+        self._bmax = np.concatenate([self._bmax, bmax])
+        self._bmin = np.concatenate([self._bmin, bmin])
+        self._next_block = upto_block
+
+    def _levels(self, b0: int, b1: int):
+        """Per-block (high, low, carrier floor) for blocks b0..b1-1 (stats must be known for b0-1..b1)."""
+        n = self._bmax.size
+        i = np.arange(b0, b1) - self._bfirst
+        nb = i.size
+        pad_max = np.concatenate([[-np.inf], self._bmax, [-np.inf]])
+        pad_min = np.concatenate([[np.inf], self._bmin, [np.inf]])
+        ip = i + 1
+        hi = np.maximum(np.maximum(pad_max[np.clip(ip - 1, 0, n + 1)], pad_max[ip]), pad_max[np.clip(ip + 1, 0, n + 1)])
+        lo = np.minimum(np.minimum(pad_min[np.clip(ip - 1, 0, n + 1)], pad_min[ip]), pad_min[np.clip(ip + 1, 0, n + 1)])
+        # carrier floor: largest block max over [b - HISTORY, b + 1]
+        H = self.HISTORY_BLOCKS
+        ext = np.concatenate([np.full(H, -np.inf), self._bmax, [-np.inf]])
+        run = maximum_filter1d(ext, size=H + 2, mode="nearest")  # centred: run[c] = max ext[c-(H+2)//2 .. +H+1]
+        floor = self.floor_frac * run[np.clip(i, 0, n - 1) + (H + 2) // 2]
+        return hi, lo, floor
+
+    # ------------------------------------------------------------------ trigger
+    def _run_trigger(self, ready: int, final: bool) -> None:
+        a, b = self._scan, ready
+        if b <= a:
+            return
+        B = self.B
+        b0, b1 = a // B, -(-b // B)
+        hi_b, lo_b, fl_b = self._levels(b0, b1)
+        # per-sample levels: repeat block values over [a, b)
+        bounds = np.clip(np.arange(b0, b1 + 1) * B, a, b) - a
+        reps = np.diff(bounds)
+        hi = np.repeat(hi_b, reps)
+        lo = np.repeat(lo_b, reps)
+        fl = np.repeat(fl_b, reps)
+        x = self._buf[a - self._buf0:b - self._buf0]
+        d = hi - lo
+        valid = (d >= self.min_depth * hi) & (hi >= fl) & (hi > 0)
+        ev = np.zeros(x.size, dtype=np.int8)
+        ev[~valid | (x > lo + RISE_FRAC * d)] = 1
+        ev[valid & (x < lo + FALL_FRAC * d)] = -1
+        idx = np.where(ev != 0, np.arange(x.size), -1)
+        np.maximum.accumulate(idx, out=idx)
+        st = np.where(idx >= 0, ev[np.maximum(idx, 0)], self._state).astype(np.int8)
+        prev = np.concatenate([[self._state], st[:-1]]).astype(np.int8)
+        trans = np.nonzero(st != prev)[0]
+        for k_rel in trans.tolist():
+            k = a + k_rel
+            m = lo[k_rel] + EDGE_FRAC * d[k_rel]
+            if st[k_rel] == -1:
+                self._open = (self._refine(k, m, falling=True), k)
+            else:
+                if self._open is not None:
+                    tf, kf = self._open
+                    tr = self._refine(k, m, falling=False)
+                    self._add_pulse(tf, kf, tr, k)
+                self._open = None
+                self._last_rise_k = k
+        self._state = int(st[-1])
+        self._scan = b
+
+    def _refine(self, k: int, m: float, falling: bool) -> float:
+        """Fractional position where the envelope crosses level ``m`` at or before index ``k``."""
+        buf, o = self._buf, self._buf0
+        if k - 1 < o:
+            return float(k)
+        j = k
+        lim = max(o + 1, k - self.B)
+        if falling:
+            while j > lim and buf[j - 1 - o] < m:
+                j -= 1
+            y0, y1 = buf[j - 1 - o], buf[j - o]
+            if y0 < m or y0 == y1:
+                return float(j)
+            return (j - 1) + (y0 - m) / (y0 - y1)
+        while j > lim and buf[j - 1 - o] >= m:
+            j -= 1
+        y0, y1 = buf[j - 1 - o], buf[j - o]
+        if y0 >= m or y0 == y1:
+            return float(j)
+        return (j - 1) + (m - y0) / (y1 - y0)
+
+    def _add_pulse(self, tf: float, kf: int, tr: float, kr: int) -> None:
+        o = self._buf0
+        w = 4 * self.B
+        low = float(np.median(self._buf[max(kf, kr - w) - o:kr - o]))
+        h0 = kf - w if self._last_rise_k is None else max(self._last_rise_k, kf - w)
+        h0 = max(h0, o)
+        high = float(np.median(self._buf[h0 - o:kf - o])) if kf > h0 else float("nan")
+        self._pulses.append((tf, tr, low, high))
+
+    def _trim(self) -> None:
+        keep_from = min(self._scan - 5 * self.B - 2, self._next_block * self.B)
+        if self._open is not None:
+            keep_from = min(keep_from, self._open[1] - 1)
+        keep_from = max(keep_from, self._buf0)
+        if keep_from > self._buf0:
+            self._buf = self._buf[keep_from - self._buf0:]
+            self._buf0 = keep_from
+        # block statistics: the trigger needs blocks (scan block - HISTORY - 1) onwards
+        drop = (self._scan // self.B - self.HISTORY_BLOCKS - 2) - self._bfirst
+        if drop > 0:
+            self._bmax = self._bmax[drop:]
+            self._bmin = self._bmin[drop:]
+            self._bfirst += drop
+
+    # ------------------------------------------------------------------ parser
+    def _closed_after(self, t_fall_prev: float, span: float, final: bool) -> bool:
+        """True when no pulse can still fall before ``t_fall_prev + span`` (all scanned, or final)."""
+        if final:
+            return True
+        if self._open is not None:
+            return self._open[0] >= t_fall_prev + span
+        return self._scan - 2 > t_fall_prev + span
+
+    def _parse(self, final: bool) -> List[PieCommand]:
+        P = self._pulses
+        out = []
+        i = 0
+        while i < len(P):
+            res = self._try_command(P, i, final)
+            if res is _NEED_MORE:
+                break
+            if res is None:
+                i += 1
+                continue
+            cmd, used = res
+            out.append(cmd)
+            i += used
+        if i:
+            self._prev_rise = P[i - 1][_TR]
+            del P[:i]
+        return out
+
+    def _try_command(self, P, i, final):
+        gap_ref = P[i - 1][_TR] if i > 0 else self._prev_rise
+        d = P[i]
+        if len(P) < i + 3:
+            if self._closed_after(d[_TF], self.max_head_wait, final):
+                return None
+            return _NEED_MORE
+        p1, p2 = P[i + 1], P[i + 2]
+        if p2[_TF] - d[_TF] > self.max_head_wait:
+            return None
+        delim = d[_TR] - d[_TF]
+        tari = p1[_TR] - d[_TR]
+        rtcal = 0.5 * ((p2[_TF] - p1[_TF]) + (p2[_TR] - p1[_TR]))
+        # loose first check: the delimiter-rise -> data-0-rise interval is the least reliable
+        if not (tari > 0 and 2.0 <= rtcal / tari <= 3.8):
+            return None
+        if self.check_absolute and not (self.tari_lo <= tari <= self.tari_hi):
+            return None
+        if not (0.2 * tari <= delim <= 3.0 * tari):
+            return None
+        if gap_ref is not None and d[_TF] - gap_ref < rtcal:
+            return None
+        # collect TRcal and data symbols (membership by fall-to-fall spacing)
+        j = i + 3
+        trcal = None
+        symbols = []
+        while True:
+            prev_tf = P[j - 1][_TF]
+            span = 3.3 * rtcal if (j == i + 3) else 0.9 * rtcal
+            if j >= len(P):
+                if not self._closed_after(prev_tf, span, final):
+                    return _NEED_MORE
+                break
+            ff = P[j][_TF] - prev_tf
+            if j == i + 3 and 0.9 * rtcal <= ff <= 3.3 * rtcal:
+                trcal = 0.5 * (ff + P[j][_TR] - P[j - 1][_TR])
+            elif ff < 0.9 * rtcal:
+                symbols.append(0.5 * (ff + P[j][_TR] - P[j - 1][_TR]))
+            else:
+                break
+            j += 1
+        if not symbols:
+            return None
+        sym = np.array(symbols)
+        bits = (sym > 0.5 * rtcal).astype(np.uint8)
+        if np.any(bits == 0):  # Tari = data-0 length: median over the frame's data-0 symbols
+            tari = float(np.median(sym[bits == 0]))
+        if not 2.2 <= rtcal / tari <= 3.3:
+            return None
+        if self.check_absolute and not (self.tari_lo <= tari <= self.tari_hi):
+            return None
+        # consistency: data-0 ~ Tari, data-1 ~ 1.5-2 Tari, uniform pulse widths
+        if np.any((bits == 0) & ((sym < 0.7 * tari) | (sym > 1.35 * tari))):
+            return None
+        if np.any((bits == 1) & ((sym < 1.2 * tari) | (sym > 2.5 * tari))):
+            return None
+        widths = np.array([P[k][_TR] - P[k][_TF] for k in range(i + 1, j)])
+        pw = float(np.median(widths))
+        if pw > 0.8 * tari or np.any(widths < 0.4 * pw) or np.any(widths > 1.8 * pw):
+            return None
+        lows = np.array([P[k][_LOW] for k in range(i + 1, j)])
+        highs = np.array([P[k][_HIGH] for k in range(i + 1, j)])
+        high = float(np.nanmedian(highs)) if np.any(np.isfinite(highs)) else float("nan")
+        low = float(np.median(lows))
+        depth = float(np.clip(1.0 - low / high, 0.0, 1.0)) if high > 0 else float("nan")
+        cmd = PieCommand(start=d[_TF], end=P[j - 1][_TR], bits=bits_str(bits), preamble=trcal is not None,
+                         delimiter=delim, tari=tari, rtcal=rtcal, trcal=trcal, pw=pw, high=high, low=low,
+                         depth=depth, symbols=tuple(float(s) for s in sym))
+        return cmd, j - i
+
+
+def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:
+    """Decode every PIE command in a whole envelope array (one-shot ``PieDecoder``)."""
+    dec = PieDecoder(rate, start_index=start_index, **options)
+    return dec.push(envelope) + dec.flush()

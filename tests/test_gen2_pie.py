@@ -1,0 +1,116 @@
+"""PIE waveform synthesis and decoding."""
+
+import numpy as np
+import pytest
+
+from dsp.gen2 import commands as C
+from dsp.gen2.pie import PieDecoder, PieTiming, decode_pie, pie_command_waveform, pie_edges, pie_waveform
+
+ALL = [C.Query(dr=8, m=2, trext=True, q=0), C.QueryRep(1), C.QueryAdjust(0, +1), C.Ack(0x0000),
+       C.Nak(), C.ReqRN(0xBEEF), C.Read(membank=3, wordptr=200, wordcount=2, rn16=0x1234),
+       C.Select(target=4, action=0, membank=1, pointer=32, mask="0" * 24)]
+
+
+def _timing(tari, depth=0.9, **kw):
+    rtcal = tari * (1 + kw.get("data1_tari", 2.0))
+    return PieTiming(tari_s=tari, depth=depth, trcal_s=2.0 * rtcal, **kw)
+
+
+def _train(cmds, rate, timing, gap_s=300e-6, noise=0.0, seed=0):
+    parts, truth, pos = [], [], 0.0
+    for c in cmds:
+        w = pie_command_waveform(c, rate, timing, lead_s=gap_s, tail_s=0.0)
+        truth.append((pos + w.start, pos + w.end, C.bits_str(c.bits())))
+        parts.append(w.samples)
+        pos += w.samples.size
+    parts.append(np.ones(int(gap_s * rate)))
+    env = np.concatenate(parts)
+    if noise:
+        env = np.abs(env + noise * (np.random.default_rng(seed).normal(size=(env.size, 2)) @ [1, 1j]))
+    return env, truth
+
+
+def test_edges_are_cumulative_and_exact():
+    t = PieTiming(tari_s=12.5e-6, data1_tari=1.75, pw_s=6e-6, trcal_s=80e-6)
+    bits = "0" * 200 + "1" * 200
+    falls, rises = pie_edges(bits, t, preamble=True)
+    expect_end = 12.5e-6 + 12.5e-6 + t.rtcal + 80e-6 + 200 * 12.5e-6 + 200 * 1.75 * 12.5e-6
+    assert rises[-1] == pytest.approx(expect_end, rel=1e-12)
+    assert np.allclose(rises[1:] - falls[1:], 6e-6)
+    # at a rate with 13.37... samples per Tari the sampled edges stay within one sample of truth
+    rate = 1.07e6
+    w = pie_waveform(bits, rate, t, preamble=True, edges="hard")
+    low = w.samples < 0.5
+    fall_idx = np.nonzero(np.diff(low.astype(int)) == 1)[0] + 1
+    assert np.all(np.abs(fall_idx - w.falls) < 1.0)
+
+
+def test_timing_problems_flag_out_of_spec():
+    assert PieTiming(tari_s=12.5e-6, trcal_s=80e-6).problems() == []
+    p = PieTiming(tari_s=30e-6, depth=0.5, trcal_s=10e-6).problems()
+    assert any("Tari" in s for s in p) and any("depth" in s for s in p) and any("TRcal" in s for s in p)
+
+
+@pytest.mark.parametrize("rate", [0.4e6, 1.0e6, 2.5e6, 10e6])
+@pytest.mark.parametrize("tari", [6.25e-6, 12.5e-6, 25e-6])
+def test_decode_every_command(rate, tari):
+    if rate == 0.4e6 and tari == 6.25e-6:
+        pytest.skip("2.5 samples per Tari: below what an envelope at 0.4 MS/s resolves")
+    timing = _timing(tari, depth=0.8, data1_tari=1.5 if tari < 10e-6 else 2.0)
+    env, truth = _train(ALL, rate, timing, noise=0.02)
+    got = decode_pie(env, rate)
+    assert [g.bits for g in got] == [t[2] for t in truth]
+    names = [C.parse_command(g.bits).name for g in got]
+    assert names == [c.NAME for c in ALL]
+    for g, (s, e, _) in zip(got, truth):
+        assert abs(g.start - s) < 0.6 and abs(g.end - e) < 0.6
+        assert g.tari == pytest.approx(tari * rate, rel=0.08, abs=0.5)
+        assert g.rtcal == pytest.approx(timing.rtcal * rate, rel=0.05, abs=0.5)
+    assert got[0].preamble and got[0].trcal == pytest.approx(timing.trcal_s * rate, rel=0.02, abs=0.5)
+    assert not any(g.preamble for g in got[1:])
+    assert np.median([g.depth for g in got]) == pytest.approx(0.8, abs=0.05)
+
+
+def test_long_data0_runs_at_80_percent_depth_and_noise():
+    # ACK 0x0000, Select with a 48-bit all-zero mask: runs of data-0 that pull a running mean down
+    cmds = [C.Ack(0), C.Select(mask="0" * 48, pointer=0), C.Query(q=0), C.Ack(0)] * 5
+    timing = _timing(25e-6, depth=0.8)
+    env, truth = _train(cmds, 2e6, timing, noise=0.05, seed=3)
+    got = decode_pie(env, 2e6)
+    assert [g.bits for g in got] == [t[2] for t in truth]
+
+
+def test_rise_time_and_pw_measurement():
+    timing = PieTiming(tari_s=12.5e-6, pw_s=5e-6, depth=1.0, rise_s=1.5e-6, trcal_s=80e-6)
+    env, truth = _train([C.Query(q=5), C.QueryRep()], 4e6, timing)
+    got = decode_pie(env, 4e6)
+    assert [g.bits for g in got] == [t[2] for t in truth]
+    assert got[0].pw == pytest.approx(5e-6 * 4e6, rel=0.1)
+    assert got[0].delimiter == pytest.approx(12.5e-6 * 4e6, rel=0.1)
+
+
+def test_chunking_invariance_and_absolute_indices():
+    timing = _timing(12.5e-6)
+    env, truth = _train(ALL * 2, 1.3e6, timing, noise=0.03)
+    whole = decode_pie(env, 1.3e6, start_index=1000)
+    assert len(whole) == len(truth)
+    rng = np.random.default_rng(7)
+    for trial in range(3):
+        dec = PieDecoder(1.3e6, start_index=1000)
+        out, i = [], 0
+        while i < env.size:
+            n = int(rng.choice([0, 1, 2, 17, 333, 4096, 20000]))
+            out += dec.push(env[i:i + n])
+            i += n
+        out += dec.flush()
+        assert out == whole
+    assert abs(whole[0].start - (truth[0][0] + 1000)) < 0.5
+
+
+def test_noise_and_carrier_off_give_no_commands():
+    rng = np.random.default_rng(1)
+    noise = np.abs(rng.normal(size=200000) + 1j * rng.normal(size=200000)) * 0.1
+    assert decode_pie(noise, 2e6) == []
+    # carrier steps (on/off drop-outs) are no commands either
+    env = np.concatenate([np.ones(5000), np.zeros(3000), np.ones(5000), 0.05 * np.ones(40), np.ones(5000)])
+    assert decode_pie(env, 2e6) == []
