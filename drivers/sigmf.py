@@ -82,7 +82,7 @@ def parse_datetime(text: Any, where: str) -> float:
         raise InputError(f"{where}: datetime {text!r} is not ISO 8601 (YYYY-MM-DDTHH:MM:SS[.f]Z)")
     y, mo, d, h, mi, s = (int(g) for g in m.groups()[:6])
     frac, zone = m.group(7), m.group(8)
-    if not (1 <= mo <= 12 and 1 <= d <= calendar.monthrange(y, mo)[1] and h <= 23 and mi <= 59 and s <= 60):
+    if not (y >= 1 and 1 <= mo <= 12 and 1 <= d <= calendar.monthrange(y, mo)[1] and h <= 23 and mi <= 59 and s <= 60):
         raise InputError(f"{where}: datetime {text!r} is not a valid date and time")
     t = float(calendar.timegm((y, mo, d, h, mi, s, 0, 0, 0)))
     if frac:
