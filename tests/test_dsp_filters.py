@@ -183,12 +183,15 @@ class _ForgetfulFir:
         pass
 
     def process(self, x):
-        return signal.lfilter(self.h, 1, x).astype(x.dtype)
+        return signal.lfilter(self.h, 1, x).astype(x.dtype) if len(x) else x.copy()
 
 
 class _NoReset(FirFilter):
+    """reset() that forgets nothing once constructed."""
+
     def reset(self):
-        pass
+        if not hasattr(self, "_hist"):
+            super().reset()
 
 
 def test_harness_rejects_seam_and_reset_bugs():
