@@ -643,3 +643,110 @@ def load_calibration(path: str) -> Calibration:
     for k, v in (d.get("tags") or {}).items():
         cal.tags[str(k).upper()] = sign * num(v, "tags.%s" % k)
     return cal
+
+
+# --------------------------------------------------------------------------- per-tag problem
+BOX_KEYS = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
+
+
+def parse_box(text: str) -> Tuple[float, ...]:
+    """``xmin,xmax,ymin,ymax,zmin,zmax`` (metres) -> tuple; zmin == zmax fixes z (2D)."""
+    parts = [p for p in str(text).replace(" ", "").split(",") if p != ""]
+    if len(parts) != 6:
+        raise InputError("--search: expected xmin,xmax,ymin,ymax,zmin,zmax (6 numbers), got %r" % text)
+    try:
+        b = tuple(float(p) for p in parts)
+    except ValueError:
+        raise InputError("--search: %r contains a non-number" % text)
+    check_box(b)
+    return b
+
+
+def check_box(box: Sequence[float], where: str = "--search") -> None:
+    if len(box) != 6 or not all(math.isfinite(v) for v in box):
+        raise InputError("%s: the box needs 6 finite numbers" % where)
+    for i in range(3):
+        if box[2 * i] > box[2 * i + 1]:
+            raise InputError("%s: %s (%g) is greater than %s (%g)"
+                             % (where, BOX_KEYS[2 * i], box[2 * i], BOX_KEYS[2 * i + 1], box[2 * i + 1]))
+
+
+@dataclass
+class TagProblem:
+    """Everything an estimator needs for one tag.
+
+    ``phase`` ("+" convention, rad), ``lam`` (wavelength per read, m), ``xyz`` (antenna per read,
+    m), ``group`` (unknown-offset group per read, 0..n_groups-1), ``box`` (search box, m),
+    ``free`` (which of x, y, z are estimated: an axis with min == max is fixed at that value),
+    ``fixed_offsets`` (True: offsets are known, i.e. all calibrated, theta = 0),
+    ``time_s`` (NaN if unknown; orders reads along the trajectory).
+    """
+
+    epc: str
+    phase: np.ndarray
+    lam: np.ndarray
+    xyz: np.ndarray
+    group: np.ndarray
+    group_names: List[str]
+    box: Tuple[float, ...]
+    fixed_offsets: bool = False
+    time_s: Optional[np.ndarray] = None
+
+    @property
+    def n(self) -> int:
+        return len(self.phase)
+
+    @property
+    def n_groups(self) -> int:
+        return len(self.group_names)
+
+    @property
+    def free(self) -> np.ndarray:
+        b = np.asarray(self.box)
+        return b[1::2] > b[0::2]
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.box)[0::2]
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.asarray(self.box)[1::2]
+
+    def order(self) -> np.ndarray:
+        """Read order along the trajectory: by time when known, else as given."""
+        if self.time_s is not None and np.isfinite(self.time_s).all():
+            return np.argsort(self.time_s, kind="stable")
+        return np.arange(self.n)
+
+
+def make_problem(reads: Reads, box: Sequence[float], groups: str = "antenna", fixed_offsets: bool = False,
+                 max_range_m: float = 30.0) -> TagProblem:
+    """Build the per-tag problem from one tag's reads.
+
+    ``groups``: "antenna" (one unknown offset per antenna chain), "antenna_channel" (per
+    antenna and carrier: hopping readers), "single" (calibrated chains: one common unknown
+    offset). ``fixed_offsets``: the total offset is known (phases already corrected).
+    Raises InputError when the box is malformed or lies farther than ``max_range_m`` from
+    every antenna position (wrong units or frame).
+    """
+    check_box(box)
+    if len(set(reads.epc)) > 1:
+        raise ValueError("make_problem expects the reads of one tag")
+    lo, hi = np.asarray(box)[0::2], np.asarray(box)[1::2]
+    if len(reads):
+        nearest = np.linalg.norm(np.clip(reads.xyz, lo, hi) - reads.xyz, axis=1).min()
+        if nearest > max_range_m:
+            raise InputError("--search: the box is %.1f m from the nearest antenna position (more than a read "
+                             "range of %.0f m; check units and frame)" % (nearest, max_range_m))
+    if groups == "antenna":
+        g, names = offset_groups(reads, per_channel=False)
+    elif groups == "antenna_channel":
+        g, names = offset_groups(reads, per_channel=True)
+    elif groups == "single":
+        g, names = np.zeros(len(reads), dtype=np.int64), ["all"]
+    else:
+        raise ValueError("groups must be antenna, antenna_channel or single")
+    epc = str(reads.epc[0]) if len(reads) else ""
+    return TagProblem(epc, reads.phase_rad.copy(), reads.wavelength_m, reads.xyz.copy(), g, names,
+                      tuple(float(v) for v in box), fixed_offsets, reads.time_s.copy())
