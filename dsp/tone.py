@@ -199,15 +199,23 @@ class SubcarrierEstimate:
     cfo_hz: float
 
 
-def _joint_coarse(p: np.ndarray, c_bin: float, m_lo: int, m_hi: int, harmonics: Sequence[int]) -> int:
-    """Integer F-bin m in [m_lo, m_hi] maximizing the summed power of the lines c +- k m."""
-    n = len(p)
+def _pw(X: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """|X[idx]|^2 in float64 for bin indices taken modulo len(X)."""
+    v = X[np.mod(idx, len(X))]
+    return v.real.astype(np.float64) ** 2 + v.imag.astype(np.float64) ** 2
+
+
+def band_noise(X: np.ndarray, lo: int, hi: int) -> float:
+    """Mean noise power per bin over bins [lo, hi] (modulo N): median / ln 2, robust to lines."""
+    return float(np.median(_pw(X, np.arange(lo, hi + 1))) / np.log(2.0))
+
+
+def _joint_coarse(X: np.ndarray, c0: int, m_lo: int, m_hi: int, harmonics: Sequence[int]) -> int:
+    """Integer F-bin m in [m_lo, m_hi] maximizing the summed power of the lines c0 +- k m."""
     m = np.arange(m_lo, m_hi + 1)
-    c0 = int(round(c_bin))
     score = np.zeros(len(m))
-    for k in harmonics:
-        w = 1.0  # equal weights: the ML metric for independent complex amplitudes
-        score += w * (p[(c0 + k * m) % n] + p[(c0 - k * m) % n])
+    for k in harmonics:  # equal weights: the ML metric for independent complex amplitudes
+        score += _pw(X, c0 + k * m) + _pw(X, c0 - k * m)
     return int(m[int(np.argmax(score))])
 
 
@@ -221,22 +229,22 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     the pairs combined (see the module docstring). ``noise``: noise power per bin (default: the
     robust floor over the fundamental search intervals). ``min_snr_db`` applies to the
     fundamental pair's mean line SNR; a harmonic pair enters only when both its lines pass
-    ``harmonic_min_snr_db``.
+    ``harmonic_min_snr_db``. Only the bins in the search intervals are read (cost independent
+    of N apart from the FFT the caller made).
     """
     n = len(X)
     df = rate / n
-    p = np.abs(X) ** 2
     c_bin = cfo_hz / df
     m_lo, m_hi = int(np.floor(f_lo / df)), int(np.ceil(f_hi / df))
     half = n // 2 - 2
-    usable = [k for k in harmonics if abs(c_bin) + k * m_hi < half] or [1]
+    usable = [k for k in harmonics if abs(c_bin) + k * m_hi < half]
     if 1 not in usable:
         usable = [1] + list(usable)
     c0 = int(round(c_bin))
     if noise is None:
-        noise = 0.5 * (noise_floor(p, c0 + m_lo, c0 + m_hi) + noise_floor(p, c0 - m_hi, c0 - m_lo))
+        noise = 0.5 * (band_noise(X, c0 + m_lo, c0 + m_hi) + band_noise(X, c0 - m_hi, c0 - m_lo))
     noise = max(noise, 1e-30)
-    m = _joint_coarse(p, c_bin, m_lo, m_hi, usable)
+    m = _joint_coarse(X, c0, m_lo, m_hi, usable)
     used, fks, wts = [], [], []
     fund = None
     for k in usable:

@@ -1,0 +1,136 @@
+"""Protocol module ``analog``: frequency-coded (555) sensor tags for ``sdr-reader process``.
+
+``sdr-reader process CAPTURE --protocol analog [--profile FILE] [--deployment FILE] --out FILE``
+
+* ``--profile``: an analog tag-family profile (``sdr_reader.sensors.analog_profile``;
+  default ``analog-555``); ``--deployment``: the tags, their bands and calibrations
+  (``sdr_reader.sensors.deployment``). Without a deployment one tag of the profile is searched
+  over the whole band its sensor range spans.
+* ``--analog-geometry auto|monostatic|bistatic`` (default auto: acquire the carrier within
+  ``--analog-cfo-search`` Hz), ``--analog-window`` seconds per estimate (default: the
+  profile's, 0.5 s), ``--analog-temperature`` degrees C for calibrations with a temperature term.
+
+Records: see :mod:`sdr_reader.sensors.analog_block`. :class:`Summary` aggregates each tag's
+windows with :func:`dsp.aggregate.robust_mean`.
+"""
+
+import math
+from dataclasses import replace
+from typing import Any, Callable, Dict, List
+
+import numpy as np
+
+from dsp.aggregate import robust_mean
+from sdr_reader.errors import InputError
+from sdr_reader.runtime import FunctionSink, Flowgraph, Messages
+from sdr_reader.sensors.analog_block import GEOMETRIES, AnalogSensorBlock
+from sdr_reader.sensors.analog_profile import check_rate, load_analog_profile
+from sdr_reader.sensors.deployment import load_deployment
+
+
+def _add_once(group, *names, **kw) -> None:
+    """Add an option unless another protocol module already added it (shared --profile etc.)."""
+    if any(n in getattr(group, "_option_string_actions", {}) for n in names):
+        return
+    group.add_argument(*names, **kw)
+
+
+def add_arguments(group) -> None:
+    _add_once(group, "--profile", help="tag profile file (TOML/JSON); default fsk-v1 / analog-555")
+    _add_once(group, "--deployment", help="deployment file (TOML/JSON): tags, bands, calibrations")
+    group.add_argument("--analog-geometry", choices=GEOMETRIES, default="auto",
+                       help="carrier geometry: auto (acquire within the search range), monostatic (DC), bistatic")
+    group.add_argument("--analog-window", type=float, default=None,
+                       help="estimate window, seconds (default: the profile's, 0.5)")
+    group.add_argument("--analog-cfo-search", type=float, default=None,
+                       help="carrier search range +-Hz (default: the profile's, 250000)")
+    group.add_argument("--analog-temperature", type=float, default=None,
+                       help="temperature (deg C) for calibrations with a temperature term")
+
+
+def make_block(source_rate: float, args) -> AnalogSensorBlock:
+    """The configured receiver block for a stream at ``source_rate`` (InputError on bad options)."""
+    profile = load_analog_profile(getattr(args, "profile", None))
+    win = getattr(args, "analog_window", None)
+    if win is not None:
+        if not (win > 0 and math.isfinite(win)) or win > 60:
+            raise InputError(f"--analog-window must be in (0, 60] seconds (got {win})")
+        profile = replace(profile, window_s=float(win))
+    srch = getattr(args, "analog_cfo_search", None)
+    if srch is not None:
+        if not (srch >= 0 and math.isfinite(srch)):
+            raise InputError(f"--analog-cfo-search must be >= 0 Hz (got {srch})")
+        profile = replace(profile, cfo_search_hz=float(srch))
+    dep_path = getattr(args, "deployment", None)
+    if dep_path:
+        dep = load_deployment(dep_path, profile.tag_defaults())
+        tags = list(dep.of_protocol("analog"))
+        if not tags:
+            raise InputError(f"{dep_path}: no analog tags (protocol = \"analog\") in this deployment")
+    else:
+        tags = [profile.default_tag()]
+    check_rate(profile, float(source_rate), tags, str(getattr(args, "capture", "capture")))
+    if profile.window_s * float(source_rate) < 64:
+        raise InputError(f"--analog-window {profile.window_s:g} s is under 64 samples at this rate")
+    return AnalogSensorBlock(tags, profile, getattr(args, "analog_geometry", "auto") or "auto",
+                             getattr(args, "analog_temperature", None))
+
+
+def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
+    """Source -> AnalogSensorBlock -> on_record."""
+    block = make_block(float(source.rate), args)
+    fg = Flowgraph(source)
+    fg.connect(Flowgraph.SOURCE, block)
+    fg.connect(block, FunctionSink(on_record, Messages(object)))
+    return fg
+
+
+class Summary:
+    """Per-tag summary of a run: windows, detections, robust aggregates, warnings."""
+
+    def __init__(self):
+        self._tags: Dict[str, Dict[str, List[float]]] = {}
+        self._units: Dict[str, str] = {}
+        self._warnings: Dict[str, int] = {}
+
+    def add(self, record) -> None:
+        t = getattr(record, "TYPE", "")
+        if t == "warning":
+            self._warnings[record.code] = self._warnings.get(record.code, 0) + 1
+            return
+        if t != "sensor" or getattr(record, "protocol", "") != "analog":
+            return
+        d = self._tags.setdefault(record.tag_id, {"n": [], "f": [], "c": [], "v": [], "snr": [], "cfo": []})
+        d["n"].append(1)
+        if record.field("detected"):
+            d["f"].append(record.field("frequency_hz"))
+            c = record.field("capacitance_pf")
+            d["c"].append(c if c is not None else float("nan"))
+            d["v"].append(record.value if record.value is not None else float("nan"))
+            d["snr"].append(record.snr_db)
+            d["cfo"].append(record.cfo_hz if record.cfo_hz is not None else float("nan"))
+        if record.unit:
+            self._units[record.tag_id] = record.unit
+
+    def text(self) -> str:
+        lines = ["analog tags: per-tag robust aggregate over windows (median/MAD outlier rejection, then mean)"]
+        lines.append(f"{'tag':<14}{'windows':>8}{'found':>7}{'freq Hz':>14}{'+-':>8}{'C pF':>10}"
+                     f"{'value':>12} {'unit':<8}{'SNR dB':>7}{'CFO Hz':>11}")
+        for tag, d in self._tags.items():
+            n, k = len(d["n"]), len(d["f"])
+            if k:
+                f = robust_mean(d["f"])
+                c = robust_mean(d["c"])
+                v = robust_mean(d["v"])
+                snr = float(np.median(d["snr"]))
+                cfo = float(np.nanmedian(d["cfo"])) if np.isfinite(d["cfo"]).any() else float("nan")
+                se = f.std_err if math.isfinite(f.std_err) else float("nan")
+                lines.append(f"{tag:<14}{n:>8}{k:>7}{f.value:>14.2f}{se:>8.2f}{c.value:>10.3f}"
+                             f"{v.value:>12.4g} {self._units.get(tag, ''):<8}{snr:>7.1f}{cfo:>11.1f}")
+            else:
+                lines.append(f"{tag:<14}{n:>8}{0:>7}{'-':>14}{'':>8}{'-':>10}{'-':>12} {self._units.get(tag, ''):<8}")
+        if not self._tags:
+            lines.append("(no analog sensor windows)")
+        for code, n in self._warnings.items():
+            lines.append(f"warning {code}: {n}")
+        return "\n".join(lines)
