@@ -14,7 +14,9 @@ Phase is kept *exactly*: ``f / rate`` is held as a Fraction (floats are converte
 their shortest repr, so 250e3 / 2e6 is exactly 1/8), and the phase, in cycles, of every
 1024-sample block (aligned to the last reset or frequency change) is computed with exact
 rational arithmetic reduced modulo one cycle. So there is no drift over arbitrarily long
-streams, and any chunking gives bit-identical output. Within a block the rotation comes
+streams, and any chunking applies the same rotation to every sample (outputs agree to the
+last bit or two: numpy's complex multiply uses fused multiply-adds in its SIMD body and not
+in its scalar edges, so a sample's rounding can depend on where a chunk starts). Within a block the rotation comes
 from a table ``exp(2j*pi*f/rate*i)``, ``i < 1024``, computed once per frequency in float64.
 Cost: two complex multiplies per sample, no per-sample transcendental functions.
 
