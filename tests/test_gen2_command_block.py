@@ -1,0 +1,114 @@
+"""Gen2CommandBlock: records from IQ at any rate, chunk invariance, gaps."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from dsp.gen2 import commands as C
+from dsp.gen2.pie import PieTiming, pie_command_waveform
+from sdr_reader.gen2.command_block import Gen2CommandBlock
+from sdr_reader.runtime import Chunk
+from sdr_reader.timebase import TimeAnchor
+
+try:
+    from tests.chunking import random_sizes
+except ImportError:  # pragma: no cover
+    random_sizes = None
+
+CMDS = [C.Query(dr=8, m=4, trext=True, q=3, session=2, target="B"), C.QueryRep(2),
+        C.Ack(0x3A5C), C.QueryAdjust(2, -1), C.Nak(), C.ReqRN(0x3A5C),
+        C.Read(membank=2, wordptr=0, wordcount=6, rn16=0x3A5C), C.Select(target=2, action=4, mask="1" * 16)]
+
+
+def make_iq(rate, tari=12.5e-6, blf=80e3, depth=0.85, noise=0.02, seed=0, cfo_phase=0.7):
+    timing = PieTiming.with_blf(tari, 8, blf, depth=depth)
+    parts, truth, pos = [], [], 0
+    for c in CMDS:
+        w = pie_command_waveform(c, rate, timing, lead_s=400e-6, tail_s=0.0)
+        truth.append((pos + w.start, pos + w.end, c))
+        parts.append(w.samples)
+        pos += w.samples.size
+    parts.append(np.ones(int(400e-6 * rate)))
+    env = np.concatenate(parts)
+    rng = np.random.default_rng(seed)
+    x = 0.5 * env * np.exp(1j * cfo_phase) + noise * (rng.normal(size=env.size) + 1j * rng.normal(size=env.size))
+    return x.astype(np.complex64), truth, timing
+
+
+def run_block(x, rate, sizes, start=0, **kw):
+    blk = Gen2CommandBlock(**kw)
+    out = []
+    blk._emit = lambda port, item: out.append(item)
+    blk.start({"in": Fraction(rate)})
+    anchor = TimeAnchor(0, Fraction(rate), t_s=0.0, utc=1.7e9)
+    pos = 0
+    for n in sizes:
+        blk.process("in", Chunk(x[pos:pos + n], start + pos, anchor))
+        pos += n
+    blk.finish()
+    return out
+
+
+@pytest.mark.parametrize("rate", [400e3, 2e6, 4.4e6, 10e6])
+def test_records_at_any_rate(rate):
+    x, truth, timing = make_iq(rate)
+    recs = run_block(x, rate, [x.size], start=0)
+    assert [r.name for r in recs] == [c.NAME for _, _, c in truth]
+    for r, (s, e, c) in zip(recs, truth):
+        assert r.bits == C.bits_str(c.bits())
+        tol = max(1.0, 0.5 * max(1, int(rate // 1e6)))
+        assert abs(r.sample - s) <= tol + 0.5 and abs(r.end_sample - e) <= tol + 0.5
+        assert r.time_s == pytest.approx(r.sample / rate) and r.utc == pytest.approx(1.7e9 + r.sample / rate)
+        assert r.tari_s == pytest.approx(12.5e-6, rel=0.1) and r.rtcal_s == pytest.approx(37.5e-6, rel=0.05)
+        if c.NAME in ("Query", "Select", "Read", "Req_RN"):
+            assert r.crc_ok is True
+    q = recs[0]
+    assert q.field("DR") == 8.0 and q.field("M") == 4 and q.field("encoding") == "M4" and q.field("TRext") == 1
+    assert q.field("Session") == 2 and q.field("Target") == "B" and q.field("Q") == 3
+    assert q.trcal_s == pytest.approx(100e-6, rel=0.02) and q.field("BLF_hz") == pytest.approx(80e3, rel=0.02)
+    assert q.field("T1_min_s") < q.field("T1_nom_s") < q.field("T1_max_s")
+    assert recs[2].field("RN16") == 0x3A5C and recs[3].field("UpDn") == -1
+    d = q.to_dict()
+    assert d["type"] == "gen2_command" and d["fields"]["Q"] == 3
+
+
+def test_chunk_invariance_including_empty_and_single_sample_chunks():
+    rate = 3e6   # D = 3: envelope groups straddle chunk seams
+    x, truth, _ = make_iq(rate, noise=0.03, seed=5)
+    ref = run_block(x, rate, [x.size], start=7)
+    assert len(ref) == len(CMDS)
+    rng = np.random.default_rng(11)
+    for trial in range(3):
+        if random_sizes is not None:
+            sizes = random_sizes(x.size, rng, max_chunk=9000)
+        else:
+            sizes = [int(v) for v in rng.integers(0, 9000, 100)]
+            sizes.append(x.size - sum(sizes))
+        assert run_block(x, rate, sizes, start=7) == ref
+    assert run_block(x, rate, [1] * 500 + [x.size - 500], start=7) == ref
+
+
+def test_gap_drops_the_cut_command_and_keeps_the_rest():
+    rate = 2e6
+    x, truth, _ = make_iq(rate)
+    s1, e1, _ = truth[1]
+    cut = int((s1 + e1) / 2)         # inside the QueryRep
+    blk = Gen2CommandBlock()
+    out = []
+    blk._emit = lambda port, item: out.append(item)
+    blk.start({"in": Fraction(rate)})
+    anchor = TimeAnchor(0, Fraction(rate))
+    blk.process("in", Chunk(x[:cut], 0, anchor))
+    skip = 200
+    blk.process("in", Chunk(x[cut + skip:], cut + skip, anchor, lost_before=skip))
+    blk.finish()
+    names = [r.name for r in out]
+    assert names == ["Query"] + [c.NAME for c in CMDS[2:]]
+    assert out[1].sample == pytest.approx(truth[2][0], abs=1.5)
+
+
+def test_no_carrier_and_pure_noise_give_nothing():
+    rng = np.random.default_rng(3)
+    x = (0.01 * (rng.normal(size=300000) + 1j * rng.normal(size=300000))).astype(np.complex64)
+    assert run_block(x, 2e6, [65536] * 4 + [300000 - 4 * 65536]) == []
