@@ -450,10 +450,14 @@ def _meta_doc(datatype: DataType, rate: Any, captures: List[Dict[str, Any]],
 
 def _write_json_atomic(path: Path, doc: Dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(doc, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(doc, f, indent=2, allow_nan=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def write_sigmf(base_path: PathLike, samples: np.ndarray, rate: Any, center_freq: Optional[float] = None,
@@ -480,6 +484,7 @@ def write_sigmf(base_path: PathLike, samples: np.ndarray, rate: Any, center_freq
         if starts != sorted(starts):
             raise ValueError("captures must be sorted by core:sample_start")
     doc = _meta_doc(dt, rate_f, caps, annotations, global_extra)
+    json.dumps(doc, allow_nan=False)  # fail on unserializable metadata before writing any data
     data_path.parent.mkdir(parents=True, exist_ok=True)
     with open(data_path, "wb") as f:
         step = 1 << 20
@@ -506,13 +511,16 @@ class SigMFWriter:
         self.datatype = lookup(datatype)
         self.rate = parse_rate(rate, "SigMFWriter rate")
         self.meta_path, self.data_path = sigmf_paths(base_path)
+        self._global_extra = dict(global_extra or {})
+        json.dumps(_meta_doc(self.datatype, self.rate, [_capture_dict(0, 0, center_freq, datetime_utc)], (),
+                             self._global_extra), allow_nan=False)  # fail now, not at close()
         self.data_path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.data_path, "wb")
-        self._global_extra = dict(global_extra or {})
         self.n_written = 0
         self.total_lost = 0
         self._freq = center_freq
         self._captures = [_capture_dict(0, 0, center_freq, datetime_utc)]
+        self._last_utc = datetime_utc
         self._annotations: List[Dict[str, Any]] = []
         self.closed = False
 
@@ -537,13 +545,15 @@ class SigMFWriter:
         cap = _capture_dict(self.n_written, self.n_written + self.total_lost, self._freq, datetime_utc)
         last = self._captures[-1]
         if last["core:sample_start"] == self.n_written:
-            # the previous segment holds no samples: this one replaces it (its datetime still
-            # holds when nothing was lost)
-            if datetime_utc is None and not lost and "core:datetime" in last:
-                cap["core:datetime"] = last["core:datetime"]
+            # the previous segment holds no samples: this one replaces it; without a new
+            # datetime, the previous one moves on by the lost samples (sample clock)
+            if datetime_utc is None and self._last_utc is not None:
+                datetime_utc = self._last_utc + float(Fraction(int(lost)) / self.rate)
+                cap = _capture_dict(self.n_written, self.n_written + self.total_lost, self._freq, datetime_utc)
             self._captures[-1] = cap
         else:
             self._captures.append(cap)
+        self._last_utc = datetime_utc
 
     def annotate(self, start: int, count: Optional[int], label: Optional[str] = None,
                  comment: Optional[str] = None, **extra: Any) -> None:

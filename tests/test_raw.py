@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from drivers.capture import open_capture, read_capture
-from drivers.raw import datatype_for_suffix, open_raw
+from drivers.raw import datatype_for_suffix
 from sdr_reader.errors import InputError
-from sdr_reader.runtime import Collector, Flowgraph, Messages
+from sdr_reader.runtime import Collector, Flowgraph
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 

@@ -2,14 +2,13 @@
 
 import json
 from fractions import Fraction
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drivers.capture import open_capture, read_capture
 from drivers.datatypes import lookup, parse_rate
-from drivers.sigmf import (Annotation, SigMFWriter, format_datetime, parse_datetime, read_meta,
+from drivers.sigmf import (Annotation, SigMFWriter, format_datetime, parse_datetime,
                            sigmf_paths, write_sigmf)
 from sdr_reader.errors import InputError
 
@@ -292,3 +291,30 @@ def test_interop_with_sigmf_package(tmp_path):
     assert info.rate == 48000 and info.center_freq == 433.92e6
     assert info.utc_start == pytest.approx(1622505600.5)
     assert info.annotations[0].sample_count == 200 and info.annotations[0].label == "burst"
+
+
+def test_writer_rejects_bad_metadata_before_writing(tmp_path):
+    with pytest.raises(ValueError):
+        write_sigmf(tmp_path / "w", _tone(8), 1e6, center_freq=float("nan"))
+    with pytest.raises(ValueError):
+        SigMFWriter(tmp_path / "w", 1e6, global_extra={"x": float("inf")})
+    with pytest.raises(InputError, match="rate"):
+        SigMFWriter(tmp_path / "w", 0)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_writer_merges_empty_segments(tmp_path):
+    with SigMFWriter(tmp_path / "m", 1000, "ci8", 915e6, datetime_utc=10.0) as w:
+        w.new_segment(lost=5)              # nothing written yet: no new segment
+        w.write(np.zeros(10, np.complex64))
+        w.new_segment(lost=3)
+        w.new_segment(lost=4, frequency=916e6)  # still empty: merged, losses add up
+        w.write(np.zeros(10, np.complex64))
+    meta = json.loads((tmp_path / "m.sigmf-meta").read_text())
+    assert [(c["core:sample_start"], c["core:global_index"]) for c in meta["captures"]] == [(0, 5), (10, 22)]
+    # the first sample came 5 samples (5 ms) after the datetime given for the writer's start
+    assert meta["captures"][0]["core:datetime"] == "1970-01-01T00:00:10.005000Z"
+    assert "core:datetime" not in meta["captures"][1]
+    src = open_capture(tmp_path / "m")
+    assert [(c.start, c.lost_before) for c in src.chunks()] == [(0, 0), (17, 7)]
+    assert src.info.segments[1].frequency == 916e6
