@@ -85,6 +85,17 @@ class FrequencyShift:
         self._anchor_n = self._n
         self._set(shift_hz)
 
+    @property
+    def position(self) -> int:
+        """Local index of the next input sample."""
+        return self._n
+
+    def seek(self, n: int) -> None:
+        """Make the next input sample local index ``n`` (skipping or repeating samples):
+        its phase is the one the current frequency gives at ``n``, so a mixer tied to
+        absolute indices stays coherent across lost samples."""
+        self._n = int(n)
+
     def phase_cycles(self, n: Optional[int] = None) -> Fraction:
         """Exact phase (cycles, in [0, 1)) applied at local sample ``n`` (default: next)."""
         n = self._n if n is None else int(n)
