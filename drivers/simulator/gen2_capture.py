@@ -1,0 +1,234 @@
+"""Synthetic EPC Gen2 captures: reader commands, carrier leakage and tag replies, with truth.
+
+Model (monostatic reader, complex baseband at ``rate``; see ``channel.py`` for the primitives)::
+
+    rx(t) = env(t) * (leakage + sum_i [h0_i + h_i b_i(t)]) ; b_i = -1 while tag i is idle
+    rx    = apply_cfo(rx) * exp(j phase_noise) + awgn(sigma)   (-> optional ci16 quantization)
+
+``env`` is the reader's PIE envelope (``dsp.gen2.pie``), ``b_i`` the tag's +-1 FM0/Miller
+waveform (``dsp.gen2.tag_encoding``) at its own BLF (nominal x (1 + blf_error)), started T1
+(+ jitter) after the end of the command it answers; ``h_i`` its channel (records.py phase
+convention: arg(h) is what the reader reports), ``h0_i`` the mean of its two reflection states.
+Noise: sigma from Eb/N0 on the backscatter component of the *reference* tag (``ref_tag``),
+i.e. sigma^2 = |h_ref|^2 * samples_per_bit / 10^(EbN0/10).
+
+The reader runs an inventory script: rounds of Query(Q) + 2^Q - 1 QueryReps; in each slot
+the tags whose counter is 0 reply with an RN16; a single reply is ACKed and answered with
+PC + EPC + CRC-16, a collision or an empty slot is not. Truth lists every command and every
+reply (sample of the preamble's first sample at the capture rate, EPC, RN16, h, BLF, T1...).
+"""
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from dsp.crc import crc16_gen2, int_to_bits
+from dsp.gen2 import tag_encoding as te
+from dsp.gen2.commands import Ack, Query, QueryRep
+from dsp.gen2.pie import PieTiming, pie_command_waveform
+from . import channel as ch
+
+
+@dataclass
+class TagModel:
+    """One simulated tag. ``epc``: hex text (any whole number of 16-bit words); ``h``: channel
+    (complex, full-scale units); ``h0``: mean reflection (adds to the leakage); ``blf_error``:
+    fractional BLF error (Gen2 allows +-FT); ``t1_jitter_s``: std of T1 around its nominal;
+    ``t1_offset_s``: constant offset added to T1; ``xpc``: XPC_W1 value to send (sets XI)."""
+
+    epc: str
+    h: complex = 0.01
+    h0: complex = 0.0
+    blf_error: float = 0.0
+    t1_jitter_s: float = 0.0
+    t1_offset_s: float = 0.0
+    xpc: Optional[int] = None
+
+    def pc_word(self) -> int:
+        n_words = len(self.epc) // 4
+        if len(self.epc) % 4 or not 0 <= n_words <= 31:
+            raise ValueError(f"EPC {self.epc!r}: need a whole number (0-31) of 16-bit words")
+        return (n_words << 11) | (0x0200 if self.xpc is not None else 0)
+
+    def epc_reply_bits(self) -> np.ndarray:
+        """PC [+ XPC_W1] + EPC + CRC-16 bits."""
+        parts = [int_to_bits(self.pc_word(), 16)]
+        if self.xpc is not None:
+            parts.append(int_to_bits(self.xpc & 0x7FFF, 16))   # XEB = 0: no XPC_W2
+        if self.epc:
+            parts.append(int_to_bits(int(self.epc, 16), 4 * len(self.epc)))
+        data = np.concatenate(parts).astype(np.uint8)
+        return np.concatenate((data, int_to_bits(crc16_gen2(data), 16))).astype(np.uint8)
+
+
+@dataclass
+class Gen2SimConfig:
+    """Reader and channel parameters. Times in seconds, rates in samples/s, BLF in Hz."""
+
+    rate: float = 2e6
+    freq_hz: float = 866.9e6
+    tari_s: float = 25e-6       # with data-1 = 2 Tari: RTcal 75 us, TRcal (200 us at 40 kHz) <= 3 RTcal
+    data1_tari: float = 2.0
+    dr: float = 8.0
+    blf_hz: float = 40e3
+    m: int = 1                 # 1 FM0, 2/4/8 Miller
+    trext: bool = False
+    q: int = 0
+    depth: float = 0.9
+    leakage: complex = 0.5
+    ebn0_db: float = 20.0
+    ref_tag: int = 0
+    cfo_hz: float = 0.0
+    linewidth_hz: float = 0.0
+    t2_tpri: float = 10.0      # reader turnaround after a reply, in Tpri
+    idle_s: float = 400e-6     # gap after a slot without reply before the next command
+    lead_s: float = 300e-6     # carrier-on time before the first command
+    tail_s: float = 300e-6
+
+
+def _timing(cfg: Gen2SimConfig) -> PieTiming:
+    return PieTiming.with_blf(cfg.tari_s, cfg.dr, cfg.blf_hz, data1_tari=cfg.data1_tari, depth=cfg.depth)
+
+
+def reply_window(rate: float, encoding: str, bits: Sequence[int], h: complex, ebn0_db: float,
+                 blf_hz: float, t1_s: float, rng: np.random.Generator, trext: bool = False,
+                 dc: complex = 0j, extra_s: float = 300e-6, n_samples: Optional[int] = None,
+                 noise_only: bool = False) -> Tuple[np.ndarray, Dict[str, Any]]:
+    """One carrier-removed reply window: index 0 = end of the command, the reply starts
+    ``t1_s`` later (pilot included), then ``extra_s`` of noise. ``blf_hz`` is the tag's actual
+    BLF. ``dc``: residual DC during the reply (tag idle vs mean state). Noise by Eb/N0 on
+    ``h b(t)``. Returns (complex64 samples, truth: start (fractional preamble start, samples),
+    reply_start, sigma)."""
+    chips, npil = te.reply_chips(encoding, bits, trext)
+    dur = len(chips) / (2.0 * blf_hz)
+    n = int(n_samples) if n_samples is not None else int(np.ceil((t1_s + dur + extra_s) * rate))
+    spb = rate / te.bit_rate(encoding, blf_hz)
+    sigma = ch.noise_sigma(abs(h) ** 2, spb, ebn0_db)
+    x = ch.awgn(n, sigma, rng)
+    if not noise_only:
+        w = te.chips_to_waveform(chips, rate, blf_hz, n, t0_s=t1_s)
+        inside = w != 0
+        x = x + (h * w + dc * inside).astype(np.complex64)
+    truth = {"reply_start": t1_s * rate, "start": (t1_s + npil / (2.0 * blf_hz)) * rate,
+             "sigma": sigma, "n_samples_reply": dur * rate}
+    return x.astype(np.complex64), truth
+
+
+def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: int,
+                       rng: np.random.Generator) -> Tuple[np.ndarray, Dict[str, Any]]:
+    """Synthesize ``n_rounds`` inventory rounds; returns (complex64 samples, truth dict)."""
+    if not tags:
+        raise ValueError("simulate_inventory needs at least one tag")
+    enc = te.ENCODINGS[(1, 2, 4, 8).index(cfg.m)]
+    timing = _timing(cfg)
+    tpri = 1.0 / cfg.blf_hz
+    t1_nom = max(timing.rtcal, 10 * tpri)
+    rate = float(cfg.rate)
+    events: List[Tuple[str, float, Any]] = []      # (kind, t, payload)
+    commands: List[Dict[str, Any]] = []
+    replies: List[Dict[str, Any]] = []
+    t = cfg.lead_s
+
+    def add_command(cmd) -> float:
+        wf = pie_command_waveform(cmd, rate, timing, lead_s=0.0, tail_s=0.0, t0_s=0.0)
+        events.append(("cmd", t, wf))
+        end_t = t + wf.end / rate
+        commands.append({"name": cmd.NAME, "bits": "".join(str(int(b)) for b in cmd.bits()),
+                         "sample": int(round(t * rate)), "end": end_t * rate})
+        return end_t
+
+    def add_reply(tag_i: int, bits: np.ndarray, kind: str, t_cmd_end: float, collided: bool) -> float:
+        tag = tags[tag_i]
+        blf = cfg.blf_hz * (1.0 + tag.blf_error)
+        t1 = t1_nom + tag.t1_offset_s + (rng.normal(0.0, tag.t1_jitter_s) if tag.t1_jitter_s > 0 else 0.0)
+        t_start = t_cmd_end + t1
+        chips, npil = te.reply_chips(enc, bits, cfg.trext)
+        events.append(("reply", t_start, (tag_i, chips, blf)))
+        pre = t_start + npil / (2.0 * blf)
+        replies.append({"kind": kind, "tag": tag_i, "epc": tag.epc.upper() if kind == "epc" else None,
+                        "rn16": format(int("".join(map(str, bits[:16])), 2), "04X") if kind == "rn16" else None,
+                        "sample": int(round(pre * rate)), "start": pre * rate, "t1_s": t1,
+                        "blf_hz": blf, "phase_rad": float(np.angle(tag.h)) % (2 * np.pi),
+                        "rssi_dbfs": float(10 * np.log10(abs(tag.h) ** 2)), "h": [tag.h.real, tag.h.imag],
+                        "collided": collided, "encoding": enc, "trext": cfg.trext})
+        return t_start + len(chips) / (2.0 * blf)
+
+    for _ in range(n_rounds):
+        slots = rng.integers(0, 2 ** cfg.q, len(tags))
+        for slot in range(2 ** cfg.q):
+            cmd = Query(dr=cfg.dr, m=cfg.m, trext=cfg.trext, q=cfg.q) if slot == 0 else QueryRep()
+            end = add_command(cmd)
+            who = [i for i in range(len(tags)) if slots[i] == slot]
+            if not who:
+                t = end + cfg.idle_s
+                continue
+            ends = []
+            rn = {}
+            for i in who:
+                rn[i] = int(rng.integers(0, 1 << 16))
+                ends.append(add_reply(i, int_to_bits(rn[i], 16), "rn16", end, len(who) > 1))
+            t = max(ends) + cfg.t2_tpri * tpri
+            if len(who) > 1:
+                t += cfg.idle_s
+                continue
+            i = who[0]
+            end = add_command(Ack(rn16=rn[i]))
+            t = add_reply(i, tags[i].epc_reply_bits(), "epc", end, False) + cfg.t2_tpri * tpri
+    t_total = t + cfg.tail_s
+    n = int(np.ceil(t_total * rate))
+    env = np.ones(n, dtype=np.float64)
+    tagsum = np.full(n, sum(complex(tg.h0) - complex(tg.h) for tg in tags), dtype=np.complex128)
+    for kind, t0, obj in events:
+        i0 = int(np.floor(t0 * rate))
+        if kind == "cmd":
+            seg = obj.samples[: max(0, n - i0)]
+            # the waveform's sample k sits at time k / rate after t0 (delimiter fall at t0)
+            frac = t0 * rate - i0
+            pos = np.arange(len(seg)) - frac
+            env[i0:i0 + len(seg)] = np.minimum(env[i0:i0 + len(seg)], np.interp(pos, np.arange(len(seg)), seg))
+        else:
+            tag_i, chips, blf = obj
+            dur = len(chips) / (2.0 * blf)
+            i1 = min(n, int(np.ceil((t0 + dur) * rate)) + 1)
+            w = te.chips_to_waveform(chips, rate, blf, i1 - i0, t0_s=t0 - i0 / rate)
+            inside = te.chips_to_waveform(np.ones(len(chips)), rate, blf, i1 - i0, t0_s=t0 - i0 / rate)
+            h = complex(tags[tag_i].h)
+            # during the reply the tag follows b(t); outside it rests at b = -1 (already in tagsum)
+            tagsum[i0:i1] += h * (w + inside)
+    rx = env * (complex(cfg.leakage) + tagsum)
+    if cfg.cfo_hz:
+        rx = ch.apply_cfo(rx, rate, cfg.cfo_hz)
+    if cfg.linewidth_hz > 0:
+        rx = rx * np.exp(1j * ch.wiener_phase_noise(n, rate, cfg.linewidth_hz, rng))
+    href = abs(complex(tags[cfg.ref_tag].h))
+    spb = rate / te.bit_rate(enc, cfg.blf_hz)
+    sigma = ch.noise_sigma(href ** 2, spb, cfg.ebn0_db)
+    x = (rx + ch.awgn(n, sigma, rng)).astype(np.complex64)
+    truth = {
+        "kind": "gen2", "rate": rate, "freq_hz": cfg.freq_hz, "n_samples": n, "encoding": enc,
+        "trext": cfg.trext, "blf_hz": cfg.blf_hz, "dr": cfg.dr, "tari_s": cfg.tari_s,
+        "rtcal_s": timing.rtcal, "trcal_s": timing.trcal_s, "depth": cfg.depth, "q": cfg.q,
+        "leakage": [complex(cfg.leakage).real, complex(cfg.leakage).imag], "ebn0_db": cfg.ebn0_db,
+        "noise_sigma": sigma, "cfo_hz": cfg.cfo_hz, "linewidth_hz": cfg.linewidth_hz,
+        "tags": [{"epc": tg.epc.upper(), "h": [complex(tg.h).real, complex(tg.h).imag],
+                  "phase_rad": float(np.angle(tg.h)) % (2 * np.pi), "blf_error": tg.blf_error,
+                  "t1_jitter_s": tg.t1_jitter_s, "xpc": tg.xpc} for tg in tags],
+        "commands": commands, "replies": replies,
+    }
+    return x, truth
+
+
+def default_tags(n: int, rng: np.random.Generator, amplitude: float = 0.01,
+                 blf_error: float = 0.03, epc_words: Sequence[int] = (6,)) -> List[TagModel]:
+    """``n`` tags with random EPCs (lengths cycling through ``epc_words``), random channel
+    phases, amplitudes within 6 dB of ``amplitude`` and BLF errors within +-``blf_error``."""
+    out = []
+    for i in range(n):
+        words = int(epc_words[i % len(epc_words)])
+        epc = "".join(format(int(v), "04X") for v in rng.integers(0, 1 << 16, words))
+        amp = amplitude * 10 ** (rng.uniform(-6, 0) / 20) if i else amplitude
+        out.append(TagModel(epc=epc, h=complex(amp * np.exp(1j * rng.uniform(0, 2 * np.pi))),
+                            h0=complex(0.5 * amp * np.exp(1j * rng.uniform(0, 2 * np.pi))),
+                            blf_error=float(rng.uniform(-blf_error, blf_error)), t1_jitter_s=2e-6))
+    return out

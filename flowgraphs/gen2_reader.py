@@ -1,0 +1,240 @@
+"""Protocol module ``gen2`` for ``sdr-reader process CAPTURE --protocol gen2 --out reads.jsonl``.
+
+Graph (one thread, see ``sdr_reader.runtime``)::
+
+    source --> Gen2CommandBlock ("commands") --+--> Gen2ReplyBlock --> on_record (Gen2Read, warnings)
+       |                                       +--> on_record (Gen2Command, with --commands)
+       +-----> Gen2ReplyBlock.in (IQ at the input rate)
+       +-----> CarrierMonitor --> on_record (StreamHealth "clipping", WarningRecord no_carrier / carrier_dropout)
+
+Every output record goes to ``on_record``. The summary (:class:`Summary`) lists, per EPC,
+the number of reads, the circular-mean phase (records.py convention), the mean RSSI (dBFS
+and dBm when ``--gen2-gain-db`` is given, averaged in dB) and the mean SNR.
+"""
+
+import math
+from typing import Any, Callable, Dict, List, Optional
+
+import numpy as np
+
+from dsp.gen2.channel_fit import circular_mean
+from dsp.gen2.reply import LinkParams
+from sdr_reader.errors import InputError
+from sdr_reader.gen2.command_block import Gen2CommandBlock
+from sdr_reader.gen2.reply_block import Gen2ReplyBlock
+from sdr_reader.records import StreamHealth, WarningRecord
+from sdr_reader.runtime import Block, Chunk, Flowgraph, FunctionSink, Messages, Stream
+
+ENCODINGS = ("FM0", "M2", "M4", "M8")
+
+
+def add_arguments(group) -> None:
+    group.add_argument("--commands", action="store_true",
+                       help="also write one record per decoded reader command")
+    group.add_argument("--gen2-gain-db", type=float, default=None,
+                       help="receive-chain calibration: dBm at the antenna = dBFS + this (enables rssi_dbm)")
+    group.add_argument("--gen2-pfa", type=float, default=1e-3,
+                       help="false-alarm bound of the reply presence detector per window (default 1e-3)")
+    group.add_argument("--gen2-blf-range", type=float, default=0.22,
+                       help="tag BLF search half-width as a fraction of the Query's BLF (default 0.22)")
+    group.add_argument("--gen2-link", default=None,
+                       help="link to assume before the first Query, ENC:TREXT:BLF (e.g. M2:1:40000)")
+    group.add_argument("--gen2-bits", action="store_true", help="records carry the decoded bits")
+    group.add_argument("--gen2-carrier-min", type=float, default=None,
+                       help="carrier amplitude (full scale = 1) below which the carrier counts as off "
+                            "(default: 20 %% of the running median carrier level)")
+
+
+def _parse_link(text: Optional[str]) -> Optional[LinkParams]:
+    if not text:
+        return None
+    parts = text.split(":")
+    try:
+        enc, trext, blf = parts[0].upper(), bool(int(parts[1])), float(parts[2])
+    except (IndexError, ValueError):
+        raise InputError(f"--gen2-link {text!r}: expected ENC:TREXT:BLF, e.g. M2:1:40000") from None
+    if enc not in ENCODINGS or not (blf > 0 and math.isfinite(blf)):
+        raise InputError(f"--gen2-link {text!r}: encoding must be one of {ENCODINGS} and BLF > 0")
+    return LinkParams(encoding=enc, trext=trext, blf_hz=blf)
+
+
+def _check(args) -> None:
+    pfa = getattr(args, "gen2_pfa", 1e-3)
+    if not (0 < pfa < 1):
+        raise InputError(f"--gen2-pfa must be in (0, 1) (got {pfa})")
+    br = getattr(args, "gen2_blf_range", 0.22)
+    if not (0 < br < 0.5):
+        raise InputError(f"--gen2-blf-range must be in (0, 0.5) (got {br})")
+    g = getattr(args, "gen2_gain_db", None)
+    if g is not None and not math.isfinite(g):
+        raise InputError("--gen2-gain-db must be finite")
+
+
+class CarrierMonitor(Block):
+    """Stream health for a monostatic Gen2 capture, vectorized per chunk.
+
+    * ``StreamHealth(event="clipping")`` for every chunk with samples whose I or Q reaches
+      ``clip_level`` (full scale 1), with the count in ``detail``;
+    * ``WarningRecord(code="no_carrier")`` once when the first ``settle_s`` of stream has no
+      carrier (median |x| below ``carrier_min``, default 1e-3 full scale), and
+      ``code="carrier_back"`` when it appears;
+    * ``WarningRecord(code="carrier_dropout")`` for each run of the envelope below
+      ``dropout_frac`` x the running carrier level that lasts longer than ``dropout_s``
+      (longer than any PIE low pulse, 12.5 us delimiter x 4).
+    """
+
+    inputs = {"in": Stream(np.complex64)}
+    outputs = {"out": Messages(object)}
+
+    def __init__(self, clip_level: float = 0.999, carrier_min: Optional[float] = None,
+                 dropout_frac: float = 0.2, dropout_s: float = 50e-6):
+        super().__init__()
+        self.clip_level = clip_level
+        self.carrier_min = carrier_min if carrier_min is not None else 1e-3
+        self.dropout_frac = dropout_frac
+        self.dropout_s = dropout_s
+        self.reset()
+
+    def reset(self) -> None:
+        self._level: Optional[float] = None
+        self._carrier = None           # None unknown, True on, False off
+        self._low_since: Optional[int] = None
+        self._reported_drop = False
+
+    def process(self, port: str, chunk: Chunk) -> None:
+        x = chunk.data
+        if len(x) == 0:
+            return
+        if chunk.lost_before:
+            self.reset()
+        rate = float(chunk.rate)
+        xf = x.view(np.float32)
+        n_clip = int(np.count_nonzero(np.abs(xf) >= self.clip_level))
+        if n_clip:
+            self.emit("out", StreamHealth(sample=chunk.start, time_s=chunk.time_s(), utc=chunk.anchor.utc_at(chunk.start),
+                                          event="clipping", detail=f"{n_clip} I/Q values at full scale"))
+        a = np.abs(x)
+        med = float(np.median(a))
+        on = med >= self.carrier_min
+        if on != self._carrier:
+            if not on:
+                self.emit("out", WarningRecord(sample=chunk.start, time_s=chunk.time_s(),
+                                               utc=chunk.anchor.utc_at(chunk.start), code="no_carrier",
+                                               message=f"no carrier: median |x| = {med:.2e} full scale"))
+            elif self._carrier is False:
+                self.emit("out", WarningRecord(sample=chunk.start, time_s=chunk.time_s(),
+                                               utc=chunk.anchor.utc_at(chunk.start), code="carrier_back",
+                                               message=f"carrier present: median |x| = {med:.3g}"))
+            self._carrier = on
+        if not on:
+            return
+        self._level = med if self._level is None else 0.9 * self._level + 0.1 * med
+        low = a < self.dropout_frac * self._level
+        min_len = int(self.dropout_s * rate)
+        # runs of "low" (vectorized): edges of the boolean mask, carried across chunks
+        d = np.diff(np.concatenate(([0], low.view(np.int8), [0])))
+        starts = np.nonzero(d == 1)[0]
+        ends = np.nonzero(d == -1)[0]
+        for s, e in zip(starts, ends):          # loop over runs, not samples
+            s_abs = chunk.start + s
+            if s == 0 and self._low_since is not None:
+                s_abs = self._low_since
+            if e == len(x):
+                self._low_since = s_abs
+                if chunk.start + e - s_abs > min_len and not self._reported_drop:
+                    self._dropout(chunk, s_abs, chunk.start + e - s_abs, rate)
+                    self._reported_drop = True
+                break
+            if chunk.start + e - s_abs > min_len and not (self._reported_drop and s == 0):
+                self._dropout(chunk, s_abs, chunk.start + e - s_abs, rate)
+            self._low_since = None
+            self._reported_drop = False
+        else:
+            self._low_since = None
+            self._reported_drop = False
+
+    def _dropout(self, chunk: Chunk, sample: int, n: int, rate: float) -> None:
+        self.emit("out", WarningRecord(sample=int(sample), time_s=chunk.anchor.seconds(sample),
+                                       utc=chunk.anchor.utc_at(sample), code="carrier_dropout",
+                                       message=f"carrier below {self.dropout_frac:.0%} of its level for "
+                                               f">= {n / rate * 1e6:.0f} us"))
+
+
+def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
+    """Source -> command decoder -> reply decoder -> ``on_record`` (plus carrier health)."""
+    _check(args)
+    freq = getattr(source, "center_freq", None)
+    cmd = Gen2CommandBlock(freq_hz=freq)
+    rep = Gen2ReplyBlock(default_link=_parse_link(getattr(args, "gen2_link", None)),
+                         gain_db=getattr(args, "gen2_gain_db", None), freq_hz=freq,
+                         pfa=getattr(args, "gen2_pfa", 1e-3), blf_range=getattr(args, "gen2_blf_range", 0.22),
+                         keep_bits=bool(getattr(args, "gen2_bits", False)))
+    mon = CarrierMonitor(carrier_min=getattr(args, "gen2_carrier_min", None))
+    fg = Flowgraph(source)
+    fg.connect(Flowgraph.SOURCE, cmd)
+    fg.connect(Flowgraph.SOURCE, rep)
+    fg.connect(Flowgraph.SOURCE, mon)
+    fg.connect(cmd, rep, "out", "commands")
+    sink = FunctionSink(on_record, Messages(object))
+    fg.connect(rep, sink)
+    fg.connect(mon, sink)
+    if getattr(args, "commands", False):
+        fg.connect(cmd, FunctionSink(on_record, Messages(object)))
+    return fg
+
+
+class Summary:
+    """Per-EPC summary: reads, circular-mean phase, mean RSSI (dB average), mean SNR; counts of
+    RN16s, CRC failures, collisions, commands and warnings."""
+
+    def __init__(self):
+        self._epc: Dict[str, Dict[str, List[float]]] = {}
+        self.n_rn16 = 0
+        self.n_crc_fail = 0
+        self.n_collided = 0
+        self.n_commands = 0
+        self._warnings: Dict[str, int] = {}
+
+    def add(self, record) -> None:
+        t = getattr(record, "TYPE", "")
+        if t == "gen2_command":
+            self.n_commands += 1
+        elif t in ("warning", "health"):
+            key = getattr(record, "code", None) or getattr(record, "event", "")
+            if key and key != "summary":
+                self._warnings[key] = self._warnings.get(key, 0) + 1
+        elif t == "gen2":
+            if record.collided:
+                self.n_collided += 1
+            if record.kind == "rn16":
+                if record.rn16 is not None:
+                    self.n_rn16 += 1
+                return
+            if not record.crc_ok or record.epc is None:
+                self.n_crc_fail += 1
+                return
+            d = self._epc.setdefault(record.epc, {"phase": [], "rssi": [], "dbm": [], "snr": []})
+            d["phase"].append(record.phase_rad)
+            d["rssi"].append(record.rssi_dbfs)
+            if record.rssi_dbm is not None:
+                d["dbm"].append(record.rssi_dbm)
+            if record.snr_db is not None:
+                d["snr"].append(record.snr_db)
+
+    def text(self) -> str:
+        lines = [f"gen2: {sum(len(d['phase']) for d in self._epc.values())} EPC reads of {len(self._epc)} tags, "
+                 f"{self.n_rn16} RN16, {self.n_crc_fail} failed CRC, {self.n_collided} collided"
+                 + (f", {self.n_commands} commands" if self.n_commands else "")]
+        lines.append(f"{'EPC':<34}{'reads':>6}{'phase rad':>11}{'RSSI dBFS':>11}{'RSSI dBm':>10}{'SNR dB':>8}")
+        for epc in sorted(self._epc):
+            d = self._epc[epc]
+            ph = circular_mean(d["phase"])
+            rssi = float(np.mean(d["rssi"]))
+            dbm = f"{np.mean(d['dbm']):>10.1f}" if d["dbm"] else f"{'-':>10}"
+            snr = f"{np.mean(d['snr']):>8.1f}" if d["snr"] else f"{'-':>8}"
+            lines.append(f"{epc:<34}{len(d['phase']):>6}{ph:>11.3f}{rssi:>11.1f}{dbm}{snr}")
+        if not self._epc:
+            lines.append("(no EPC decoded)")
+        for code, n in sorted(self._warnings.items()):
+            lines.append(f"{code}: {n}")
+        return "\n".join(lines)

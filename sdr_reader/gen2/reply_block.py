@@ -1,0 +1,237 @@
+"""Block that cuts the reply window after each reader command and decodes the tag reply.
+
+Ports: ``in`` = the capture's IQ stream (complex64, *input rate*: its absolute indices are the
+ones records use), ``commands`` = :class:`~sdr_reader.gen2.records.Gen2Command` messages (from
+the command decoder, each with ``sample`` and ``end_sample`` at the same rate); ``out`` =
+:class:`~sdr_reader.gen2.records.Gen2Read` records plus ``WarningRecord`` / ``StreamHealth``.
+
+Which commands expect a reply: Query, QueryRep, QueryAdjust -> RN16; ACK -> PC + EPC + CRC;
+Req_RN -> RN16 + CRC. The link (encoding, TRext, BLF = DR / TRcal, RTcal) comes from the
+last Query (``default_link`` until one is seen). The window runs from the command's end to
+the next command's start, or to T1max + the longest possible reply when no command follows.
+The carrier leakage (DC) is measured in the gap before the earliest reply start (from 4 us
+after the command's end), subtracted, and that gap is the noise reference of the decoder.
+The window is handed once to :func:`dsp.gen2.reply.decode_reply` (which integrates chips at
+the input rate through one cumulative sum, decimating by boxcar when more than 24 samples
+per chip are available), so only reply windows are touched, never the whole stream.
+
+Held memory is one window plus 50 ms of history (bounded: about 14 ms at BLF 40 kHz FM0 for a 496-bit EPC).
+A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
+``reply_truncated``) and no read.
+"""
+
+from dataclasses import replace
+from fractions import Fraction
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from dsp.gen2 import tag_encoding as te
+from dsp.gen2.reply import LinkParams, ReplyDecode, decode_reply, t1_search_range_s
+from ..records import WarningRecord
+from ..runtime import Block, Chunk, Messages, Stream
+from .records import Gen2Command, Gen2Read
+
+REPLY_KIND = {"Query": "rn16", "QueryRep": "rn16", "QueryAdjust": "rn16", "ACK": "epc",
+              "Req_RN": "rn16crc"}
+_M_TO_ENC = {1: "FM0", 2: "M2", 4: "M4", 8: "M8", 0: "FM0", 3: "M8"}
+DC_GUARD_S = 4e-6
+HISTORY_S = 0.05
+
+
+def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
+    """Link parameters of a decoded Query record (None when a field is missing)."""
+    m = cmd.field("M")
+    dr = cmd.field("DR")
+    trext = cmd.field("TRext")
+    if m is None or dr is None or cmd.trcal_s is None or not cmd.trcal_s > 0:
+        return None
+    try:
+        dr = float(dr)
+    except (TypeError, ValueError):
+        return None
+    if dr in (0.0, 1.0):          # a raw DR bit rather than the ratio
+        dr = 8.0 if dr == 0.0 else 64.0 / 3.0
+    enc = _M_TO_ENC.get(int(m))
+    if enc is None:
+        return None
+    return LinkParams(encoding=enc, trext=bool(trext), blf_hz=dr / cmd.trcal_s,
+                      rtcal_s=cmd.rtcal_s, dr=dr)
+
+
+class _Window:
+    __slots__ = ("cmd", "kind", "link", "start", "end", "closed")
+
+    def __init__(self, cmd, kind, link, start, end):
+        self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
+        self.closed = False
+
+
+class Gen2ReplyBlock(Block):
+    """Decode the tag reply after every command that expects one (see module docstring).
+
+    Options: ``default_link`` (LinkParams used before the first Query), ``gain_db`` (receive
+    chain calibration: dBm = dBFS + gain_db; None -> no dBm), ``freq_hz``/``channel``
+    (copied into records), ``pfa`` (presence-detector false-alarm bound per window),
+    ``blf_range`` (BLF search half-width, default 0.22), ``keep_bits`` (records carry the bits).
+    """
+
+    inputs = {"in": Stream(np.complex64), "commands": Messages(Gen2Command)}
+    outputs = {"out": Messages(object)}
+
+    def __init__(self, default_link: Optional[LinkParams] = None, gain_db: Optional[float] = None,
+                 freq_hz: Optional[float] = None, channel: Optional[int] = None, pfa: float = 1e-3,
+                 blf_range: float = 0.22, keep_bits: bool = False, max_epc_words: int = 31):
+        super().__init__()
+        self.default_link = default_link
+        self.gain_db = gain_db
+        self.freq_hz = freq_hz
+        self.channel = channel
+        self.pfa = pfa
+        self.blf_range = blf_range
+        self.keep_bits = keep_bits
+        self.max_epc_words = max_epc_words
+        self.rate: Optional[float] = None
+        self.n_windows = 0
+        self.n_truncated = 0
+        self.reset()
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self, rates):
+        r = rates.get("in")
+        if r is not None:
+            self.rate = float(r)
+        return {}
+
+    def reset(self) -> None:
+        self._buf = np.zeros(0, dtype=np.complex64)
+        self._buf_start = 0
+        self._anchor = None
+        self._link = self.default_link
+        self._pending: List[_Window] = []
+        self._last_end = 0
+
+    def process(self, port: str, item) -> None:
+        if port == "commands":
+            self._on_command(item)
+        else:
+            self._on_chunk(item)
+        self._drain(final=False)
+
+    def finish(self) -> None:
+        self._drain(final=True)
+
+    # ---------------------------------------------------------------- inputs
+    def _on_chunk(self, chunk: Chunk) -> None:
+        if self.rate is None:
+            self.rate = float(chunk.rate)
+        if chunk.lost_before and self._pending:
+            for w in self._pending:
+                self._warn(w.start, "reply_truncated", f"samples lost inside the reply window after {w.cmd.name}")
+            self._pending = []
+        if chunk.lost_before or chunk.start != self._buf_start + len(self._buf):
+            self._buf = np.zeros(0, dtype=np.complex64)
+            self._buf_start = chunk.start
+        self._anchor = chunk.anchor
+        self._buf = np.concatenate((self._buf, np.asarray(chunk.data, dtype=np.complex64)))
+        self._trim()
+
+    def _on_command(self, cmd: Gen2Command) -> None:
+        for w in self._pending:           # the next command closes open windows
+            if not w.closed and cmd.sample > w.start:
+                w.end = min(w.end, int(cmd.sample))
+                w.closed = True
+        if cmd.name == "Query":
+            link = link_from_query(cmd)
+            if link is not None:
+                self._link = link
+        kind = REPLY_KIND.get(cmd.name)
+        if kind is None or cmd.end_sample is None or self._link is None or self.rate is None:
+            return
+        if cmd.name == "Query" and cmd.crc_ok is False:
+            return
+        link = self._link
+        rate = self.rate
+        n_bits = {"rn16": 16, "rn16crc": 32}.get(kind, 16 + 32 + 16 * self.max_epc_words + 16)
+        _, t_hi = t1_search_range_s(link)
+        span = t_hi + te.reply_duration_s(link.encoding, n_bits, link.blf_hz * (1 - self.blf_range),
+                                          link.trext) + 20e-6
+        start = int(cmd.end_sample)
+        self._pending.append(_Window(cmd, kind, link, start, start + int(np.ceil(span * rate))))
+
+    # ---------------------------------------------------------------- work
+    def _trim(self) -> None:
+        # keep HISTORY_S of samples even without a pending window: the command decoder may
+        # report a command a chunk after its samples went by.
+        hist = int(HISTORY_S * (self.rate or 0.0))
+        keep_from = min([w.start for w in self._pending] + [self._buf_start + len(self._buf) - hist])
+        drop = keep_from - self._buf_start
+        if drop > 0:
+            drop = min(drop, len(self._buf))
+            self._buf = self._buf[drop:]
+            self._buf_start += drop
+
+    def _drain(self, final: bool) -> None:
+        buf_end = self._buf_start + len(self._buf)
+        while self._pending:
+            w = self._pending[0]
+            if w.end > buf_end and not final:
+                break
+            self._pending.pop(0)
+            self._decode(w, min(w.end, buf_end), cut=w.end > buf_end)
+        self._trim()
+
+    def _decode(self, w: _Window, end: int, cut: bool) -> None:
+        rate = self.rate
+        link = w.link
+        i0 = w.start - self._buf_start
+        i1 = end - self._buf_start
+        if i0 < 0 or i1 <= i0:
+            self._warn(w.start, "reply_truncated", f"no samples for the reply window after {w.cmd.name}")
+            return
+        x = self._buf[i0:i1]
+        t_lo, t_hi = t1_search_range_s(link)
+        g0 = int(round(DC_GUARD_S * rate))
+        g1 = int(t_lo * rate) - 1
+        if g1 - g0 < 16 or len(x) < g1:
+            self._warn(w.start, "reply_truncated", f"window after {w.cmd.name} too short to measure the carrier")
+            return
+        dc = complex(np.mean(x[g0:g1]))
+        xd = x - np.complex64(dc)
+        self.n_windows += 1
+        try:
+            r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi), noise=xd[g0:g1],
+                             pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words)
+        except ValueError as e:
+            self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
+            return
+        if r.status == "truncated" and not cut:
+            return        # the next command began before a whole reply could fit: no reply
+        if cut and r.status in ("truncated", "rejected"):
+            self.n_truncated += 1
+            self._warn(w.start, "reply_truncated",
+                       f"reply after {w.cmd.name} at sample {w.start} cut by the end of the data")
+            return
+        if r.status != "ok":
+            return
+        self.emit("out", self._record(w, r, dc))
+
+    def _record(self, w: _Window, r: ReplyDecode, dc: complex) -> Gen2Read:
+        sample = int(w.start + int(np.floor(r.start + 0.5)))
+        anchor = self._anchor
+        rssi = r.rssi_dbfs
+        return Gen2Read(
+            sample=sample, time_s=anchor.seconds(sample), utc=anchor.utc_at(sample),
+            kind="epc" if w.kind == "epc" else "rn16", epc=r.epc, rn16=r.rn16, pc=r.pc, xpc=r.xpc,
+            crc_ok=r.crc_ok, collided=r.collided, phase_rad=r.phase_rad, rssi_dbfs=rssi,
+            rssi_dbm=(rssi + self.gain_db) if self.gain_db is not None and np.isfinite(rssi) else None,
+            snr_db=r.snr_db, blf_hz=r.blf_hz, encoding=w.link.encoding, trext=w.link.trext,
+            freq_hz=self.freq_hz, channel=self.channel, t1_s=r.reply_start / self.rate,
+            dc_i=dc.real, dc_q=dc.imag,
+            bits="".join(str(int(b)) for b in r.bits) if (self.keep_bits and r.bits is not None) else None)
+
+    def _warn(self, sample: int, code: str, message: str) -> None:
+        anchor = self._anchor
+        t = anchor.seconds(sample) if anchor is not None else 0.0
+        utc = anchor.utc_at(sample) if anchor is not None else None
+        self.emit("out", WarningRecord(sample=int(sample), time_s=t, utc=utc, code=code, message=message))
