@@ -78,27 +78,32 @@ class PowerSummary:
         if not len(x):
             return
         v = x.view(np.float32)
-        p = v[0::2] * v[0::2] + v[1::2] * v[1::2]
+        sq = v * v
+        p = sq[0::2] + sq[1::2]
         self.n += len(x)
-        self.sum_power += float(np.sum(p, dtype=np.float64))
         pk = float(p.max())
         self.peak_power = max(self.peak_power, pk)
         self.sum_x += complex(np.sum(x, dtype=np.complex128))
         if math.sqrt(pk) >= self.clip_threshold:
-            self.clipped += int(np.count_nonzero((np.abs(v) >= self.clip_threshold).reshape(-1, 2).any(axis=1)))
-        # block powers, carrying a partial block across chunks
+            a = np.abs(v)
+            self.clipped += int(np.count_nonzero(np.maximum(a[0::2], a[1::2]) >= self.clip_threshold))
+        # block powers, carrying a partial block across chunks; their sums give the total
         need = BLOCK - self._carry_n
         if len(p) < need:
-            self._carry_sum += float(np.sum(p, dtype=np.float64))
+            part = float(np.sum(p, dtype=np.float64))
+            self.sum_power += part
+            self._carry_sum += part
             self._carry_n += len(p)
             return
-        first = (self._carry_sum + float(np.sum(p[:need], dtype=np.float64))) / BLOCK
+        head = float(np.sum(p[:need], dtype=np.float64))
         rest = p[need:]
         m = len(rest) // BLOCK
-        blocks = rest[: m * BLOCK].reshape(m, BLOCK).mean(axis=1, dtype=np.float64)
-        self._add_blocks(np.concatenate([[first], blocks]))
-        tail = rest[m * BLOCK:]
-        self._carry_sum, self._carry_n = float(np.sum(tail, dtype=np.float64)), len(tail)
+        sums = rest[: m * BLOCK].reshape(m, BLOCK).sum(axis=1, dtype=np.float64)
+        tail = float(np.sum(rest[m * BLOCK:], dtype=np.float64))
+        self.sum_power += head + float(sums.sum()) + tail
+        first = (self._carry_sum + head) / BLOCK
+        self._add_blocks(np.concatenate([[first], sums / BLOCK]))
+        self._carry_sum, self._carry_n = tail, len(rest) - m * BLOCK
 
     def _percentile_db(self, q: float) -> Optional[float]:
         if self.n_blocks == 0:
