@@ -78,9 +78,11 @@ def peak_bin(p: np.ndarray, lo: int, hi: int) -> int:
 
 
 def refine_line(X: np.ndarray, k: int) -> Tuple[float, float]:
-    """Sub-bin position (bins, signed like ``k``) and peak |X|^2 near integer bin ``k``.
+    """Sub-bin position (bins, signed like ``k``) and peak power near integer bin ``k``.
 
-    ``k`` is first moved to the larger neighbour if that neighbour is larger (local max).
+    ``k`` is first moved to the larger neighbour if that neighbour is larger (local max). The
+    power is the line's ``|A N|^2`` estimate: the peak bin corrected for the rectangular
+    window's scalloping at the interpolated offset, ``|X[k]|^2 (pi d / sin(pi d))^2``.
     """
     n = len(X)
     a = np.abs(X[[(k - 1) % n, k % n, (k + 1) % n]]) ** 2
@@ -88,7 +90,8 @@ def refine_line(X: np.ndarray, k: int) -> Tuple[float, float]:
         k = k - 1 if a[0] > a[2] else k + 1
     xm1, x0, xp1 = X[(k - 1) % n], X[k % n], X[(k + 1) % n]
     d = candan_delta(complex(xm1), complex(x0), complex(xp1), n)
-    return k + d, float(abs(x0) ** 2)
+    scallop = (np.pi * d / np.sin(np.pi * d)) ** 2 if d != 0 else 1.0
+    return k + d, float(abs(x0) ** 2 * scallop)
 
 
 def estimate_tone(x: np.ndarray, rate: float, f_lo: float, f_hi: float, X: Optional[np.ndarray] = None) -> float:
@@ -103,28 +106,38 @@ def estimate_tone(x: np.ndarray, rate: float, f_lo: float, f_hi: float, X: Optio
     return pos * df
 
 
-def refine_tone_ml(x: np.ndarray, rate: float, f0: float, iterations: int = 3) -> float:
-    """Maximum-likelihood refinement of one tone's frequency by Newton steps on the periodogram.
-
-    Maximizes ``|sum x[n] exp(-j 2 pi f n / rate)|^2`` starting from ``f0`` (Hz); costs three
-    length-N dot products per iteration (use on short records or for reference figures).
+def refine_tone_ml(x: np.ndarray, rate: float, f0: float, iterations: int = 6) -> float:
+    """Maximum-likelihood refinement of one tone's frequency (Hz) from a start ``f0`` within
+    about half a bin: damped Newton steps on the periodogram ``|sum x[n] exp(-j 2 pi f n / rate)|^2``
+    with backtracking (each step must increase it). Costs a few length-N dot products per
+    iteration: for short records and reference figures, not the streaming path.
     """
     x = np.asarray(x, np.complex128)
-    n = np.arange(len(x), dtype=np.float64)
+    n = np.arange(len(x), dtype=np.float64) - (len(x) - 1) / 2.0  # centred: better conditioned
+    w = -2j * np.pi * n / rate
+    bin_hz = rate / len(x)
+
+    def per(f):
+        return abs(np.sum(x * np.exp(w * f))) ** 2
+
     f = float(f0)
+    pf = per(f)
     for _ in range(iterations):
-        e = np.exp(-2j * np.pi * f * n / rate) * x
-        s0 = e.sum()
-        s1 = (-2j * np.pi * n / rate * e).sum()
-        s2 = ((-2j * np.pi * n / rate) ** 2 * e).sum()
-        g = 2 * np.real(np.conj(s0) * s1)                       # d|S|^2/df
-        h = 2 * (np.abs(s1) ** 2 + np.real(np.conj(s0) * s2))    # d2|S|^2/df2
-        if h >= 0:
+        e = x * np.exp(w * f)
+        s0, s1, s2 = e.sum(), (w * e).sum(), (w * w * e).sum()
+        g = 2 * np.real(np.conj(s0) * s1)
+        h = 2 * (abs(s1) ** 2 + np.real(np.conj(s0) * s2))
+        step = -g / h if h < 0 else np.sign(g) * 0.1 * bin_hz
+        step = float(np.clip(step, -0.5 * bin_hz, 0.5 * bin_hz))
+        for _ in range(12):
+            pn = per(f + step)
+            if pn >= pf:
+                break
+            step *= 0.5
+        else:
             break
-        step = -g / h
-        step = float(np.clip(step, -rate / len(x), rate / len(x)))
-        f += step
-        if abs(step) < 1e-6 * rate / len(x):
+        f, pf = f + step, pn
+        if abs(step) < 1e-7 * bin_hz:
             break
     return f
 
@@ -241,10 +254,15 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     if 1 not in usable:
         usable = [1] + list(usable)
     c0 = int(round(c_bin))
-    if noise is None:
-        noise = 0.5 * (band_noise(X, c0 + m_lo, c0 + m_hi) + band_noise(X, c0 - m_hi, c0 - m_lo))
-    noise = max(noise, 1e-30)
     m = _joint_coarse(X, c0, m_lo, m_hi, usable)
+    if noise is None:
+        # reference bins beside the fundamental lines, more than `gap` bins from them (the
+        # rectangular window's sidelobes of a strong line would raise a median taken close by)
+        gap = max(64, (m_hi - m_lo) // 2)
+        span = max(256, m_hi - m_lo)
+        ref = np.concatenate([np.arange(m + gap, m + gap + span), np.arange(max(m - gap - span, 1), max(m - gap, 2))])
+        noise = float(np.median(np.concatenate([_pw(X, c0 + ref), _pw(X, c0 - ref)])) / np.log(2.0))
+    noise = max(noise, 1e-30)
     used, fks, wts = [], [], []
     fund = None
     for k in usable:

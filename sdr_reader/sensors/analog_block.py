@@ -42,7 +42,8 @@ from .deployment import TagSpec
 from .records import SensorRead
 
 GEOMETRIES = ("auto", "monostatic", "bistatic")
-NYQUIST_USE = 0.45  # fraction of the sample rate usable below the anti-alias roll-off
+NYQUIST_USE = 0.45
+CARRIER_MARGIN_DB = 10.0  # a carrier is at least this much stronger than any one tag line  # fraction of the sample rate usable below the anti-alias roll-off
 
 
 def usable_harmonics(tags: Sequence[TagSpec], harmonics: Sequence[int], rate: float,
@@ -123,6 +124,8 @@ class AnalogSensorBlock(Block):
         self.tracker.reset()
         self._fill = 0
         self._next_out: Optional[int] = None   # absolute index of the tracker's next output sample
+        self._in_next: Optional[int] = None    # absolute index of the next input sample
+        self._grid0: Optional[int] = None      # first input index since the reset
         self._win_start: Optional[int] = None
         self._seq = 0
         self._warned: Optional[str] = None
@@ -133,8 +136,22 @@ class AnalogSensorBlock(Block):
             self.reset()
         if self._next_out is None:
             self._next_out = chunk.start
+            self._in_next = chunk.start
+            self._grid0 = chunk.start
         self._anchor = chunk.anchor
-        self._consume(self.tracker.process(chunk.data))
+        # Feed the tracker in pieces that end on window ends (and on the end of its acquisition),
+        # so that its state (the CFO read per window) does not depend on the chunking.
+        data = chunk.data
+        pos = 0
+        while pos < len(data):
+            rel = self._in_next - self._grid0
+            bound = (rel // self.window + 1) * self.window
+            if self.tracker.status == STATUS_PENDING and rel < self.tracker.acquire_samples:
+                bound = min(bound, self.tracker.acquire_samples)
+            take = min(len(data) - pos, bound - rel)
+            self._consume(self.tracker.process(data[pos:pos + take]))
+            pos += take
+            self._in_next += take
 
     def finish(self) -> None:
         if self.rate is None:
@@ -163,10 +180,14 @@ class AnalogSensorBlock(Block):
         a = self._anchor
         return a.seconds(sample), a.utc_at(sample)
 
-    def _warn(self, sample: int) -> None:
+    def _warn(self, sample: int, weak: bool = False) -> None:
         st = self.tracker.status
         est = self.tracker.estimate
-        if st == STATUS_OUT_OF_RANGE:
+        if weak:
+            code = "no_carrier"
+            msg = (f"no carrier at least {self.profile.carrier_min_snr_db:g} dB above the noise and "
+                   f"{CARRIER_MARGIN_DB:g} dB above every other line in this window; no analog sensor values")
+        elif st == STATUS_OUT_OF_RANGE:
             code = "carrier_out_of_range"
             msg = est.message() if est is not None else "carrier outside the search range"
             msg += f" (+-{self.profile.cfo_search_hz:.0f} Hz); no analog sensor values"
@@ -184,25 +205,34 @@ class AnalogSensorBlock(Block):
         self._seq += 1
         n = len(buf)
         X = spectrum(buf)  # the carrier sits at DC (bin 0, orthogonal to every other bin)
-        status = self.tracker.status
-        carrier_ok = status == STATUS_OK
-        if carrier_ok and self.geometry == "monostatic":
-            # the tracker takes monostatic on trust: check the DC carrier is really there
-            floor = band_noise(X, n // 8, n // 8 + 4096) + 1e-30
-            carrier_ok = abs(complex(X[0])) ** 2 / floor >= 10 ** (self.profile.carrier_min_snr_db / 10)
+        # the carrier must be there (the tracker holds its frequency through fades and takes
+        # monostatic on trust) and be clearly stronger than any tag line: a "carrier" no
+        # stronger than the sidebands is a tag line picked up by the acquisition
+        floor = band_noise(X, n // 8, n // 8 + min(4096, n // 8)) + 1e-30
+        near = X[np.arange(-2, 3) % n]
+        carrier_p = float(np.max(near.real.astype(np.float64) ** 2 + near.imag.astype(np.float64) ** 2))
+        carrier_ok = (self.tracker.status == STATUS_OK
+                      and carrier_p / floor >= 10 ** (self.profile.carrier_min_snr_db / 10))
+        if carrier_ok:
+            p = np.abs(X[3:n - 2])
+            strongest_other = float(np.max(p)) ** 2 if len(p) else 0.0
+            carrier_ok = strongest_other * 10 ** (CARRIER_MARGIN_DB / 10) <= carrier_p
+        ests = []
+        if carrier_ok:
+            for tag in self.tags:
+                lo, hi = tag.occupied
+                ests.append(estimate_subcarrier(X, self.rate, 0.0, max(lo, 1.0), hi, harmonics=self.harmonics[tag.id],
+                                                min_snr_db=self.profile.min_snr_db))
         if not carrier_ok:
             if self._warned is None:
-                self._warn(start)
+                self._warn(start, weak=self.tracker.status == STATUS_OK)
             return
         self._warned = None
         # the NCO frequency now is the carrier at the window's end: refer it to the window centre
         cfo = (float(self.tracker.cfo_hz) - 0.5 * float(self.tracker.drift_hz_per_s) * n / self.rate
                if self.geometry != "monostatic" else 0.0)
         t, utc = self._times(start)
-        for tag in self.tags:
-            lo, hi = tag.occupied
-            est = estimate_subcarrier(X, self.rate, 0.0, max(lo, 1.0), hi, harmonics=self.harmonics[tag.id],
-                                      min_snr_db=self.profile.min_snr_db)
+        for tag, est in zip(self.tags, ests):
             if est.detected:
                 av = decode_analog(est.frequency_hz, tag, self.temperature_c)
                 fields = (("frequency_hz", est.frequency_hz), ("capacitance_pf", av.capacitance_pf),
