@@ -154,11 +154,14 @@ def lookup(name: Any, where: str = "") -> DataType:
 
 
 # ---------------------------------------------------------------------- rates and freqs
+MIN_RATE, MAX_RATE = 1e-3, 1e13   # S/s: plausible sample rates (keeps times finite floats)
+
+
 def parse_rate(value: Any, where: str) -> Fraction:
     """A sample rate in samples/s (number or numeric text like ``"2e6"``) -> exact Fraction.
 
     Raises InputError naming ``where`` (file or option) for a missing, non-numeric, zero,
-    negative or non-finite rate. Booleans are rejected (JSON ``true`` is not a rate).
+    negative, non-finite or implausible (outside ``MIN_RATE..MAX_RATE``) rate. Booleans are rejected (JSON ``true`` is not a rate).
     """
     if value is None:
         raise InputError(f"{where}: sample rate is missing")
@@ -175,6 +178,8 @@ def parse_rate(value: Any, where: str) -> Fraction:
         raise InputError(f"{where}: sample rate {value!r} is not finite")
     if value <= 0:
         raise InputError(f"{where}: sample rate {value!r} must be positive")
+    if not MIN_RATE <= value <= MAX_RATE:
+        raise InputError(f"{where}: sample rate {value!r} is outside {MIN_RATE:g}..{MAX_RATE:g} S/s")
     try:
         return as_rate(value)
     except (ValueError, OverflowError) as e:

@@ -203,6 +203,8 @@ def _int(value: Any, where: str, key: str, minimum: int = 0) -> int:
         value = int(value)
     if value < minimum:
         raise InputError(f"{where}: {key} {value} must be >= {minimum}")
+    if value >= 2 ** 63:
+        raise InputError(f"{where}: {key} {value} is too large")
     return value
 
 

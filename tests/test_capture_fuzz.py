@@ -21,7 +21,7 @@ from sdr_reader.errors import InputError
 
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
-json_scalars = st.none() | st.booleans() | st.integers(-2**40, 2**70) | st.floats(allow_nan=True) | st.text(max_size=12)
+json_scalars = st.none() | st.booleans() | st.integers(-2**40, 2**70) | st.integers(2**62, 2**1100) | st.floats(allow_nan=True) | st.text(max_size=12)
 json_values = st.recursive(json_scalars, lambda kids: st.lists(kids, max_size=4)
                            | st.dictionaries(st.text(max_size=8), kids, max_size=4), max_leaves=12)
 
@@ -96,7 +96,8 @@ def test_mutated_metadata_only_raises_input_error(section, key, root_key, value,
 
 @SETTINGS
 @given(suffix=st.sampled_from(sorted(SUFFIX_DATATYPES) + [".bin", ""]), nbytes=st.integers(0, 70),
-       rate=st.none() | st.floats(allow_nan=True) | st.integers(-3, 3) | st.text(max_size=5),
+       rate=st.none() | st.floats(allow_nan=True) | st.integers(-3, 3) | st.integers(-2**1100, 2**1100)
+       | st.sampled_from([5e-324, 1e-300, 1e300]) | st.text(max_size=5),
        datatype=st.none() | DATATYPE_NAMES, seed=st.integers(0, 2**32 - 1))
 def test_raw_reader(suffix, nbytes, rate, datatype, seed):
     data = np.random.default_rng(seed).integers(0, 256, nbytes, dtype=np.uint8).tobytes()

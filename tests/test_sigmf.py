@@ -66,7 +66,7 @@ def test_unknown_datatype(bad):
         lookup(bad, "f.sigmf-meta")
 
 
-@pytest.mark.parametrize("bad", [0, -1, "abc", float("nan"), float("inf"), True, None, [2e6]])
+@pytest.mark.parametrize("bad", [0, -1, "abc", float("nan"), float("inf"), True, None, [2e6], 5e-324, 10**400])
 def test_bad_rates(bad):
     with pytest.raises(InputError, match="f.cf32"):
         parse_rate(bad, "f.cf32")
