@@ -4,8 +4,9 @@
 
 * ``--profile``: an analog tag-family profile (``sdr_reader.sensors.analog_profile``;
   default ``analog-555``); ``--deployment``: the tags, their bands and calibrations
-  (``sdr_reader.sensors.deployment``). Without a deployment one tag of the profile is searched
-  over the whole band its sensor range spans.
+  (``sdr_reader.sensors.deployment``; a simulator's ``BASE.truth.json`` works too). Without a
+  deployment one tag of the profile is searched over the whole band its sensor range spans
+  (clipped below 0.45 x the sample rate).
 * ``--analog-geometry auto|monostatic|bistatic`` (default auto: acquire the carrier within
   ``--analog-cfo-search`` Hz), ``--analog-window`` seconds per estimate (default: the
   profile's, 0.5 s), ``--analog-temperature`` degrees C for calibrations with a temperature term.
@@ -23,7 +24,7 @@ import numpy as np
 from dsp.aggregate import robust_mean
 from sdr_reader.errors import InputError
 from sdr_reader.runtime import FunctionSink, Flowgraph, Messages
-from sdr_reader.sensors.analog_block import GEOMETRIES, AnalogSensorBlock
+from sdr_reader.sensors.analog_block import GEOMETRIES, NYQUIST_USE, AnalogSensorBlock
 from sdr_reader.sensors.analog_profile import check_rate, load_analog_profile
 from sdr_reader.sensors.deployment import load_deployment
 
@@ -68,12 +69,25 @@ def make_block(source_rate: float, args) -> AnalogSensorBlock:
         if not tags:
             raise InputError(f"{dep_path}: no analog tags (protocol = \"analog\") in this deployment")
     else:
-        tags = [profile.default_tag()]
+        tags = [_default_tag(profile, float(source_rate))]
     check_rate(profile, float(source_rate), tags, str(getattr(args, "capture", "capture")))
     if profile.window_s * float(source_rate) < 64:
         raise InputError(f"--analog-window {profile.window_s:g} s is under 64 samples at this rate")
     return AnalogSensorBlock(tags, profile, getattr(args, "analog_geometry", "auto") or "auto",
                              getattr(args, "analog_temperature", None))
+
+
+def _default_tag(profile, rate: float):
+    """The profile's wide default band, clipped below the usable Nyquist range of this rate."""
+    tag = profile.default_tag()
+    lo, hi = tag.band
+    top = NYQUIST_USE * rate - tag.guard_hz
+    if hi > top:
+        if top <= lo + 100.0:
+            raise InputError(f"the {profile.name} band {lo:.0f}-{hi:.0f} Hz does not fit below the Nyquist range of "
+                             f"a {rate:g} S/s capture; give a --deployment with the tags' bands")
+        tag = replace(tag, center_hz=(lo + top) / 2, width_hz=top - lo)
+    return tag
 
 
 def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
@@ -114,7 +128,7 @@ class Summary:
 
     def text(self) -> str:
         lines = ["analog tags: per-tag robust aggregate over windows (median/MAD outlier rejection, then mean)"]
-        lines.append(f"{'tag':<14}{'windows':>8}{'found':>7}{'freq Hz':>14}{'+-':>8}{'C pF':>10}"
+        lines.append(f"{'tag':<14}{'windows':>8}{'found':>7}{'freq Hz':>14}{'se Hz':>8}{'C pF':>10}"
                      f"{'value':>12} {'unit':<8}{'SNR dB':>7}{'CFO Hz':>11}")
         for tag, d in self._tags.items():
             n, k = len(d["n"]), len(d["f"])

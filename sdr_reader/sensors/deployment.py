@@ -297,9 +297,14 @@ def load_deployment(path: Union[str, Path], tag_defaults: Optional[Mapping[str, 
     """Read and validate a deployment file (TOML, or JSON by suffix).
 
     ``tag_defaults``: defaults from a profile (e.g. an analog profile's R2/Cp/Cs, band width
-    and guard), applied under the file's own ``[defaults]``.
+    and guard), applied under the file's own ``[defaults]``. A JSON file whose top level has
+    a ``deployment`` object and no ``tag`` (a simulator's ``BASE.truth.json``) is read from
+    that object.
     """
-    return parse_deployment(read_mapping(path), str(path), tag_defaults)
+    data = read_mapping(path)
+    if "deployment" in data and isinstance(data["deployment"], dict) and "tag" not in data:
+        data = data["deployment"]  # a simulator's BASE.truth.json carries its tags' deployment
+    return parse_deployment(data, str(path), tag_defaults)
 
 
 def _num(v: Any, key: str, where: str, *, positive=False, nonneg=False, integer=False) -> float:
