@@ -407,7 +407,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
         return out
     best: Optional[ReplyDecode] = None
     for stat, start, blf in cands:
-        r = _decode_candidate(x, rate, prim, link, kind, start, blf, s2, s2c, len(noise),
+        r = _decode_candidate(x, rate, prim, link, kind, stat, start, blf, s2, s2c, len(noise),
                               max_epc_words)
         r.detect_stat, r.detect_threshold = best_stat, threshold
         if r.valid and (kind != "rn16" or r.eye > 2.0 * r.eye_threshold):
@@ -479,14 +479,16 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
 
 
 def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str,
-                      start: float, blf: float, s2: float, s2c: float, n_noise: int,
+                      stat: float, start: float, blf: float, s2: float, s2c: float, n_noise: int,
                       max_epc_words: int) -> ReplyDecode:
     """Steps 3-5 for one timing/BLF hypothesis."""
     out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                       noise_var=s2)
     fr = _Frame(prim, link, rate, start, blf, s2c)
     fr.refit_channel()
-    seg = 8
+    # first decision-directed segment: the template's BLF error std falls as 1/sqrt(stat),
+    # so the span decodable before a timing refit grows as sqrt(stat) (8 bits at stat 20)
+    seg = int(8 * 2 ** np.floor(np.log2(max(1.0, np.sqrt(max(stat, 1.0) / 20.0)))))
     n_x = 0
     n_total = 32 if kind == "rn16crc" else 16
     if prim.limit < fr.needed_end(n_total if kind != "epc" else 16):
@@ -571,6 +573,22 @@ def _fill_geometry(out: ReplyDecode, fr: _Frame) -> None:
 
 
 def _truncated(out: ReplyDecode, fr: _Frame) -> ReplyDecode:
+    """The window ends inside the reply: decode the whole data bits that fit (partial
+    ``bits``, channel refitted over them) and return status "truncated" (never valid)."""
+    prim = fr.prim
+    per_bit = 2 * fr.m * fr.ell()
+    n_avail = int(np.floor((prim.limit - 2.0 * prim.decim - fr.end_pos(fr.kt)) / per_bit))
+    if n_avail >= 1:
+        fr.grow(n_avail, final=False, seg=8)
+        fr.refine_timing()
+        fr.refit_channel()
+        fr.decode(n_avail, final=False)
+        fr.refit_channel()
+        out.bits = fr.bits.copy()
     _fill_geometry(out, fr)
+    if fr.fit is not None:
+        eye, _ = fr.stats()
+        out.eye = eye
+        out.eye_threshold = float(_eye_threshold(len(fr.tmpl_levels) + len(fr.levels)))
     out.status = "truncated"
     return out

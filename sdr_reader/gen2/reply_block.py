@@ -17,7 +17,10 @@ per chip are available), so only reply windows are touched, never the whole stre
 
 Held memory is one window plus 50 ms of history (bounded: about 14 ms at BLF 40 kHz FM0 for a 496-bit EPC).
 A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
-``reply_truncated``) and no read.
+``reply_truncated``) and no read. A reply cut by the *next command* (a reader that does not
+wait for the reply's end) yields a ``Gen2Read`` with ``rn16``/``epc`` None (phase, RSSI, BLF
+and T1 measured on the part received; ``bits`` the whole data bits before the cut) and a
+``WarningRecord`` ``reply_cut_by_command``.
 """
 
 from dataclasses import replace
@@ -206,7 +209,14 @@ class Gen2ReplyBlock(Block):
             self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
             return
         if r.status == "truncated" and not cut:
-            return        # the next command began before a whole reply could fit: no reply
+            # the next command began inside a detected reply (seen in real captures whose
+            # reader ACKs before the RN16 ends): report the partial reply, never as valid
+            if np.isfinite(r.start) and np.isfinite(abs(r.h)):
+                self.emit("out", self._record(w, r, dc))
+                self._warn(w.start + int(r.start), "reply_cut_by_command",
+                           f"reply after {w.cmd.name} cut by the next command "
+                           f"({0 if r.bits is None else len(r.bits)} data bits before it)")
+            return
         if cut and r.status in ("truncated", "rejected"):
             self.n_truncated += 1
             self._warn(w.start, "reply_truncated",
