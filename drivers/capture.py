@@ -1,6 +1,7 @@
 """Open any capture file (SigMF or raw) as a streaming runtime Source.
 
 >>> src = open_capture("rec.sigmf-meta")                 # or "rec", or "rec.sigmf-data"
+>>> src = open_capture("rec.sigmf")                      # SigMF archive (uncompressed tar)
 >>> src = open_capture("x.cf32", rate=2e6, freq=915e6)   # raw: rate required
 >>> for chunk in src.chunks(): ...                       # complex64 Chunks
 
@@ -33,7 +34,7 @@ from sdr_reader.timebase import TimeAnchor
 
 from .datatypes import DataType, lookup, parse_freq, parse_rate
 from .raw import check_readable, open_raw
-from .sigmf import Annotation, Segment, SegmentPlan, is_sigmf, read_meta, sigmf_paths
+from .sigmf import Annotation, Segment, SegmentPlan, is_sigmf, read_archive, read_meta, sigmf_paths
 
 NONFINITE_POLICIES = ("error", "zero")
 
@@ -262,8 +263,9 @@ def _check_override(path: Path, rate: Any, freq: Any, datatype: Optional[str], m
     return center
 
 
-def _sigmf_source(path: Any, rate, freq, datatype, chunk_samples, nonfinite) -> CaptureSource:
-    meta = read_meta(path)
+def _sigmf_source(path: Any, rate, freq, datatype, chunk_samples, nonfinite,
+                  archive: bool = False) -> CaptureSource:
+    meta = read_archive(path) if archive else read_meta(path)
     center = _check_override(Path(path), rate, freq, datatype, meta)
     total = meta.n_samples + meta.lost_samples
     info = CaptureInfo(
@@ -287,7 +289,8 @@ def _raw_source(path: Any, rate, freq, datatype, chunk_samples, nonfinite) -> Ca
 
 def open_capture(path: Any, rate: Any = None, freq: Any = None, datatype: Optional[str] = None,
                  chunk_samples: int = 65536, nonfinite: str = "error") -> CaptureSource:
-    """Open a SigMF recording (base, ``.sigmf-meta`` or ``.sigmf-data``) or a raw file.
+    """Open a SigMF recording (base, ``.sigmf-meta``, ``.sigmf-data`` or a ``.sigmf`` archive)
+    or a raw file.
 
     ``rate`` S/s, ``freq`` Hz, ``datatype`` SigMF name: required/used for raw files; for SigMF
     they may only confirm the metadata (a disagreement is an InputError; ``freq`` fills in a
@@ -297,8 +300,7 @@ def open_capture(path: Any, rate: Any = None, freq: Any = None, datatype: Option
         raise InputError(f"nonfinite policy {nonfinite!r}: expected one of {', '.join(NONFINITE_POLICIES)}")
     p = Path(path)
     if p.suffix.lower() == ".sigmf":
-        raise InputError(f"{p}: SigMF archives (.sigmf) are not supported; extract it "
-                         f"(tar xf) and open the .sigmf-meta")
+        return _sigmf_source(p, rate, freq, datatype, chunk_samples, nonfinite, archive=True)
     if is_sigmf(p):
         meta_path, _ = sigmf_paths(p)
         if str(p).endswith(".sigmf-data") and not meta_path.exists():

@@ -24,6 +24,7 @@ import json
 import math
 import os
 import re
+import tarfile
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -223,16 +224,20 @@ def _load_json(meta_path: Path) -> Dict[str, Any]:
         raise InputError(f"{meta_path}: is a directory, not a SigMF metadata file") from None
     except OSError as e:
         raise InputError(f"{meta_path}: cannot read ({e.strerror or e})") from None
+    return _decode_json(raw, str(meta_path))
+
+
+def _decode_json(raw: bytes, where: str) -> Dict[str, Any]:
     try:
         doc = json.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
-        raise InputError(f"{meta_path}: not JSON (not UTF-8 text)") from None
+        raise InputError(f"{where}: not JSON (not UTF-8 text)") from None
     except json.JSONDecodeError as e:
-        raise InputError(f"{meta_path}: not JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+        raise InputError(f"{where}: not JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
     except RecursionError:
-        raise InputError(f"{meta_path}: not JSON (nested too deeply)") from None
+        raise InputError(f"{where}: not JSON (nested too deeply)") from None
     if not isinstance(doc, dict):
-        raise InputError(f"{meta_path}: not a SigMF metadata object (top level is {type(doc).__name__})")
+        raise InputError(f"{where}: not a SigMF metadata object (top level is {type(doc).__name__})")
     return doc
 
 
@@ -306,9 +311,9 @@ def _data_size(data_path: Path) -> int:
 
 
 def _plan(segs: List[Segment], headers: List[int], n_samples: int, rate: Fraction,
-          where: str) -> List[SegmentPlan]:
+          where: str, base_offset: int = 0) -> List[SegmentPlan]:
     plans: List[SegmentPlan] = []
-    byte_offset = 0
+    byte_offset = base_offset
     total_lost = 0
     utc: Optional[float] = None
     for i, seg in enumerate(segs):
@@ -350,8 +355,14 @@ def read_meta(path: PathLike, data_size: Optional[int] = None) -> SigMFMeta:
     ``data_size`` (bytes) replaces the data file's size (tests; in-memory data).
     """
     meta_path, data_path = sigmf_paths(path)
-    where = str(meta_path)
     doc = _load_json(meta_path)
+    return _parse_doc(doc, str(meta_path), meta_path, data_path, data_size)
+
+
+def _parse_doc(doc: Dict[str, Any], where: str, meta_path: Path, data_path: Path,
+               data_size: Optional[int], data_offset: int = 0, in_archive: bool = False) -> SigMFMeta:
+    """Validate a metadata document whose samples are ``data_size`` bytes (None: the size of
+    ``data_path``) at byte ``data_offset`` of ``data_path``."""
     g = doc.get("global")
     if not isinstance(g, dict):
         raise InputError(f"{where}: the 'global' object is missing" if g is None
@@ -371,6 +382,8 @@ def read_meta(path: PathLike, data_size: Optional[int] = None) -> SigMFMeta:
     if g.get("core:metadata_only") is True:
         raise InputError(f"{where}: core:metadata_only recording has no samples")
     dataset = g.get("core:dataset")
+    if dataset is not None and in_archive:
+        raise InputError(f"{where}: core:dataset (a non-conforming dataset) is not supported in an archive")
     if dataset is not None:
         if not isinstance(dataset, str) or not dataset or os.sep in dataset or dataset in (".", ".."):
             raise InputError(f"{where}: core:dataset {dataset!r} is not a file name")
@@ -396,8 +409,36 @@ def read_meta(path: PathLike, data_size: Optional[int] = None) -> SigMFMeta:
         if end > n:
             raise InputError(f"{data_path}: has {n} samples but annotations[{i}] ends at sample "
                              f"{end} (data file shorter than the metadata claims)")
-    plans = _plan(segs, headers, n, rate, where)
+    plans = _plan(segs, headers, n, rate, where, data_offset)
     return SigMFMeta(meta_path, data_path, dtype, rate, version, segs, plans, anns, g, n)
+
+
+def read_archive(path: PathLike) -> SigMFMeta:
+    """Read a SigMF archive (``.sigmf``: an uncompressed tar holding one ``.sigmf-meta`` and
+    its ``.sigmf-data``). The samples are streamed from inside the tar (the plans' byte
+    offsets point into it), so ``meta_path`` and ``data_path`` are both the archive."""
+    p = Path(path)
+    size = _data_size(p)
+    try:
+        with tarfile.open(p, mode="r:") as tf:
+            members = [m for m in tf.getmembers() if m.isfile()]
+            metas = [m for m in members if m.name.endswith(META_SUFFIX)]
+            if len(metas) != 1:
+                raise InputError(f"{p}: holds {len(metas)} SigMF recordings; "
+                                 f"sdr-reader opens archives with exactly one (extract it with tar xf)")
+            meta_m = metas[0]
+            data_name = meta_m.name[: -len(META_SUFFIX)] + DATA_SUFFIX
+            data_m = next((m for m in members if m.name == data_name), None)
+            if data_m is None:
+                raise InputError(f"{p}: {data_name} is missing from the archive")
+            f = tf.extractfile(meta_m)
+            raw = f.read() if f is not None else b""
+    except (tarfile.TarError, EOFError) as e:
+        raise InputError(f"{p}: not a SigMF archive (an uncompressed tar file): {e}") from None
+    if data_m.offset_data + data_m.size > size:
+        raise InputError(f"{p}: archive is truncated ({data_name} ends past the end of the file)")
+    where = f"{p}[{meta_m.name}]"
+    return _parse_doc(_decode_json(raw, where), where, p, p, data_m.size, data_m.offset_data, in_archive=True)
 
 
 # --------------------------------------------------------------------------- writing

@@ -95,7 +95,7 @@ def test_mutated_metadata_only_raises_input_error(section, key, root_key, value,
 
 
 @SETTINGS
-@given(suffix=st.sampled_from(sorted(SUFFIX_DATATYPES) + [".bin", ""]), nbytes=st.integers(0, 70),
+@given(suffix=st.sampled_from(sorted(SUFFIX_DATATYPES) + [".bin", "", ".sigmf"]), nbytes=st.integers(0, 1100),
        rate=st.none() | st.floats(allow_nan=True) | st.integers(-3, 3) | st.integers(-2**1100, 2**1100)
        | st.sampled_from([5e-324, 1e-300, 1e300]) | st.text(max_size=5),
        datatype=st.none() | DATATYPE_NAMES, seed=st.integers(0, 2**32 - 1))

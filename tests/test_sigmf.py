@@ -318,3 +318,59 @@ def test_writer_merges_empty_segments(tmp_path):
     src = open_capture(tmp_path / "m")
     assert [(c.start, c.lost_before) for c in src.chunks()] == [(0, 0), (17, 7)]
     assert src.info.segments[1].frequency == 916e6
+
+
+# --------------------------------------------------------------------------- archives
+def _archive(tmp_path, names, arc="rec.sigmf", mode="w"):
+    import tarfile
+
+    with tarfile.open(tmp_path / arc, mode) as tf:
+        for n in names:
+            tf.add(tmp_path / n, arcname=f"rec/{n}")
+    return tmp_path / arc
+
+
+def test_archive_streams_from_inside_the_tar(tmp_path):
+    x = _tone(3000, 0.4)
+    write_sigmf(tmp_path / "a", x, 1e6, 915e6, datatype="ci16_le", datetime_utc=50.0,
+                annotations=[{"sample_start": 1, "sample_count": 2}])
+    arc = _archive(tmp_path, ["a.sigmf-meta", "a.sigmf-data"])
+    src = open_capture(arc, chunk_samples=1000)
+    y = np.concatenate([c.data for c in src.chunks()])
+    ref, _ = read_capture(tmp_path / "a")
+    assert np.array_equal(y, ref)
+    assert src.info.rate == 1000000 and src.center_freq == 915e6 and src.utc_start == 50.0
+    assert src.info.path == arc and len(src.info.annotations) == 1
+
+
+def test_bad_archives(tmp_path):
+    write_sigmf(tmp_path / "a", _tone(10), 1e6)
+    write_sigmf(tmp_path / "b", _tone(10), 1e6)
+    two = _archive(tmp_path, ["a.sigmf-meta", "a.sigmf-data", "b.sigmf-meta", "b.sigmf-data"], "two.sigmf")
+    with pytest.raises(InputError, match="two.sigmf: holds 2 SigMF recordings"):
+        open_capture(two)
+    nodata = _archive(tmp_path, ["a.sigmf-meta"], "nodata.sigmf")
+    with pytest.raises(InputError, match="rec/a.sigmf-data is missing from the archive"):
+        open_capture(nodata)
+    gz = _archive(tmp_path, ["a.sigmf-meta", "a.sigmf-data"], "gz.sigmf", "w:gz")
+    with pytest.raises(InputError, match="gz.sigmf: not a SigMF archive"):
+        open_capture(gz)
+    (tmp_path / "junk.sigmf").write_bytes(b"\1" * 700)
+    with pytest.raises(InputError, match="junk.sigmf: not a SigMF archive"):
+        open_capture(tmp_path / "junk.sigmf")
+    with pytest.raises(InputError, match="none.sigmf: no such file"):
+        open_capture(tmp_path / "none.sigmf")
+
+
+def test_archive_from_sigmf_package(tmp_path):
+    pytest.importorskip("sigmf", reason="optional 'sigmf' package not installed")
+    from sigmf import SigMFFile
+
+    data = _tone(1200, 0.3)
+    data.tofile(tmp_path / "pkg.sigmf-data")
+    meta = SigMFFile(data_file=str(tmp_path / "pkg.sigmf-data"), global_info={
+        "core:datatype": "cf32_le", "core:sample_rate": 250000, "core:version": "1.0.0"})
+    meta.add_capture(0, metadata={"core:frequency": 2.4e9})
+    path = meta.archive(str(tmp_path / "pkg.sigmf"))
+    y, info = read_capture(path)
+    assert np.array_equal(y, data) and info.rate == 250000 and info.center_freq == 2.4e9

@@ -28,7 +28,8 @@ _NBINS = int(400 / _DB_STEP)      # up to +100 dBFS
 
 
 def add_arguments(p) -> None:
-    p.add_argument("capture", help="capture file (.sigmf-meta/.sigmf-data or raw .cf32/.cfile/.cs16/.cs8/.cu8)")
+    p.add_argument("capture", help="capture file: SigMF (.sigmf-meta/.sigmf-data, .sigmf archive) or raw "
+                                   "(.cf32/.cfile/.cs16/.cs8/.cu8, others with --datatype)")
     p.add_argument("--rate", help="sample rate of a raw file, samples/s (SigMF: must agree with the metadata)")
     p.add_argument("--freq", help="RF centre frequency of a raw file, Hz")
     p.add_argument("--datatype", help="datatype of a raw file when its suffix does not say (e.g. ci16_le)")
