@@ -250,24 +250,22 @@ def _parse_int(s: str) -> Optional[int]:
 
 def _read_toml_text(text: str, where: str) -> Dict[str, Any]:
     try:
-        from .toml_loader import loads as _loads  # the project's loader (tomllib / tomli)
+        from .toml_loader import loads as project_loads  # tomllib / tomli with one-line errors
     except ImportError:
-        _loads = None
-    if _loads is None:
-        try:
-            import tomllib as _toml  # Python >= 3.11
-        except ImportError:
-            try:
-                import tomli as _toml  # type: ignore
-            except ImportError:
-                raise InputError(f"{where}: reading TOML on Python < 3.11 needs the 'tomli' package "
-                                 "(pip install tomli), or give the deployment as .json") from None
-        _loads = _toml.loads
+        project_loads = None
+    if project_loads is not None:
+        return project_loads(text, where)
     try:
-        return _loads(text)
-    except InputError:
-        raise
-    except Exception as e:  # tomllib.TOMLDecodeError and friends
+        import tomllib as _toml  # Python >= 3.11
+    except ImportError:
+        try:
+            import tomli as _toml  # type: ignore
+        except ImportError:
+            raise InputError(f"{where}: reading TOML on Python < 3.11 needs the 'tomli' package "
+                             "(pip install tomli), or give the deployment as .json") from None
+    try:
+        return _toml.loads(text)
+    except Exception as e:  # tomllib.TOMLDecodeError
         raise InputError(f"{where}: not valid TOML: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
 
 
