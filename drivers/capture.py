@@ -299,6 +299,8 @@ def open_capture(path: Any, rate: Any = None, freq: Any = None, datatype: Option
     if nonfinite not in NONFINITE_POLICIES:
         raise InputError(f"nonfinite policy {nonfinite!r}: expected one of {', '.join(NONFINITE_POLICIES)}")
     p = Path(path)
+    if not p.exists() and Path(str(p) + ".sigmf").is_file() and not is_sigmf(p):
+        p = Path(str(p) + ".sigmf")  # a base name whose recording is an archive
     if p.suffix.lower() == ".sigmf":
         return _sigmf_source(p, rate, freq, datatype, chunk_samples, nonfinite, archive=True)
     if is_sigmf(p):

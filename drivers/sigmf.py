@@ -15,6 +15,9 @@ Conventions
   segment without one inherits UTC by extrapolating the previous one on the sample clock.
 * Seconds since capture start (``time_s``) run on the sample clock over absolute indices.
 
+Archives (``.sigmf``, an uncompressed tar of one recording) are read in place by
+:func:`read_archive`: the plans' byte offsets point into the tar.
+
 Writing: :func:`write_sigmf` for a whole array, :class:`SigMFWriter` to stream (data written
 as it comes, metadata written last, atomically).
 """
