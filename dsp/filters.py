@@ -49,8 +49,10 @@ from scipy import signal
 #: Full-rate FIRs with more taps than this use FFT convolution under ``method="auto"``.
 FFT_MIN_TAPS = 128
 
-#: Multiply-adds per BLAS call in the GEMM engine (below OpenBLAS's threading threshold).
-GEMM_MAX_MACS = 1 << 17
+#: Multiply-adds per BLAS call in the GEMM engine: OpenBLAS runs a GEMM of at most 2**18
+#: multiply-adds on one thread; a multi-threaded small GEMM on a busy 2-core machine ran
+#: 10-30x slower (measured), so larger products are split into row batches.
+GEMM_MAX_MACS = 1 << 18
 
 
 def _work_dtypes(x_dtype: np.dtype, taps_complex: bool) -> Tuple[np.dtype, np.dtype]:
@@ -171,25 +173,30 @@ class Resampler:
         return out
 
     # ------------------------------------------------------------------ compute
-    def _direct(self, buf: np.ndarray, n0: int, n1: int, out: np.ndarray) -> None:
-        """Outputs n0..n1-1 by direct dot products (chunk edges; few outputs)."""
+    def _direct(self, buf: np.ndarray, base: int, n0: int, n1: int, out: np.ndarray) -> None:
+        """Outputs n0..n1-1 by direct dot products (chunk edges; few outputs); ``buf[0]`` is
+        local input ``base``."""
         if n1 <= n0:
             return
-        U, D, Lk = self.up, self.down, self._lk
-        n = np.arange(n0, n1)
-        t = n * D + self.phase
-        k = t // U - self._base
-        rho = t % U
-        X = buf[k[:, None] - np.arange(Lk)[None, :]]
-        H = self._hpad[rho[:, None] + np.arange(Lk)[None, :] * U].astype(out.dtype)
-        out[:] = np.sum(X * H, axis=1)
+        U, D = self.up, self.down
+        key = ("direct", out.dtype)
+        if key not in self._cache:  # per-branch reversed taps, (up, Lk), in the output dtype
+            br = np.arange(U)[:, None] + np.arange(self._lk)[None, :] * U
+            self._cache[key] = (np.arange(self._lk), self._hpad[br].astype(out.dtype))
+        lags, H = self._cache[key]
+        t = np.arange(n0, n1) * D + self.phase
+        X = buf[(t // U - base)[:, None] - lags[None, :]]
+        if U == 1:
+            np.matmul(X, H[0], out=out)
+        else:
+            out[:] = np.einsum("ij,ij->i", X, H[t % U])
 
-    def _gemm(self, buf: np.ndarray, n_s: int, n_end: int, out: np.ndarray) -> int:
+    def _gemm(self, buf: np.ndarray, base: int, n_s: int, n_end: int, out: np.ndarray) -> int:
         """Outputs from ``n_s`` (a multiple of ``up``) in whole blocks; returns how many."""
         B, G, M, tables = self._tables(buf.dtype)
         U, D, Lk = self.up, self.down, self._lk
         # window start (local input index) of block 0: newest input of output n_s minus (Lk-1)
-        w0 = (n_s * D) // U + self.phase // U - (Lk - 1) - self._base
+        w0 = (n_s * D) // U + self.phase // U - (Lk - 1) - base
         avail_blocks = (len(buf) - w0) // B
         Q = min((n_end - n_s) // G, avail_blocks - M + 1)
         if Q <= 0:
@@ -205,9 +212,8 @@ class Resampler:
         if not tables:  # all-zero taps
             Y[...] = 0
             return Q * G
-        # rows per GEMM call: small enough that BLAS stays single-threaded (OpenBLAS threads
-        # a GEMM above ~2.6e5 multiply-adds; threads fighting over a busy core made a
-        # 16-tap FIR 10x slower), large enough to amortise the call
+        # rows per GEMM call: small enough that BLAS stays single-threaded (GEMM_MAX_MACS),
+        # large enough to amortise the call
         k_dim, n_dim = tables[0][1].shape
         step = max(8, GEMM_MAX_MACS // (k_dim * n_dim))
         tmp = np.empty((min(step, Q), n_dim), dtype=Y.dtype) if len(tables) > 1 else None
@@ -222,6 +228,24 @@ class Resampler:
                 Yr += t
         return Q * G
 
+    def _newest(self, n: int) -> int:
+        """Local index of the newest input of output ``n``."""
+        return (n * self.down + self.phase) // self.up
+
+    def _first_output_from(self, k: int) -> int:
+        """First output whose oldest input is at local index >= ``k``."""
+        return max(0, -(-((k + self._lk - 1) * self.up - self.phase) // self.down))
+
+    def _compute(self, buf: np.ndarray, base: int, n0: int, n1: int, y: np.ndarray) -> None:
+        """Outputs n0..n1-1 into ``y`` from ``buf`` (``buf[0]`` = local input ``base``)."""
+        if n1 <= n0:
+            return
+        U = self.up
+        n_al = min(n1, -(-n0 // U) * U)
+        self._direct(buf, base, n0, n_al, y[: n_al - n0])
+        done = self._gemm(buf, base, n_al, n1, y[n_al - n0 :]) if n_al < n1 else 0
+        self._direct(buf, base, n_al + done, n1, y[n_al - n0 + done :])
+
     def process(self, x) -> np.ndarray:
         """Consume the next input samples; return the outputs that became available."""
         x = _as_1d(x)
@@ -230,23 +254,30 @@ class Resampler:
             old = self._buf
             self._dtype = work
             self._buf = np.zeros(self._lk - 1, dtype=work) if old is None else old.astype(work)
-        buf = np.concatenate([self._buf, x.astype(work, copy=False)])
-        n_in = self._base + len(buf)
-        n_end = self.n_outputs(n_in)
+        x = np.ascontiguousarray(x, dtype=work)
+        hist, base = self._buf, self._base
+        x0 = base + len(hist)  # local index of x[0]
+        n_end = self.n_outputs(x0 + len(x))
         n0 = self._n_next
         y = np.empty(max(0, n_end - n0), dtype=out_dt)
-        if n_end > n0:
-            U = self.up
-            n_al = min(n_end, -(-n0 // U) * U)
-            self._direct(buf, n0, n_al, y[: n_al - n0])
-            done = self._gemm(buf, n_al, n_end, y[n_al - n0 :]) if n_al < n_end else 0
-            self._direct(buf, n_al + done, n_end, y[n_al - n0 + done :])
+        # outputs reaching back into the history come from a small (history + head of x)
+        # buffer; the rest straight from x, so the chunk itself is never copied
+        n_mid = min(max(n0, self._first_output_from(x0)), n_end)
+        if n_mid > n0:
+            need = self._newest(n_mid - 1) - x0 + 1
+            head = np.concatenate([hist, x[: max(need, 0)]])
+            self._compute(head, base, n0, n_mid, y[: n_mid - n0])
+        self._compute(x, x0, n_mid, n_end, y[n_mid - n0 :])
         self._n_next = max(n0, n_end)
         # keep inputs from the oldest one the next output needs
-        oldest = (self._n_next * self.down + self.phase) // self.up - (self._lk - 1)
-        cut = min(max(oldest - self._base, 0), len(buf))
-        self._buf = buf[cut:].copy()
-        self._base += cut
+        oldest = self._newest(self._n_next) - (self._lk - 1)
+        if oldest >= x0:
+            cut = min(oldest - x0, len(x))
+            self._buf = x[cut:].copy()
+            self._base = x0 + cut
+        else:
+            self._buf = np.concatenate([hist[oldest - base :], x])
+            self._base = oldest
         return y
 
 

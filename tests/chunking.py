@@ -24,13 +24,20 @@ the per-chunk outputs, default: concatenate arrays or lists) and ``compare`` (as
 combined outputs equal). Kernels that hold data until the end pass ``finish(kernel)``,
 whose result is appended as a last output. ``call(kernel, chunk)`` replaces
 ``kernel.process(chunk)``.
+
+Runtime blocks (``sdr_reader.runtime.Block``: gates, decoders, anything emitting records)
+get the same treatment through a real Flowgraph with :func:`assert_block_chunk_invariant`:
+the items on every output port (stream ports: concatenated samples and start index,
+checked contiguous; message ports: the list of emitted messages) must not depend on how
+the source chunks the input.
 """
 
 from typing import Any, Callable, List, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["assert_chunk_invariant", "chunkings", "random_sizes", "run_chunked", "assert_same"]
+__all__ = ["assert_chunk_invariant", "chunkings", "random_sizes", "run_chunked", "assert_same",
+           "run_block", "assert_block_chunk_invariant"]
 
 
 def random_sizes(n: int, rng: np.random.Generator, max_chunk: Optional[int] = None) -> List[int]:
@@ -159,4 +166,78 @@ def assert_chunk_invariant(make: Callable[[], Any], x, rng: Optional[np.random.G
     run_chunked(k, x[:cut], [cut], call, combine, None)
     k.reset()
     compare(run(k, random_sizes(len(x), rng)), ref, f"chunked run after reset() at sample {cut}")
+    return ref
+
+
+# --------------------------------------------------------------------------- runtime blocks
+def run_block(make_block: Callable[[], Any], x, sizes: Sequence[int], rate=2_000_000, start: int = 0,
+              utc: Optional[float] = None) -> dict:
+    """Run a fresh ``make_block()`` in a Flowgraph fed ``x`` in chunks of ``sizes`` (first
+    sample at absolute index ``start``); return ``{port: result}`` for every output port:
+    stream ports give ``(first_start, samples)`` (``first_start`` None when nothing came
+    out), message ports the list of messages."""
+    from fractions import Fraction
+
+    from sdr_reader.runtime import Chunk, Collector, Flowgraph, Source, Stream
+    from sdr_reader.timebase import TimeAnchor, as_rate
+
+    r = as_rate(rate)
+    anchor = TimeAnchor(start, r, t_s=float(Fraction(start) / r), utc=utc)
+    x = np.asarray(x)
+    chunks, pos = [], 0
+    for s in sizes:
+        chunks.append(Chunk(x[pos : pos + s], start + pos, anchor))
+        pos += s
+
+    class _List(Source):
+        def chunks(self):
+            yield from chunks
+
+    src = _List()
+    src.rate = r
+    src.dtype = x.dtype
+    block = make_block()
+    fg = Flowgraph(src)
+    fg.connect(Flowgraph.SOURCE, block)
+    sinks = {}
+    for port, kind in block.outputs.items():
+        sinks[port] = Collector(kind)
+        fg.connect(block, sinks[port], port, "in")
+    fg.run()
+    out = {}
+    for port, kind in block.outputs.items():
+        items = sinks[port].items
+        if isinstance(kind, Stream):
+            for a, b in zip(items, items[1:]):
+                assert b.start == a.end, f"port {port}: chunk at {b.start} does not follow {a.end}"
+            data = np.concatenate([c.data for c in items]) if items else np.zeros(0, kind.dtype)
+            out[port] = (items[0].start if items else None, data)
+        else:
+            out[port] = list(items)
+    return out
+
+
+def assert_block_chunk_invariant(make_block: Callable[[], Any], x, rate=2_000_000, start: int = 0,
+                                 rng: Optional[np.random.Generator] = None, rtol: float = 1e-6,
+                                 atol: float = 0.0, count: int = 3,
+                                 compare: Optional[Callable[[Any, Any, str], None]] = None,
+                                 max_single: int = 300) -> dict:
+    """Assert a runtime block emits the same items on every port for every chunking of
+    ``x``; return the whole-input result of :func:`run_block`. ``compare(got, ref, what)``
+    compares message lists (default ``==``, i.e. dataclass equality of records)."""
+    x = np.asarray(x)
+    rng = np.random.default_rng(12345) if rng is None else rng
+    ref = run_block(make_block, x, [len(x)], rate, start)
+    for sizes in chunkings(len(x), rng, count, max_single):
+        got = run_block(make_block, x, sizes, rate, start)
+        desc = f"chunking of {len(sizes)} chunks {list(sizes[:8])}{'...' if len(sizes) > 8 else ''}"
+        for port, want in ref.items():
+            have = got[port]
+            if isinstance(want, tuple):
+                assert have[0] == want[0], f"{desc}, port {port}: first index {have[0]} != {want[0]}"
+                assert_same(have[1], want[1], rtol, atol, f"{desc}, port {port}")
+            elif compare is not None:
+                compare(have, want, f"{desc}, port {port}")
+            else:
+                assert have == want, f"{desc}, port {port}: messages differ"
     return ref

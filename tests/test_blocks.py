@@ -205,3 +205,18 @@ def test_fir_then_decimate_chain_keeps_indices():
     ref = signal.lfilter(h, 1, ref)
     ref = signal.lfilter(np.ones(10) / 10, 1, ref)[::10]
     np.testing.assert_allclose(y, ref, atol=3e-5)
+
+
+def test_every_block_is_chunk_invariant_through_a_flowgraph():
+    from tests.chunking import assert_block_chunk_invariant
+
+    x = _cx(3001, seed=8) + np.complex64(3 - 1j)
+    for make, tol in [(lambda: Decimator(5), 3e-6), (lambda: BoxcarDecimator(4), 3e-6),
+                      (lambda: Resampler(2, 3), 3e-6), (lambda: FirFilter(np.ones(7) / 7), 3e-6),
+                      (lambda: DCRemover(1e-3, block=128), 0), (lambda: FrequencyShift(1234.5), 1e-6),
+                      (lambda: Magnitude(smooth=3), 3e-6)]:
+        ref = assert_block_chunk_invariant(make, x, start=13, rtol=tol, atol=tol)
+        first, data = ref["out"]
+        blk = make()
+        assert first == -(-13 * blk.ratio.numerator // blk.ratio.denominator)
+        assert len(data) > 0
