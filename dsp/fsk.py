@@ -135,7 +135,7 @@ class FskConfig:
     f1_hz: float = 150e3
     bit_rate: float = 1000.0
     clock_tolerance: float = 0.025
-    harmonics: Tuple[int, ...] = (1, 3)
+    harmonics: Tuple[int, ...] = (1,)
     detector: str = "auto"
     threshold: float = 6.0
 
@@ -317,16 +317,17 @@ class _Demod:
         self.fc = ls.fc
         self.nb = ls.fc / cfg.bit_rate
         self.m = np.arange(len(next(iter(ls.data.values()))), dtype=np.float64)
+        self.m32 = self.m.astype(np.float32)
 
     def line_freq(self, line, eps) -> float:
         tone, k = line
         return k * self.cfg.tones[tone] * (1 + eps)
 
-    def cumsums(self, eps: float) -> Dict[Tuple[int, int], np.ndarray]:
+    def cumsums(self, eps: float, lines=None) -> Dict[Tuple[int, int], np.ndarray]:
         out = {}
-        for l in self.lines:
+        for l in (self.lines if lines is None else lines):
             d = self.line_freq(l, eps) - self.ls.centres[l]
-            ph = np.exp(-2j * np.pi * d / self.fc * self.m).astype(np.complex64)
+            ph = np.exp(np.complex64(-2j * np.pi * d / self.fc) * self.m32)
             cs = np.zeros(len(self.m) + 1, dtype=np.complex64)
             np.cumsum(self.ls.data[l] * ph, out=cs[1:])
             out[l] = cs
@@ -336,13 +337,14 @@ class _Demod:
         tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
         return tau[:, None] + np.arange(nbits + 1)[None, :] * (self.nb / (1 + eps))
 
-    def correlate(self, eps: float, tau, nbits: int, cs=None) -> Dict[Tuple[int, int], np.ndarray]:
+    def correlate(self, eps: float, tau, nbits: int, lines=None) -> Dict[Tuple[int, int], np.ndarray]:
         """y[line] of shape (n_tau, nbits): per-bit correlations including the phase factor
         exp(-j 2 pi nu t_i / fc) so that the square wave's line structure holds."""
-        cs = cs if cs is not None else self.cumsums(eps)
+        lines = self.lines if lines is None else lines
+        cs = self.cumsums(eps, lines)
         e = self.edges(eps, tau, nbits)
         out = {}
-        for l in self.lines:
+        for l in lines:
             s = _bit_sums(cs[l], e)
             nu = self.line_freq(l, eps)
             out[l] = s * np.exp(-2j * np.pi * nu / self.fc * e[:, :-1])
@@ -354,11 +356,9 @@ def _available_lines(cfg: FskConfig, centres: Dict[Tuple[int, int], float]) -> L
 
 
 def _header_metric(dm: _Demod, eps: float, taus: np.ndarray, header: np.ndarray) -> np.ndarray:
-    y = dm.correlate(eps, taus, len(header))
+    y = dm.correlate(eps, taus, len(header), [l for l in dm.lines if abs(l[1]) == 1])
     met = np.zeros(len(taus))
     for (tone, k), v in y.items():
-        if abs(k) != 1:
-            continue
         sel = header == tone
         met += np.sum(np.abs(v[:, sel]) ** 2, axis=1)
     return met
@@ -377,7 +377,7 @@ def estimate_clock(dm: _Demod, t0: float, n_header: int) -> float:
         if abs(l[1]) != 1:
             continue
         spec = np.abs(sfft.fft(dm.ls.data[l][a:b] * win, nfft)) ** 2
-        d = np.array([dm.line_freq(l, e) for e in grid]) - dm.ls.centres[l]
+        d = l[1] * cfg.tones[l[0]] * (1 + grid) - dm.ls.centres[l]
         pos = (d / dm.fc * nfft) % nfft
         i = np.floor(pos).astype(np.int64)
         f = pos - i
@@ -396,14 +396,14 @@ def _refine(dm: _Demod, eps: float, tau0: float, header: np.ndarray) -> Tuple[fl
     nb = dm.nb
     taus = tau0 + np.arange(-1.5, 1.5 + 1e-9, 1.0 / 16) * nb
     best = (-1.0, eps, tau0)
-    for e in eps + np.array([-2e-3, -1e-3, 0.0, 1e-3, 2e-3]):
+    for e in eps + np.array([-1.5e-3, 0.0, 1.5e-3]):
         met = _header_metric(dm, e, taus, header)
         j = int(np.argmax(met))
         if met[j] > best[0]:
             best = (met[j], e, taus[j])
     _, eps, tau = best
-    for step_e, step_t in ((2.5e-4, 1 / 32), (6e-5, 1 / 128)):
-        es = eps + np.arange(-4, 5) * step_e
+    for step_e, step_t in ((4e-4, 1 / 32), (1e-4, 1 / 128)):
+        es = eps + np.arange(-2, 3) * step_e
         ts = tau + np.arange(-4, 5) * step_t * nb
         for e in es:
             met = _header_metric(dm, e, ts, header)
@@ -522,7 +522,10 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
     dm = _Demod(ls, cfg, lines)
     hdr = header if not invert else 1 - header
     eps = estimate_clock(dm, t0, len(header))
-    eps, tau = _refine(dm, eps, t0, hdr)
+    # refine on the header region only (cheaper): a demodulator over that slice
+    h_end = int(min(len(dm.m), t0 + (len(header) + 3) * dm.nb * (1 + cfg.clock_tolerance)))
+    ls_h = LineSet({l: v[:h_end] for l, v in ls.data.items()}, ls.centres, ls.fc, ls.start)
+    eps, tau = _refine(_Demod(ls_h, cfg, lines), eps, t0, hdr)
     y2 = dm.correlate(eps, [tau], nbits)
     y = {l: v[0] for l, v in y2.items()}
     coherent = cfg.coherent()
@@ -594,6 +597,7 @@ class FskReceiver:
 
     max_header_errors = 3       # a candidate with more wrong header bits is not a packet
     interference_limit = 0.35   # second-signal energy / packet energy that flags a collision
+    relative_peak = 0.5         # candidates below this fraction of a stronger peak within a packet are dropped
 
     def __init__(self, rate: float, tags: Sequence[Tuple[FskConfig, PacketFormat]], try_inverted: bool = False):
         self.rate = float(rate)
@@ -734,7 +738,7 @@ class FskReceiver:
         lim = end - H - W if not final else end - H
         if lim > t.det_next:
             a = max(t.buf0, t.det_next - W)
-            self._detect(t, a, lim + W if not final else end, t.det_next, lim, nb, H)
+            self._detect(t, a, end, t.det_next, lim, nb, H)
             t.det_next = lim
         # ---- decode ready candidates (all candidates overlapping one are detected by then)
         keep = []
@@ -828,11 +832,17 @@ class FskReceiver:
         i0 = max(i0, 0)
         cand = np.flatnonzero(zsc[i0:max(i1, i0)] > cfg.threshold) + i0
         taken = []
+        Pg = int(math.ceil(fmt.n_bits * nb / r))
         for i in cand[np.argsort(-zsc[cand])]:
             s0, e2 = max(0, i - W), min(g, i + W + 1)
             if zsc[i] < np.max(zsc[s0:e2]):
                 continue
             if any(abs(i - j) <= W for j in taken):
+                continue
+            # partial matches of a strong packet's own bits sit well below its header peak;
+            # a colliding packet's header is comparable (or caught by the interference metric)
+            s0, e2 = max(0, i - Pg), min(g, i + Pg + 1)
+            if zsc[i] < self.relative_peak * np.max(zsc[s0:e2]):
                 continue
             taken.append(i)
             t.pending.append((int(a + grid[i]), float(zsc[i]), float(best_h[i])))

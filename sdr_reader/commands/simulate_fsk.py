@@ -36,7 +36,7 @@ def add_arguments(p) -> None:
     p.add_argument("--duration", type=float, default=2.0, help="seconds (default 2)")
     p.add_argument("--tags", type=int, default=2, help="number of tags (default 2)")
     p.add_argument("--fdma", action="store_true", help="give each tag its own subcarrier pair from --pairs")
-    p.add_argument("--pairs", default="100000:150000,40000:60000,200000:250000",
+    p.add_argument("--pairs", default="100000:150000,45000:65000",
                    help="F0:F1 pairs for --fdma, comma separated")
     p.add_argument("--geometry", choices=("monostatic", "bistatic"), default="monostatic")
     p.add_argument("--cfo", type=float, default=40e3, help="bistatic carrier offset, Hz (default 40000)")

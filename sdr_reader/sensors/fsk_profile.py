@@ -10,7 +10,7 @@ and defaults to ``fsk-v1`` (docs/sensor-tags.md)::
     f1_hz = 150000            # subcarrier of a 1 bit, Hz
     bit_rate = 1000           # bit/s
     clock_tolerance = 0.025   # searched tag clock error, relative (+-2.5 %)
-    harmonics = [1, 3]        # odd harmonic orders used when they fit in the band
+    harmonics = [1]           # odd harmonic orders used when they fit in the band ([1, 3] adds the 3rd)
     detector = "auto"         # auto | coherent | noncoherent
     threshold = 6.0           # detection threshold, noise sigmas of the header correlation
     polarity = "normal"       # normal | inverted | auto (try both: real-data traces)
