@@ -10,7 +10,8 @@ Req_RN -> RN16 + CRC. The link (encoding, TRext, BLF = DR / TRcal, RTcal) comes 
 last Query (``default_link`` until one is seen). The window runs from the command's end to
 the next command's start, or to T1max + the longest possible reply when no command follows.
 The carrier leakage (DC) is measured in the gap before the earliest reply start (from 4 us
-after the command's end), subtracted, and that gap is the noise reference of the decoder.
+after the command's end) and subtracted; that gap, pooled with the gaps of the previous 7
+windows, is the decoder's noise reference (thresholds, SNR, collision test).
 The window is handed once to :func:`dsp.gen2.reply.decode_reply` (which integrates chips at
 the input rate through one cumulative sum, decimating by boxcar when more than 24 samples
 per chip are available), so only reply windows are touched, never the whole stream.
@@ -40,6 +41,7 @@ REPLY_KIND = {"Query": "rn16", "QueryRep": "rn16", "QueryAdjust": "rn16", "ACK":
 _M_TO_ENC = {1: "FM0", 2: "M2", 4: "M4", 8: "M8", 0: "FM0", 3: "M8"}
 DC_GUARD_S = 4e-6
 HISTORY_S = 0.05
+NOISE_GAPS = 8
 
 
 def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
@@ -112,7 +114,7 @@ class Gen2ReplyBlock(Block):
         self._anchor = None
         self._link = self.default_link
         self._pending: List[_Window] = []
-        self._last_end = 0
+        self._gaps: List[np.ndarray] = []
 
     def process(self, port: str, item) -> None:
         if port == "commands":
@@ -202,8 +204,12 @@ class Gen2ReplyBlock(Block):
         dc = complex(np.mean(x[g0:g1]))
         xd = x - np.complex64(dc)
         self.n_windows += 1
+        # noise reference: this gap pooled with the last NOISE_GAPS gaps (each around its own
+        # DC), so the collision test compares the residual with a precise noise level
+        self._gaps.append(xd[g0:g1])
+        del self._gaps[:-NOISE_GAPS]
         try:
-            r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi), noise=xd[g0:g1],
+            r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi), noise=np.concatenate(self._gaps),
                              pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words)
         except ValueError as e:
             self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
