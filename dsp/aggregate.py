@@ -5,11 +5,12 @@ Two methods, compared in ``benchmarks/analog_aggregation.py``:
 * :func:`densest_histogram_sg` -- the TU Crete group's receiver (phy-reference section 5):
   histogram the estimates, keep those in the densest bin (and its neighbours), smooth them in
   time order with a Savitzky-Golay filter and average.
-* :func:`robust_mean` -- the project's default: median/MAD outlier rejection (Hampel rule,
-  ``|x - median| <= k * 1.4826 * MAD``), then the (optionally inverse-variance weighted) mean
-  of the inliers, re-centred once. It keeps every inlier instead of one histogram bin, so its
-  variance is close to the plain mean's on clean data, while outliers (wrong peaks, an
-  interferer, a fade) are rejected like by the histogram.
+* :func:`robust_mean` -- the project's default: start from the densest part of the data (the
+  shortest interval holding 40 % of the values, :func:`shorth`), reject outliers by the Hampel
+  rule (``|x - centre| <= k * sigma``), then take the (optionally inverse-variance weighted)
+  mean of the inliers, re-centred twice. It keeps every inlier instead of one histogram bin,
+  so its variance is close to the plain mean's on clean data, while outliers (wrong peaks, an
+  interferer, a fade) are rejected like by the histogram, up to 60 % of scattered outliers.
 
 Inputs are 1-D sequences in time order; NaN entries are ignored. Each function returns an
 :class:`Aggregate` (``value`` NaN when nothing is usable).
@@ -60,25 +61,53 @@ def weighted_median(values, weights=None) -> float:
     return float(v[int(np.searchsorted(c, 0.5 * c[-1]))])
 
 
-def robust_mean(values, weights=None, k: float = 3.5, min_scale: float = 0.0) -> Aggregate:
-    """Hampel-rule outlier rejection around the (weighted) median, then the (weighted) mean.
+def shorth(values, coverage: float = 0.4):
+    """(centre, sigma) from the shortest interval holding ``coverage`` of the finite values.
 
-    ``k``: rejection threshold in robust standard deviations (1.4826 MAD); ``min_scale``: lower
-    bound on that scale (same unit as ``values``), so that quantized or constant data do not
-    reject everything but the median. ``weights``: e.g. inverse variances (larger = better).
+    The centre is the median inside that interval; sigma is its width over the width a
+    Gaussian's shortest ``coverage`` interval would have (2 z_{(1+coverage)/2} sigma). Breaks
+    down only when more than ``1 - coverage`` of the values are outliers (and they cluster).
+    """
+    from scipy.stats import norm
+
+    v = np.sort(_finite(values)[0])
+    n = v.size
+    if n == 0:
+        return float("nan"), float("nan")
+    h = max(2, int(np.ceil(coverage * n)))
+    if h >= n:
+        return float(np.median(v)), float(np.std(v)) if n > 1 else 0.0
+    widths = v[h - 1:] - v[:n - h + 1]
+    i = int(np.argmin(widths))
+    centre = float(np.median(v[i:i + h]))
+    sigma = float(widths[i]) / (2.0 * norm.ppf(0.5 + coverage / 2.0))
+    return centre, sigma
+
+
+def robust_mean(values, weights=None, k: float = 3.5, min_scale: float = 0.0, coverage: float = 0.4) -> Aggregate:
+    """Outlier rejection around the densest part of the data, then the (weighted) mean.
+
+    Start: centre and scale from :func:`shorth` (the shortest interval holding ``coverage`` of
+    the values), so up to ``1 - coverage`` scattered outliers cannot move it. Then twice: keep
+    ``|x - centre| <= k * scale`` (Hampel rule) and set centre = (weighted) mean of the kept
+    values, scale = 1.4826 MAD of the kept values. ``min_scale``: lower bound on the scale
+    (same unit as ``values``), so quantized or constant data keep their equal values.
+    ``weights``: e.g. inverse variances (larger = better), used in the mean.
     """
     v, w = _finite(values, weights)
     n = v.size
     if n == 0:
         return Aggregate(float("nan"), float("nan"), 0, 0)
     ww = np.ones(n) if w is None else w
-    center = weighted_median(v, ww)
-    for _ in range(2):  # reject around the median, then once more around the inlier mean
-        scale = max(MAD_TO_SIGMA * float(np.median(np.abs(v - center))), min_scale)
+    center, scale = shorth(v, coverage)
+    scale = max(scale, min_scale)
+    keep = np.ones(n, bool)
+    for _ in range(2):
         keep = np.abs(v - center) <= k * scale if scale > 0 else v == center
         if not keep.any():
             keep = np.abs(v - center) == np.min(np.abs(v - center))
         center = float(np.sum(ww[keep] * v[keep]) / np.sum(ww[keep]))
+        scale = max(MAD_TO_SIGMA * float(np.median(np.abs(v[keep] - center))), min_scale)
     vk, wk = v[keep], ww[keep]
     m = int(keep.sum())
     if m > 1:
