@@ -133,8 +133,8 @@ class DCRemover(_KernelBlock):
             raise ValueError(f"DC time constant must be positive seconds (got {time_constant_s})")
         self.time_constant_s = float(time_constant_s)
         self.block_samples = int(block)
-        super().__init__(None, dtype, _out_dtype(dtype) if not np.issubdtype(np.dtype(dtype), np.inexact)
-                         else np.dtype(dtype))
+        d = np.dtype(dtype)
+        super().__init__(None, d, d if np.issubdtype(d, np.inexact) else np.dtype(np.float64))
 
     def start(self, rates):
         out = super().start(rates)
