@@ -10,14 +10,18 @@ offset per channel, 12-bit phase), bookshelf (15 tags, back wall + 10 scatterers
 (70 tags, 3 antennas at 1.06/1.46/1.86 m with independent offsets, reflecting back wall,
 1 % outliers), the RDPF1 runtime check (1e5 particles x 300 reads) and the AdaRF real data
 (along-rail error). Rows from ``sdr_reader.localization.bench_multistatic.run`` and
-``bench_wall.run`` are appended when those modules exist. Runtimes are wall-clock on a
-shared machine: treat them as indicative.
+``bench_wall.run`` are appended when those modules exist. Runtimes (s/tag) are CPU seconds of
+this process with single-threaded BLAS (the machine is shared, so wall-clock is noisier).
 """
 
 import argparse
 import math
 import os
 import sys
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # "one core" figures: single-threaded BLAS
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
 import time
 from pathlib import Path
 from typing import Dict, List
@@ -61,7 +65,7 @@ def run_scene(name: str, seed: int, quick: bool) -> List[Dict]:
         for epc in sc.reads.epcs():
             tr = sc.reads.for_epc(epc)
             t = sc.truth[epc]
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             if method.endswith("-raw") or method == "rdpf2-seed":
                 prob = make_problem(tr, sc.boxes[epc], groups="antenna_channel" if sc.per_channel else "antenna")
                 x = _run_raw(prob, method, sc, seed)
@@ -70,7 +74,7 @@ def run_scene(name: str, seed: int, quick: bool) -> List[Dict]:
                                      sigma_m=sc.sigma_m, walls=sc.walls, seed=seed)
                 x = np.array([np.nan if row[k] is None else row[k] for k in ("x", "y", "z")])
                 unrel += 0 if row["reliable"] else 1
-            times.append(time.perf_counter() - t0)
+            times.append(time.process_time() - t0)
             errs.append(float(np.linalg.norm(x - t)))
             axis.append(np.abs(x - t))
         s = metrics.summarize(errs, times)
@@ -87,15 +91,17 @@ def run_scene(name: str, seed: int, quick: bool) -> List[Dict]:
 def runtime_rdpf1(seed: int, repeats: int = 3) -> Dict:
     """RDPF1 alone: 1e5 particles x 300 reads per tag (2D LoS, z fixed, one offset)."""
     sc = scene.los_line_2d(seed, n_tags=repeats)
-    ts = []
+    ts, wall = [], []
     for epc in sc.reads.epcs():
         prob = make_problem(sc.reads.for_epc(epc), sc.boxes[epc])
-        t0 = time.perf_counter()
+        t0 = time.process_time()
+        w0 = time.perf_counter()
         rdpf.rdpf1(prob, 100000, sigma_m=sc.sigma_m, seed=seed)
-        ts.append(time.perf_counter() - t0)
+        ts.append(time.process_time() - t0)
+        wall.append(time.perf_counter() - w0)
     return dict(scene="runtime", method="rdpf1 1e5x300", n=len(ts), n_ok=len(ts), mae_m=float("nan"),
                 rmse=float("nan"), median=float(np.median(ts)), p90=float(np.max(ts)), runtime_s=float(np.mean(ts)),
-                notes="median/p90 columns: seconds (median, max)")
+                notes="median/p90 columns: CPU seconds (median, max); wall-clock mean %.3f s" % np.mean(wall))
 
 
 def realdata_rows(seed: int) -> List[Dict]:
@@ -111,9 +117,9 @@ def realdata_rows(seed: int) -> List[Dict]:
         for method in ("ml", "rdpf1", "hologram", "relock"):
             errs, ts = [], []
             for epc, xt in truth.items():
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 row = estimate_reads(ag.for_epc(epc), box, method, seed=seed)
-                ts.append(time.perf_counter() - t0)
+                ts.append(time.process_time() - t0)
                 errs.append(abs(row["x"] - xt) if row["x"] is not None else float("nan"))
             s = metrics.summarize(errs, ts)
             rows.append(dict(scene="adarf-D1 (x)", method=method, n=3, n_ok=s["n_ok"], mae_m=s["mae"], rmse=s["rmse"],
@@ -149,7 +155,7 @@ def _f(v, w=7, p=4):
 
 def print_table(rows: List[Dict]) -> None:
     print("%-14s %-16s %4s %4s %8s %8s %8s %8s %9s  %s" % ("scene", "method", "n", "ok", "MAE", "RMSE", "median",
-                                                          "p90", "s/tag", "notes"))
+                                                          "p90", "cpu s/tag", "notes"))
     for r in rows:
         mae = r.get("mae_m", r.get("mae_deg"))
         unit = "" if "mae_m" in r else " (deg)"

@@ -347,8 +347,8 @@ def refine_ml_walls(prob: TagProblem, x0: np.ndarray, walls, gamma0: float = -0.
     return res
 
 
-def wall_search_and_refine(prob: TagProblem, x0: np.ndarray, walls, radius_m: float = 0.35, n_points: int = 3000,
-                           gammas=(-0.3, -0.5, -0.7), n_starts: int = 3, sigma_rad: float = 0.1, rng=None,
+def wall_search_and_refine(prob: TagProblem, x0: np.ndarray, walls, radius_m: float = 0.35, n_points: int = 2000,
+                           gammas=(-0.3, -0.6), n_starts: int = 3, sigma_rad: float = 0.1, rng=None,
                            seed: int = 0) -> RefineResult:
     """Known-wall ML around a line-of-sight estimate ``x0``: score ``n_points`` positions in a
     ball of ``radius_m`` (clipped to the box) x the trial ``gammas`` with the offsets profiled,
