@@ -578,7 +578,7 @@ class _TagState:
     buf: Dict[Tuple[int, int], np.ndarray] = field(default_factory=dict)
     buf0: int = 0
     det_next: int = 0
-    pending: List[Tuple[int, float, float]] = field(default_factory=list)  # (chan index, sigma, eps_h)
+    pending: List[Tuple[int, float, float, bool]] = field(default_factory=list)  # (chan index, sigma, eps_h, inverted)
     done: List[Tuple[int, int]] = field(default_factory=list)             # decoded spans
     verified: set = field(default_factory=set)                            # starts with a good header
     noise_hist: List[float] = field(default_factory=list)
@@ -672,7 +672,7 @@ class FskReceiver:
         return LineSet(data, centres, self.fc, a)
 
     def _decode_at(self, t: _TagState, c0: int, P: int, margin: int, end: int,
-                   header_only: bool = False) -> Optional[PacketResult]:
+                   header_only: bool = False, invert_first: bool = False) -> Optional[PacketResult]:
         a = max(t.buf0, c0 - margin)
         b = min(end, c0 + P + margin)
         if b - a < P // 2 and not header_only:
@@ -682,9 +682,9 @@ class FskReceiver:
         if header_only:
             fmt = PacketFormat(fmt.preamble, fmt.sync, (), "none")
         self.decodes += 1
-        res = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of)
+        res = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=invert_first)
         if self.try_inverted and not res.crc_ok:
-            res2 = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=True)
+            res2 = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=not invert_first)
             if res2.crc_ok or res2.header_errors < res.header_errors:
                 res = res2
         return res
@@ -748,12 +748,12 @@ class FskReceiver:
             if not ready:
                 keep.append(cand)
                 continue
-            res = self._decode_at(t, c0, P, margin, end)
+            res = self._decode_at(t, c0, P, margin, end, invert_first=cand[3])
             if res is None or res.header_errors > self.max_header_errors:
                 continue  # not a packet (a partial match or noise)
             res.detection_sigma = cand[1]
             # a second genuine header within this packet's span (or before, overlapping it)
-            for other in t.pending + [(s0, 0.0, 0.0) for s0, _ in t.done]:
+            for other in t.pending + [(s0, 0.0, 0.0, False) for s0, _ in t.done]:
                 if other is cand or not (W < abs(other[0] - c0) < P):
                     continue
                 if other[0] in t.verified or (other not in t.done and self._header_ok(t, other[0], H, margin, end)):
@@ -809,6 +809,7 @@ class FskReceiver:
 
         best = np.full(g, -np.inf)
         best_h = np.zeros(g)
+        best_inv = np.zeros(g, dtype=bool)
         pos = np.round((np.arange(nh)[None, :] + 0.5) * nb / (1 + hyps[:, None]) / r).astype(np.int64)
         m = g - int(pos.max()) - 1
         if m > 0:
@@ -818,9 +819,12 @@ class FskReceiver:
             for h in range(len(hyps)):
                 np.add.at(tmpl[h], pos[h], header)
             c = sfft.irfft(sfft.rfft(d, nfft)[None, :] * np.conj(sfft.rfft(tmpl, axis=1)), nfft, axis=1)[:, :m]
+            if self.try_inverted:  # inverted polarity: the pattern appears with the opposite sign
+                c = np.concatenate([c, -c])
             k = np.argmax(c, axis=0)
             best[:m] = c[k, np.arange(m)]
-            best_h[:m] = hyps[k]
+            best_h[:m] = hyps[k % len(hyps)]
+            best_inv[:m] = k >= len(hyps)
         # robust noise sigma of the correlation from d's spread (median over recent calls)
         mad = float(np.median(np.abs(d - np.median(d)))) / 0.6745
         t.noise_hist.append(mad * math.sqrt(nh))
@@ -845,4 +849,4 @@ class FskReceiver:
             if zsc[i] < self.relative_peak * np.max(zsc[s0:e2]):
                 continue
             taken.append(i)
-            t.pending.append((int(a + grid[i]), float(zsc[i]), float(best_h[i])))
+            t.pending.append((int(a + grid[i]), float(zsc[i]), float(best_h[i]), bool(best_inv[i])))

@@ -38,7 +38,7 @@ and defaults to ``fsk-v1`` (docs/sensor-tags.md)::
 Validation raises :class:`~sdr_reader.errors.InputError` with one line naming the file and
 the key: unknown keys, bad types, impossible bit rates (a bit shorter than two subcarrier
 cycles, or tones closer than the bit rate), overlapping subcarrier bands (F0/F1 of one
-pair, or pairs of different tags), and, once the capture's rate is known
+pair closer than a bit rate, or the bands of different tags' pairs), and, once the capture's rate is known
 (:func:`check_rate`), subcarriers above the Nyquist frequency.
 """
 
@@ -148,10 +148,11 @@ def check_pair(cfg: FskConfig, where: str, key: str = "f0_hz/f1_hz") -> None:
     if abs(f1 - f0) < cfg.bit_rate:
         raise InputError(f"{where}: bit_rate = {cfg.bit_rate:g} bit/s is impossible with tones {abs(f1 - f0):g} Hz "
                          f"apart (FSK tones must be at least one bit rate apart)")
-    a, b = _band(cfg, f0), _band(cfg, f1)
-    if a[0] < b[1] and b[0] < a[1]:
-        raise InputError(f"{where}: {key}: the F0 band {a[0]:.0f}-{a[1]:.0f} Hz overlaps the F1 band "
-                         f"{b[0]:.0f}-{b[1]:.0f} Hz (clock tolerance {cfg.clock_tolerance:g} plus 2 bit rates)")
+    # clock error moves both tones together, so within a pair only the spacing matters:
+    # at the tolerance's extremes the tones must still be one bit rate apart
+    if abs(f1 - f0) * (1 - cfg.clock_tolerance) < cfg.bit_rate:
+        raise InputError(f"{where}: {key}: tones {f0:g} and {f1:g} Hz overlap: with clock tolerance "
+                         f"{cfg.clock_tolerance:g} they must stay at least one bit rate ({cfg.bit_rate:g} Hz) apart")
 
 
 def check_pairs(cfg: FskConfig, pairs: Sequence[Tuple[float, float]], where: str) -> None:
