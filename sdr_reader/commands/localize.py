@@ -126,6 +126,8 @@ def run(args, ui) -> int:
     walls = _parse_walls(args.wall)
     if args.method == "ml-wall" and not walls:
         raise InputError("localize: --method ml-wall needs at least one --wall X,Y,Z,NX,NY,NZ")
+    from ..localization.reads import check_box_reachable
+    check_box_reachable(reads, box)
     truth = load_truth(args.truth) if args.truth else {}
     out_rows: List[Dict] = []
     epcs = reads.epcs()

@@ -671,6 +671,17 @@ def check_box(box: Sequence[float], where: str = "--search") -> None:
                              % (where, BOX_KEYS[2 * i], box[2 * i], BOX_KEYS[2 * i + 1], box[2 * i + 1]))
 
 
+def check_box_reachable(reads: Reads, box: Sequence[float], max_range_m: float = 30.0) -> None:
+    """InputError when the box lies farther than ``max_range_m`` from every antenna position."""
+    if not len(reads):
+        return
+    lo, hi = np.asarray(box)[0::2], np.asarray(box)[1::2]
+    nearest = float(np.linalg.norm(np.clip(reads.xyz, lo, hi) - reads.xyz, axis=1).min())
+    if nearest > max_range_m:
+        raise InputError("--search: the box is %.1f m from the nearest antenna position (more than a read "
+                         "range of %.0f m; check units and frame)" % (nearest, max_range_m))
+
+
 @dataclass
 class TagProblem:
     """Everything an estimator needs for one tag.
@@ -733,12 +744,7 @@ def make_problem(reads: Reads, box: Sequence[float], groups: str = "antenna", fi
     check_box(box)
     if len(set(reads.epc)) > 1:
         raise ValueError("make_problem expects the reads of one tag")
-    lo, hi = np.asarray(box)[0::2], np.asarray(box)[1::2]
-    if len(reads):
-        nearest = np.linalg.norm(np.clip(reads.xyz, lo, hi) - reads.xyz, axis=1).min()
-        if nearest > max_range_m:
-            raise InputError("--search: the box is %.1f m from the nearest antenna position (more than a read "
-                             "range of %.0f m; check units and frame)" % (nearest, max_range_m))
+    check_box_reachable(reads, box, max_range_m)
     if groups == "antenna":
         g, names = offset_groups(reads, per_channel=False)
     elif groups == "antenna_channel":
