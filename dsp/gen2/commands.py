@@ -60,7 +60,12 @@ def as_bits(bits: BitsLike) -> np.ndarray:
 
 def bits_str(bits: BitsLike) -> str:
     """Bits as '0'/'1' text."""
-    return "".join("1" if v else "0" for v in as_bits(bits).tolist())
+    if isinstance(bits, str):
+        return bits_str(as_bits(bits))
+    b = np.asarray(bits).astype(np.uint8).ravel()
+    if b.size and b.max() > 1:
+        raise ValueError("bits must be 0 or 1")
+    return (b + ord("0")).tobytes().decode("ascii")
 
 
 def _u(value: int, n: int, what: str) -> np.ndarray:

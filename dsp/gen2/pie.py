@@ -25,6 +25,7 @@ measures Tari (delimiter rise -> data-0 rise), RTcal, TRcal, PW, and decides eac
 comparing the symbol length with RTcal / 2 (the pivot).
 """
 
+import math
 from dataclasses import dataclass, field
 from typing import List, Optional, Sequence, Tuple
 
@@ -196,7 +197,7 @@ class PieCommand:
     """One decoded PIE frame. Positions are fractional envelope sample indices (see module doc):
     ``start`` delimiter falling edge, ``end`` rising edge ending the last symbol. Durations in
     samples: ``delimiter`` (low width), ``tari`` (data-0 length), ``rtcal``, ``trcal`` (None
-    without preamble), ``pw`` (median low-pulse width of the symbols). ``high``/``low``:
+    without preamble), ``pw`` (mean low-pulse width of the symbols). ``high``/``low``:
     envelope levels; ``depth`` = 1 - low / high. ``symbols``: each data symbol's length."""
 
     start: float
@@ -212,6 +213,12 @@ class PieCommand:
     low: float
     depth: float
     symbols: Tuple[float, ...] = field(default=(), repr=False)
+
+
+def _mean(a: np.ndarray) -> float:
+    """Correctly rounded mean (math.fsum): independent of memory layout and SIMD summation order,
+    so results are bit-identical for any chunking."""
+    return math.fsum(a.tolist()) / a.size
 
 
 # pulse tuple fields
@@ -254,7 +261,7 @@ class PieDecoder:
     def reset(self, start_index: int = 0) -> None:
         """Forget all state; the next pushed sample has index ``start_index``."""
         self._s0 = int(start_index)
-        self._buf = np.zeros(0, dtype=np.float64)
+        self._buf = np.zeros(0, dtype=np.float32)
         self._buf0 = self._s0
         self._next_block = self._s0 // self.B        # first block whose stats are not known
         self._bfirst = self._next_block               # block number of _bmax[0]
@@ -264,12 +271,12 @@ class PieDecoder:
         self._state = 1                                # +1 high, -1 low
         self._open: Optional[Tuple[float, int]] = None  # (fall position, fall index) of a pulse in progress
         self._last_rise_k: Optional[int] = None
-        self._pulses: List[tuple] = []
-        self._prev_rise: Optional[float] = None        # rise of the pulse before _pulses[0]
+        self._P = np.zeros((0, 4))                     # pending pulses: fall, rise, low mean, high mean
+        self._prev_rise: Optional[float] = None        # rise of the pulse before _P[0]
 
     # ------------------------------------------------------------------ public
     def push(self, env: np.ndarray) -> List[PieCommand]:
-        env = np.asarray(env, dtype=np.float64).ravel()
+        env = np.asarray(env, dtype=np.float32).ravel()
         if env.size:
             self._buf = np.concatenate([self._buf, env]) if self._buf.size else env.copy()
         end = self._buf0 + self._buf.size
@@ -327,91 +334,158 @@ class PieDecoder:
         return hi, lo, floor
 
     # ------------------------------------------------------------------ trigger
+    EDGE_SEARCH = 64   # samples searched back from a trigger point for the edge-level crossing
+
     def _run_trigger(self, ready: int, final: bool) -> None:
+        """Run the Schmitt trigger over [scan, ready) and append the completed low pulses.
+
+        Only blocks whose levels make them *valid* (high - low >= min_depth x high and a
+        carrier above the floor) can hold a low state; the per-sample trigger runs on runs of
+        valid blocks only (vectorized within each run), so carrier and tag-reply stretches
+        cost one pass of block statistics. The look-back region (up to 5 blocks before
+        ``scan``) serves edge interpolation and level means, so every pulse depends on its
+        own neighbourhood, never on where chunks were cut.
+        """
         a, b = self._scan, ready
         if b <= a:
             return
         B = self.B
-        b0, b1 = a // B, -(-b // B)
+        L = min(5 * B, a - self._buf0)
+        a0 = a - L
+        b0, b1 = a0 // B, -(-b // B)
         hi_b, lo_b, fl_b = self._levels(b0, b1)
-        # per-sample levels: repeat block values over [a, b)
-        bounds = np.clip(np.arange(b0, b1 + 1) * B, a, b) - a
-        reps = np.diff(bounds)
-        hi = np.repeat(hi_b, reps)
-        lo = np.repeat(lo_b, reps)
-        fl = np.repeat(fl_b, reps)
-        x = self._buf[a - self._buf0:b - self._buf0]
-        d = hi - lo
-        valid = (d >= self.min_depth * hi) & (hi >= fl) & (hi > 0)
-        ev = np.zeros(x.size, dtype=np.int8)
-        ev[~valid | (x > lo + RISE_FRAC * d)] = 1
-        ev[valid & (x < lo + FALL_FRAC * d)] = -1
-        idx = np.where(ev != 0, np.arange(x.size), -1)
-        np.maximum.accumulate(idx, out=idx)
-        st = np.where(idx >= 0, ev[np.maximum(idx, 0)], self._state).astype(np.int8)
-        prev = np.concatenate([[self._state], st[:-1]]).astype(np.int8)
-        trans = np.nonzero(st != prev)[0]
-        for k_rel in trans.tolist():
-            k = a + k_rel
-            m = lo[k_rel] + EDGE_FRAC * d[k_rel]
-            if st[k_rel] == -1:
-                self._open = (self._refine(k, m, falling=True), k)
-            else:
-                if self._open is not None:
-                    tf, kf = self._open
-                    tr = self._refine(k, m, falling=False)
-                    self._add_pulse(tf, kf, tr, k)
-                self._open = None
-                self._last_rise_k = k
-        self._state = int(st[-1])
+        d_b = hi_b - lo_b
+        valid_b = (d_b >= self.min_depth * hi_b) & (hi_b >= fl_b) & (hi_b > 0)
+        fall_b = lo_b + FALL_FRAC * d_b
+        rise_b = lo_b + RISE_FRAC * d_b
+        edge_b = lo_b + EDGE_FRAC * d_b
+        x = self._buf[a0 - self._buf0:b - self._buf0]       # region [a0, b), relative index r = abs - a0
+        ta = a // B - b0                                     # first trigger block (relative)
+        vt = valid_b[ta:]
+        state = self._state
         self._scan = b
+        if state == 1 and not vt.any():
+            return
+        # --- trigger over runs of valid blocks
+        tk: List[np.ndarray] = []     # transition indices (relative to a0)
+        tkind: List[np.ndarray] = []
+        flags = np.concatenate([[0], vt.astype(np.int8), [0]])
+        run_edges = np.flatnonzero(np.diff(flags))
+        prev_end = a - a0
+        for rs, re in zip(run_edges[0::2].tolist(), run_edges[1::2].tolist()):
+            s0 = max(a, (b0 + ta + rs) * B) - a0
+            s1 = min(b, (b0 + ta + re) * B) - a0
+            if s0 > prev_end and state == -1:            # invalid samples force the state high
+                tk.append(np.array([prev_end]))
+                tkind.append(np.array([1], dtype=np.int8))
+                state = 1
+            xs = x[s0:s1]
+            blk = (np.arange(s0, s1) + a0) // B - b0
+            ev = np.zeros(xs.size, dtype=np.int8)
+            ev[xs > rise_b[blk]] = 1
+            ev[xs < fall_b[blk]] = -1
+            idx = np.where(ev != 0, np.arange(xs.size), -1)
+            np.maximum.accumulate(idx, out=idx)
+            st = np.where(idx >= 0, ev[np.maximum(idx, 0)], state).astype(np.int8)
+            prev = np.empty_like(st)
+            prev[0] = state
+            prev[1:] = st[:-1]
+            t = np.flatnonzero(st != prev)
+            tk.append(t + s0)
+            tkind.append(st[t])
+            state = int(st[-1])
+            prev_end = s1
+        if state == -1 and prev_end < b - a0:
+            tk.append(np.array([prev_end]))
+            tkind.append(np.array([1], dtype=np.int8))
+            state = 1
+        self._state = state
+        trans = np.concatenate(tk).astype(np.int64) if tk else np.zeros(0, np.int64)
+        kinds = np.concatenate(tkind) if tkind else np.zeros(0, np.int8)
+        if trans.size == 0:
+            return
+        # --- edge positions: last crossing of the edge level m at or before each trigger index
+        W = min(self.EDGE_SEARCH, B)
+        pos = (trans + a0).astype(float)   # absolute positions (integer part exact: chunk-independent)
+        falling = kinds == -1
+        active = np.arange(trans.size)
+        m_k = edge_b[(trans + a0) // B - b0]     # one edge level per edge: the level at its trigger sample
+        for o in range(W + 1):            # step back one sample at a time; most edges resolve at o <= 2
+            if active.size == 0:
+                break
+            j = trans[active] - o
+            inside = j >= 1
+            jc = np.maximum(j, 1)
+            mm = m_k[active]
+            y1, y0 = x[jc], x[jc - 1]
+            fa = falling[active]
+            hit = np.where(fa, (y0 >= mm) & (y1 < mm), (y0 < mm) & (y1 >= mm)) & inside
+            if hit.any():
+                h = active[hit]
+                y0h, y1h, mh = y0[hit].astype(float), y1[hit].astype(float), mm[hit]
+                pos[h] = (j[hit] - 1 + a0) + np.clip((y0h - mh) / (y0h - y1h), 0.0, 1.0)
+            active = active[~hit & inside]
+        # --- pair falls with rises (they alternate); a leading rise closes the carried pulse
+        fall_k, fall_t = trans[kinds == -1], pos[kinds == -1]
+        rise_k, rise_t = trans[kinds == 1], pos[kinds == 1]
+        f_t, f_k, r_t, r_k = [], [], [], []
+        ri = 0
+        if kinds[0] == 1:
+            if self._open is not None:
+                f_t, f_k = [self._open[0]], [self._open[1] - a0]
+                r_t, r_k = [rise_t[0]], [rise_k[0]]
+            ri = 1
+        n_pairs = min(fall_k.size, rise_k.size - ri)
+        tf = np.concatenate([np.array(f_t, float), fall_t[:n_pairs]])
+        kf = np.concatenate([np.array(f_k, np.int64), fall_k[:n_pairs]])
+        tr = np.concatenate([np.array(r_t, float), rise_t[ri:ri + n_pairs]])
+        kr = np.concatenate([np.array(r_k, np.int64), rise_k[ri:ri + n_pairs]])
+        self._open = (float(fall_t[-1]), int(fall_k[-1] + a0)) if kinds[-1] == -1 else None
+        # previous rise of every pulse (start of its high-level segment)
+        last_r = -10 ** 15 if self._last_rise_k is None else self._last_rise_k - a0
+        all_r = np.concatenate([[last_r], rise_k])
+        prev_r = all_r[np.searchsorted(all_r, kf, side="left") - 1] if kf.size else kf
+        if rise_k.size:
+            self._last_rise_k = int(rise_k[-1] + a0)
+        if tf.size == 0:
+            return
+        # --- level means over interior samples (one excluded at each end)
+        w = 4 * B
+        xz = np.concatenate([x, np.zeros(1, x.dtype)]).astype(np.float64)
 
-    def _refine(self, k: int, m: float, falling: bool) -> float:
-        """Fractional position where the envelope crosses level ``m`` at or before index ``k``."""
-        buf, o = self._buf, self._buf0
-        if k - 1 < o:
-            return float(k)
-        j = k
-        lim = max(o + 1, k - self.B)
-        if falling:
-            while j > lim and buf[j - 1 - o] < m:
-                j -= 1
-            y0, y1 = buf[j - 1 - o], buf[j - o]
-            if y0 < m or y0 == y1:
-                return float(j)
-            return (j - 1) + (y0 - m) / (y0 - y1)
-        while j > lim and buf[j - 1 - o] >= m:
-            j -= 1
-        y0, y1 = buf[j - 1 - o], buf[j - o]
-        if y0 >= m or y0 == y1:
-            return float(j)
-        return (j - 1) + (m - y0) / (y1 - y0)
+        def seg_mean(s0, s1):
+            s0 = np.maximum(s0, 0)
+            inner = s1 - s0 > 2
+            s0i = np.where(inner, s0 + 1, s0)
+            s1i = np.where(inner, s1 - 1, s1)
+            n = s1i - s0i
+            # per-segment sums (reduceat adds each segment's own samples in order: the result
+            # does not depend on where the region started, unlike differences of a cumsum)
+            idx = np.column_stack([np.clip(s0i, 0, x.size), np.clip(s1i, 0, x.size)]).ravel()
+            sums = np.add.reduceat(xz, idx)[0::2]
+            return np.where(n > 0, sums / np.maximum(n, 1), np.nan)
 
-    def _add_pulse(self, tf: float, kf: int, tr: float, kr: int) -> None:
-        o = self._buf0
-        w = 4 * self.B
-        low = float(np.median(self._buf[max(kf, kr - w) - o:kr - o]))
-        h0 = kf - w if self._last_rise_k is None else max(self._last_rise_k, kf - w)
-        h0 = max(h0, o)
-        high = float(np.median(self._buf[h0 - o:kf - o])) if kf > h0 else float("nan")
-        self._pulses.append((tf, tr, low, high))
+        low = seg_mean(np.maximum(kf, kr - w), kr)
+        high = seg_mean(np.maximum(prev_r, kf - w), kf)
+        new = np.column_stack([tf, tr, low, high])
+        self._P = np.concatenate([self._P, new]) if self._P.size else new
 
     def _trim(self) -> None:
         keep_from = min(self._scan - 5 * self.B - 2, self._next_block * self.B)
-        if self._open is not None:
-            keep_from = min(keep_from, self._open[1] - 1)
         keep_from = max(keep_from, self._buf0)
         if keep_from > self._buf0:
             self._buf = self._buf[keep_from - self._buf0:]
             self._buf0 = keep_from
-        # block statistics: the trigger needs blocks (scan block - HISTORY - 1) onwards
-        drop = (self._scan // self.B - self.HISTORY_BLOCKS - 2) - self._bfirst
+        # block statistics: the trigger needs blocks (scan block - HISTORY - 6) onwards
+        drop = (self._scan // self.B - self.HISTORY_BLOCKS - 8) - self._bfirst
         if drop > 0:
             self._bmax = self._bmax[drop:]
             self._bmin = self._bmin[drop:]
             self._bfirst += drop
 
     # ------------------------------------------------------------------ parser
+    MAX_PULSES = 600   # longest command considered: Select with a 255-bit mask is ~330 symbols
+
     def _closed_after(self, t_fall_prev: float, span: float, final: bool) -> bool:
         """True when no pulse can still fall before ``t_fall_prev + span`` (all scanned, or final)."""
         if final:
@@ -421,10 +495,11 @@ class PieDecoder:
         return self._scan - 2 > t_fall_prev + span
 
     def _parse(self, final: bool) -> List[PieCommand]:
-        P = self._pulses
+        P = self._P
         out = []
         i = 0
-        while i < len(P):
+        n = P.shape[0]
+        while i < n:
             res = self._try_command(P, i, final)
             if res is _NEED_MORE:
                 break
@@ -435,79 +510,86 @@ class PieDecoder:
             out.append(cmd)
             i += used
         if i:
-            self._prev_rise = P[i - 1][_TR]
-            del P[:i]
+            self._prev_rise = float(P[i - 1, _TR])
+            self._P = P[i:]
         return out
 
     def _try_command(self, P, i, final):
-        gap_ref = P[i - 1][_TR] if i > 0 else self._prev_rise
-        d = P[i]
-        if len(P) < i + 3:
-            if self._closed_after(d[_TF], self.max_head_wait, final):
-                return None
-            return _NEED_MORE
-        p1, p2 = P[i + 1], P[i + 2]
-        if p2[_TF] - d[_TF] > self.max_head_wait:
+        TF, TR = P[:, _TF], P[:, _TR]
+        n = P.shape[0]
+        gap_ref = TR[i - 1] if i > 0 else self._prev_rise
+        if n < i + 3:
+            return None if self._closed_after(TF[i], self.max_head_wait, final) else _NEED_MORE
+        if TF[i + 2] - TF[i] > self.max_head_wait:
             return None
-        delim = d[_TR] - d[_TF]
-        tari = p1[_TR] - d[_TR]
-        rtcal = 0.5 * ((p2[_TF] - p1[_TF]) + (p2[_TR] - p1[_TR]))
+        delim = TR[i] - TF[i]
+        tari = TR[i + 1] - TR[i]
+        rtcal = 0.5 * ((TF[i + 2] - TF[i + 1]) + (TR[i + 2] - TR[i + 1]))
         # loose first check: the delimiter-rise -> data-0-rise interval is the least reliable
         if not (tari > 0 and 2.0 <= rtcal / tari <= 3.8):
             return None
-        if self.check_absolute and not (self.tari_lo <= tari <= self.tari_hi):
+        if self.check_absolute and not (0.8 * self.tari_lo <= tari <= 1.2 * self.tari_hi):
             return None
         if not (0.2 * tari <= delim <= 3.0 * tari):
             return None
-        if gap_ref is not None and d[_TF] - gap_ref < rtcal:
+        if gap_ref is not None and TF[i] - gap_ref < rtcal:
             return None
-        # collect TRcal and data symbols (membership by fall-to-fall spacing)
+        # TRcal slot (Query preamble): 0.9-3.3 RTcal after RTcal (membership by fall-to-fall)
         j = i + 3
         trcal = None
-        symbols = []
-        while True:
-            prev_tf = P[j - 1][_TF]
-            span = 3.3 * rtcal if (j == i + 3) else 0.9 * rtcal
-            if j >= len(P):
-                if not self._closed_after(prev_tf, span, final):
-                    return _NEED_MORE
-                break
-            ff = P[j][_TF] - prev_tf
-            if j == i + 3 and 0.9 * rtcal <= ff <= 3.3 * rtcal:
-                trcal = 0.5 * (ff + P[j][_TR] - P[j - 1][_TR])
-            elif ff < 0.9 * rtcal:
-                symbols.append(0.5 * (ff + P[j][_TR] - P[j - 1][_TR]))
-            else:
-                break
+        if j >= n:
+            return None if self._closed_after(TF[j - 1], 3.3 * rtcal, final) else _NEED_MORE
+        ff = TF[j] - TF[j - 1]
+        if 0.9 * rtcal <= ff <= 3.3 * rtcal:
+            trcal = 0.5 * (ff + TR[j] - TR[j - 1])
             j += 1
-        if not symbols:
+        elif ff >= 0.9 * rtcal:
             return None
-        sym = np.array(symbols)
+        # data symbols: consecutive pulses less than 0.9 RTcal apart
+        if j >= n:
+            return None if self._closed_after(TF[j - 1], 0.9 * rtcal, final) else _NEED_MORE
+        top = min(n, j + self.MAX_PULSES)
+        seg_ff = TF[j:top] - TF[j - 1:top - 1]
+        stop = np.flatnonzero(seg_ff >= 0.9 * rtcal)
+        if stop.size:
+            jend = j + int(stop[0])
+        else:
+            jend = top
+            if top == n and not self._closed_after(TF[n - 1], 0.9 * rtcal, final):
+                return _NEED_MORE
+        if jend == j:
+            return None
+        sym = 0.5 * (seg_ff[:jend - j] + TR[j:jend] - TR[j - 1:jend - 1])
         bits = (sym > 0.5 * rtcal).astype(np.uint8)
-        if np.any(bits == 0):  # Tari = data-0 length: median over the frame's data-0 symbols
-            tari = float(np.median(sym[bits == 0]))
+        zeros = sym[bits == 0]
+        if zeros.size:  # Tari = data-0 length: mean over the frame's data-0 symbols
+            tari = _mean(zeros)
         if not 2.2 <= rtcal / tari <= 3.3:
             return None
         if self.check_absolute and not (self.tari_lo <= tari <= self.tari_hi):
             return None
         # consistency: data-0 ~ Tari, data-1 ~ 1.5-2 Tari, uniform pulse widths
-        if np.any((bits == 0) & ((sym < 0.7 * tari) | (sym > 1.35 * tari))):
+        if zeros.size and (zeros.min() < 0.7 * tari or zeros.max() > 1.35 * tari):
             return None
-        if np.any((bits == 1) & ((sym < 1.2 * tari) | (sym > 2.5 * tari))):
+        ones = sym[bits == 1]
+        if ones.size and (ones.min() < 1.2 * tari or ones.max() > 2.5 * tari):
             return None
-        widths = np.array([P[k][_TR] - P[k][_TF] for k in range(i + 1, j)])
-        pw = float(np.median(widths))
-        if pw > 0.8 * tari or np.any(widths < 0.4 * pw) or np.any(widths > 1.8 * pw):
+        widths = TR[i + 1:jend] - TF[i + 1:jend]
+        pw = _mean(widths)
+        if pw > 0.8 * tari or widths.min() < 0.4 * pw or widths.max() > 1.8 * pw:
             return None
-        lows = np.array([P[k][_LOW] for k in range(i + 1, j)])
-        highs = np.array([P[k][_HIGH] for k in range(i + 1, j)])
-        high = float(np.nanmedian(highs)) if np.any(np.isfinite(highs)) else float("nan")
-        low = float(np.median(lows))
+        highs = P[i + 1:jend, _HIGH]
+        highs = highs[np.isfinite(highs)]
+        high = _mean(highs) if highs.size else float("nan")
+        lows = P[i + 1:jend, _LOW]
+        lows = lows[np.isfinite(lows)]
+        low = _mean(lows) if lows.size else float("nan")
         depth = float(np.clip(1.0 - low / high, 0.0, 1.0)) if high > 0 else float("nan")
-        cmd = PieCommand(start=d[_TF], end=P[j - 1][_TR], bits=bits_str(bits), preamble=trcal is not None,
-                         delimiter=delim, tari=tari, rtcal=rtcal, trcal=trcal, pw=pw, high=high, low=low,
-                         depth=depth, symbols=tuple(float(s) for s in sym))
-        return cmd, j - i
+        cmd = PieCommand(start=float(TF[i]), end=float(TR[jend - 1]), bits=bits_str(bits), preamble=trcal is not None,
+                         delimiter=float(delim), tari=float(tari), rtcal=float(rtcal),
+                         trcal=None if trcal is None else float(trcal), pw=pw, high=high, low=low,
+                         depth=depth, symbols=tuple(sym.tolist()))
+        return cmd, jend - i
 
 
 def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:

@@ -20,7 +20,7 @@ Record (:class:`sdr_reader.gen2.records.Gen2Command`) contents:
 * ``name``, ``bits`` ('0'/'1' text), ``crc_ok`` (Query CRC-5, Select/Req_RN/Read CRC-16;
   None for commands without a CRC).
 * ``tari_s`` (data-0 length), ``rtcal_s``, ``trcal_s`` (Query preamble only, else None),
-  ``pw_s`` (median low-pulse width at the edge level), ``depth`` (1 - low/high, measured on
+  ``pw_s`` (mean low-pulse width at the edge level), ``depth`` (1 - low/high, measured on
   the envelope: a band-limited capture reads shallower than the transmitted depth).
 * ``fields`` (tuple of (name, value) pairs; ``record.field(name)``):
 
@@ -124,7 +124,10 @@ class Gen2CommandBlock(Block):
         else:
             buf = np.concatenate([self._pend, a]) if self._pend.size else a
             ng = buf.size // D
-            env = buf[:ng * D].reshape(ng, D).mean(axis=1)
+            env = buf[0:ng * D:D].copy()
+            for k in range(1, D):                       # strided adds: faster than reshape().mean(1)
+                env += buf[k:ng * D:D]
+            env *= np.float32(1.0 / D)
             self._pend = buf[ng * D:].copy()
             self._pend_start += ng * D
         self._emit_all(self._dec.push(env))

@@ -1,0 +1,147 @@
+"""Reader-command decoding success vs modulation depth, Tari, sample rate and noise.
+
+Each configuration sends ``--commands`` (default 50) reader commands through the product
+path (complex IQ with a random carrier phase and complex white noise ->
+``sdr_reader.gen2.command_block.Gen2CommandBlock``, fed in 65536-sample chunks) and counts
+the commands decoded with exactly the transmitted bits, at the right place (start within
+2 input samples + 1 envelope sample). Half the commands hold long runs of data-0 (ACK with
+RN16 0x0000, Select with a 32-bit all-zero mask, Query with Q=0), which is what defeats a
+gate whose threshold is a fixed fraction of a running level (the reference reader decodes
+40 of 50 such commands at 80 % depth, issue 3).
+
+``snr_db`` is the per-sample carrier SNR at the input rate: |carrier|^2 / E|noise|^2.
+A second table gives the block's throughput (input MS/s, one core; shared machine, so
+noisy) on a sparse command stream at 2 MS/s.
+
+    python benchmarks/gen2_commands.py            # full table
+    python benchmarks/gen2_commands.py --quick    # fewer configurations
+"""
+
+import argparse
+import sys
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dsp.gen2 import commands as C  # noqa: E402
+from dsp.gen2.pie import PieTiming, pie_command_waveform  # noqa: E402
+from sdr_reader.gen2.command_block import Gen2CommandBlock  # noqa: E402
+from sdr_reader.runtime import Chunk  # noqa: E402
+from sdr_reader.timebase import TimeAnchor  # noqa: E402
+
+
+def command_mix(n, rng):
+    out = []
+    for i in range(n):
+        k = i % 6
+        if k == 0:
+            out.append(C.Ack(0x0000))
+        elif k == 1:
+            out.append(C.Select(target=4, action=0, membank=1, pointer=32, mask="0" * 32))
+        elif k == 2:
+            out.append(C.Query(dr=8, m=2, trext=True, q=0))
+        elif k == 3:
+            out.append(C.Ack(int(rng.integers(0, 1 << 16))))
+        elif k == 4:
+            out.append(C.QueryRep(int(rng.integers(0, 4))))
+        else:
+            out.append(C.QueryAdjust(0, int(rng.choice([-1, 0, 1]))))
+    return out
+
+
+def make_capture(cmds, rate, timing, snr_db, rng):
+    parts, truth, pos = [], [], 0
+    for c in cmds:
+        gap = float(rng.uniform(300e-6, 600e-6))
+        w = pie_command_waveform(c, rate, timing, lead_s=gap, tail_s=0.0)
+        truth.append((pos + w.start, C.bits_str(c.bits())))
+        parts.append(w.samples)
+        pos += w.samples.size
+    parts.append(np.ones(int(500e-6 * rate)))
+    env = np.concatenate(parts)
+    sigma = 10 ** (-snr_db / 20) / np.sqrt(2)
+    phase = rng.uniform(0, 2 * np.pi)
+    x = env * np.exp(1j * phase) + sigma * (rng.normal(size=env.size) + 1j * rng.normal(size=env.size))
+    return x.astype(np.complex64), truth
+
+
+def run_block(x, rate, chunk=65536):
+    blk = Gen2CommandBlock()
+    out = []
+    blk._emit = lambda port, item: out.append(item)
+    blk.start({"in": Fraction(rate).limit_denominator(1000)})
+    anchor = TimeAnchor(0, Fraction(rate).limit_denominator(1000))
+    for s in range(0, x.size, chunk):
+        blk.process("in", Chunk(x[s:s + chunk], s, anchor))
+    blk.finish()
+    return out, blk.D
+
+
+def score(recs, truth, D):
+    ok = 0
+    used = set()
+    for start, bits in truth:
+        for i, r in enumerate(recs):
+            if i not in used and r.bits == bits and abs(r.sample - start) <= 2 + D:
+                ok += 1
+                used.add(i)
+                break
+    false = len(recs) - len(used)
+    return ok, false
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--commands", type=int, default=50)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args(argv)
+    depths = [0.8, 0.9, 1.0]
+    taris = [6.25e-6, 12.5e-6, 25e-6]
+    rates = [0.4e6, 1e6, 2e6, 10e6]
+    snrs = [20.0, 12.0]
+    if a.quick:
+        depths, rates, snrs = [0.8, 1.0], [0.4e6, 2e6, 10e6], [20.0]
+    rng = np.random.default_rng(a.seed)
+    print(f"Command decoding: decoded/sent ({a.commands} commands per cell, half with long data-0 runs); "
+          "false = records not matching a sent command")
+    print(f"{'rate MS/s':>9} {'Tari us':>7} {'depth':>5} {'SNR dB':>6} {'decoded':>9} {'false':>5}")
+    total_ok = total = 0
+    for rate in rates:
+        for tari in taris:
+            for depth in depths:
+                for snr in snrs:
+                    d1 = 1.5 if tari < 10e-6 else 2.0
+                    rtcal = tari * (1 + d1)
+                    timing = PieTiming(tari_s=tari, data1_tari=d1, depth=depth, trcal_s=2.0 * rtcal)
+                    cmds = command_mix(a.commands, rng)
+                    x, truth = make_capture(cmds, rate, timing, snr, rng)
+                    recs, D = run_block(x, rate)
+                    ok, false = score(recs, truth, D)
+                    total_ok += ok
+                    total += len(truth)
+                    note = "  (PW < 1 sample)" if timing.pw * rate < 1.0 else ""
+                    print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} {false:5d}{note}")
+    print(f"all cells: {total_ok}/{total}")
+
+    # throughput at 2 MS/s, sparse commands (one command every ~2 ms, like an inventory)
+    rate = 2e6
+    timing = PieTiming(tari_s=12.5e-6, depth=0.9, trcal_s=75e-6)
+    cmds = command_mix(200 if not a.quick else 60, rng)
+    x, truth = make_capture(cmds, rate, timing, 25.0, rng)
+    reps = max(1, int(4e6 // x.size))
+    xx = np.tile(x, reps)
+    t0 = time.perf_counter()
+    recs, D = run_block(xx, rate)
+    dt = time.perf_counter() - t0
+    print()
+    print(f"Throughput (Gen2CommandBlock, 2 MS/s input, {xx.size / 1e6:.1f} MS, {len(recs)} commands): "
+          f"{xx.size / dt / 1e6:.1f} MS/s = {xx.size / dt / rate:.0f}x real time (shared 2-core machine: noisy)")
+
+
+if __name__ == "__main__":
+    main()
