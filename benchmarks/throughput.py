@@ -2,6 +2,7 @@
 
     python benchmarks/throughput.py                 # 10 s and 100 s captures at 2 MS/s
     python benchmarks/throughput.py --seconds 1     # quick (1 s and 10 s)
+    python benchmarks/throughput.py --kernels       # each dsp kernel vs its scipy baseline
 
 Writes two cf32_le SigMF captures (``--seconds`` and ``--factor`` times longer) of a 2 MS/s
 carrier-leakage-plus-noise signal into a temporary directory, then, for each chain and each
@@ -120,6 +121,68 @@ def _child(meta: Path, chain: str, chunk: int, repeat: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+# --------------------------------------------------------------------------- kernels
+def kernel_table(chunk: int, n_chunks: int = 48, repeat: int = 3) -> None:
+    """CPU-time MS/s of each streaming kernel on complex64 chunks, next to the one-shot scipy
+    or numpy operation it replaces (run in a pinned child with BLAS on one thread)."""
+    import numpy as np
+    from scipy import signal
+
+    from dsp.dc import DCTracker
+    from dsp.envelope import Envelope, MovingAverage
+    from dsp.filters import BoxcarDecimator, Decimator, FirFilter, Resampler, lowpass_taps
+    from dsp.nco import FrequencyShift
+
+    cpu = _pin_one_core()
+    rng = np.random.default_rng(0)
+    n = chunk * n_chunks
+    x = (rng.standard_normal(n) + 1j * rng.standard_normal(n)).astype(np.complex64)
+
+    def streamed(make):
+        best = None
+        for _ in range(repeat):
+            k = make()
+            c0 = time.process_time()
+            for i in range(0, n, chunk):
+                k.process(x[i:i + chunk])
+            dt = time.process_time() - c0
+            best = dt if best is None else min(best, dt)
+        return n / best / 1e6
+
+    def oneshot(fn):
+        best = None
+        for _ in range(repeat):
+            c0 = time.process_time()
+            fn()
+            dt = time.process_time() - c0
+            best = dt if best is None else min(best, dt)
+        return n / best / 1e6
+
+    h25, h255, h40 = signal.firwin(25, 0.2), signal.firwin(255, 0.05), lowpass_taps(5)
+    t = np.arange(n)
+    rows = [
+        ("FirFilter 25 taps (gemm)", lambda: FirFilter(h25), "lfilter", lambda: signal.lfilter(h25, 1, x)),
+        ("FirFilter 255 taps (fft)", lambda: FirFilter(h255), "lfilter", lambda: signal.lfilter(h255, 1, x)),
+        ("Decimator /5, 40 taps", lambda: Decimator(h40, 5), "upfirdn", lambda: signal.upfirdn(h40, x, 1, 5)),
+        ("Resampler 3/2, 48 taps", lambda: Resampler(lowpass_taps(2, 3), 3, 2), "upfirdn",
+         lambda: signal.upfirdn(lowpass_taps(2, 3), x, 3, 2)),
+        ("BoxcarDecimator /5", lambda: BoxcarDecimator(5), "reshape-sum", lambda: x[: n - n % 5].reshape(-1, 5).sum(1)),
+        ("DCTracker 1024-blocks", lambda: DCTracker(2000), "x - mean", lambda: x - x.mean()),
+        ("FrequencyShift", lambda: FrequencyShift(123456.7, 2e6), "x*exp(j..)",
+         lambda: x * np.exp(2j * np.pi * 0.0617 * t).astype(np.complex64)),
+        ("MovingAverage 16 (fir)", lambda: MovingAverage(16), "lfilter",
+         lambda: signal.lfilter(np.ones(16) / 16, 1, x)),
+        ("MovingAverage 256 (cumsum)", lambda: MovingAverage(256), "lfilter",
+         lambda: signal.lfilter(np.ones(256) / 256, 1, x)),
+        ("Envelope |x|", lambda: Envelope(), "np.abs", lambda: np.abs(x)),
+    ]
+    print(f"streaming kernels, complex64, chunks of {chunk}, {n} samples, CPU-time MS/s, core {cpu}, "
+          f"BLAS 1 thread\n")
+    print(f"{'kernel':<28} {'MS/s':>8}   {'one-shot baseline':<18} {'MS/s':>8}")
+    for name, make, bname, base in rows:
+        print(f"{name:<28} {streamed(make):>8.0f}   {bname:<18} {oneshot(base):>8.0f}", flush=True)
+
+
 # --------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -129,11 +192,19 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=65536, help="samples per chunk (default 65536)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement, best kept (default 3)")
     ap.add_argument("--chains", default=",".join(CHAINS), help=f"comma-separated subset of {CHAINS}")
+    ap.add_argument("--kernels", action="store_true", help="print per-kernel speeds instead")
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     ap.add_argument("--chain", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.measure:
         print(json.dumps(measure(a.measure, a.chain, a.chunk, a.repeat)))
+        return 0
+    if a.kernels:
+        if os.environ.get("OPENBLAS_NUM_THREADS") != "1":  # re-run with BLAS on one thread
+            env = dict(os.environ, **ONE_THREAD)
+            return subprocess.call([sys.executable, str(Path(__file__).resolve()), "--kernels",
+                                    "--chunk", str(a.chunk), "--repeat", str(a.repeat)], env=env)
+        kernel_table(a.chunk, repeat=a.repeat)
         return 0
     chains = [c for c in a.chains.split(",") if c]
     bad = [c for c in chains if c not in CHAINS]
