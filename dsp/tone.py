@@ -52,9 +52,10 @@ def crb_subcarrier_hz(snr_fundamental: float, n: int, rate: float, harmonics: Se
 # --------------------------------------------------------------------------- interpolation
 
 
-def spectrum(x: np.ndarray) -> np.ndarray:
-    """Unwindowed FFT of ``x`` (complex64 in -> complex64 out)."""
-    return _fft.fft(np.asarray(x))
+def spectrum(x: np.ndarray, overwrite: bool = False) -> np.ndarray:
+    """Unwindowed FFT of ``x`` (complex64 in -> complex64 out); ``overwrite`` lets the FFT
+    reuse ``x``'s memory (its content is undefined afterwards)."""
+    return _fft.fft(np.asarray(x), overwrite_x=overwrite)
 
 
 def candan_delta(xm1: complex, x0: complex, xp1: complex, n: int) -> float:

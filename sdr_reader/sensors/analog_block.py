@@ -43,7 +43,8 @@ from .records import SensorRead
 
 GEOMETRIES = ("auto", "monostatic", "bistatic")
 NYQUIST_USE = 0.45
-CARRIER_MARGIN_DB = 10.0  # a carrier is at least this much stronger than any one tag line  # fraction of the sample rate usable below the anti-alias roll-off
+CARRIER_MARGIN_DB = 10.0  # a carrier is at least this much stronger than any one tag line
+PLAUSIBILITY_EVERY = 8    # windows between whole-spectrum carrier plausibility checks  # fraction of the sample rate usable below the anti-alias roll-off
 
 
 def usable_harmonics(tags: Sequence[TagSpec], harmonics: Sequence[int], rate: float,
@@ -130,6 +131,7 @@ class AnalogSensorBlock(Block):
         self._seq = 0
         self._warned: Optional[str] = None
         self._anchor = None
+        self._checked = 0
 
     def process(self, port: str, chunk: Chunk) -> None:
         if chunk.lost_before:
@@ -204,7 +206,7 @@ class AnalogSensorBlock(Block):
         seq = self._seq
         self._seq += 1
         n = len(buf)
-        X = spectrum(buf)  # the carrier sits at DC (bin 0, orthogonal to every other bin)
+        X = spectrum(buf, overwrite=True)  # carrier at DC (bin 0); buf is refilled afterwards
         # the carrier must be there (the tracker holds its frequency through fades and takes
         # monostatic on trust) and be clearly stronger than any tag line: a "carrier" no
         # stronger than the sidebands is a tag line picked up by the acquisition
@@ -213,10 +215,13 @@ class AnalogSensorBlock(Block):
         carrier_p = float(np.max(near.real.astype(np.float64) ** 2 + near.imag.astype(np.float64) ** 2))
         carrier_ok = (self.tracker.status == STATUS_OK
                       and carrier_p / floor >= 10 ** (self.profile.carrier_min_snr_db / 10))
-        if carrier_ok:
+        if carrier_ok and (self._checked % PLAUSIBILITY_EVERY == 0 or self._warned is not None):
+            # an O(N) look at the whole spectrum: on the first window after (re)acquisition and
+            # then every PLAUSIBILITY_EVERY windows (a lost carrier is caught by the SNR test)
             p = np.abs(X[3:n - 2])
             strongest_other = float(np.max(p)) ** 2 if len(p) else 0.0
             carrier_ok = strongest_other * 10 ** (CARRIER_MARGIN_DB / 10) <= carrier_p
+        self._checked += 1
         ests = []
         if carrier_ok:
             for tag in self.tags:
