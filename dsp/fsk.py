@@ -597,6 +597,7 @@ class FskReceiver:
 
     max_header_errors = 3       # a candidate with more wrong header bits is not a packet
     interference_limit = 0.35   # second-signal energy / packet energy that flags a collision
+    collision_peak = 0.6        # a second header this strong (relative) inside a packet marks a collision
     relative_peak = 0.5         # candidates below this fraction of a stronger peak within a packet are dropped
 
     def __init__(self, rate: float, tags: Sequence[Tuple[FskConfig, PacketFormat]], try_inverted: bool = False):
@@ -756,7 +757,9 @@ class FskReceiver:
             for other in t.pending + [(s0, 0.0, 0.0, False) for s0, _ in t.done]:
                 if other is cand or not (W < abs(other[0] - c0) < P):
                     continue
-                if other[0] in t.verified or (other not in t.done and self._header_ok(t, other[0], H, margin, end)):
+                # a second header as strong as this one's, or one that demodulates cleanly
+                strong = other[1] >= self.collision_peak * cand[1]
+                if strong or other[0] in t.verified or self._header_ok(t, other[0], H, margin, end):
                     t.verified.add(other[0])
                     res.collided = True
             res.collided = res.collided or res.interference > self.interference_limit

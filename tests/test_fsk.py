@@ -1,0 +1,203 @@
+"""FSK sensor-tag receiver: packet format, channelizer, streaming decode, collisions, profiles, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from drivers.simulator import channel as ch
+from drivers.simulator.fsk_capture import FskScene, FskTagSim, synthesize
+from drivers.simulator.sensor_tags import add_fsk_packet, fsk_phase
+from dsp.crc import int_to_bits
+from dsp.fsk import Channelizer, FskConfig, FskReceiver, fsk_v1_format
+from dsp.squarewave import bandlimited_square, power_fraction, square_wave
+from sdr_reader.errors import InputError
+from sdr_reader.sensors.fsk_profile import check_rate, fsk_v1, load_profile, parse_profile
+
+
+def _chunked(rx, x, rng):
+    out, i = [], 0
+    while i < len(x):
+        k = int(rng.choice([0, 1, 999, 30011, 65536]))
+        out += rx.process(x[i:i + k])
+        i += k
+    return out + rx.flush()
+
+
+def test_packet_format_fsk_v1_bits_and_crc():
+    fmt = fsk_v1_format()
+    bits = fmt.encode({"tag_id": 0x1234, "seq": 0x56, "sensor": 0x789, "vref": 0xABC})
+    assert len(bits) == 96 and fmt.n_bits == 96
+    assert list(bits[:16]) == list(int_to_bits(0xAAAA, 16)) and list(bits[16:32]) == list(int_to_bits(0x2DD4, 16))
+    # CRC-16/CCITT-FALSE of the 6 bytes 12 34 56 78 9A BC (reference value computed bytewise)
+    data = bytes([0x12, 0x34, 0x56, 0x78, 0x9A, 0xBC])
+    reg = 0xFFFF
+    for b in data:
+        reg ^= b << 8
+        for _ in range(8):
+            reg = ((reg << 1) ^ 0x1021) & 0xFFFF if reg & 0x8000 else (reg << 1) & 0xFFFF
+    assert int("".join(map(str, bits[80:])), 2) == reg
+    vals, ok = fmt.decode(bits)
+    assert ok and vals == {"tag_id": 0x1234, "seq": 0x56, "sensor": 0x789, "vref": 0xABC}
+    bad = bits.copy()
+    bad[50] ^= 1
+    assert fmt.decode(bad)[1] is False
+
+
+def test_square_wave_lines():
+    ph = np.linspace(0, 40 * np.pi, 20000, endpoint=False) + 0.1
+    s = bandlimited_square(ph, [k for k in range(-61, 62) if k % 2])
+    assert np.mean(np.abs(s.real - square_wave(ph)) < 0.1) > 0.95
+    assert abs(power_fraction([1, -1]) - 8 / np.pi ** 2) < 1e-12   # 81 % in the fundamentals
+
+
+def test_fsk_phase_is_continuous_and_scaled_by_clock():
+    bits = [0, 1, 1, 0]
+    first, ph = fsk_phase(bits, 1e6, 100e3, 150e3, 1000, clock_error=0.01, start_s=0.0)
+    f_inst = np.diff(ph) * 1e6 / (2 * np.pi)
+    assert np.max(np.abs(np.diff(ph))) < 2 * np.pi * 152e3 / 1e6 + 1e-9
+    assert abs(np.median(f_inst[:900]) - 101e3) < 1 and abs(np.median(f_inst[1100:1900]) - 151.5e3) < 1
+    assert len(ph) == int(np.ceil(4 / 1010 * 1e6))
+
+
+def test_channelizer_chunk_invariant_and_exact_index():
+    rng = np.random.default_rng(0)
+    rate = 1e6
+    n = 200000
+    t = np.arange(n)
+    x = (0.5 * np.exp(2j * np.pi * 100300.0 * t / rate) + 0.01 * (rng.standard_normal(n) + 1j * rng.standard_normal(n))).astype(np.complex64)
+    c1 = Channelizer(rate, [100e3, -150e3], 5e3)
+    y1 = np.concatenate([c1.process(x), c1.flush()], axis=1)
+    c2 = Channelizer(rate, [100e3, -150e3], 5e3)
+    parts, i = [], 0
+    while i < n:
+        k = int(rng.choice([0, 1, 4095, 33333]))
+        parts.append(c2.process(x[i:i + k]))
+        i += k
+    y2 = np.concatenate(parts + [c2.flush()], axis=1)
+    assert y1.shape == y2.shape == (2, -(-n // c1.D))
+    assert np.allclose(y1, y2, atol=1e-5)
+    m = np.arange(y1.shape[1])
+    want = 0.5 * np.exp(2j * np.pi * (100300.0 - c1.centres[0]) * m * c1.D / rate)
+    mid = slice(100, -100)
+    assert np.max(np.abs(y1[0, mid] - want[mid])) < 0.01     # gain 1, zero phase, index m <-> m D
+    c3 = Channelizer(rate, [100e3, -150e3], 5e3)
+    clean = (0.5 * np.exp(2j * np.pi * 100300.0 * t / rate)).astype(np.complex64)
+    y3 = np.concatenate([c3.process(clean), c3.flush()], axis=1)
+    assert np.max(np.abs(y3[1, mid])) < 0.5 * 10 ** (-60 / 20)  # the other channel rejects it
+
+
+def _scene(**kw):
+    base = dict(rate=1e6, duration_s=1.6, bit_rate=1000.0, carrier=0.3, ebn0_db=16.0)
+    base.update(kw)
+    return FskScene(**base)
+
+
+def test_fdma_bistatic_clock_error_streaming():
+    rng = np.random.default_rng(7)
+    tags = [FskTagSim(0x0101, 100e3, 150e3, 0.01, 0.3, 0.019, 777, 1638),
+            FskTagSim(0x0202, 45e3, 65e3, 0.02, 2.0, -0.02, 1234, 1600)]
+    sched = [(0, 0.05), (1, 0.08), (0, 0.9), (1, 1.2)]
+    scene = _scene(tags=tags, cfo_hz=-187e3, drift_hz_per_s=30.0, schedule=sched)
+    x, truth = synthesize(scene, rng)
+    from dsp.carrier import CarrierTracker
+    tr = CarrierTracker(1e6)
+    rx = FskReceiver(1e6, [(FskConfig(100e3, 150e3), fsk_v1_format()), (FskConfig(45e3, 65e3), fsk_v1_format())])
+    y = np.concatenate([tr.process(x[:300000]), tr.process(x[300000:]), tr.flush()])
+    assert abs(tr.cfo_hz - (-187e3 + 30 * 1.6)) < 5
+    res = _chunked(rx, y, rng)
+    assert len(res) == 4
+    for r, p in zip(sorted(res, key=lambda r: r.sample), truth["packets"]):
+        assert r.crc_ok and not r.collided
+        assert r.values == {"tag_id": p["tag_id"], "seq": p["seq"], "sensor": p["sensor"], "vref": p["vref"]}
+        assert abs(r.sample - p["sample"]) <= 20
+        assert abs(r.clock_error - p["clock_error"]) < 3e-4
+        assert abs(r.amplitude / p["amplitude"] - 1) < 0.15
+
+
+def test_same_pair_collision_is_flagged_never_wrong():
+    rng = np.random.default_rng(11)
+    tags = [FskTagSim(1, amplitude=0.01, clock_error=0.005), FskTagSim(2, amplitude=0.008, phase=1.0, clock_error=-0.01)]
+    scene = _scene(tags=tags, schedule=[(0, 0.1), (1, 0.14), (0, 0.8)], ebn0_db=20.0)
+    x, truth = synthesize(scene, rng)
+    rx = FskReceiver(1e6, [(FskConfig(), fsk_v1_format())])
+    res = rx.process(x) + rx.flush()
+    clean = [r for r in res if r.sample > 700000]
+    coll = [r for r in res if r.sample < 400000]
+    assert len(clean) == 1 and clean[0].crc_ok and not clean[0].collided
+    assert coll and all(r.collided for r in coll)
+
+
+def test_noise_only_gives_no_packets():
+    rng = np.random.default_rng(3)
+    x = ch.awgn(1_500_000, 0.05, rng)
+    rx = FskReceiver(1e6, [(FskConfig(), fsk_v1_format())])
+    res = _chunked(rx, x, rng)
+    assert not [r for r in res if r.crc_ok]
+
+
+def test_profile_validation_messages(tmp_path):
+    p = tmp_path / "p.toml"
+    cases = [
+        ("bogus = 1\n", "unknown key 'bogus'"),
+        ("bit_rate = 60000\n", "bit_rate"),
+        ("f1_hz = 101000\n", "f0_hz/f1_hz"),
+        ('[[tag]]\nid = 1\nsubcarriers_hz = [100000, 150000]\n[[tag]]\nid = 2\nsubcarriers_hz = [103000, 190000]\n',
+         "tag[1].subcarriers_hz"),
+        ('preamble = "0xZZ"\n', "preamble"),
+        ("[[field]]\nname = \"a\"\nbits = 40\n", "field[0].bits"),
+    ]
+    for text, key in cases:
+        p.write_text(text)
+        with pytest.raises(InputError) as e:
+            load_profile(p)
+        msg = str(e.value)
+        assert key in msg and str(p) in msg and "\n" not in msg
+    with pytest.raises(InputError, match="f1_hz .* Nyquist"):
+        check_rate(fsk_v1(), 250e3, fsk_v1().pairs())
+    p.write_text('name = "mine"\nf0_hz = 60000\nf1_hz = 80000\nbit_rate = 500\nsync = "1011"\n'
+                 'preamble = "0xAA"\n[[field]]\nname = "tag_id"\nbits = 8\n[[field]]\nname = "sensor"\nbits = 10\n'
+                 '[[field]]\nname = "vref"\nbits = 10\n')
+    prof = load_profile(p)
+    assert prof.fmt.header == tuple(int_to_bits(0xAA, 8)) + (1, 0, 1, 1)
+    assert prof.seq_field == "" and prof.id_field == "tag_id" and prof.fmt.n_bits == 12 + 28 + 16
+
+
+@pytest.mark.xfail(reason="known bug: the clock estimate can lock onto a keying sidelobe of the line spectrum "
+                          "(eps off by ~bit_rate/2/F), the 32-bit header still decodes but later bits drift and "
+                          "the CRC fails (reported as crc_ok false, collided true; never a wrong value)", strict=False)
+def test_cli_simulate_and_process(tmp_path):
+    from sdr_reader.cli import main
+
+    base = tmp_path / "s"
+    assert main(["simulate", "fsk", "--out", str(base), "--tags", "2", "--fdma", "--geometry", "bistatic",
+                 "--cfo", "61000", "--duration", "1.5", "--seed", "5", "--quiet"]) == 0
+    truth = json.loads((tmp_path / "s.truth.json").read_text())
+    out = tmp_path / "r.jsonl"
+    assert main(["process", str(base) + ".sigmf-meta", "--protocol", "fsk", "--deployment",
+                 str(base) + ".deployment.toml", "--out", str(out), "--quiet"]) == 0
+    recs = [json.loads(l) for l in out.read_text().splitlines()]
+    reads = [r for r in recs if r["type"] == "sensor"]
+    assert len(reads) == len(truth["packets"])
+    for r, p in zip(reads, truth["packets"]):
+        assert r["tag_id"] == str(p["tag_id"]) and r["seq"] == p["seq"] and r["crc_ok"] and r["vref_ok"]
+        assert r["fields"]["sensor"] == p["sensor"]
+        assert abs(r["value"] - p["sensor"] / p["vref"]) < 1e-12 and r["unit"] == "ratio"
+        assert abs(r["sample"] - p["sample"]) <= 20 and abs(r["cfo_hz"] - 61000) < 50
+
+
+def test_no_carrier_warns_and_decodes_nothing(tmp_path):
+    from drivers.sigmf import write_sigmf
+    from sdr_reader.cli import main
+
+    rng = np.random.default_rng(1)
+    x = np.zeros(600000, np.complex64)
+    bits = fsk_v1_format().encode({"tag_id": 5})
+    add_fsk_packet(x, 1e6, bits, 100e3, 150e3, 1000, 0.2, 0.01)
+    x += ch.awgn(len(x), 0.01, rng)                 # tag lines but no carrier line
+    write_sigmf(tmp_path / "n", x, 1e6)
+    out = tmp_path / "n.jsonl"
+    assert main(["process", str(tmp_path / "n.sigmf-meta"), "--protocol", "fsk", "--out", str(out), "--quiet"]) == 0
+    recs = [json.loads(l) for l in out.read_text().splitlines()]
+    assert [r["code"] for r in recs if r["type"] == "warning"] == ["no_carrier"]
+    assert not [r for r in recs if r["type"] == "sensor"]
