@@ -67,11 +67,9 @@ class _RateChangeBlock(_KernelBlock):
         first = -((-start * self._up) // self._down)
         return first * self._down - start * self._up
 
-    def process(self, port: str, chunk: Chunk) -> None:
-        if self._next_out is None or chunk.lost_before:
-            self._phase = self._phase_for(chunk.start)
-            self.kernel.reset(self._phase)
-        super().process(port, chunk)
+    def on_restart(self, chunk: Chunk) -> None:
+        self._phase = self._phase_for(chunk.start)
+        self.kernel.reset(self._phase)
 
     def reset_state(self) -> None:
         self.kernel.reset(self._phase)

@@ -8,7 +8,13 @@ no traceback), 1 internal failure (one line; the traceback only with ``--verbose
 
 import argparse
 import importlib
+import os
 import sys
+
+# One DSP thread by design: keep BLAS from spreading matrix products over both cores, which
+# slows the small per-chunk products the filters use (must happen before numpy loads).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 import traceback
 from typing import List, Optional
 

@@ -154,12 +154,18 @@ class SyncBlock(Block):
         self.reset_state()
         self._next_out = None
 
+    def on_restart(self, chunk: Chunk) -> None:
+        """Called before ``work`` on the first chunk and on the first chunk after a loss, with
+        the kernel already reset: align kernel state to ``chunk.start`` here (e.g. a decimator's
+        phase so that output k comes from input k * down)."""
+
     def process(self, port: str, chunk: Chunk) -> None:
         ratio = Fraction(self.ratio)
         if chunk.lost_before:
             self.reset()
         lost_out = 0
         if self._next_out is None:
+            self.on_restart(chunk)
             first = -((-chunk.start * ratio.numerator) // ratio.denominator)  # ceil(start*ratio)
             if chunk.lost_before:
                 lost_out = first - (-((-(chunk.start - chunk.lost_before) * ratio.numerator) // ratio.denominator))
