@@ -127,3 +127,26 @@ def circular_mean(phases) -> float:
     if p.size == 0:
         return float("nan")
     return phase_rad(complex(np.exp(1j * p).sum()))
+
+
+def fir_fit_residual_var(x: np.ndarray, w: np.ndarray, half_taps: int) -> float:
+    """Residual variance per sample of ``x ~ d + sum_k g_k w[n - k]``, k = -half_taps..half_taps.
+
+    A short FIR channel absorbs the receiver's own band-limiting (e.g. a capture that was
+    boxcar-filtered before decimation) and residual timing error, so what is left is noise
+    plus anything the tag's waveform cannot explain (a second tag: the collision test).
+    Degrees of freedom are accounted for (divides by N - 2 half_taps - 2).
+    """
+    x = np.asarray(x, dtype=np.complex128)
+    w = np.asarray(w, dtype=np.float64)
+    L = max(int(half_taps), 0)
+    n = x.size
+    p = 2 * L + 2
+    if n <= p + 4:
+        return float("nan")
+    wp = np.concatenate((np.zeros(L), w, np.zeros(L)))
+    cols = np.lib.stride_tricks.sliding_window_view(wp, n)[::-1] if L else w[None, :]
+    a = np.vstack((cols, np.ones(n))).T
+    coef, *_ = np.linalg.lstsq(a, x, rcond=None)
+    r = x - a @ coef
+    return float(np.vdot(r, r).real / (n - p))

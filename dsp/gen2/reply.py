@@ -46,7 +46,7 @@ import numpy as np
 
 from ..crc import bits_to_int, crc16_gen2_ok
 from . import tag_encoding as te
-from .channel_fit import (ChannelFit, block_sum_noise_var, fit_channel, phase_rad,
+from .channel_fit import (ChannelFit, block_sum_noise_var, fir_fit_residual_var, fit_channel, phase_rad,
                           robust_noise_var, rssi_dbfs, snr_db)
 from .viterbi import viterbi_decode
 
@@ -345,7 +345,14 @@ def _sample_level_fit(x: np.ndarray, rate: float, fr: "_Frame") -> Optional[Chan
     if i1 - i0 < 4:
         return None
     wv = te.chips_to_waveform(chips, rate, fr.blf, i1 - i0, t0_s=(fr.start - i0) / rate)
-    return fit_channel(np.asarray(x[i0:i1], dtype=np.complex128), wv, 1.0)
+    seg = np.asarray(x[i0:i1], dtype=np.complex128)
+    fit = fit_channel(seg, wv, 1.0)
+    # the collision test uses the residual of a short FIR fit (front-end band-limiting and
+    # residual timing error are not a second tag); phase and RSSI use the single-tap h
+    half = int(min(np.ceil(fr.ell() / 2.0), 16))
+    rv = fir_fit_residual_var(seg, wv, half)
+    return ChannelFit(h=fit.h, d=fit.d, residual_var=rv if np.isfinite(rv) else fit.residual_var,
+                      n_chips=fit.n_chips, ell=1.0)
 
 
 def _epc_frame_bits(bits: np.ndarray, max_words: int) -> Tuple[int, int]:
