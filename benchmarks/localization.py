@@ -6,7 +6,8 @@ Prints one table row per (scene, method): n tags, n_ok (finite estimates), MAE, 
 median, 90th percentile (metres; degrees for DoA rows), mean runtime per tag, notes. Scenes
 (``sdr_reader.localization.scene``): los2d (seed's 2D line of sight, sigma 0.1 rad, 300
 reads), los2d-sparse (read spacing 6-14 cm > lambda/8), los2d-hop (4 channels, unknown
-offset per channel, 12-bit phase), bookshelf (15 tags, back wall + 10 scatterers), library3d
+offset per channel, 12-bit phase), los2d-robust (3 % outliers, 5 % theta/theta+pi flips,
+12-bit phase), bookshelf (15 tags, back wall + 10 scatterers), library3d
 (70 tags, 3 antennas at 1.06/1.46/1.86 m with independent offsets, reflecting back wall,
 1 % outliers), the RDPF1 runtime check (1e5 particles x 300 reads) and the AdaRF real data
 (along-rail error). Rows from ``sdr_reader.localization.bench_multistatic.run`` and
@@ -38,6 +39,7 @@ METHODS = {
     "los2d": ["ml", "rdpf1-raw", "rdpf1", "rdpf2-seed", "rdpf2", "relock", "backpos", "hologram"],
     "los2d-sparse": ["ml", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
     "los2d-hop": ["ml", "rdpf2", "relock", "backpos", "hologram"],
+    "los2d-robust": ["ml", "rdpf1-raw", "rdpf1", "relock", "backpos", "hologram"],
     "bookshelf": ["ml", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
     "library3d": ["ml", "ml-wall", "rdpf1", "hologram", "relock", "backpos"],
 }
@@ -169,7 +171,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a quarter of the tags, skip slow variants")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scenes", default="los2d,los2d-sparse,los2d-hop,bookshelf,library3d,runtime,realdata,external")
+    ap.add_argument("--scenes", default="los2d,los2d-sparse,los2d-hop,los2d-robust,bookshelf,library3d,runtime,realdata,external")
     a = ap.parse_args(argv)
     want = a.scenes.split(",")
     rows: List[Dict] = []

@@ -55,6 +55,7 @@ class PFResult:
     thetas: Optional[np.ndarray] = None
     log_evidence: Optional[np.ndarray] = None
     best: Optional[np.ndarray] = None
+    spacing_m: float = 0.0
     notes: List[str] = field(default_factory=list)
 
 
@@ -296,8 +297,10 @@ def rdpf2(prob: TagProblem, n_particles: int = 10000, sigma_m: Optional[float] =
     kbest = int(np.argmax(logz))
     theta = np.full(G, np.nan)
     theta[0] = thetas[kbest]
+    ext = (prob.hi - prob.lo)[prob.free]
+    spacing = float(np.prod(ext) / m) ** (1.0 / max(1, len(ext))) if len(ext) else 0.0
     return PFResult(x, theta, covs[kbest], float("nan"), time.perf_counter() - t0, "rdpf2", m,
-                    trace=trace, thetas=thetas, log_evidence=logz, best=bests[kbest])
+                    trace=trace, thetas=thetas, log_evidence=logz, best=bests[kbest], spacing_m=spacing)
 
 
 def multipath_score(res: PFResult, lam: float, jump_factor: float = 3.0) -> float:
@@ -306,14 +309,15 @@ def multipath_score(res: PFResult, lam: float, jump_factor: float = 3.0) -> floa
     With light multipath the estimate moves almost continuously as theta steps (a step of
     d_theta shifts the range by lam d_theta / (4 pi)), apart from one wrap-around jump per
     2 pi; with rich multipath it jumps. Score = fraction of theta steps (excluding the largest,
-    the wrap) whose estimate moves more than ``jump_factor`` x (lam d_theta / (4 pi)):
-    0 = smooth (line of sight), -> 1 = erratic (rich multipath).
+    the wrap) whose estimate moves more than ``jump_factor`` x max(lam d_theta / (4 pi), the
+    particle spacing (the estimate's own sampling jitter)): 0 = smooth (line of sight),
+    -> 1 = erratic (rich multipath).
     """
     if res.trace is None or len(res.trace) < 4:
         return float("nan")
     tr = np.vstack([res.trace, res.trace[:1]])
     steps = np.linalg.norm(np.diff(tr, axis=0), axis=1)
     dth = float(np.median(np.diff(res.thetas)))
-    thresh = jump_factor * lam * dth / (4.0 * math.pi)
+    thresh = jump_factor * max(lam * dth / (4.0 * math.pi), res.spacing_m)
     steps = np.sort(steps)[:-1]
     return float(np.mean(steps > thresh))

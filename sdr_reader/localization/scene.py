@@ -153,6 +153,25 @@ def sparse_line_path(start, stop, spacing_min: float, spacing_max: float, rng: n
     return s + (pos / length)[:, None] * (e - s)
 
 
+def raster_path(x_range, y_range, z: float, rows: int, n_per_row: int) -> np.ndarray:
+    """A 2D lawn-mower path at height ``z``: ``rows`` lines along x spread over ``y_range``,
+    alternating direction (a moving antenna covering an area), shape (rows * n_per_row, 3)."""
+    ys = np.linspace(y_range[0], y_range[1], int(rows))
+    out = []
+    for i, y in enumerate(ys):
+        a, b = (x_range[0], x_range[1]) if i % 2 == 0 else (x_range[1], x_range[0])
+        out.append(line_path([a, y, z], [b, y, z], n_per_row))
+    return np.concatenate(out)
+
+
+def random_scatterers(rng: np.random.Generator, n: int, lo, hi, gain: float):
+    """``n`` point scatterers uniform in the box [lo, hi] (3-vectors, m) with complex gains of
+    magnitude ``gain`` x U[0.3, 1] and uniform phase (rich multipath: 5-20 of them)."""
+    pos = rng.uniform(lo, hi, size=(int(n), 3))
+    g = gain * rng.uniform(0.3, 1.0, int(n)) * np.exp(1j * rng.uniform(0, TWO_PI, int(n)))
+    return pos, g
+
+
 # --------------------------------------------------------------------------- scenes
 @dataclass
 class Scene:
@@ -249,12 +268,6 @@ def los_line_2d(seed: int = 0, n_tags: int = 20, n_reads: int = 300, sigma_rad: 
                  meta={"sigma_rad": sigma_rad, "n_reads": n_reads, "aperture_m": aperture_m})
 
 
-def _random_scatterers(rng, n, lo, hi, gain):
-    pos = rng.uniform(lo, hi, size=(n, 3))
-    g = gain * rng.uniform(0.3, 1.0, n) * np.exp(1j * rng.uniform(0, TWO_PI, n))
-    return pos, g
-
-
 def bookshelf(seed: int = 0, n_tags: int = 15, n_reads: int = 300, sigma_rad: float = 0.1,
               n_scatterers: int = 10, scatterer_gain: float = 0.15, wall_gamma: float = -0.5) -> Scene:
     """The seed's bookshelf: 15 tags on a shelf 0.7-1.1 m in front of a robot moving 3 m along
@@ -264,7 +277,7 @@ def bookshelf(seed: int = 0, n_tags: int = 15, n_reads: int = 300, sigma_rad: fl
     rng = np.random.default_rng(seed)
     theta_ant = {"1": float(rng.uniform(0, TWO_PI))}
     wall = Wall((0.0, 1.3, 0.0), (0.0, 1.0, 0.0), wall_gamma)
-    sc, g = _random_scatterers(rng, n_scatterers, (-0.5, -1.0, -0.8), (3.5, 2.5, 0.8), scatterer_gain)
+    sc, g = random_scatterers(rng, n_scatterers, (-0.5, -1.0, -0.8), (3.5, 2.5, 0.8), scatterer_gain)
     parts, truth, boxes, tag_off = [], {}, {}, {}
     for i in range(n_tags):
         epc = _epc(i)
@@ -300,7 +313,7 @@ def library_3d(seed: int = 0, n_tags: int = 70, n_reads: int = 300, sigma_rad: f
     ids = ["1", "2", "3"]
     theta_ant = {a: float(rng.uniform(0, TWO_PI)) for a in ids}
     wall = Wall((0.0, 1.2, 0.0), (0.0, 1.0, 0.0), wall_gamma)
-    sc, g = (_random_scatterers(rng, n_scatterers, (-0.5, -1.0, 0.0), (5.0, 1.2, 2.5), 0.1)
+    sc, g = (random_scatterers(rng, n_scatterers, (-0.5, -1.0, 0.0), (5.0, 1.2, 2.5), 0.1)
              if n_scatterers else (None, None))
     robot_x = np.arange(-0.5, 4.0, 0.01)
     pos = np.concatenate([np.stack([robot_x, np.zeros_like(robot_x), np.full_like(robot_x, z)], 1)
@@ -330,8 +343,9 @@ def library_3d(seed: int = 0, n_tags: int = 70, n_reads: int = 300, sigma_rad: f
 
 
 def scene_by_name(name: str, seed: int = 0, quick: bool = False) -> Scene:
-    """Bench scenes by name: los2d, los2d-sparse, los2d-hop, bookshelf, library3d."""
-    nt = {"los2d": 20, "los2d-sparse": 20, "los2d-hop": 10, "bookshelf": 15, "library3d": 70}
+    """Bench scenes by name: los2d, los2d-sparse, los2d-hop, los2d-robust (3 % outliers, 5 %
+    theta/theta+pi flips, 12-bit phase), bookshelf, library3d."""
+    nt = {"los2d": 20, "los2d-sparse": 20, "los2d-hop": 10, "los2d-robust": 10, "bookshelf": 15, "library3d": 70}
     if name not in nt:
         raise KeyError(name)
     n = max(3, nt[name] // 4) if quick else nt[name]
@@ -341,6 +355,10 @@ def scene_by_name(name: str, seed: int = 0, quick: bool = False) -> Scene:
         return los_line_2d(seed, n_tags=n, sparse=True)
     if name == "los2d-hop":
         return los_line_2d(seed, n_tags=n, hop=True, quantize_bits=12)
+    if name == "los2d-robust":
+        sc = los_line_2d(seed, n_tags=n, outlier_frac=0.03, pi_ambiguity_frac=0.05, quantize_bits=12)
+        sc.name = name
+        return sc
     if name == "bookshelf":
         return bookshelf(seed, n_tags=n)
     return library_3d(seed, n_tags=n)
