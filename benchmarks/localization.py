@@ -40,7 +40,7 @@ METHODS = {
     "los2d-sparse": ["ml", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
     "los2d-hop": ["ml", "rdpf2", "relock", "backpos", "hologram"],
     "los2d-robust": ["ml", "rdpf1-raw", "rdpf1", "relock", "backpos", "hologram"],
-    "bookshelf": ["ml", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
+    "bookshelf": ["ml", "ml-wall", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
     "library3d": ["ml", "ml-wall", "rdpf1", "hologram", "relock", "backpos"],
 }
 QUICK_SKIP = {"rdpf2-seed"}

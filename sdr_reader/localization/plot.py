@@ -49,6 +49,7 @@ def plot_estimates(path: str, reads, rows: List[Dict], truth: Optional[Dict[str,
             ax.add_patch(Rectangle((box[2 * i], box[2 * j]), box[2 * i + 1] - box[2 * i],
                                    max(box[2 * j + 1] - box[2 * j], 1e-3), fill=False, ls="--", color="0.4"))
         first = True
+        seen_truth = False
         for r in rows:
             if r["x"] is None:
                 continue
@@ -65,7 +66,8 @@ def plot_estimates(path: str, reads, rows: List[Dict], truth: Optional[Dict[str,
                                          color="C0" if good else "C3", lw=1))
             t = truth.get(r["epc"])
             if t is not None:
-                ax.plot(t[i], t[j], "kx", ms=6)
+                ax.plot(t[i], t[j], "kx", ms=6, label="truth" if not seen_truth else None)
+                seen_truth = True
                 ax.plot([p[i], t[i]], [p[j], t[j]], "k-", lw=0.5)
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
