@@ -5,8 +5,9 @@
 Table 1 (pure complex tone): the interpolated FFT (Candan) and its ML refinement against the
 single-tone CRB. Table 2 (the receiver's estimator, ``dsp.tone.estimate_subcarrier``): a
 square-wave 555 tag (lines at +-F, +-3F, +-5F ...) on a carrier, monostatic (carrier at DC)
-and bistatic (carrier at an offset found by ``find_carrier``); the CRB is for F from the pairs
-the estimator used (``crb_subcarrier_hz``). SNR is given per sample for one fundamental line
+and bistatic (carrier at an offset found by ``find_carrier`` and shifted to DC with the
+``dsp.carrier`` NCO, as the receiver does); the CRB is for F from the pairs each trial used
+(``crb_subcarrier_hz``), RMS over the trials; "used" lists the pairs used in any trial. SNR is given per sample for one fundamental line
 and as the line's SNR in one FFT bin of the window (per-sample + 10 log10 N).
 Target (issue 5): RMSE within 2x the CRB.
 """
@@ -19,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from dsp.carrier import shift_frequency  # noqa: E402
 from dsp.tone import (crb_subcarrier_hz, crb_tone_hz, estimate_subcarrier, estimate_tone, find_carrier,  # noqa: E402
                       refine_tone_ml, spectrum)
 
@@ -57,23 +59,26 @@ def square_tag(args, rng):
             b = 0.01                       # modulation: fundamental line amplitude 2b/pi
             line = 2 * b / np.pi
             sig = line * 10 ** (-snr_db / 20)
-            errs, used, miss = [], None, 0
+            errs, used, miss, crb2 = [], None, 0, []
             for _ in range(args.trials):
                 F = 30e3 + rng.uniform(0, 500)
                 ph = 2 * np.pi * F * t + rng.uniform(0, 6.3)
                 s = sum(4 / (np.pi * k) * np.sin(k * ph) for k in (1, 3, 5) if abs(cfo) + k * F < 0.45 * args.rate)
                 x = np.exp(2j * np.pi * cfo * t) * (0.5 + b * np.exp(0.7j) * s) + noise(rng, n, sig)
-                X = spectrum(x.astype(np.complex64))
-                c = find_carrier(X, args.rate, 100e3).offset_hz if cfo else 0.0
-                e = estimate_subcarrier(X, args.rate, c, F - 750 - rng.uniform(0, 500), F + 1250, harmonics=(1, 3))
+                x = x.astype(np.complex64)
+                if cfo:  # as the receiver does: find the carrier, shift it to DC with the NCO
+                    c = find_carrier(spectrum(x), args.rate, 100e3).offset_hz
+                    x = shift_frequency(x, args.rate, c)
+                X = spectrum(x)
+                e = estimate_subcarrier(X, args.rate, 0.0, F - 750 - rng.uniform(0, 500), F + 1250, harmonics=(1, 3))
                 if not e.detected:
                     miss += 1
                     continue
                 errs.append(e.frequency_hz - F)
                 used = tuple(sorted(set(used or ()) | set(e.harmonics_used)))
-            # CRB for the pairs used (when a harmonic enters only in some trials, its CRB is the
-            # optimistic one with every pair)
-            crb = crb_subcarrier_hz(10 ** (snr_db / 10), n, args.rate, used or (1,))
+                crb2.append(crb_subcarrier_hz(10 ** (snr_db / 10), n, args.rate, e.harmonics_used) ** 2)
+            # CRB for the pairs each trial used, as an RMS over the trials
+            crb = float(np.sqrt(np.mean(crb2))) if crb2 else crb_subcarrier_hz(10 ** (snr_db / 10), n, args.rate)
             r = np.sqrt(np.mean(np.square(errs))) if errs else float("nan")
             print(f"{geometry:>10}{snr_db:>14.0f}{snr_db + 10 * np.log10(n):>11.1f}{str(used):>7}{crb:>11.4f}"
                   f"{r:>11.4f}{r / crb:>7.2f}{100.0 * miss / args.trials:>8.1f}")

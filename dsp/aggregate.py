@@ -10,7 +10,7 @@ Two methods, compared in ``benchmarks/analog_aggregation.py``:
   rule (``|x - centre| <= k * sigma``), then take the (optionally inverse-variance weighted)
   mean of the inliers, re-centred twice. It keeps every inlier instead of one histogram bin,
   so its variance is close to the plain mean's on clean data, while outliers (wrong peaks, an
-  interferer, a fade) are rejected like by the histogram, up to 60 % of scattered outliers.
+  interferer, a fade) are rejected like by the histogram, beyond 50 % of scattered outliers.
 
 Inputs are 1-D sequences in time order; NaN entries are ignored. Each function returns an
 :class:`Aggregate` (``value`` NaN when nothing is usable).
@@ -64,9 +64,11 @@ def weighted_median(values, weights=None) -> float:
 def shorth(values, coverage: float = 0.4):
     """(centre, sigma) from the shortest interval holding ``coverage`` of the finite values.
 
-    The centre is the median inside that interval; sigma is its width over the width a
-    Gaussian's shortest ``coverage`` interval would have (2 z_{(1+coverage)/2} sigma). Breaks
-    down only when more than ``1 - coverage`` of the values are outliers (and they cluster).
+    The centre is the median inside that interval; sigma comes from the median distance of
+    the ``coverage`` fraction of values nearest the centre, which for Gaussian data is
+    ``z_{(2 + coverage)/4} sigma``. The centre holds while the inliers outnumber the outliers
+    inside the densest interval; the scale while more than half of the nearest values are
+    inliers.
     """
     from scipy.stats import norm
 
@@ -80,7 +82,8 @@ def shorth(values, coverage: float = 0.4):
     widths = v[h - 1:] - v[:n - h + 1]
     i = int(np.argmin(widths))
     centre = float(np.median(v[i:i + h]))
-    sigma = float(widths[i]) / (2.0 * norm.ppf(0.5 + coverage / 2.0))
+    d = np.sort(np.abs(v - centre))[:h]
+    sigma = float(np.median(d)) / float(norm.ppf(0.5 + coverage / 4.0))
     return centre, sigma
 
 

@@ -103,6 +103,9 @@ def test_weighted_median_and_robust_mean():
     assert abs(np.mean(v) - 50) > 5           # the plain mean is ruined
     h = densest_histogram_sg(v)
     assert abs(h.value - 50) < 1.0
+    w = 50 + 0.3 * rng.standard_normal(40)
+    w[:22] = rng.uniform(-1200, 1200, 22)      # 55 % scattered outliers: a median would be lost
+    assert abs(robust_mean(w).value - 50) < 0.3
     assert np.isnan(robust_mean([np.nan]).value) and robust_mean([]).n_total == 0
     assert robust_mean([3.0, 3.0, 3.0]).value == 3.0
 
