@@ -53,10 +53,10 @@ def command_mix(n, rng):
     return out
 
 
-def make_capture(cmds, rate, timing, snr_db, rng):
+def make_capture(cmds, rate, timing, snr_db, rng, gap_s=(300e-6, 600e-6)):
     parts, truth, pos = [], [], 0
     for c in cmds:
-        gap = float(rng.uniform(300e-6, 600e-6))
+        gap = float(rng.uniform(*gap_s))
         w = pie_command_waveform(c, rate, timing, lead_s=gap, tail_s=0.0)
         truth.append((pos + w.start, C.bits_str(c.bits())))
         parts.append(w.samples)
@@ -128,19 +128,30 @@ def main(argv=None):
                     print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} {false:5d}{note}")
     print(f"all cells: {total_ok}/{total}")
 
-    # throughput at 2 MS/s, sparse commands (one command every ~2 ms, like an inventory)
+    # throughput at 2 MS/s: commands every 0.3-0.6 ms (dense) and every 1-2 ms (inventory-like:
+    # a reply window after each command), and carrier only
     rate = 2e6
     timing = PieTiming(tari_s=12.5e-6, depth=0.9, trcal_s=75e-6)
-    cmds = command_mix(200 if not a.quick else 60, rng)
-    x, truth = make_capture(cmds, rate, timing, 25.0, rng)
-    reps = max(1, int(4e6 // x.size))
-    xx = np.tile(x, reps)
-    t0 = time.perf_counter()
-    recs, D = run_block(xx, rate)
-    dt = time.perf_counter() - t0
     print()
-    print(f"Throughput (Gen2CommandBlock, 2 MS/s input, {xx.size / 1e6:.1f} MS, {len(recs)} commands): "
-          f"{xx.size / dt / 1e6:.1f} MS/s = {xx.size / dt / rate:.0f}x real time (shared 2-core machine: noisy)")
+    print("Throughput of Gen2CommandBlock at 2 MS/s input (one core; the machine is shared, figures are noisy)")
+    print(f"{'stream':>22} {'MS':>5} {'cmd/s':>7} {'MS/s':>7} {'x real time':>11}")
+    for label, gaps in (("dense (0.3-0.6 ms)", (300e-6, 600e-6)), ("inventory (1-2 ms)", (1e-3, 2e-3)),
+                        ("carrier only", None)):
+        if gaps is None:
+            n = 4_000_000
+            xx = (np.ones(n) + 0.03 * (rng.normal(size=n) + 1j * rng.normal(size=n))).astype(np.complex64)
+        else:
+            cmds = command_mix(200 if not a.quick else 60, rng)
+            x, truth = make_capture(cmds, rate, timing, 25.0, rng, gap_s=gaps)
+            xx = np.tile(x, max(1, int(4e6 // x.size)))
+        best = None
+        for _ in range(2):
+            t0 = time.perf_counter()
+            recs, D = run_block(xx, rate)
+            dt = time.perf_counter() - t0
+            best = dt if best is None else min(best, dt)
+        cps = len(recs) / (xx.size / rate)
+        print(f"{label:>22} {xx.size / 1e6:5.1f} {cps:7.0f} {xx.size / best / 1e6:7.1f} {xx.size / best / rate:11.0f}")
 
 
 if __name__ == "__main__":

@@ -366,42 +366,29 @@ class PieDecoder:
         self._scan = b
         if state == 1 and not vt.any():
             return
-        # --- trigger over runs of valid blocks
-        tk: List[np.ndarray] = []     # transition indices (relative to a0)
-        tkind: List[np.ndarray] = []
-        flags = np.concatenate([[0], vt.astype(np.int8), [0]])
-        run_edges = np.flatnonzero(np.diff(flags))
-        prev_end = a - a0
-        for rs, re in zip(run_edges[0::2].tolist(), run_edges[1::2].tolist()):
-            s0 = max(a, (b0 + ta + rs) * B) - a0
-            s1 = min(b, (b0 + ta + re) * B) - a0
-            if s0 > prev_end and state == -1:            # invalid samples force the state high
-                tk.append(np.array([prev_end]))
-                tkind.append(np.array([1], dtype=np.int8))
-                state = 1
-            xs = x[s0:s1]
-            blk = (np.arange(s0, s1) + a0) // B - b0
-            ev = np.zeros(xs.size, dtype=np.int8)
-            ev[xs > rise_b[blk]] = 1
-            ev[xs < fall_b[blk]] = -1
-            idx = np.where(ev != 0, np.arange(xs.size), -1)
-            np.maximum.accumulate(idx, out=idx)
-            st = np.where(idx >= 0, ev[np.maximum(idx, 0)], state).astype(np.int8)
-            prev = np.empty_like(st)
-            prev[0] = state
-            prev[1:] = st[:-1]
-            t = np.flatnonzero(st != prev)
-            tk.append(t + s0)
-            tkind.append(st[t])
-            state = int(st[-1])
-            prev_end = s1
-        if state == -1 and prev_end < b - a0:
-            tk.append(np.array([prev_end]))
-            tkind.append(np.array([1], dtype=np.int8))
-            state = 1
-        self._state = state
-        trans = np.concatenate(tk).astype(np.int64) if tk else np.zeros(0, np.int64)
-        kinds = np.concatenate(tkind) if tkind else np.zeros(0, np.int8)
+        # --- trigger, vectorized over the valid samples plus the first invalid sample after each
+        # valid stretch (invalid samples force the state high; later ones cannot change it)
+        reps_t = np.diff(np.clip(np.arange(b0 + ta, b1 + 1) * B, a, b) - a)
+        vs = np.repeat(vt, reps_t)
+        after = np.empty_like(vs)
+        after[0] = state == -1
+        after[1:] = vs[:-1]
+        sel = np.flatnonzero(vs | after)
+        if sel.size == 0:
+            return
+        xs = x[sel + L]
+        blk = (sel + a) // B - b0
+        ev = np.where(vs[sel], np.where(xs < fall_b[blk], -1, np.where(xs > rise_b[blk], 1, 0)), 1).astype(np.int8)
+        idx = np.where(ev != 0, np.arange(sel.size), -1)
+        np.maximum.accumulate(idx, out=idx)
+        st = np.where(idx >= 0, ev[np.maximum(idx, 0)], state).astype(np.int8)
+        prev = np.empty_like(st)
+        prev[0] = state
+        prev[1:] = st[:-1]
+        t = np.flatnonzero(st != prev)
+        self._state = state = int(st[-1])
+        trans = (sel[t] + L).astype(np.int64)               # relative to a0
+        kinds = st[t]
         if trans.size == 0:
             return
         # --- edge positions: last crossing of the edge level m at or before each trigger index
@@ -515,80 +502,97 @@ class PieDecoder:
         return out
 
     def _try_command(self, P, i, final):
-        TF, TR = P[:, _TF], P[:, _TR]
+        """Parse a command whose delimiter is pulse ``i`` (pure-Python floats: commands are short)."""
         n = P.shape[0]
-        gap_ref = TR[i - 1] if i > 0 else self._prev_rise
-        if n < i + 3:
-            return None if self._closed_after(TF[i], self.max_head_wait, final) else _NEED_MORE
-        if TF[i + 2] - TF[i] > self.max_head_wait:
+        head = P[i:i + 4, :2].tolist()
+        gap_ref = float(P[i - 1, _TR]) if i > 0 else self._prev_rise
+        if len(head) < 3:
+            return None if self._closed_after(head[0][0], self.max_head_wait, final) else _NEED_MORE
+        (f0, r0), (f1, r1), (f2, r2) = head[0], head[1], head[2]
+        if f2 - f0 > self.max_head_wait:
             return None
-        delim = TR[i] - TF[i]
-        tari = TR[i + 1] - TR[i]
-        rtcal = 0.5 * ((TF[i + 2] - TF[i + 1]) + (TR[i + 2] - TR[i + 1]))
+        delim = r0 - f0
+        tari = r1 - r0
+        rtcal = 0.5 * ((f2 - f1) + (r2 - r1))
         # loose first check: the delimiter-rise -> data-0-rise interval is the least reliable
-        if not (tari > 0 and 2.0 <= rtcal / tari <= 3.8):
+        if not (tari > 0 and 2.0 * tari <= rtcal <= 3.8 * tari):
             return None
         if self.check_absolute and not (0.8 * self.tari_lo <= tari <= 1.2 * self.tari_hi):
             return None
         if not (0.2 * tari <= delim <= 3.0 * tari):
             return None
-        if gap_ref is not None and TF[i] - gap_ref < rtcal:
+        if gap_ref is not None and f0 - gap_ref < rtcal:
             return None
         # TRcal slot (Query preamble): 0.9-3.3 RTcal after RTcal (membership by fall-to-fall)
-        j = i + 3
         trcal = None
-        if j >= n:
-            return None if self._closed_after(TF[j - 1], 3.3 * rtcal, final) else _NEED_MORE
-        ff = TF[j] - TF[j - 1]
+        if len(head) < 4:
+            return None if self._closed_after(f2, 3.3 * rtcal, final) else _NEED_MORE
+        f3, r3 = head[3]
+        j = i + 3
+        ff = f3 - f2
         if 0.9 * rtcal <= ff <= 3.3 * rtcal:
-            trcal = 0.5 * (ff + TR[j] - TR[j - 1])
+            trcal = 0.5 * (ff + r3 - r2)
             j += 1
         elif ff >= 0.9 * rtcal:
             return None
         # data symbols: consecutive pulses less than 0.9 RTcal apart
         if j >= n:
-            return None if self._closed_after(TF[j - 1], 0.9 * rtcal, final) else _NEED_MORE
-        top = min(n, j + self.MAX_PULSES)
-        seg_ff = TF[j:top] - TF[j - 1:top - 1]
-        stop = np.flatnonzero(seg_ff >= 0.9 * rtcal)
-        if stop.size:
-            jend = j + int(stop[0])
-        else:
-            jend = top
-            if top == n and not self._closed_after(TF[n - 1], 0.9 * rtcal, final):
-                return _NEED_MORE
-        if jend == j:
+            return None if self._closed_after(float(P[j - 1, _TF]), 0.9 * rtcal, final) else _NEED_MORE
+        limit = 0.9 * rtcal
+        sym = []
+        ended = False
+        cap = min(n, j + self.MAX_PULSES)
+        lo_k, top = j - 1, min(cap, j + 40)          # convert pulses to floats in growing windows
+        tfl = P[lo_k:top, _TF].tolist()
+        trl = P[lo_k:top, _TR].tolist()
+        k = 1
+        while True:
+            while k < len(tfl):
+                ff = tfl[k] - tfl[k - 1]
+                if ff >= limit:
+                    ended = True
+                    break
+                sym.append(0.5 * (ff + trl[k] - trl[k - 1]))
+                k += 1
+            if ended or top >= cap:
+                break
+            new_top = min(cap, top + 4 * (top - lo_k))
+            tfl += P[top:new_top, _TF].tolist()
+            trl += P[top:new_top, _TR].tolist()
+            top = new_top
+        if not ended and top == n and not self._closed_after(tfl[-1], limit, final):
+            return _NEED_MORE
+        if not sym:
             return None
-        sym = 0.5 * (seg_ff[:jend - j] + TR[j:jend] - TR[j - 1:jend - 1])
-        bits = (sym > 0.5 * rtcal).astype(np.uint8)
-        zeros = sym[bits == 0]
-        if zeros.size:  # Tari = data-0 length: mean over the frame's data-0 symbols
-            tari = _mean(zeros)
-        if not 2.2 <= rtcal / tari <= 3.3:
+        jend = j + len(sym)
+        pivot = 0.5 * rtcal
+        zeros = [v for v in sym if v <= pivot]
+        ones = [v for v in sym if v > pivot]
+        if zeros:  # Tari = data-0 length: mean over the frame's data-0 symbols (fsum: exact)
+            tari = math.fsum(zeros) / len(zeros)
+        if not 2.2 * tari <= rtcal <= 3.3 * tari:
             return None
         if self.check_absolute and not (self.tari_lo <= tari <= self.tari_hi):
             return None
         # consistency: data-0 ~ Tari, data-1 ~ 1.5-2 Tari, uniform pulse widths
-        if zeros.size and (zeros.min() < 0.7 * tari or zeros.max() > 1.35 * tari):
+        if zeros and (min(zeros) < 0.7 * tari or max(zeros) > 1.35 * tari):
             return None
-        ones = sym[bits == 1]
-        if ones.size and (ones.min() < 1.2 * tari or ones.max() > 2.5 * tari):
+        if ones and (min(ones) < 1.2 * tari or max(ones) > 2.5 * tari):
             return None
-        widths = TR[i + 1:jend] - TF[i + 1:jend]
-        pw = _mean(widths)
-        if pw > 0.8 * tari or widths.min() < 0.4 * pw or widths.max() > 1.8 * pw:
+        sub = P[i + 1:jend].tolist()
+        widths = [r - f for f, r, _, _ in sub]
+        pw = math.fsum(widths) / len(widths)
+        if pw > 0.8 * tari or min(widths) < 0.4 * pw or max(widths) > 1.8 * pw:
             return None
-        highs = P[i + 1:jend, _HIGH]
-        highs = highs[np.isfinite(highs)]
-        high = _mean(highs) if highs.size else float("nan")
-        lows = P[i + 1:jend, _LOW]
-        lows = lows[np.isfinite(lows)]
-        low = _mean(lows) if lows.size else float("nan")
-        depth = float(np.clip(1.0 - low / high, 0.0, 1.0)) if high > 0 else float("nan")
-        cmd = PieCommand(start=float(TF[i]), end=float(TR[jend - 1]), bits=bits_str(bits), preamble=trcal is not None,
-                         delimiter=float(delim), tari=float(tari), rtcal=float(rtcal),
-                         trcal=None if trcal is None else float(trcal), pw=pw, high=high, low=low,
-                         depth=depth, symbols=tuple(sym.tolist()))
+        highs = [h for _, _, _, h in sub if h == h]
+        lows = [lo for _, _, lo, _ in sub if lo == lo]
+        high = math.fsum(highs) / len(highs) if highs else float("nan")
+        low = math.fsum(lows) / len(lows) if lows else float("nan")
+        depth = min(1.0, max(0.0, 1.0 - low / high)) if high > 0 else float("nan")
+        bits = "".join(["1" if v > pivot else "0" for v in sym])
+        cmd = PieCommand(start=f0, end=trl[len(sym)], bits=bits, preamble=trcal is not None,
+                         delimiter=delim, tari=tari, rtcal=rtcal, trcal=trcal, pw=pw, high=high, low=low,
+                         depth=depth, symbols=tuple(sym))
         return cmd, jend - i
 
 
