@@ -191,6 +191,7 @@ class Summary:
         self._epc: Dict[str, Dict[str, List[float]]] = {}
         self.n_rn16 = 0
         self.n_crc_fail = 0
+        self.n_partial = 0
         self.n_collided = 0
         self.n_commands = 0
         self._warnings: Dict[str, int] = {}
@@ -210,6 +211,9 @@ class Summary:
                 if record.rn16 is not None:
                     self.n_rn16 += 1
                 return
+            if record.crc_ok is None:
+                self.n_partial += 1          # a reply cut by the next command or the file end
+                return
             if not record.crc_ok or record.epc is None:
                 self.n_crc_fail += 1
                 return
@@ -223,7 +227,7 @@ class Summary:
 
     def text(self) -> str:
         lines = [f"gen2: {sum(len(d['phase']) for d in self._epc.values())} EPC reads of {len(self._epc)} tags, "
-                 f"{self.n_rn16} RN16, {self.n_crc_fail} failed CRC, {self.n_collided} collided"
+                 f"{self.n_rn16} RN16, {self.n_crc_fail} failed CRC, {self.n_partial} partial EPC, {self.n_collided} collided"
                  + (f", {self.n_commands} commands" if self.n_commands else "")]
         lines.append(f"{'EPC':<34}{'reads':>6}{'phase rad':>11}{'RSSI dBFS':>11}{'RSSI dBm':>10}{'SNR dB':>8}")
         for epc in sorted(self._epc):

@@ -52,15 +52,15 @@ def fit_channel(z: np.ndarray, chips: np.ndarray, ell: float) -> ChannelFit:
         raise ValueError("fit_channel needs >= 2 chips and one statistic per chip")
     cm = c.mean()
     cc = c - cm
-    den = float(np.dot(cc, cc))
+    den = float((cc * cc).sum())
     if den <= 0:
         h = 0j
         d = complex(z.mean() / ell)
     else:
-        h = complex(np.dot(cc, z) / (ell * den))
+        h = complex((cc * z).sum() / (ell * den))
         d = complex(z.mean() / ell - h * cm)
     r = z - ell * (d + h * c)
-    rv = float(np.vdot(r, r).real / max(n - 2, 1))
+    rv = float((r.real ** 2 + r.imag ** 2).sum() / max(n - 2, 1))
     return ChannelFit(h=h, d=d, residual_var=rv, n_chips=n, ell=float(ell))
 
 
@@ -147,6 +147,12 @@ def fir_fit_residual_var(x: np.ndarray, w: np.ndarray, half_taps: int) -> float:
     wp = np.concatenate((np.zeros(L), w, np.zeros(L)))
     cols = np.lib.stride_tricks.sliding_window_view(wp, n)[::-1] if L else w[None, :]
     a = np.vstack((cols, np.ones(n))).T
-    coef, *_ = np.linalg.lstsq(a, x, rcond=None)
-    r = x - a @ coef
-    return float(np.vdot(r, r).real / (n - p))
+    # normal equations with einsum (no threaded BLAS; p is at most 34)
+    g = np.einsum("ni,nj->ij", a, a)
+    rhs = np.einsum("ni,n->i", a, x)
+    try:
+        coef = np.linalg.solve(g + 1e-12 * np.trace(g) / p * np.eye(p), rhs)
+    except np.linalg.LinAlgError:
+        return float("nan")
+    r = x - np.einsum("ni,i->n", a, coef)
+    return float((r.real ** 2 + r.imag ** 2).sum() / (n - p))

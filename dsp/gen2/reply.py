@@ -177,6 +177,12 @@ class Primitive:
         return np.diff(self.value(edges))
 
 
+def _wsum(p: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``p @ w`` over the last axis without BLAS (whose thread pool thrashes on a shared,
+    loaded machine and made this 20x slower than one core)."""
+    return np.einsum("...k,k->...", p, w.astype(p.dtype, copy=False))
+
+
 def _edge_weights(chips: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """sum_k c_k (P(u_{k+1}) - P(u_k)) = sum_k w_k P(u_k): returns (edge indices, w) with w != 0."""
     c = np.asarray(chips, dtype=np.float64)
@@ -242,7 +248,7 @@ class _Frame:
             centres = centre + dt                                 # (T,)
             starts = centres[None, :] - ells[:, None] * (k / 2.0)  # (F, T)
             u = starts[:, :, None] + ells[:, None, None] * idx[None, None, :]
-            corr = self.prim.value(u) @ w
+            corr = _wsum(self.prim.value(u), w)
             s = np.abs(corr) ** 2 / ells[:, None]
             fi, ti = np.unravel_index(int(np.argmax(s)), s.shape)
             rel = rel + df[fi]
@@ -442,7 +448,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     chips = te.levels_to_chips(link.encoding, np.concatenate((pil, te.preamble_levels(link.encoding))))
     c = chips.astype(np.float64) - chips.mean()
     kt = len(c)
-    ec = float(np.dot(c, c))
+    ec = float((c * c).sum())
     idx, w = _edge_weights(c)
     ell0 = rate / (2.0 * link.blf_hz)
     step_f = min(0.02, 0.25 / kt)
@@ -460,7 +466,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     for f0 in range(0, len(blfs), chunk):
         el = ells[f0:f0 + chunk]
         u = taus[None, :, None] + el[:, None, None] * idx[None, None, :]
-        corr = prim.value(u) @ w
+        corr = _wsum(prim.value(u), w)
         stat[f0:f0 + chunk] = np.abs(corr) ** 2 / (ec * s2c * el[:, None])
     threshold = float(np.log(stat.size / pfa))
     cands = []
@@ -477,7 +483,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
         bl2 = blfs[fi] * (1.0 + dfs)
         el2 = rate / (2.0 * bl2)
         u = (taus[ti] + dts)[None, :, None] + el2[:, None, None] * idx[None, None, :]
-        s = np.abs(prim.value(u) @ w) ** 2 / (ec * s2c * el2[:, None])
+        s = np.abs(_wsum(prim.value(u), w)) ** 2 / (ec * s2c * el2[:, None])
         a, b = np.unravel_index(int(np.argmax(s)), s.shape)
         cands.append((float(s[a, b]), float(taus[ti] + dts[b]), float(bl2[a])))
     cands.sort(key=lambda t: -t[0])
