@@ -124,7 +124,7 @@ def main(argv=None):
                     ok, false = score(recs, truth, D)
                     total_ok += ok
                     total += len(truth)
-                    note = "  (PW < 1 sample)" if timing.pw * rate < 1.0 else ""
+                    note = "  (PW < 2 samples)" if timing.pw * rate < 2.0 else ""
                     print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} {false:5d}{note}")
     print(f"all cells: {total_ok}/{total}")
 

@@ -112,3 +112,15 @@ def test_no_carrier_and_pure_noise_give_nothing():
     rng = np.random.default_rng(3)
     x = (0.01 * (rng.normal(size=300000) + 1j * rng.normal(size=300000))).astype(np.complex64)
     assert run_block(x, 2e6, [65536] * 4 + [300000 - 4 * 65536]) == []
+
+
+def test_noisy_commands_at_80_percent_depth_with_long_data0_runs():
+    """12 dB per-sample carrier SNR, 80 % depth: noise glitches inside highs must not break frames."""
+    import benchmarks.gen2_commands as bench
+    rng = np.random.default_rng(21)
+    timing = PieTiming(tari_s=12.5e-6, depth=0.8, trcal_s=75e-6)
+    cmds = bench.command_mix(50, rng)
+    x, truth = bench.make_capture(cmds, 2e6, timing, 12.0, rng)
+    recs, D = bench.run_block(x, 2e6)
+    ok, false = bench.score(recs, truth, D)
+    assert ok >= 45 and false <= 2

@@ -21,8 +21,11 @@ data-0 at 80 % depth (whose mean sits far below the carrier) does not move the t
 and the result is identical for any chunking of the input. A Schmitt trigger (fall below
 ``low + 0.30 d``, rise above ``low + 0.45 d``, d = high - low, only where d >= ``min_depth``
 x high) finds low pulses; the parser groups pulses into commands from their delimiter,
-measures Tari (delimiter rise -> data-0 rise), RTcal, TRcal, PW, and decides each bit by
-comparing the symbol length with RTcal / 2 (the pivot).
+measures Tari (delimiter rise -> data-0 rise, then the mean data-0 symbol), RTcal, TRcal,
+PW, and decides each bit by comparing the symbol length with RTcal / 2 (the pivot). A frame
+is reported only when its timing is self-consistent (RTcal 2.2-3.3 Tari, data-0 within
+0.7-1.35 Tari, data-1 within 1.2-2.5 Tari, uniform PW, delimiter 5-31 us with absolute
+checks on) and it has at least 4 bits.
 """
 
 import math
@@ -39,6 +42,8 @@ DELIMITER_S = 12.5e-6
 # Kept low so that a tag reply that raises the local maximum above the carrier (seen in
 # real captures) does not lift the rise threshold over short data-0 highs.
 FALL_FRAC, RISE_FRAC, EDGE_FRAC = 0.30, 0.45, 0.42
+# the shortest Gen2 command (QueryRep) has 4 bits: shorter frames are not reported
+MIN_BITS = 4
 
 
 # =========================================================================== encoder
@@ -238,14 +243,17 @@ class PieDecoder:
     i.e. 6.25-25 us with 20 % margin); ``check_absolute``: False to accept any Tari (a file
     of unknown sample rate: pass ``rate=1`` and ``block_samples``); ``floor_frac``: a block
     counts as carrier only if its maximum exceeds this fraction of the largest block maximum
-    of the last ~25 ms (rejects noise when the carrier is off).
+    of the last ~25 ms (rejects noise when the carrier is off); ``min_pulse_s``: low pulses
+    narrower than this (1 us; Gen2 PW >= 2 us) are noise glitches and ignored (only with
+    ``check_absolute``).
     """
 
     HISTORY_BLOCKS = 256
 
     def __init__(self, rate: float, min_depth: float = 0.5, block_s: float = 100e-6,
                  tari_range_s: Tuple[float, float] = (5e-6, 30e-6), check_absolute: bool = True,
-                 block_samples: Optional[int] = None, floor_frac: float = 0.2, start_index: int = 0):
+                 block_samples: Optional[int] = None, floor_frac: float = 0.2, start_index: int = 0,
+                 min_pulse_s: Optional[float] = 1.0e-6):
         self.rate = float(rate)
         self.min_depth = float(min_depth)
         self.B = int(block_samples) if block_samples else max(4, int(round(block_s * self.rate)))
@@ -253,6 +261,10 @@ class PieDecoder:
         self.tari_lo = tari_range_s[0] * self.rate
         self.tari_hi = tari_range_s[1] * self.rate
         self.floor_frac = float(floor_frac)
+        # delimiter (12.5 us nominal) as measured on a possibly band-limited envelope
+        self.delim_lo, self.delim_hi = 0.4 * DELIMITER_S * self.rate, 2.5 * DELIMITER_S * self.rate
+        # low pulses narrower than this (samples) are noise glitches and dropped (0: keep all)
+        self.min_pulse = float(min_pulse_s) * self.rate if (min_pulse_s and check_absolute) else 0.0
         # longest wait for the data-0 / RTcal pulses after a delimiter (samples)
         self.max_head_wait = (12.5e-6 * 1.2 + 4.5 * tari_range_s[1]) * self.rate if check_absolute else 4.0 * self.B
         self.reset(start_index)
@@ -455,6 +467,8 @@ class PieDecoder:
         low = seg_mean(np.maximum(kf, kr - w), kr)
         high = seg_mean(np.maximum(prev_r, kf - w), kf)
         new = np.column_stack([tf, tr, low, high])
+        if self.min_pulse > 0:            # noise glitches: narrower than any PIE low pulse (PW >= 2 us)
+            new = new[(tr - tf) >= self.min_pulse]
         self._P = np.concatenate([self._P, new]) if self._P.size else new
 
     def _trim(self) -> None:
@@ -505,7 +519,6 @@ class PieDecoder:
         """Parse a command whose delimiter is pulse ``i`` (pure-Python floats: commands are short)."""
         n = P.shape[0]
         head = P[i:i + 4, :2].tolist()
-        gap_ref = float(P[i - 1, _TR]) if i > 0 else self._prev_rise
         if len(head) < 3:
             return None if self._closed_after(head[0][0], self.max_head_wait, final) else _NEED_MORE
         (f0, r0), (f1, r1), (f2, r2) = head[0], head[1], head[2]
@@ -521,38 +534,56 @@ class PieDecoder:
             return None
         if not (0.2 * tari <= delim <= 3.0 * tari):
             return None
+        if self.check_absolute and not (self.delim_lo <= delim <= self.delim_hi):
+            return None
+        # carrier high for >= RTcal before the delimiter (narrow noise glitches do not count)
+        wmin = 0.2 * ((r1 - f1) + (r2 - f2))
+        gi = i - 1
+        while gi >= 0 and gi >= i - 8 and P[gi, _TR] - P[gi, _TF] < wmin:
+            gi -= 1
+        gap_ref = float(P[gi, _TR]) if gi >= 0 else self._prev_rise
         if gap_ref is not None and f0 - gap_ref < rtcal:
             return None
-        # TRcal slot (Query preamble): 0.9-3.3 RTcal after RTcal (membership by fall-to-fall)
-        trcal = None
-        if len(head) < 4:
-            return None if self._closed_after(f2, 3.3 * rtcal, final) else _NEED_MORE
-        f3, r3 = head[3]
-        j = i + 3
-        ff = f3 - f2
-        if 0.9 * rtcal <= ff <= 3.3 * rtcal:
-            trcal = 0.5 * (ff + r3 - r2)
-            j += 1
-        elif ff >= 0.9 * rtcal:
-            return None
-        # data symbols: consecutive pulses less than 0.9 RTcal apart
-        if j >= n:
-            return None if self._closed_after(float(P[j - 1, _TF]), 0.9 * rtcal, final) else _NEED_MORE
+        # After RTcal: an optional TRcal (Query preamble: 0.9-3.3 RTcal, fall to fall), then data
+        # symbols while consecutive falls are < 0.9 RTcal apart. Pulses narrower than 0.4 x the
+        # head's PW are noise glitches inside a high and are skipped (not consumed).
         limit = 0.9 * rtcal
-        sym = []
-        ended = False
-        cap = min(n, j + self.MAX_PULSES)
-        lo_k, top = j - 1, min(cap, j + 40)          # convert pulses to floats in growing windows
+        lo_k = i + 2                                  # list index 0 = the RTcal pulse
+        cap = min(n, lo_k + 1 + self.MAX_PULSES)
+        top = min(cap, lo_k + 41)                     # convert pulses to floats in growing windows
         tfl = P[lo_k:top, _TF].tolist()
         trl = P[lo_k:top, _TR].tolist()
+        sym: List[float] = []
+        acc: List[int] = []
+        trcal = None
+        trcal_k = None
+        first = True
+        prev = 0
         k = 1
+        ended = False
         while True:
             while k < len(tfl):
-                ff = tfl[k] - tfl[k - 1]
+                if trl[k] - tfl[k] < wmin:
+                    k += 1
+                    continue
+                ff = tfl[k] - tfl[prev]
+                if first:
+                    first = False
+                    if ff >= limit:
+                        if ff <= 3.3 * rtcal:
+                            trcal = 0.5 * (ff + trl[k] - trl[prev])
+                            trcal_k = k
+                            prev = k
+                            k += 1
+                            continue
+                        ended = True
+                        break
                 if ff >= limit:
                     ended = True
                     break
-                sym.append(0.5 * (ff + trl[k] - trl[k - 1]))
+                sym.append(0.5 * (ff + trl[k] - trl[prev]))
+                acc.append(k)
+                prev = k
                 k += 1
             if ended or top >= cap:
                 break
@@ -560,11 +591,13 @@ class PieDecoder:
             tfl += P[top:new_top, _TF].tolist()
             trl += P[top:new_top, _TR].tolist()
             top = new_top
-        if not ended and top == n and not self._closed_after(tfl[-1], limit, final):
-            return _NEED_MORE
-        if not sym:
+        if not ended and top == n:
+            span = 3.3 * rtcal if first else limit
+            if not self._closed_after(tfl[prev], span, final):
+                return _NEED_MORE
+        if len(sym) < MIN_BITS:
             return None
-        jend = j + len(sym)
+        jend = lo_k + acc[-1] + 1
         pivot = 0.5 * rtcal
         zeros = [v for v in sym if v <= pivot]
         ones = [v for v in sym if v > pivot]
@@ -579,7 +612,8 @@ class PieDecoder:
             return None
         if ones and (min(ones) < 1.2 * tari or max(ones) > 2.5 * tari):
             return None
-        sub = P[i + 1:jend].tolist()
+        rows = [i + 1, i + 2] + ([lo_k + trcal_k] if trcal_k is not None else []) + [lo_k + a for a in acc]
+        sub = P[rows].tolist()
         widths = [r - f for f, r, _, _ in sub]
         pw = math.fsum(widths) / len(widths)
         if pw > 0.8 * tari or min(widths) < 0.4 * pw or max(widths) > 1.8 * pw:
@@ -590,7 +624,7 @@ class PieDecoder:
         low = math.fsum(lows) / len(lows) if lows else float("nan")
         depth = min(1.0, max(0.0, 1.0 - low / high)) if high > 0 else float("nan")
         bits = "".join(["1" if v > pivot else "0" for v in sym])
-        cmd = PieCommand(start=f0, end=trl[len(sym)], bits=bits, preamble=trcal is not None,
+        cmd = PieCommand(start=f0, end=trl[acc[-1]], bits=bits, preamble=trcal is not None,
                          delimiter=delim, tari=tari, rtcal=rtcal, trcal=trcal, pw=pw, high=high, low=low,
                          depth=depth, symbols=tuple(sym))
         return cmd, jend - i
