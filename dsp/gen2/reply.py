@@ -309,15 +309,16 @@ def _noise_estimates(noise: Optional[np.ndarray], ell0: float) -> Tuple[float, f
     """(per-sample noise variance, chip-integral variance per sample of chip length).
 
     The second is ``kappa * sigma^2`` where ``kappa`` is the noise colouring factor measured
-    from block sums of one chip length; kappa is taken as 1 unless it differs from 1 by more
-    than 1.5 dB (white noise, the estimate's own scatter), e.g. for pre-filtered captures.
+    from block sums of one chip length, when the record holds at least 100 chips; kappa is
+    taken as 1 unless it differs from 1 by more than 1.5 dB (the estimate's own scatter for
+    white noise), e.g. for pre-filtered captures.
     """
     if noise is None or len(noise) < 16:
         return float("nan"), float("nan")
     s2 = robust_noise_var(noise)
     bs = block_sum_noise_var(noise, ell0)
     kappa = 1.0
-    if np.isfinite(bs) and s2 > 0 and len(noise) >= 12 * ell0:
+    if np.isfinite(bs) and s2 > 0 and len(noise) >= 100 * ell0:
         k = bs / (ell0 * s2)
         if abs(10 * np.log10(max(k, 1e-12))) > 1.5:
             kappa = k
