@@ -83,6 +83,7 @@ class Gen2SimConfig:
     linewidth_hz: float = 0.0
     t2_tpri: float = 10.0      # reader turnaround after a reply, in Tpri
     idle_s: float = 400e-6     # gap after a slot without reply before the next command
+    round_gap_s: float = 0.0   # carrier-only time after each inventory round
     lead_s: float = 300e-6     # carrier-on time before the first command
     tail_s: float = 300e-6
 
@@ -154,7 +155,9 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
                         "collided": collided, "encoding": enc, "trext": cfg.trext})
         return t_start + len(chips) / (2.0 * blf)
 
-    for _ in range(n_rounds):
+    for k in range(n_rounds):
+        if k:
+            t += cfg.round_gap_s
         slots = rng.integers(0, 2 ** cfg.q, len(tags))
         for slot in range(2 ** cfg.q):
             cmd = Query(dr=cfg.dr, m=cfg.m, trext=cfg.trext, q=cfg.q) if slot == 0 else QueryRep()

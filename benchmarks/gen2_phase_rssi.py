@@ -1,0 +1,78 @@
+"""Per-read phase and RSSI accuracy of the Gen2 reply decoder against the Cramer-Rao bound.
+
+Trials as in gen2_sensitivity.py (2 MS/s, BLF 40 kHz +-4 %, T1 250 us +-10 %, random channel
+phase, residual DC of half the channel, nothing known in advance). For every decoded read
+(valid frames only) the phase error arg(h_est / h) and the RSSI error (dBFS) are collected.
+CRB on the phase variance: 1 / (2 N SNR), N = samples spanned by the frame (pilot, preamble,
+data, dummy), SNR = |h|^2 / sigma^2 per sample.
+
+    python benchmarks/gen2_phase_rssi.py           # 200 reads per point
+    python benchmarks/gen2_phase_rssi.py --quick   # 50
+"""
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from dsp.gen2 import tag_encoding as te  # noqa: E402
+from dsp.gen2.reply import LinkParams, decode_reply  # noqa: E402
+from drivers.simulator.gen2_capture import TagModel, reply_window  # noqa: E402
+
+RATE = 2e6
+BLF = 40e3
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--trials", type=int, default=None)
+    p.add_argument("--ebn0", default="8,10,14,20")
+    p.add_argument("--encodings", default="FM0,M4")
+    p.add_argument("--seed", type=int, default=3)
+    a = p.parse_args(argv)
+    n = a.trials or (50 if a.quick else 200)
+    rng = np.random.default_rng(a.seed)
+    print(f"Gen2 phase / RSSI accuracy, {n} trials per point, 2 MS/s, BLF 40 kHz +-4 %")
+    print(f"{'enc':<4}{'frame':>6}{'Eb/N0':>6}{'reads':>6}{'phase std':>10}{'CRB std':>9}{'ratio':>7}"
+          f"{'RSSI bias dB':>13}{'RSSI std dB':>12}{'SNR est err dB':>15}")
+    for enc in a.encodings.split(","):
+        for kind in ("rn16", "epc"):
+            for e in [float(v) for v in a.ebn0.split(",")]:
+                errs, drs, dsnr, crbs = [], [], [], []
+                for _ in range(n):
+                    if kind == "epc":
+                        epc = "".join(format(int(v), "04X") for v in rng.integers(0, 1 << 16, 6))
+                        bits = TagModel(epc=epc).epc_reply_bits()
+                    else:
+                        bits = rng.integers(0, 2, 16).astype(np.uint8)
+                    blf = BLF * (1 + rng.uniform(-0.04, 0.04))
+                    h = 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi))
+                    x, truth = reply_window(RATE, enc, bits, h, e, blf, 250e-6 * (1 + rng.uniform(-0.1, 0.1)),
+                                            rng, dc=0.5 * h)
+                    r = decode_reply(x, RATE, LinkParams(enc, False, BLF), kind=kind)
+                    if not r.valid:
+                        continue
+                    errs.append(np.angle(r.h / h))
+                    drs.append(r.rssi_dbfs - 10 * np.log10(abs(h) ** 2))
+                    snr = abs(h) ** 2 / truth["sigma"] ** 2
+                    dsnr.append(r.snr_db - 10 * np.log10(snr))
+                    crbs.append(1.0 / (2 * truth["n_samples_reply"] * snr))
+                if not errs:
+                    print(f"{enc:<4}{kind:>6}{e:>6.0f}{0:>6}")
+                    continue
+                sd = float(np.std(errs))
+                crb = float(np.sqrt(np.mean(crbs)))
+                print(f"{enc:<4}{kind:>6}{e:>6.0f}{len(errs):>6}{sd:>10.4f}{crb:>9.4f}{sd / crb:>7.2f}"
+                      f"{np.mean(drs):>13.3f}{np.std(drs):>12.3f}{np.mean(dsnr):>15.2f}")
+                sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
