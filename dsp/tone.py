@@ -293,3 +293,41 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     return SubcarrierEstimate(f_est, std, float(10 * np.log10(max(snr_f, 1e-30))),
                               float(10 * np.log10(max(power, 1e-300))), detected, tuple(used),
                               float((up + lo) * df / 2))
+
+
+# --------------------------------------------------------------------------- carrier phase
+
+
+def remove_carrier_phase(x: np.ndarray, block: int, min_block_snr_db: float = 20.0) -> Tuple[np.ndarray, bool]:
+    """Strip a strong DC carrier's phase noise from ``x`` (in place), block by block.
+
+    ``x`` has its carrier at (or within a few Hz of) DC. Each run of ``block`` samples is
+    multiplied by the conjugate unit phasor of its own mean (the last partial run uses the
+    previous block's), so sidebands riding on the carrier lose the carrier's phase noise and
+    residual frequency error (up to about ``rate / (2 block)``). The boxcar mean passes
+    subcarriers at ``f`` with gain ``|sinc(f block / rate)|``, small for f >> rate / block.
+
+    Applied only when the carrier's power in a block mean is at least ``min_block_snr_db``
+    above the rest's contribution (``(mean|x|^2 - P_c) / block``), so the phase estimates are
+    good (error ~ 1 / sqrt(2 SNR) rad) and a capture with no strong carrier is left alone
+    (derotating noise by its own phase would fabricate a DC line). Returns (x, applied).
+    """
+    n = len(x)
+    nb = n // block
+    if nb < 2:
+        return x, False
+    body = x[:nb * block].reshape(nb, block)
+    means = body.sum(axis=1) / np.float32(block)     # (no BLAS: its threading costs here)
+    pc = float(np.einsum("i,i->", means.view(np.float32), means.view(np.float32))) / nb
+    xf = x.view(np.float32)
+    ptot = float(np.einsum("i,i->", xf, xf)) / n
+    rest = max(ptot - pc, 1e-30) / block
+    if pc < rest * 10 ** (min_block_snr_db / 10):
+        return x, False
+    mag = np.abs(means)
+    mag[mag == 0] = 1.0
+    u = np.conj(means / mag).astype(np.complex64)
+    body *= u[:, None]
+    if nb * block < n:
+        x[nb * block:] *= u[-1]
+    return x, True

@@ -126,8 +126,10 @@ def test_chunking_does_not_change_records(bi):
         da, db = ra.to_dict(), rb.to_dict()
         for k in ("frequency_hz", "capacitance_pf", "ceff_pf"):
             assert da["fields"].pop(k) == pytest.approx(db["fields"].pop(k), rel=1e-10, abs=1e-6)
-        for k in ("subcarrier_hz", "cfo_hz", "rssi_dbfs", "snr_db", "value"):
+        for k in ("subcarrier_hz", "cfo_hz", "value"):
             assert da.pop(k) == pytest.approx(db.pop(k), rel=1e-9, abs=1e-4)
+        for k in ("rssi_dbfs", "snr_db"):   # medians of noise bins: a little more sensitive
+            assert da.pop(k) == pytest.approx(db.pop(k), abs=2e-3)
         assert da == db
 
 
@@ -231,3 +233,23 @@ def test_summary_aggregates_per_tag(mono):
     fa = np.mean([w["frequency_hz"] for w in tr["tags"][0]["windows"]])
     line = [l for l in txt.splitlines() if l.startswith("a ")][0]
     assert abs(float(line.split()[3]) - fa) < 0.3 and "%VWC" in line
+
+
+def test_carrier_phase_noise_is_stripped():
+    sc = scene("bistatic", carrier_linewidth_hz=50.0, duration_s=0.75)
+    x = np.concatenate(list(generate(sc)))
+    dep, tr = deployment_for(sc)
+    recs = run_block(x, dep.tags, "auto")
+    assert len(check_against_truth(recs, tr, max_f_err=0.6)) == 6
+    # without the stripping, the 50 Hz carrier linewidth smears the lines: errors of Hz
+    from dataclasses import replace
+    fg = Flowgraph(ArraySource(x, RATE))
+    blk = AnalogSensorBlock(dep.tags, replace(ANALOG_555, window_s=0.25), "auto", strip_phase=False)
+    col = Collector()
+    fg.connect(fg.SOURCE, blk)
+    fg.connect(blk, col)
+    fg.run()
+    T = {t["tag_id"]: t for t in tr["tags"]}
+    errs = [abs(r.field("frequency_hz") - T[r.tag_id]["windows"][r.seq]["frequency_hz"])
+            for r in col.items if r.TYPE == "sensor" and r.field("detected")]
+    assert max(errs) > 1.0

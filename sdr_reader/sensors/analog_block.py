@@ -7,8 +7,9 @@ Pipeline per stream (single block, no threads):
    (``"monostatic"``), tracks its drift and shifts it to DC with a phase-continuous NCO. Its
    output sample k is input sample k, so absolute indices are kept by counting.
 2. **Windows** of ``window_s`` (default 0.5 s) on a grid starting at the stream's first
-   sample (restarted after a gap: a window never spans lost samples). The window's mean (the
-   carrier now at DC) is removed and the window is FFT'd once for all tags.
+   sample (restarted after a gap: a window never spans lost samples). A strong carrier's
+   phase noise is stripped block by block (the carrier is its own reference), and the
+   window is FFT'd once for all tags.
 3. **Per tag** (:func:`dsp.tone.estimate_subcarrier`): the line pairs ``+-k F`` (odd k from
    the profile's ``harmonics``, minus the harmonics whose search interval would overlap another
    tag's lines or Nyquist) give F with the residual CFO cancelled; the decoder turns F into
@@ -32,7 +33,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from dsp.carrier import STATUS_NO_CARRIER, STATUS_OK, STATUS_OUT_OF_RANGE, STATUS_PENDING, CarrierTracker
-from dsp.tone import band_noise, estimate_subcarrier, spectrum
+from dsp.tone import band_noise, estimate_subcarrier, remove_carrier_phase, spectrum
 
 from ..records import Record, WarningRecord
 from ..runtime import Block, Chunk, Messages, Stream
@@ -85,14 +86,16 @@ class AnalogSensorBlock(Block):
     receiver settings; ``geometry``: "auto" (acquire the carrier anywhere in the search range;
     right for both geometries), "monostatic" (carrier taken at DC, no acquisition) or
     "bistatic" (like auto). ``temperature_c``: optional temperature for calibrations that
-    have a temperature term.
+    have a temperature term. ``strip_phase``: remove a strong carrier's phase noise from each
+    window before the FFT (:func:`dsp.tone.remove_carrier_phase`, blocks of ``10 rate / f_low``
+    samples with ``f_low`` the lowest tag band edge).
     """
 
     inputs = {"in": Stream(np.complex64)}
     outputs = {"out": Messages(Record)}
 
     def __init__(self, tags: Sequence[TagSpec], profile: AnalogProfile = ANALOG_555, geometry: str = "auto",
-                 temperature_c: Optional[float] = None):
+                 temperature_c: Optional[float] = None, strip_phase: bool = True):
         super().__init__()
         if geometry not in GEOMETRIES:
             raise ValueError(f"geometry must be one of {GEOMETRIES} (got {geometry!r})")
@@ -102,6 +105,7 @@ class AnalogSensorBlock(Block):
         self.profile = profile
         self.geometry = geometry
         self.temperature_c = temperature_c
+        self.strip_phase = bool(strip_phase)
         self.rate: Optional[float] = None
         self.windows_done = 0
         self.warnings = 0
@@ -115,6 +119,11 @@ class AnalogSensorBlock(Block):
         self.tracker = CarrierTracker(self.rate, mode=mode, search_hz=self.profile.cfo_search_hz,
                                       min_snr_db=self.profile.carrier_min_snr_db)
         self._buf = np.empty(self.window, dtype=np.complex64)
+        self._carrier_zone_hz = 0.5 * min(t.occupied[0] for t in self.tags)
+        # carrier phase-noise stripping: blocks short enough to follow the phase noise, long
+        # enough that the lowest tag band sits beyond the boxcar's 10th null
+        lowest = min(t.occupied[0] for t in self.tags)
+        self.phase_block = int(self.rate * 10.0 / lowest) if self.strip_phase else 0
         self.reset()
         return {}
 
@@ -206,6 +215,8 @@ class AnalogSensorBlock(Block):
         seq = self._seq
         self._seq += 1
         n = len(buf)
+        if self.phase_block:
+            remove_carrier_phase(buf, self.phase_block)   # strong carrier only; in place
         X = spectrum(buf, overwrite=True)  # carrier at DC (bin 0); buf is refilled afterwards
         # the carrier must be there (the tracker holds its frequency through fades and takes
         # monostatic on trust) and be clearly stronger than any tag line: a "carrier" no
@@ -218,7 +229,9 @@ class AnalogSensorBlock(Block):
         if carrier_ok and (self._checked % PLAUSIBILITY_EVERY == 0 or self._warned is not None):
             # an O(N) look at the whole spectrum: on the first window after (re)acquisition and
             # then every PLAUSIBILITY_EVERY windows (a lost carrier is caught by the SNR test)
-            p = np.abs(X[3:n - 2])
+            # (outside the carrier's own neighbourhood: its phase-noise skirt is no other line)
+            ex = max(3, int(self._carrier_zone_hz * n / self.rate))
+            p = np.abs(X[ex:n - ex + 1])
             strongest_other = float(np.max(p)) ** 2 if len(p) else 0.0
             carrier_ok = strongest_other * 10 ** (CARRIER_MARGIN_DB / 10) <= carrier_p
         self._checked += 1
