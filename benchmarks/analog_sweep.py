@@ -49,10 +49,11 @@ def main():
     ap.add_argument("--noise-dbfs", type=float, default=-40.0)
     ap.add_argument("--jitter", type=float, default=0.02, help="tag clock linewidth, Hz")
     ap.add_argument("--seeds", type=int, default=2, help="captures per sweep point")
+    ap.add_argument("--carrier-linewidth", type=float, default=0.0, help="carrier phase-noise linewidth, Hz")
     a = ap.parse_args()
     sweep = (5.5, 10, 22, 47, 100, 150, 220, 330, 455)
     print(f"{a.geometry}, {a.rate:g} S/s, {a.duration:g} s per capture x {a.seeds}, line {a.line_dbfs} dBFS, "
-          f"noise {a.noise_dbfs} dBFS/sample, jitter {a.jitter} Hz")
+          f"noise {a.noise_dbfs} dBFS/sample, jitter {a.jitter} Hz, carrier linewidth {a.carrier_linewidth} Hz")
     print(f"{'C pF':>7}{'F Hz':>11}{'windows':>8}{'F RMSE Hz':>11}{'C RMSE pF':>11}{'C RMSE %':>9}"
           f"{'value RMSE':>11}{'SNR dB':>8}")
     for c in sweep:
@@ -60,7 +61,8 @@ def main():
         for seed in range(a.seeds):
             tag = AnalogTagSim("t", c, line_dbfs=a.line_dbfs, jitter_hz=a.jitter)
             sc = AnalogScene([tag], rate=a.rate, duration_s=a.duration, geometry=a.geometry, cfo_hz=23456.7,
-                             drift_hz_per_s=20.0, noise_dbfs=a.noise_dbfs, seed=100 + seed)
+                             drift_hz_per_s=20.0, noise_dbfs=a.noise_dbfs, seed=100 + seed,
+                             carrier_linewidth_hz=a.carrier_linewidth)
             tr = truth(sc)
             f0 = tr["tags"][0]["windows"][0]["frequency_hz"]
             dep = parse_deployment({"tag": [{"id": "t", "protocol": "analog", "center_hz": round(f0),
