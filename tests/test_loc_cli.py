@@ -170,3 +170,36 @@ def test_plot_option(sim, tmp_path):
     assert cli.main(["localize", p, "--search", BOX, "--out", str(tmp_path / "e.jsonl"), "--method", "hologram",
                      "--truth", truth, "--plot", str(png), "-q"]) == 0
     assert png.stat().st_size > 5000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_poses_file_and_llrp_import_via_cli(sim, tmp_path):
+    d, p, truth, sc = sim
+    epc = sc.reads.epcs()[0]
+    tr = sc.reads.for_epc(epc)
+    # reads without positions + a pose file sampled every 10th read (linear motion: exact)
+    rows = [{"epc": epc, "phase_rad": float(ph), "freq_hz": 866.9e6, "antenna": "1", "time_s": float(t)}
+            for ph, t in zip(tr.phase_rad, tr.time_s)]
+    q = tmp_path / "nopos.jsonl"
+    q.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    pose = tmp_path / "pose.csv"
+    o = np.argsort(tr.time_s)
+    pose.write_text("time,x,y,z\n" + "\n".join("%.9f,%.9f,0,0" % (tr.time_s[i], tr.xyz[i, 0]) for i in o[::10])
+                    + "\n%.9f,%.9f,0,0\n" % (tr.time_s[o[-1]], tr.xyz[o[-1], 0]))
+    out = str(tmp_path / "e.jsonl")
+    tfile = tmp_path / "t.csv"
+    tfile.write_text("epc,x,y,z\n%s,%f,%f,%f\n" % ((epc,) + tuple(sc.truth[epc])))
+    assert cli.main(["localize", str(q), "--poses", str(pose), "--search", BOX, "--out", out, "-q",
+                     "--truth", str(tfile)]) == 0
+    (r,) = _rows(out)
+    assert r["error_m"] < 0.03  # positions interpolated between pose samples (read jitter 2 mm)
+    # the same reads as an LLRP CSV (12-bit phase, channel index, fixed antenna would be a
+    # single point, so use a pose file joined on the microsecond timestamp)
+    llrp = tmp_path / "r.csv"
+    llrp.write_text("EPC-96,AntennaID,ChannelIndex,ImpinjRFPhaseAngle,LastSeenTimestampUTC\n" + "\n".join(
+        "%s,1,3,%d,%d" % (epc, int(round(ph * 4096 / (2 * math.pi))) % 4096, int(round(t * 1e6)))
+        for ph, t in zip(tr.phase_rad, tr.time_s)) + "\n")
+    assert cli.main(["localize", str(llrp), "--format", "llrp", "--hop-table", "865.7,866.3,866.9,867.5",
+                     "--poses", str(pose), "--search", BOX, "--out", out, "-q", "--truth", str(tfile)]) == 0
+    (r,) = _rows(out)
+    assert r["error_m"] < 0.03
+    assert cli.main(["localize", str(llrp), "--format", "llrp", "--search", BOX, "--out", out]) == 2

@@ -58,6 +58,8 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-reads", type=int, default=None, help="fewer reads -> no estimate (default 5)")
     p.add_argument("--particles", type=int, default=None, help="RDPF particles (default 1e5 rdpf1, 1e4 rdpf2)")
     p.add_argument("--sigma-m", type=float, default=None, help="RDPF kernel sigma in metres (default 0.1 lambda)")
+    p.add_argument("--multipath", choices=("light", "strong"), default=None,
+                   help="RDPF sigma per environment (seed): light 0.1 lambda, strong 1 lambda")
     p.add_argument("--phase-sigma", type=float, default=None, help="phase noise for ML, rad (default 0.1)")
     p.add_argument("--no-refine", action="store_true", default=None, help="RDPF: skip the ML refinement")
     p.add_argument("--wall", metavar="X,Y,Z,NX,NY,NZ", action="append", default=None,
@@ -123,6 +125,9 @@ def run(args, ui) -> int:
         reads = cal.apply(reads)
         calibrated = cal.relative_known
         known_offsets = set(cal.tags) if calibrated else set()
+    if args.multipath and args.sigma_m is None:
+        lam = float(np.median(reads.wavelength_m))
+        args.sigma_m = (0.1 if args.multipath == "light" else 1.0) * lam
     walls = _parse_walls(args.wall)
     if args.method == "ml-wall" and not walls:
         raise InputError("localize: --method ml-wall needs at least one --wall X,Y,Z,NX,NY,NZ")
