@@ -101,3 +101,20 @@ def test_impairments():
     amb = scene.impair_phase(np.full(4000, 1.0), rng, sigma_rad=0.0, pi_ambiguity_frac=0.25)
     frac = np.mean(np.abs(amb - (1.0 + np.pi)) < 1e-9)
     assert 0.2 < frac < 0.3
+
+
+def test_bistatic_and_rician_simulation():
+    rng = np.random.default_rng(0)
+    rx = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    tx = np.array([0.5, -0.2, 0.0])
+    tag = np.array([0.3, 1.0, 0.2])
+    r = scene.simulate_bistatic(tx, rx, ["a", "b"], tag, "T", rng, sigma_rad=0.0, theta_rx={"b": 0.5})
+    d = np.linalg.norm(tx - tag) + np.linalg.norm(rx - tag, axis=1)
+    want = np.mod(2 * np.pi * d / LAM + np.array([0.0, 0.5]), 2 * np.pi)
+    np.testing.assert_allclose(r.phase_rad, want, atol=1e-9)
+    path = scene.line_path([0, 0, 0], [2, 0, 0], 400)
+    ric = scene.simulate_monostatic(path, ["1"] * 400, tag, "T", rng, sigma_rad=0.0, rician_k_db=6.0)
+    clean = scene.simulate_monostatic(path, ["1"] * 400, tag, "T", rng, sigma_rad=0.0)
+    spread = np.std(np.angle(np.exp(1j * (ric.phase_rad - clean.phase_rad))))
+    # K = 6 dB: phase spread ~ sqrt(1 / (2K)) ~ 0.35 rad
+    assert 0.25 < spread < 0.5

@@ -203,11 +203,14 @@ def simulate_monostatic(path_xyz: np.ndarray, antenna_ids: Sequence[str], tag_xy
                         theta_tag: float = 0.0, channel_offsets: Optional[Dict[float, float]] = None,
                         time_s: Optional[np.ndarray] = None, walls: Sequence[Wall] = (), order: int = 1,
                         scatterers=None, scatterer_gains=None, sigma_rad: float = 0.1, outlier_frac: float = 0.0,
-                        pi_ambiguity_frac: float = 0.0, quantize_bits: Optional[int] = None) -> Reads:
+                        pi_ambiguity_frac: float = 0.0, quantize_bits: Optional[int] = None,
+                        rician_k_db: Optional[float] = None) -> Reads:
     """Reads of one tag at ``tag_xyz`` from monostatic antennas at ``path_xyz`` (n, 3).
 
     ``antenna_ids``: id per read; ``freq_hz``: scalar or per read; ``theta_ant``: offset per
-    antenna id; ``channel_offsets``: offset per carrier (hopping). Returns "+" phases.
+    antenna id; ``channel_offsets``: offset per carrier (hopping); ``rician_k_db``: add a
+    diffuse complex Gaussian component of power |h|^2 / K to each read's channel (Rician
+    fading, independent per read). Returns "+" phases.
     """
     path_xyz = np.asarray(path_xyz, dtype=np.float64)
     n = len(path_xyz)
@@ -215,6 +218,9 @@ def simulate_monostatic(path_xyz: np.ndarray, antenna_ids: Sequence[str], tag_xy
     ant = np.asarray(antenna_ids, dtype=object)
     h = monostatic_channel(path_xyz, tag_xyz, freq, walls=walls, order=order,
                            scatterers=scatterers, scatterer_gains=scatterer_gains)
+    if rician_k_db is not None:
+        s = np.abs(h) * math.sqrt(0.5 / 10 ** (rician_k_db / 10.0))
+        h = h + s * (rng.normal(size=n) + 1j * rng.normal(size=n))
     phi = channel_phase_plus(h) + theta_tag
     if theta_ant:
         phi = phi + np.array([theta_ant.get(a, 0.0) for a in ant])
@@ -224,6 +230,25 @@ def simulate_monostatic(path_xyz: np.ndarray, antenna_ids: Sequence[str], tag_xy
     chans = {f: i for i, f in enumerate(sorted(set(freq.tolist())))}
     return Reads(np.full(n, epc, dtype=object), phi, freq, ant, path_xyz,
                  time_s, np.array([chans[f] for f in freq.tolist()]), None)
+
+
+def simulate_bistatic(tx_xyz, rx_xyz: np.ndarray, rx_ids: Sequence[str], tag_xyz, epc: str,
+                      rng: np.random.Generator, freq_hz=DEFAULT_FREQ_HZ, theta_rx: Optional[Dict[str, float]] = None,
+                      theta_tag: float = 0.0, walls: Sequence[Wall] = (), sigma_rad: float = 0.1,
+                      quantize_bits: Optional[int] = None) -> Reads:
+    """Bistatic reads: carrier from ``tx_xyz`` (3,), received at ``rx_xyz`` (n, 3); phase
+    2 pi (d_tx,tag + d_tag,rx) / lambda + theta_rx + theta_tag (+ wall images) + noise, "+"
+    convention. ``Reads.xyz`` holds the receive antenna; the transmitter is not stored."""
+    rx_xyz = np.atleast_2d(np.asarray(rx_xyz, dtype=np.float64))
+    n = len(rx_xyz)
+    freq = np.broadcast_to(np.asarray(freq_hz, dtype=np.float64), (n,)).copy()
+    ids = np.asarray(rx_ids, dtype=object)
+    tx = np.broadcast_to(np.asarray(tx_xyz, dtype=np.float64), (n, 3))
+    phi = channel_phase_plus(bistatic_channel(tx, rx_xyz, tag_xyz, freq, walls=walls)) + theta_tag
+    if theta_rx:
+        phi = phi + np.array([theta_rx.get(a, 0.0) for a in ids])
+    phi = impair_phase(phi, rng, sigma_rad, quantize_bits=quantize_bits)
+    return Reads(np.full(n, epc, dtype=object), phi, freq, ids, rx_xyz)
 
 
 def los_line_2d(seed: int = 0, n_tags: int = 20, n_reads: int = 300, sigma_rad: float = 0.1,
