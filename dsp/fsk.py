@@ -1,31 +1,34 @@
 """FSK sensor-tag demodulation: channelizer, packet detection, timing/clock recovery, decoding.
 
-Signal model (complex baseband, carrier already shifted to DC, see :mod:`dsp.carrier`)::
+Signal model (complex baseband around the carrier)::
 
-    r(t) = a u s(x(t)) + noise,      s = +-1 square wave (dsp/squarewave.py),
+    r(t) = (C + a u s(x(t))) exp(j theta_c(t)) + noise,   s = +-1 square wave (dsp/squarewave.py),
     x(t) = x0 + 2 pi integral f_b(t) dt,  f_b = F0 (bit 0) or F1 (bit 1), times (1 + eps)
 
-``u`` is the carrier/channel phase, ``eps`` the tag's clock error (subcarriers and bit
-rate scale together: F (1 + eps), bit period T / (1 + eps)). The tag's lines sit at
-``k F (1 + eps)`` for odd signed ``k`` (``k = -1`` is the lower sideband).
+``theta_c`` is the carrier's phase (CFO, drift, phase noise), ``u`` the tag channel's
+phase, ``eps`` the tag's clock error (subcarriers and bit rate scale together: F (1 + eps),
+bit period T / (1 + eps)). The tag's lines sit at ``k F (1 + eps)`` from the carrier for
+odd signed ``k`` (``k = -1`` is the lower sideband).
 
 Receiver (:class:`FskReceiver`):
 
 1. :class:`Channelizer` -- an overlap-save FFT filter bank extracts one narrow channel per
-   used line (tone x k) and decimates by ``D`` in the same step (zero-phase: channel sample
-   ``m`` is input sample ``m D``); cost ~ one FFT per hop at the input rate.
+   used line (tone x k) and one at the carrier, decimating by ``D`` in the same step
+   (zero-phase: channel sample ``m`` is input sample ``m D``); cost ~ one FFT per hop at the
+   input rate. The carrier channel's smoothed phasor is the phase reference of the lines.
 2. Detection (per tag) -- bit-smoothed tone-energy difference of the fundamental lines of
    both sidebands, correlated with the preamble+sync pattern at a few clock-error
    hypotheses, scaled by a robust noise estimate; peaks above ``threshold`` (sigmas) with
-   non-maximum suppression over a header length are candidates.
-3. Decoding (:func:`decode_packet`) -- clock error from the line spectra over the header
-   mapped onto a common eps axis, then a joint (eps, timing) refinement on the known header
-   bits; per-bit correlators on every line with fractional bit edges (interpolated cumulative
-   sums); the two sidebands combined coherently with the packet's carrier phase (estimated
-   from the products of the two sidebands, sliding over the packet); harmonics added in a
-   GLRT over the subcarrier phase; when every tone has an integer number of cycles per bit
-   (``fsk-v1``) the subcarrier phase is also tracked (decision-directed, sliding window),
-   which makes the detector coherent. CRC check; collision flags.
+   non-maximum suppression over a header length are candidates (start, eps hypothesis).
+3. Decoding (:func:`decode_packet`) -- the clock error from the header's lines gated by the
+   known header tones, the two tones of each line order added coherently (phase-continuous
+   keying), on a fine eps grid around the hypothesis (:func:`estimate_clock_offset`; no
+   keying sidelobes, unlike a plain line spectrum); the timing from the header's coherent
+   metric; then both again over the whole packet with the decided bits. Decisions: per-bit
+   correlators on every line with fractional bit edges (interpolated cumulative sums);
+   when every tone has an integer number of cycles per bit (``fsk-v1``) the lines are
+   combined coherently with decision-directed amplitude estimates (sliding window), else
+   their energies add. CRC check; collision flags.
 
 Indices: channel indices count from the receiver's first input sample (index 0);
 :class:`PacketResult.sample` is an input-rate index in the same count. Frequencies in Hz.
@@ -42,6 +45,7 @@ from scipy.signal import firwin
 from .crc import bits_to_int, crc16_ccitt_false, int_to_bits
 
 CRC_KINDS = ("crc16_ccitt_false", "none")
+CARRIER = (-1, 0)   # key of the carrier reference channel in a receiver's channel map
 
 
 # --------------------------------------------------------------------------- packet format
@@ -206,11 +210,24 @@ class Channelizer:
         self.bins = np.array([int(round(c * N / self.rate)) % N for c in centres_hz], dtype=np.int64)
         self.centres = np.array([((b + N // 2) % N - N // 2) * self.rate / N for b in self.bins])
         M = N // D
-        q = np.concatenate([np.arange(0, M // 2), np.arange(-M // 2, 0)])
-        self._idx = (self.bins[:, None] + q[None, :]) % N          # (C, M)
-        self._H = (H[q % N] / D).astype(np.float32)                # same low-pass for every channel
+        self._q = np.concatenate([np.arange(0, M // 2), np.arange(-M // 2, 0)])
+        self._H = (H[self._q % N] / D).astype(np.float32)          # same low-pass for every channel
+        self._set_bins(self.bins)
         self._valid = slice(K // D, (K + self.L) // D)
         self.reset()
+
+    def _set_bins(self, bins: np.ndarray) -> None:
+        N = self.N
+        self.bins = np.asarray(bins, dtype=np.int64) % N
+        self.centres = np.array([((b + N // 2) % N - N // 2) * self.rate / N for b in self.bins])
+        self._idx = (self.bins[:, None] + self._q[None, :]) % N     # (C, M)
+
+    def shift(self, delta_bins: int) -> None:
+        """Move every channel by ``delta_bins`` FFT bins (``rate / N`` Hz each) from the next
+        block on (e.g. to follow a drifting carrier); outputs stay indexed and mixed exactly
+        by the formula of the class docstring with the new ``centres``."""
+        if delta_bins:
+            self._set_bins(self.bins + int(delta_bins))
 
     @property
     def n_channels(self) -> int:
@@ -260,12 +277,14 @@ class Channelizer:
 class LineSet:
     """Channel signals of one tag around one packet: ``data[(tone, k)]`` complex arrays at
     ``fc`` (samples/s), all starting at channel index ``start`` and mixed by ``centres[(tone, k)]``
-    Hz referenced to that start (i.e. ``data[l][m] ~ r(start + m) exp(-j 2 pi centre m / fc)``)."""
+    Hz referenced to that start (i.e. ``data[l][m] ~ r(start + m) exp(-j 2 pi centre m / fc)``).
+    ``carrier_hz``: the carrier offset measured over this span (Hz, NaN when unknown)."""
 
     data: Dict[Tuple[int, int], np.ndarray]
     centres: Dict[Tuple[int, int], float]
     fc: float
     start: int
+    carrier_hz: float = float("nan")
 
 
 @dataclass
@@ -278,7 +297,8 @@ class PacketResult:
     tag modulation amplitude ``a`` (full-scale units); ``snr_db``: per-bit SNR of the combined
     fundamental lines (~ Eb/N0 of the fundamentals); ``header_errors``: wrong header bits;
     ``collided``: an overlapping packet on the same pair or a second signal inside this one;
-    ``interference``: the collision metric; ``tag_key``: which configured pair.
+    ``interference``: the collision metric; ``tag_key``: which configured pair; ``carrier_hz``:
+    carrier offset measured over the packet (Hz; NaN without a carrier reference).
     """
 
     tag_key: int
@@ -296,137 +316,18 @@ class PacketResult:
     coherent: bool = False
     detection_sigma: float = 0.0
     inverted: bool = False
+    carrier_hz: float = float("nan")
 
 
 def _bit_sums(cs: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """Sums of a signal between fractional ``edges`` (sample units) from its cumulative sum
     ``cs`` (cs[i] = sum of samples < i, length n+1), by linear interpolation; edge ``e`` is a
-    time in sample units (sample j sits at time j)."""
-    e = np.clip(np.asarray(edges) + 0.5, 0, len(cs) - 1.000001)  # sample j covers [j - 1/2, j + 1/2)
+    time in sample units (sample j sits at time j, covering [j - 1/2, j + 1/2))."""
+    e = np.clip(np.asarray(edges) + 0.5, 0, len(cs) - 1.000001)
     i = np.floor(e).astype(np.int64)
-    f = (e - i).astype(np.float32)
+    f = e - i
     v = cs[i] * (1 - f) + cs[i + 1] * f
     return v[..., 1:] - v[..., :-1]
-
-
-class _Demod:
-    """Per-line demodulation and bit integration for one packet segment."""
-
-    def __init__(self, ls: LineSet, cfg: FskConfig, lines: Sequence[Tuple[int, int]]):
-        self.ls, self.cfg, self.lines = ls, cfg, list(lines)
-        self.fc = ls.fc
-        self.nb = ls.fc / cfg.bit_rate
-        self.m = np.arange(len(next(iter(ls.data.values()))), dtype=np.float64)
-        self.m32 = self.m.astype(np.float32)
-
-    def line_freq(self, line, eps) -> float:
-        tone, k = line
-        return k * self.cfg.tones[tone] * (1 + eps)
-
-    def cumsums(self, eps: float, lines=None) -> Dict[Tuple[int, int], np.ndarray]:
-        out = {}
-        for l in (self.lines if lines is None else lines):
-            d = self.line_freq(l, eps) - self.ls.centres[l]
-            ph = np.exp(np.complex64(-2j * np.pi * d / self.fc) * self.m32)
-            cs = np.zeros(len(self.m) + 1, dtype=np.complex64)
-            np.cumsum(self.ls.data[l] * ph, out=cs[1:])
-            out[l] = cs
-        return out
-
-    def edges(self, eps: float, tau, nbits: int) -> np.ndarray:
-        tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
-        return tau[:, None] + np.arange(nbits + 1)[None, :] * (self.nb / (1 + eps))
-
-    def correlate(self, eps: float, tau, nbits: int, lines=None) -> Dict[Tuple[int, int], np.ndarray]:
-        """y[line] of shape (n_tau, nbits): per-bit correlations including the phase factor
-        exp(-j 2 pi nu t_i / fc) so that the square wave's line structure holds."""
-        lines = self.lines if lines is None else lines
-        cs = self.cumsums(eps, lines)
-        e = self.edges(eps, tau, nbits)
-        out = {}
-        for l in lines:
-            s = _bit_sums(cs[l], e)
-            nu = self.line_freq(l, eps)
-            out[l] = s * np.exp(-2j * np.pi * nu / self.fc * e[:, :-1])
-        return out
-
-
-def _available_lines(cfg: FskConfig, centres: Dict[Tuple[int, int], float]) -> List[Tuple[int, int]]:
-    return [l for l in centres if abs(l[1]) in cfg.harmonics or abs(l[1]) == 1]
-
-
-def _header_metric(dm: _Demod, eps: float, taus: np.ndarray, header: np.ndarray) -> np.ndarray:
-    y = dm.correlate(eps, taus, len(header), [l for l in dm.lines if abs(l[1]) == 1])
-    met = np.zeros(len(taus))
-    for (tone, k), v in y.items():
-        sel = header == tone
-        met += np.sum(np.abs(v[:, sel]) ** 2, axis=1)
-    return met
-
-
-def estimate_clock(dm: _Demod, t0: float, n_header: int) -> float:
-    """Clock error eps from the fundamental lines' spectra over the header (common eps axis)."""
-    cfg = dm.cfg
-    a = max(0, int(t0))
-    b = min(len(dm.m), int(t0 + n_header * dm.nb * (1 + cfg.clock_tolerance)) + 1)
-    nfft = 1 << int(math.ceil(math.log2(max(8 * (b - a), 64))))
-    grid = np.linspace(-cfg.clock_tolerance, cfg.clock_tolerance, int(2 * cfg.clock_tolerance * 2e5) + 1)
-    total = np.zeros(len(grid))
-    win = np.hanning(b - a).astype(np.float32)
-    for l in dm.lines:
-        if abs(l[1]) != 1:
-            continue
-        spec = np.abs(sfft.fft(dm.ls.data[l][a:b] * win, nfft)) ** 2
-        d = l[1] * cfg.tones[l[0]] * (1 + grid) - dm.ls.centres[l]
-        pos = (d / dm.fc * nfft) % nfft
-        i = np.floor(pos).astype(np.int64)
-        f = pos - i
-        total += spec[i % nfft] * (1 - f) + spec[(i + 1) % nfft] * f
-    j = int(np.argmax(total))
-    if 0 < j < len(grid) - 1:
-        y0, y1, y2 = np.log(total[j - 1:j + 2] + 1e-30)
-        den = y0 - 2 * y1 + y2
-        off = 0.5 * (y0 - y2) / den if den < 0 else 0.0
-        return float(grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0]))
-    return float(grid[j])
-
-
-def _refine(dm: _Demod, eps: float, tau0: float, header: np.ndarray) -> Tuple[float, float]:
-    """Joint (eps, tau) refinement on the known header bits, coarse-to-fine."""
-    nb = dm.nb
-    taus = tau0 + np.arange(-1.5, 1.5 + 1e-9, 1.0 / 16) * nb
-    best = (-1.0, eps, tau0)
-    for e in eps + np.array([-1.5e-3, 0.0, 1.5e-3]):
-        met = _header_metric(dm, e, taus, header)
-        j = int(np.argmax(met))
-        if met[j] > best[0]:
-            best = (met[j], e, taus[j])
-    _, eps, tau = best
-    for step_e, step_t in ((4e-4, 1 / 32), (1e-4, 1 / 128)):
-        es = eps + np.arange(-2, 3) * step_e
-        ts = tau + np.arange(-4, 5) * step_t * nb
-        for e in es:
-            met = _header_metric(dm, e, ts, header)
-            j = int(np.argmax(met))
-            if met[j] > best[0]:
-                best = (met[j], e, ts[j])
-        _, eps, tau = best
-    return float(eps), float(tau)
-
-
-def _sideband_combine(y, tones_k, u2_w: np.ndarray):
-    """z[(tone, k>0)] = j (y_+k conj(u) + conj(y_-k) u) with u = sqrt(u2) per bit."""
-    u = np.exp(0.5j * np.angle(u2_w))
-    z = {}
-    for tone, k in tones_k:
-        yp, ym = y.get((tone, k)), y.get((tone, -k))
-        if yp is not None and ym is not None:
-            z[(tone, k)] = 1j * (yp * np.conj(u) + np.conj(ym) * u)
-        elif yp is not None:
-            z[(tone, k)] = 1j * yp * np.conj(u) * 2 ** 0.5
-        elif ym is not None:
-            z[(tone, k)] = 1j * np.conj(ym) * u * 2 ** 0.5
-    return z
 
 
 def _sliding(v: np.ndarray, w: int, exclude_self: bool = False) -> np.ndarray:
@@ -439,103 +340,262 @@ def _sliding(v: np.ndarray, w: int, exclude_self: bool = False) -> np.ndarray:
     return s - v if exclude_self else s
 
 
-def demodulate_bits(y, cfg: FskConfig, nbits: int, known: np.ndarray, coherent: bool,
-                    window_bits: int = 8, iterations: int = 2):
-    """Hard bits and per-tone metrics from per-bit line correlations ``y[(tone, k)]`` (1-D).
+def _parabola(y: np.ndarray, j: int) -> float:
+    """Vertex offset (in grid steps, within +-1) of the parabola through y[j-1..j+1]."""
+    if j <= 0 or j >= len(y) - 1:
+        return 0.0
+    y0, y1, y2 = float(y[j - 1]), float(y[j]), float(y[j + 1])
+    den = y0 - 2 * y1 + y2
+    return float(np.clip(0.5 * (y0 - y2) / den, -1.0, 1.0)) if den < 0 else 0.0
 
-    ``known``: header bits (decisions fixed there). Returns (bits, M (2, nbits), u2 (nbits,)).
+
+class _Demod:
+    """Per-line correlators of one packet segment.
+
+    For clock error ``eps`` and first-bit start ``tau`` (channel samples into the segment)
+    bit ``i`` spans ``[tau + i T, tau + (i+1) T)``, ``T = nb / (1 + eps)``; line ``(tone, k)``
+    sits at ``nu = k F_tone (1 + eps)`` Hz. :meth:`sums` returns per-(sub)bit sums of the line
+    derotated by ``nu`` and re-referenced to its bit's start ``t_i``, so that for a bit on
+    that tone ``y ~ g_k exp(j k phi_i) T / sub`` with ``g_k`` the line's complex amplitude
+    (carrier phase, channel and ``exp(j k x0)``) and ``phi_i`` the subcarrier phase at the
+    bit's start relative to the packet start (0 mod 2 pi when cycles per bit are integers).
     """
-    ks = sorted({abs(k) for (_, k) in y})
-    tones_k = [(t, k) for t in (0, 1) for k in ks]
+
+    def __init__(self, ls: LineSet, cfg: FskConfig, lines: Sequence[Tuple[int, int]]):
+        self.ls, self.cfg, self.lines = ls, cfg, list(lines)
+        self.fc = ls.fc
+        self.nb = ls.fc / cfg.bit_rate
+        self.n = len(next(iter(ls.data.values())))
+        self.m = np.arange(self.n, dtype=np.float64)
+        self._cache: Dict[Tuple[float, Tuple[int, int]], np.ndarray] = {}
+
+    def nu(self, line, eps) -> float:
+        tone, k = line
+        return k * self.cfg.tones[tone] * (1 + eps)
+
+    def _cumsum(self, eps: float, l) -> np.ndarray:
+        key = (float(eps), l)
+        cs = self._cache.get(key)
+        if cs is None:
+            d = self.nu(l, eps) - self.ls.centres[l]
+            w = self.ls.data[l] * np.exp(-2j * np.pi * (d / self.fc) * self.m)
+            cs = np.empty(self.n + 1, dtype=np.complex128)
+            cs[0] = 0
+            np.cumsum(w, out=cs[1:])
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = cs
+        return cs
+
+    def sums(self, eps: float, taus, nbits: int, sub: int = 1, lines=None) -> Dict[Tuple[int, int], np.ndarray]:
+        """y[line]: (n_tau, nbits * sub) complex sums (see the class docstring)."""
+        taus = np.atleast_1d(np.asarray(taus, dtype=np.float64))
+        T = self.nb / (1 + eps)
+        e = taus[:, None] + np.arange(nbits * sub + 1)[None, :] * (T / sub)
+        tb = taus[:, None] + (np.arange(nbits * sub) // sub)[None, :] * T    # bit start of each sub-interval
+        out = {}
+        for l in (self.lines if lines is None else lines):
+            s = _bit_sums(self._cumsum(eps, l), e)
+            out[l] = s * np.exp(2j * np.pi * (self.nu(l, eps) / self.fc) * tb)
+        return out
+
+
+def _available_lines(cfg: FskConfig, centres: Dict[Tuple[int, int], float]) -> List[Tuple[int, int]]:
+    return [l for l in centres if abs(l[1]) in cfg.harmonics or abs(l[1]) == 1]
+
+
+def _subcarrier_phase(cfg: FskConfig, bits: np.ndarray) -> np.ndarray:
+    """Subcarrier phase (rad) at each bit's start relative to the first bit's start."""
+    cyc = np.asarray(cfg.cycles_per_bit())
+    c = cyc[np.asarray(bits, dtype=np.int64)]
+    return 2 * np.pi * np.concatenate([[0.0], np.cumsum(c - np.floor(c))[:-1]])
+
+
+def _coherent_metric(y, bits: np.ndarray, phi: np.ndarray, tones_coherent: bool = True) -> np.ndarray:
+    """Sum over line orders k of |sum over bits of the active tone's y e^{-j k phi}|^2.
+
+    ``y[(tone, k)]``: (n_tau, nbits); +k and -k add in power. ``tones_coherent``: the two
+    tones of one order share the subcarrier phase (phase-continuous FSK) and add coherently
+    -- the metric then has fine structure in timing at 1 / (F1 - F0) (sharp, but it must be
+    searched on a grid finer than that); otherwise each tone adds in power (smooth in
+    timing, ~ one bit wide)."""
+    b = np.asarray(bits, dtype=np.int64)
+    tot = 0.0
+    for k in sorted({k for (_, k) in y}):
+        A = 0.0
+        for tone in (0, 1):
+            v = y.get((tone, k))
+            if v is None:
+                continue
+            w = np.where(b == tone, np.exp(-1j * k * phi), 0)
+            if tones_coherent:
+                A = A + v @ w
+            else:
+                tot = tot + np.abs(v @ w) ** 2
+        if tones_coherent:
+            tot = tot + np.abs(A) ** 2
+    return np.atleast_1d(tot)
+
+
+def estimate_clock_offset(dm: _Demod, eps: float, tau: float, bits: np.ndarray, span: float,
+                          step: Optional[float] = None, sub: Optional[int] = None,
+                          tones_coherent: bool = False) -> float:
+    """Refine ``eps`` within ``+-span`` given known (or decided) ``bits`` starting at ``tau``.
+
+    Each line's (sub)bit sums at ``eps`` are gated by the bits' tones and correlated with
+    the residual tone ``exp(j 2 pi k F_tone d (m - tau) / fc)`` a clock offset ``d`` leaves,
+    each gated line coherently over all the bits of its tone (the keying is known, so the
+    keying sidelobes of a plain line spectrum stay small); the tones add in power unless
+    ``tones_coherent`` (needs the timing to a fraction of 1 / (F1 - F0)). Returns the eps."""
+    cfg = dm.cfg
+    nbits = len(bits)
+    fmax = max(cfg.tones)
+    if sub is None:   # sub-bit sums short enough that the largest offset loses < ~4 %
+        sub = int(min(16, max(1, math.ceil(fmax * span / cfg.bit_rate / 0.15))))
+    if step is None:
+        step = 0.5 * cfg.bit_rate / (fmax * nbits)
+    grid = np.arange(-span, span + step / 2, step)
+    y = dm.sums(eps, [tau], nbits, sub)
+    T = dm.nb / (1 + eps)
+    mq = (np.arange(nbits * sub) + 0.5) * (T / sub)          # sub-interval centres - tau
+    b = np.repeat(np.asarray(bits, dtype=np.int64), sub)
+    phi = np.repeat(_subcarrier_phase(cfg, bits), sub)
+    tot = np.zeros(len(grid))
+    for k in sorted({k for (_, k) in y}):
+        A = np.zeros(len(grid), dtype=np.complex128)
+        for tone in (0, 1):
+            v = y.get((tone, k))
+            if v is None:
+                continue
+            sel = b == tone
+            vv = v[0, sel] * np.exp(-1j * k * phi[sel])
+            E = np.exp(-2j * np.pi * (k * cfg.tones[tone] / dm.fc) * np.outer(grid, mq[sel]))
+            if tones_coherent:
+                A += E @ vv
+            else:
+                tot += np.abs(E @ vv) ** 2
+        if tones_coherent:
+            tot += np.abs(A) ** 2
+    j = int(np.argmax(tot))
+    return float(np.clip(eps + (grid[j] + _parabola(tot, j) * step), -cfg.clock_tolerance, cfg.clock_tolerance))
+
+
+def estimate_timing(dm: _Demod, eps: float, tau0: float, bits: np.ndarray, span: float,
+                    step: float, tones_coherent: bool = False) -> Tuple[float, float]:
+    """(tau, metric) maximizing :func:`_coherent_metric` of ``bits`` over ``tau0 +- span``
+    (channel samples, grid ``step``), with parabolic interpolation."""
+    taus = tau0 + np.arange(-span, span + step / 2, step)
+    y = dm.sums(eps, taus, len(bits))
+    met = _coherent_metric(y, bits, _subcarrier_phase(dm.cfg, bits), tones_coherent)
+    j = int(np.argmax(met))
+    return float(taus[j] + _parabola(met, j) * step), float(met[j])
+
+
+def demodulate_bits(y, cfg: FskConfig, nbits: int, known: np.ndarray, coherent: bool,
+                    window_bits: int = 12, iterations: int = 3):
+    """Hard bits and per-tone metrics from per-bit line sums ``y[(tone, k)]`` (1-D, nbits).
+
+    ``known``: the header's tone sequence (decisions fixed there). Noncoherent: the energies
+    of each tone's lines add. Coherent: each line order's amplitude ``g_k`` is estimated from
+    the decided active-tone sums over +-``window_bits`` bits (the bit itself excluded), and
+    each tone's metric is ``Re sum_k conj(g_k) y_(tone,k) e^{-j k phi}`` (maximal-ratio
+    combining of every line, both sidebands coherently); decisions are iterated.
+    Returns (bits, M (2, nbits)).
+    """
+    ks = sorted({k for (_, k) in y})
     nh = len(known)
-    # initial decisions: noncoherent fundamental energies
     E = np.zeros((2, nbits))
     for (t, k), v in y.items():
-        if abs(k) == 1:
-            E[t] += np.abs(v) ** 2
+        E[t] += np.abs(v) ** 2
     bits = (E[1] > E[0]).astype(np.uint8)
     bits[:nh] = known
     M = E
-    grid = np.exp(-1j * np.linspace(0, 2 * np.pi, 32, endpoint=False))
-    cyc = cfg.cycles_per_bit()
-    rot = np.array([2 * np.pi * (c - math.floor(c)) for c in cyc])
-    for _ in range(iterations + 1):
-        # carrier phase from sideband products of the decided tone
-        prod = np.zeros(nbits, dtype=np.complex128)
+    if not coherent:
+        return bits, M
+    for it in range(iterations):
+        phi = _subcarrier_phase(cfg, bits)
+        rot = {k: np.exp(-1j * k * phi) for k in ks}
+        M = np.zeros((2, nbits))
         for k in ks:
+            act = np.zeros(nbits, dtype=np.complex128)
             for t in (0, 1):
-                yp, ym = y.get((t, k)), y.get((t, -k))
-                if yp is not None and ym is not None:
-                    prod += np.where(bits == t, yp * ym, 0) * (k * k)
-        u2 = _sliding(prod, max(window_bits * 2, 16))
-        z = _sideband_combine(y, tones_k, u2)
-        if coherent:
-            # subcarrier phase at each bit start, from the decisions (0 for integer cycles per bit)
-            xacc = np.concatenate([[0.0], np.cumsum(rot[bits])[:-1]])
-            der = np.exp(-1j * xacc)
-            M = np.zeros((2, nbits))
-            ref = {}
+                v = y.get((t, k))
+                if v is not None:
+                    act = np.where(bits == t, v * rot[k], act)
+            g = _sliding(act, window_bits, exclude_self=True)
             for t in (0, 1):
-                z1 = z.get((t, 1))
-                if z1 is None:
-                    continue
-                zz = z1 * der
-                ref[t] = _sliding(np.where(bits == t, zz, 0), window_bits, exclude_self=True)
-            for t in (0, 1):
-                if t not in ref:
-                    continue
-                r = ref[t]
-                rn = np.exp(-1j * np.angle(r))
-                acc = np.zeros(nbits)
-                for k in ks:
-                    zk = z.get((t, k))
-                    if zk is not None:
-                        acc += np.real(zk * (der ** k) * rn ** k) / k
-                M[t] = acc
-        else:
-            M = np.zeros((2, nbits))
-            for t in (0, 1):
-                acc = np.zeros((nbits, len(grid)), dtype=np.complex128)
-                for k in ks:
-                    zk = z.get((t, k))
-                    if zk is not None:
-                        acc += (zk[:, None] * grid[None, :] ** k) / k
-                M[t] = np.max(np.real(acc), axis=1)
+                v = y.get((t, k))
+                if v is not None:
+                    M[t] += np.real(np.conj(g) * v * rot[k])
         new = (M[1] > M[0]).astype(np.uint8)
         new[:nh] = known
-        if np.array_equal(new, bits) and _ > 0:
+        if np.array_equal(new, bits):
             break
         bits = new
-    return bits, M, u2
+    return bits, M
 
 
 def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag_key: int = 0,
-                  sample_of=None, invert: bool = False) -> PacketResult:
-    """Decode one packet whose header starts near channel offset ``t0`` (samples into ``ls``).
+                  sample_of=None, invert: bool = False, eps0: float = 0.0,
+                  eps_span: Optional[float] = None) -> PacketResult:
+    """Decode one packet whose header starts near channel offset ``t0`` (samples into ``ls``)
+    with clock error near ``eps0`` (within ``+-eps_span``, default the whole tolerance).
 
-    ``sample_of(chan_index_float) -> int`` maps an absolute channel index to the input-rate
-    sample index (default: the channel index itself). ``invert`` swaps the meaning of F0/F1.
+    Steps: clock error from the header (:func:`estimate_clock_offset`), timing from the
+    header's coherent metric, first decisions; then clock error and timing again over the
+    whole packet with the decided bits, final decisions, CRC. ``sample_of(chan_index_float)
+    -> int`` maps an absolute channel index to the input-rate index (default: identity).
+    ``invert`` swaps the meaning of F0/F1.
     """
     header = np.asarray(fmt.header, dtype=np.uint8)
+    nh = len(header)
     nbits = fmt.n_bits
     lines = _available_lines(cfg, ls.centres)
     dm = _Demod(ls, cfg, lines)
     hdr = header if not invert else 1 - header
-    eps = estimate_clock(dm, t0, len(header))
-    # refine on the header region only (cheaper): a demodulator over that slice
-    h_end = int(min(len(dm.m), t0 + (len(header) + 3) * dm.nb * (1 + cfg.clock_tolerance)))
-    ls_h = LineSet({l: v[:h_end] for l, v in ls.data.items()}, ls.centres, ls.fc, ls.start)
-    eps, tau = _refine(_Demod(ls_h, cfg, lines), eps, t0, hdr)
-    y2 = dm.correlate(eps, [tau], nbits)
-    y = {l: v[0] for l, v in y2.items()}
+    tol = cfg.clock_tolerance
+    span = tol if eps_span is None else min(eps_span, tol)
     coherent = cfg.coherent()
-    bits, M, u2 = demodulate_bits(y, cfg, nbits, hdr, coherent)
+    nb = dm.nb
+    fine = dm.fc / abs(cfg.f1_hz - cfg.f0_hz)          # timing fine-structure period, channel samples
+    # 1. header: clock, timing (tones in power: smooth), clock again
+    eps = estimate_clock_offset(dm, eps0, t0, hdr, span) if span > 0 else eps0
+    tau, _ = estimate_timing(dm, eps, t0, hdr, 0.6 * nb, nb / 32)
+    if span > 0:
+        eps = estimate_clock_offset(dm, eps, tau, hdr, min(span, 4 * cfg.bit_rate / (max(cfg.tones) * nh)))
+    # 2. whole packet: decide; clock and timing again with the decisions (timing: tones
+    #    coherent on a grid finer than their fine structure); decide again
+    y = {l: v[0] for l, v in dm.sums(eps, [tau], nbits).items()}
+    bits, M = demodulate_bits(y, cfg, nbits, hdr, coherent)
+    if nbits > nh:
+        if span > 0:
+            eps = estimate_clock_offset(dm, eps, tau, bits, min(span, 2 * cfg.bit_rate / (max(cfg.tones) * nbits)),
+                                        sub=2)
+        tau, _ = estimate_timing(dm, eps, tau, bits, 0.1 * nb, nb / 64)
+    if coherent:
+        tau, _ = estimate_timing(dm, eps, tau, bits, 1.2 * fine, fine / 10, tones_coherent=True)
+    if nbits > nh:
+        y = {l: v[0] for l, v in dm.sums(eps, [tau], nbits).items()}
+        bits, M = demodulate_bits(y, cfg, nbits, hdr, coherent)
     hard = bits if not invert else 1 - bits
-    # header errors (from the metrics, not forced decisions)
     raw = (M[1] > M[0]).astype(np.uint8)
-    herr = int(np.sum(raw[:len(header)] != hdr))
+    herr = int(np.sum(raw[:nh] != hdr))
     values, crc_ok = fmt.decode(hard)
-    # amplitude / SNR from the fundamental lines
+    amp, snr, interference = _packet_stats(y, bits, dm.nb / (1 + eps))
+    chan_start = ls.start + tau
+    smp = sample_of(chan_start) if sample_of is not None else int(round(chan_start))
+    return PacketResult(tag_key, smp, chan_start, hard, values, crc_ok, eps, amp, snr, herr,
+                        interference=interference, coherent=coherent, inverted=invert, carrier_hz=ls.carrier_hz)
+
+
+def _packet_stats(y, bits: np.ndarray, nb_bit: float) -> Tuple[float, float, float]:
+    """(amplitude, snr_db, interference) from the per-bit sums of the fundamental lines.
+
+    Noise per line and bit from the inactive tone (median of |y|^2 / ln 2, robust to a
+    minority of interfered bits); signal from the active tone minus that noise; amplitude
+    ``a`` from the fundamental line amplitude ``(2 / pi) a`` per sample. ``interference``:
+    the largest 16-bit-window ratio of excess inactive-tone energy to active-tone energy
+    (a second signal on the same pair)."""
     E_act, E_oth = [], []
     for (t, k), v in y.items():
         if abs(k) != 1:
@@ -543,28 +603,23 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
         p = np.abs(v) ** 2
         E_act.append(np.where(bits == t, p, np.nan))
         E_oth.append(np.where(bits != t, p, np.nan))
-    E_act = np.array(E_act)
-    E_oth = np.array(E_oth)
+    if not E_act:
+        return 0.0, float("-inf"), 0.0
+    E_act, E_oth = np.array(E_act), np.array(E_oth)
     n_lines = E_act.shape[0]
-    noise_line = float(np.nanmedian(E_oth)) / math.log(2) if n_lines else float("nan")  # exp. median -> mean
-    sig_bits = np.nansum(E_act, axis=0) - n_lines * noise_line       # per bit, all fundamental lines
+    with np.errstate(all="ignore"):
+        noise_line = float(np.nanmedian(E_oth)) / math.log(2) if np.isfinite(E_oth).any() else 0.0
+    sig_bits = np.nansum(E_act, axis=0) - n_lines * noise_line / 2   # each bit: half the lines active
     s_mean = float(np.mean(sig_bits))
     snr = 10 * math.log10(max(s_mean, 1e-30) / max(noise_line, 1e-30))
-    nb_bit = dm.nb / (1 + eps)
     per_tone = max(n_lines // 2, 1)
-    g = math.sqrt(max(s_mean, 0.0) / per_tone) / nb_bit                   # per-line amplitude
+    g = math.sqrt(max(s_mean, 0.0) / per_tone) / nb_bit
     amp = g / (2 / math.pi)
-    # collision metric: second-signal energy in the inactive tone, robust over 16-bit windows
     E0 = np.nansum(np.where(np.isnan(E_act), 0, E_act), axis=0)
-    Eo = np.nansum(np.where(np.isnan(E_oth), 0, E_oth), axis=0) - n_lines * noise_line
-    w = 16
-    num = _sliding(np.maximum(Eo, 0), w // 2)
-    den = _sliding(E0, w // 2) + 1e-30
-    interference = float(np.max(num / den))
-    chan_start = ls.start + tau
-    smp = sample_of(chan_start) if sample_of is not None else int(round(chan_start))
-    return PacketResult(tag_key, smp, chan_start, hard, values, crc_ok, eps, amp, snr, herr,
-                        interference=interference, coherent=coherent, inverted=invert)
+    Eo = np.nansum(np.where(np.isnan(E_oth), 0, E_oth), axis=0) - n_lines * noise_line / 2
+    num = _sliding(np.maximum(Eo, 0), 8)
+    den = _sliding(E0, 8) + 1e-30
+    return amp, snr, float(np.max(num / den))
 
 
 # --------------------------------------------------------------------------- streaming receiver
@@ -585,14 +640,23 @@ class _TagState:
 
 
 class FskReceiver:
-    """Streaming multi-tag FSK receiver on carrier-free complex baseband (carrier at DC).
+    """Streaming multi-tag FSK receiver on complex baseband.
 
     ``tags``: sequence of (FskConfig, PacketFormat), one per subcarrier pair (FDMA); the
     position in the sequence is the ``tag_key`` of the results. ``rate``: input samples/s.
     ``process(x)`` consumes the next samples (index continues from the previous call) and
     returns the :class:`PacketResult` s completed so far, each decoded exactly once with its
-    absolute input index; ``flush()`` at end of stream. Lines are used when they fit within
-    ``0.45 rate`` of DC; ``invert`` decodes F0/F1 swapped as well (real-data polarity).
+    absolute input index; ``flush()`` at end of stream. ``try_inverted`` decodes F0/F1
+    swapped as well (real-data polarity).
+
+    ``carrier_hz``: where the carrier sits (Hz from the input's DC, e.g. the acquired CFO;
+    0 for monostatic). Then the filter bank also extracts a channel at the carrier, whose
+    smoothed phasor (1 ms centred boxcar) is the phase reference of every tag line: the tag
+    lines ride on the carrier, so the carrier's drift and phase noise cancel and no
+    full-rate NCO is needed; the bank follows the carrier's drift (all channels move
+    together by whole FFT bins, which the reference cancels exactly). ``carrier_hz = None``:
+    no reference (the input's carrier is already at DC and stable, or absent).
+    Lines are used when they fit within ``0.45 rate`` of the carrier.
     """
 
     max_header_errors = 3       # a candidate with more wrong header bits is not a packet
@@ -600,9 +664,14 @@ class FskReceiver:
     collision_peak = 0.6        # a second header this strong (relative) inside a packet marks a collision
     relative_peak = 0.5         # candidates below this fraction of a stronger peak within a packet are dropped
 
-    def __init__(self, rate: float, tags: Sequence[Tuple[FskConfig, PacketFormat]], try_inverted: bool = False):
+    carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
+
+    def __init__(self, rate: float, tags: Sequence[Tuple[FskConfig, PacketFormat]], try_inverted: bool = False,
+                 carrier_hz: Optional[float] = None):
         self.rate = float(rate)
         self.try_inverted = try_inverted
+        self.carrier_hz = None if carrier_hz is None else float(carrier_hz)
+        c0 = self.carrier_hz or 0.0
         centres, hw = [], 0.0
         specs = []
         for key, (cfg, fmt) in enumerate(tags):
@@ -614,7 +683,7 @@ class FskReceiver:
                     for s in (1, -1):
                         c = s * h * f
                         w = line_half_width(cfg, h, f)
-                        if abs(c) + w <= 0.45 * self.rate or h == 1:
+                        if abs(c0 + c) + w <= 0.45 * self.rate or h == 1:
                             lines.append((tone, s * h))
                             hw = max(hw, w)
             specs.append((key, cfg, fmt, lines))
@@ -622,8 +691,10 @@ class FskReceiver:
         flat = []
         for key, cfg, fmt, lines in specs:
             for (tone, k) in lines:
-                flat.append((key, tone, k, k * cfg.tones[tone]))
-        self.chan = Channelizer(self.rate, [c for *_, c in flat], hw)
+                flat.append((key, tone, k, c0 + k * cfg.tones[tone]))
+        cen = [c for *_, c in flat] + ([c0] if self.carrier_hz is not None else [])
+        self.chan = Channelizer(self.rate, cen, hw)
+        self.carrier_chan = len(flat) if self.carrier_hz is not None else None
         self.fc = self.chan.out_rate
         self.D = self.chan.D
         # drop harmonic lines that overlap another line's channel (other tags or own tones)
@@ -651,29 +722,56 @@ class FskReceiver:
             for i, (key2, tone, k, c) in enumerate(flat):
                 if key2 == key and keep[i]:
                     idx[(tone, k)] = i
-            self.tags.append(_TagState(key, cfg, fmt, list(idx), idx))
+            if self.carrier_chan is not None:
+                idx[CARRIER] = self.carrier_chan
+            self.tags.append(_TagState(key, cfg, fmt, [l for l in idx if l != CARRIER], idx))
         for t in self.tags:
-            t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.lines}
+            t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
         self.n_out = 0  # channel samples produced so far
 
     # -- helpers
     def sample_of(self, chan_index: float) -> int:
         return int(round(chan_index * self.D))
 
+    def _carrier_ref(self, t: _TagState, a: int, b: int) -> Tuple[np.ndarray, float]:
+        """Unit carrier phasor for channel indices [a, b) and the carrier offset (Hz) there."""
+        w = max(1, int(round(self.carrier_smooth_s * self.fc / 2)))
+        lo, hi = max(a - w, t.buf0), min(b + w, t.buf0 + len(t.buf[CARRIER]))
+        c = t.buf[CARRIER][lo - t.buf0:hi - t.buf0].astype(np.complex128)
+        cs = np.concatenate([[0], np.cumsum(c)])
+        i = np.arange(a, b) - lo
+        s = cs[np.clip(i + w + 1, 0, len(c))] - cs[np.clip(i - w, 0, len(c))]
+        u = s / np.maximum(np.abs(s), 1e-30)
+        N = self.chan.N
+        bc = int(self.chan.bins[self.carrier_chan])
+        res = float(np.angle(np.sum(c[1:] * np.conj(c[:-1])))) * self.fc / (2 * np.pi) if len(c) > 1 else 0.0
+        return u.astype(np.complex64), ((bc + N // 2) % N - N // 2) * self.rate / N + res
+
     def _lineset(self, t: _TagState, a: int, b: int) -> LineSet:
-        """Channel data [a, b) (absolute channel indices) re-referenced to start a."""
+        """Channel data [a, b) (absolute channel indices) re-referenced to start a; with a
+        carrier reference, each line times the conjugate carrier phasor (its mixing then
+        counts bins from the carrier's bin)."""
         data, centres = {}, {}
+        N = self.chan.N
+        cref, bc, chz = None, 0, float("nan")
+        if self.carrier_chan is not None:
+            cref, chz = self._carrier_ref(t, a, b)
+            bc = int(self.chan.bins[self.carrier_chan])
         for l in t.lines:
             ci = t.chan_idx[l]
             seg = t.buf[l][a - t.buf0:b - t.buf0]
+            bl = (int(self.chan.bins[ci]) - bc) % N
             # mixing phase referenced to channel index 0 -> re-reference to a
-            ph = 2 * np.pi * ((int(self.chan.bins[ci]) * self.D * a) % self.chan.N) / self.chan.N
-            data[l] = (seg * np.complex64(np.exp(1j * ph))).astype(np.complex64)
-            centres[l] = float(self.chan.centres[ci])
-        return LineSet(data, centres, self.fc, a)
+            ph = 2 * np.pi * ((bl * self.D * a) % N) / N
+            d = seg * np.complex64(np.exp(1j * ph))
+            if cref is not None:
+                d = d * np.conj(cref[:len(d)])
+            data[l] = d.astype(np.complex64, copy=False)
+            centres[l] = ((bl + N // 2) % N - N // 2) * self.rate / N
+        return LineSet(data, centres, self.fc, a, chz)
 
     def _decode_at(self, t: _TagState, c0: int, P: int, margin: int, end: int,
-                   header_only: bool = False, invert_first: bool = False) -> Optional[PacketResult]:
+                   header_only: bool = False, invert_first: bool = False, eps0: float = 0.0) -> Optional[PacketResult]:
         a = max(t.buf0, c0 - margin)
         b = min(end, c0 + P + margin)
         if b - a < P // 2 and not header_only:
@@ -683,18 +781,32 @@ class FskReceiver:
         if header_only:
             fmt = PacketFormat(fmt.preamble, fmt.sync, (), "none")
         self.decodes += 1
-        res = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=invert_first)
+        span = self._hyp_step(t)
+        res = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=invert_first, eps0=eps0,
+                            eps_span=span)
         if self.try_inverted and not res.crc_ok:
-            res2 = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=not invert_first)
+            res2 = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=not invert_first,
+                                 eps0=eps0, eps_span=span)
             if res2.crc_ok or res2.header_errors < res.header_errors:
                 res = res2
         return res
 
-    def _header_ok(self, t: _TagState, c0: int, H: int, margin: int, end: int) -> bool:
+    @staticmethod
+    def _hyps(cfg: FskConfig, nh: int) -> np.ndarray:
+        """Clock-error hypotheses of the detector: header slips <= ~0.3 bit between neighbours."""
+        tol = cfg.clock_tolerance
+        nhyp = max(1, int(math.ceil(2 * tol * nh / 0.3)) + 1)
+        return np.linspace(-tol, tol, nhyp) if nhyp > 1 else np.array([0.0])
+
+    def _hyp_step(self, t: _TagState) -> float:
+        h = self._hyps(t.cfg, len(t.fmt.header))
+        return float(h[1] - h[0]) if len(h) > 1 else t.cfg.clock_tolerance
+
+    def _header_ok(self, t: _TagState, c0: int, H: int, margin: int, end: int, eps0: float = 0.0) -> bool:
         """Does a genuine header start at channel index ``c0``? (few header-bit errors)"""
         if c0 - margin < t.buf0:
             return False
-        res = self._decode_at(t, c0, H, margin, end, header_only=True)
+        res = self._decode_at(t, c0, H, margin, end, header_only=True, eps0=eps0)
         return res is not None and res.header_errors <= self.max_header_errors
 
     def process(self, x: np.ndarray) -> List[PacketResult]:
@@ -709,7 +821,7 @@ class FskReceiver:
         self.chan.reset()
         self.n_out = 0
         for t in self.tags:
-            t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.lines}
+            t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
             t.buf0 = t.det_next = 0
             t.pending, t.done, t.noise_hist, t.verified = [], [], [], set()
 
@@ -717,12 +829,26 @@ class FskReceiver:
         n = y.shape[1]
         self.n_out += n
         out = []
+        if self.carrier_chan is not None and n > 1:
+            self._follow_carrier(y[self.carrier_chan])
         for t in self.tags:
-            for l in t.lines:
+            for l in t.chan_idx:
                 t.buf[l] = np.concatenate([t.buf[l], y[t.chan_idx[l]]])
             out += self._tag_step(t, final)
         out.sort(key=lambda r: r.sample)
         return out
+
+    def _follow_carrier(self, c: np.ndarray) -> None:
+        """Move every channel by whole bins when the carrier has drifted > 0.6 bin from its
+        channel's centre (only on a coherent, i.e. present, carrier)."""
+        p = np.sum(c[1:].astype(np.complex128) * np.conj(c[:-1]))
+        e = float(np.sum(np.abs(c[:-1].astype(np.complex128)) ** 2))
+        if e <= 0 or abs(p) < 0.5 * e:
+            return
+        res = float(np.angle(p)) * self.fc / (2 * np.pi)
+        bin_hz = self.rate / self.chan.N
+        if abs(res) > 0.6 * bin_hz:
+            self.chan.shift(int(round(res / bin_hz)))
 
     def _tag_step(self, t: _TagState, final: bool) -> List[PacketResult]:
         cfg, fmt = t.cfg, t.fmt
@@ -749,7 +875,7 @@ class FskReceiver:
             if not ready:
                 keep.append(cand)
                 continue
-            res = self._decode_at(t, c0, P, margin, end, invert_first=cand[3])
+            res = self._decode_at(t, c0, P, margin, end, invert_first=cand[3], eps0=cand[2])
             if res is None or res.header_errors > self.max_header_errors:
                 continue  # not a packet (a partial match or noise)
             res.detection_sigma = cand[1]
@@ -759,7 +885,7 @@ class FskReceiver:
                     continue
                 # a second header as strong as this one's, or one that demodulates cleanly
                 strong = other[1] >= self.collision_peak * cand[1]
-                if strong or other[0] in t.verified or self._header_ok(t, other[0], H, margin, end):
+                if strong or other[0] in t.verified or self._header_ok(t, other[0], H, margin, end, other[2]):
                     t.verified.add(other[0])
                     res.collided = True
             res.collided = res.collided or res.interference > self.interference_limit
@@ -773,7 +899,7 @@ class FskReceiver:
             lo = min(lo, min(p[0] for p in t.pending) - margin)
         lo = max(lo - P, t.buf0)  # keep one packet of history for collision checks
         if lo > t.buf0:
-            for l in t.lines:
+            for l in t.chan_idx:
                 t.buf[l] = t.buf[l][lo - t.buf0:]
             t.buf0 = lo
         return results
@@ -806,9 +932,7 @@ class FskReceiver:
         d = (cs[np.clip(j - L // 2 + L, 0, g)] - cs[np.clip(j - L // 2, 0, g)]) / L
         header = np.asarray(fmt.header, dtype=np.float64) * 2 - 1
         nh = len(header)
-        tol = cfg.clock_tolerance
-        nhyp = max(1, int(math.ceil(2 * tol * nh / 0.3)) + 1)
-        hyps = np.linspace(-tol, tol, nhyp) if nhyp > 1 else np.array([0.0])
+        hyps = self._hyps(cfg, nh)
 
         best = np.full(g, -np.inf)
         best_h = np.zeros(g)
