@@ -13,7 +13,8 @@ Impinj/LLRP CSV (``--format llrp --hop-table ...``). Output: one JSON object per
 ``n_reads``, ``sigma_x/y/z`` (m, 1-sigma from the covariance), ``cov`` (3x3, m^2),
 ``quality`` (0..1), ``reliable``, ``residual_rms_rad``, ``runtime_s`` and ``notes``;
 ``error_m`` when ``--truth`` is given. The default method ``ml`` (global profile-likelihood
-search + local ML with per-antenna offsets) is the most accurate on the common bench.
+search + local ML with per-antenna offsets; ``ml-wall`` when known reflecting planes are given
+with ``--wall``) is the most accurate on the common bench (benchmarks/localization.py).
 """
 
 import argparse
@@ -39,7 +40,8 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--search", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
                    help="search box in metres (required); ZMIN == ZMAX fixes z (2D)")
     p.add_argument("--out", metavar="FILE", help="estimates, .jsonl or .csv (required)")
-    p.add_argument("--method", choices=METHODS, default=None, help="estimator (default: ml)")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="estimator (default: ml, or ml-wall when --wall is given: the most accurate on the bench)")
     p.add_argument("--format", choices=("auto", "jsonl", "adarf", "llrp"), default=None,
                    help="input format (default: by content)")
     p.add_argument("--calibration", metavar="FILE", help="per-antenna/channel/tag phase offsets (JSON)")
@@ -76,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
 
 
-DEFAULTS = dict(method="ml", format="auto", phase_sign="+", offsets="auto", min_reads=5,
+DEFAULTS = dict(format="auto", phase_sign="+", offsets="auto", min_reads=5,
                 no_refine=False, seed=0, phase_sigma=0.1)
 
 
@@ -129,6 +131,8 @@ def run(args, ui) -> int:
         lam = float(np.median(reads.wavelength_m))
         args.sigma_m = (0.1 if args.multipath == "light" else 1.0) * lam
     walls = _parse_walls(args.wall)
+    if args.method is None:
+        args.method = "ml-wall" if walls else "ml"
     if args.method == "ml-wall" and not walls:
         raise InputError("localize: --method ml-wall needs at least one --wall X,Y,Z,NX,NY,NZ")
     from ..localization.reads import check_box_reachable
@@ -176,11 +180,14 @@ def _run_subfamily(args, ui) -> int:
         raise
     p = _Parser(prog="sdr-reader localize %s" % args.target, description=getattr(mod, "HELP", ""))
     mod.add_arguments(p)
-    p.add_argument("-q", "--quiet", action="store_true", default=False)
-    p.add_argument("-v", "--verbose", action="store_true", default=False)
+    for flags in (("-q", "--quiet"), ("-v", "--verbose")):
+        try:
+            p.add_argument(*flags, action="store_true", default=False)
+        except argparse.ArgumentError:  # the module defines it already
+            pass
     sub = p.parse_args(list(args.rest or []))
-    sub.quiet = sub.quiet or args.quiet
-    sub.verbose = sub.verbose or args.verbose
+    sub.quiet = bool(getattr(sub, "quiet", False) or args.quiet)
+    sub.verbose = bool(getattr(sub, "verbose", False) or args.verbose)
     if sub.quiet and not ui.quiet:
         ui.quiet = True
     return int(mod.run(sub, ui) or 0)
