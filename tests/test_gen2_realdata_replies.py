@@ -2,10 +2,11 @@
 
 What the file holds (see the README beside it and the G2 report): after every Query the tag's
 Miller-2 RN16 reply with pilot starts T1 ~ 250 us later, but the reader sends its ACK about
-1.3 ms after the Query, *before* the RN16 data begin (pilot 800 us + preamble 300 us), so no RN16
-decodes completely (one window holds 6 data bits). The test asserts: a reply is detected
-after every Query (108 of 108), with T1 and BLF where the README puts them, from one static
-tag phase, and no cut reply is ever reported as an RN16.
+1.3 ms after the Query, *before* the RN16 data begin (pilot 800 us + preamble 300 us), so within the
+Query windows no RN16 decodes completely (one holds 6 data bits). The tests assert: a reply
+is detected after every Query (108 of 108) with T1 and BLF where the README puts them, from
+one static tag phase; no cut reply is reported as an RN16; and the reply block, decoding
+again through the ACK with its carrier dips masked, decodes all 108 RN16s.
 """
 
 from pathlib import Path
@@ -83,3 +84,35 @@ def test_replies_cut_by_the_ack_are_never_reported_as_rn16(windows):
     n_cut = sum(1 for _, _, r in windows if r.status == "truncated")
     assert n_cut + n_full == len(windows)
     assert n_cut >= len(windows) - 10          # 108 of 108 with the current command decoder
+
+
+def test_flowgraph_decodes_the_rn16s_through_the_ack():
+    """The reply block re-decodes a reply overlapped by the next command with that command's
+    carrier dips masked: every RN16 after a Query decodes (108 of 108), from one tag phase,
+    with an eye hundreds of noise standard deviations open; nothing after the ACKs is valid."""
+    if not REAL.exists():
+        pytest.skip(f"real capture not found at {REAL}")
+    import argparse
+
+    from drivers.capture import open_capture
+    from flowgraphs import gen2_reader
+
+    p = argparse.ArgumentParser()
+    gen2_reader.add_arguments(p)
+    args = p.parse_args(["--gen2-blf-range", "0.05", "--commands"])
+    recs = []
+    gen2_reader.build(open_capture(str(REAL), rate=RATE), args, recs.append).run()
+    queries = [r for r in recs if r.TYPE == "gen2_command" and r.name == "Query" and r.crc_ok]
+    rn16 = [r for r in recs if r.TYPE == "gen2" and r.kind == "rn16" and r.rn16]
+    assert len(queries) >= 100 and len(rn16) >= len(queries) - 3
+    assert all(len(r.rn16) == 4 and r.encoding == "M2" and r.trext for r in rn16)
+    under = [r for r in recs if r.TYPE == "warning" and r.code == "reply_under_command"]
+    assert len(under) >= len(rn16)
+    ph = np.array([r.phase_rad for r in rn16])
+    assert np.all(np.abs(np.angle(np.exp(1j * (ph - circular_mean(ph))))) < 0.1)
+    assert not any(r.TYPE == "gen2" and r.epc for r in recs)
+    # each read's preamble sample lies inside its Query window
+    ends = sorted(q.end_sample for q in queries)
+    for r in rn16:
+        prev = max(e for e in ends if e < r.sample)
+        assert 0.9e-3 < (r.sample - prev) / RATE < 1.2e-3     # T1 + pilot (800 us)

@@ -43,25 +43,49 @@ class ChannelFit:
     ell: float
 
 
-def fit_channel(z: np.ndarray, chips: np.ndarray, ell: float) -> ChannelFit:
-    """LS fit of ``z_k = ell (d + h c_k)`` over chips ``c`` (+-1); see module docstring."""
+def fit_channel(z: np.ndarray, chips: np.ndarray, ell) -> ChannelFit:
+    """LS fit of ``z_k = ell_k (d + h c_k)`` over chips ``c`` (+-1); see module docstring.
+
+    ``ell``: samples per chip, a scalar or one usable length per chip (masked samples left
+    out); chips with no usable samples carry no weight.
+    """
     z = np.asarray(z, dtype=np.complex128)
     c = np.asarray(chips, dtype=np.float64)
     n = z.size
     if n < 2 or c.size != n:
         raise ValueError("fit_channel needs >= 2 chips and one statistic per chip")
-    cm = c.mean()
-    cc = c - cm
-    den = float((cc * cc).sum())
-    if den <= 0:
-        h = 0j
-        d = complex(z.mean() / ell)
+    if np.ndim(ell) == 0:
+        el = float(ell)
+        cm = c.mean()
+        cc = c - cm
+        den = float((cc * cc).sum())
+        if den <= 0:
+            h = 0j
+            d = complex(z.mean() / el)
+        else:
+            h = complex((cc * z).sum() / (el * den))
+            d = complex(z.mean() / el - h * cm)
+        r = z - el * (d + h * c)
+        mean_ell = el
     else:
-        h = complex((cc * z).sum() / (ell * den))
-        d = complex(z.mean() / ell - h * cm)
-    r = z - ell * (d + h * c)
+        lk = np.asarray(ell, dtype=np.float64)
+        # normal equations of min sum |z - l d - l c h|^2 in (d, h)
+        s11 = float((lk * lk).sum())
+        s12 = float((lk * lk * c).sum())
+        s22 = float((lk * lk * c * c).sum())
+        b1 = complex((lk * z).sum())
+        b2 = complex((lk * c * z).sum())
+        det = s11 * s22 - s12 * s12
+        if det <= 1e-12 * max(s11 * s22, 1e-300):
+            h = 0j
+            d = b1 / s11 if s11 > 0 else 0j
+        else:
+            d = (s22 * b1 - s12 * b2) / det
+            h = (s11 * b2 - s12 * b1) / det
+        r = z - lk * (d + h * c)
+        mean_ell = float(lk.mean()) if lk.size else 0.0
     rv = float((r.real ** 2 + r.imag ** 2).sum() / max(n - 2, 1))
-    return ChannelFit(h=h, d=d, residual_var=rv, n_chips=n, ell=float(ell))
+    return ChannelFit(h=complex(h), d=complex(d), residual_var=rv, n_chips=n, ell=mean_ell)
 
 
 def robust_noise_var(x: np.ndarray) -> float:

@@ -32,8 +32,8 @@ Algorithm (all loops are over grid candidates, chips or bits, never over samples
    in noise standard deviations, must exceed a threshold that noise alone reaches with
    probability < 1e-4 given stage 2) rejects noise that slipped past step 2. A collision is
    flagged when the residual power after the refit exceeds the noise measured before the
-   reply both significantly and by more than 10 % of the tag's own chip energy (an
-   interferer within 10 dB of the tag). Only a CRC-passing, non-collided, complete frame
+   reply both significantly and by more than 20 % of the tag's own power (an
+   interferer within about 7 dB of the tag). Only a CRC-passing, non-collided, complete frame
    yields ``epc``; an RN16 is reported only when detected, complete and not collided.
 
 Positions are fractional *input* sample indices relative to the window's first sample.
@@ -55,6 +55,9 @@ _FT_TABLE_DR8 = ((107e3, 0.04), (160e3, 0.07), (256e3, 0.10), (320e3, 0.12), (46
 _FT_TABLE_DR643 = ((107e3, 0.05), (160e3, 0.07), (256e3, 0.10), (320e3, 0.12), (640e3, 0.22))
 
 SAMPLES_PER_CHIP_TARGET = 24.0
+#: a residual above the noise by this fraction of |h|^2 flags a collision (a second reply
+#: within about 7 dB of the tag; model mismatch at very high SNR stays below it)
+COLLISION_REL = 0.2
 
 
 def blf_tolerance(blf_hz: float, dr: Optional[float] = None) -> float:
@@ -153,13 +156,23 @@ class Primitive:
 
     ``x`` (input rate) is boxcar-decimated by ``decim``; ``value(u)`` is the sum of x over
     [0, u) samples, exact at multiples of ``decim`` and linear in between. ``limit`` is the
-    last position covered (``len(x)`` rounded down to a multiple of ``decim``).
+    last position covered (``len(x)`` rounded down to a multiple of ``decim``). With a
+    ``mask`` (1 = usable sample, 0 = e.g. inside a reader command's carrier dip) the masked
+    samples are left out and ``lengths`` gives each chip's usable length.
     """
 
-    def __init__(self, x: np.ndarray, decim: int):
+    def __init__(self, x: np.ndarray, decim: int, mask: Optional[np.ndarray] = None):
         d = max(int(decim), 1)
         n = len(x) // d
-        y = np.asarray(x[: n * d], dtype=np.complex64).reshape(n, d).sum(axis=1, dtype=np.complex128)
+        xx = np.asarray(x[: n * d], dtype=np.complex64)
+        self.masked = mask is not None
+        if self.masked:
+            m = np.asarray(mask[: n * d], dtype=np.float32)
+            xx = xx * m
+            my = m.reshape(n, d).sum(axis=1, dtype=np.float64)
+            self.my = np.concatenate((my, [0.0]))
+            self.mc = np.concatenate(([0.0], np.cumsum(my)))
+        y = xx.reshape(n, d).sum(axis=1, dtype=np.complex128)
         self.decim = d
         self.n = n
         self.y = np.concatenate((y, [0j]))
@@ -175,6 +188,15 @@ class Primitive:
         """Integrals over chips k0 .. k0+k-1 of length ``ell`` samples starting at ``start``."""
         edges = start + ell * (k0 + np.arange(k + 1))
         return np.diff(self.value(edges))
+
+    def lengths(self, start: float, ell: float, k0: int, k: int):
+        """Usable length (samples) of each chip: ``ell`` without a mask, else an array."""
+        if not self.masked:
+            return ell
+        edges = start + ell * (k0 + np.arange(k + 1))
+        v = np.clip(edges / self.decim, 0.0, float(self.n))
+        i = v.astype(np.int64)
+        return np.diff(self.mc[i] + (v - i) * self.my[i])
 
 
 def _wsum(p: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -228,7 +250,7 @@ class _Frame:
     def refit_channel(self) -> None:
         c = self.chips_all()
         z = self.prim.chip_integrals(self.start, self.ell(), 0, len(c))
-        self.fit = fit_channel(z, c, self.ell())
+        self.fit = fit_channel(z, c, self.prim.lengths(self.start, self.ell(), 0, len(c)))
 
     def refine_timing(self, rounds: int = 3) -> None:
         """Decision-directed 2-D search of (start, BLF) maximizing |sum c'_k z_k|^2 over the span."""
@@ -264,7 +286,8 @@ class _Frame:
         ell = self.ell()
         m = self.m
         z = self.prim.chip_integrals(self.start, ell, self.kt, 2 * m * n_bits)
-        hs = (z.reshape(-1, m) * self.q).sum(axis=1) - ell * self.fit.d * self.q.sum()
+        z = z - self.prim.lengths(self.start, ell, self.kt, 2 * m * n_bits) * self.fit.d
+        hs = (z.reshape(-1, m) * self.q).sum(axis=1)
         y = (hs * np.conj(self.fit.h)).real
         return y[0::2], y[1::2]
 
@@ -294,7 +317,11 @@ class _Frame:
         m = self.m
         lv = np.concatenate((self.tmpl_levels, self.levels)).astype(np.float64)
         z = self.prim.chip_integrals(self.start, ell, 0, len(lv) * m)
-        hs = (z.reshape(-1, m) * self.q).sum(axis=1) - ell * self.fit.d * self.q.sum()
+        lk = self.prim.lengths(self.start, ell, 0, len(lv) * m)
+        z = z - lk * self.fit.d
+        hs = (z.reshape(-1, m) * self.q).sum(axis=1)
+        if self.prim.masked:
+            ell = float(np.mean(lk))
         h = self.fit.h
         if abs(h) == 0:
             return 0.0, float("inf")
@@ -335,15 +362,16 @@ def _eye_threshold(n_half: int) -> float:
 def _collided(ratio: float, h: complex, s2: float, n_frame: float, n_noise: int) -> bool:
     """Residual power ``ratio`` (per sample, relative to the pre-reply noise ``s2``) reveals a
     second reply when it is significant (beyond 4 standard deviations of both variance
-    estimates) and the excess exceeds 10 % of the tag's own power |h|^2."""
+    estimates) and the excess exceeds 20 % of the tag's own power |h|^2."""
     if not np.isfinite(ratio):
         return False
     excess = (ratio - 1.0) * s2
     significant = ratio > 1.0 + 4.0 * np.sqrt(1.0 / max(n_frame, 1.0)) + 4.0 * 1.3 / np.sqrt(max(n_noise, 1))
-    return bool(significant and excess > 0.1 * abs(h) ** 2)
+    return bool(significant and excess > COLLISION_REL * abs(h) ** 2)
 
 
-def _sample_level_fit(x: np.ndarray, rate: float, fr: "_Frame") -> Optional[ChannelFit]:
+def _sample_level_fit(x: np.ndarray, rate: float, fr: "_Frame",
+                      mask: Optional[np.ndarray] = None) -> Optional[ChannelFit]:
     """Final LS fit of x = d + h b(t) at the input rate over the frame's samples (exact
     waveform model with the estimated start and BLF, no decimation smear)."""
     chips = fr.chips_all()
@@ -353,6 +381,11 @@ def _sample_level_fit(x: np.ndarray, rate: float, fr: "_Frame") -> Optional[Chan
         return None
     wv = te.chips_to_waveform(chips, rate, fr.blf, i1 - i0, t0_s=(fr.start - i0) / rate)
     seg = np.asarray(x[i0:i1], dtype=np.complex128)
+    if mask is not None:
+        keep = np.asarray(mask[i0:i1]) > 0
+        seg, wv = seg[keep], wv[keep]
+        if seg.size < 4:
+            return None
     fit = fit_channel(seg, wv, 1.0)
     # the collision test uses the residual of a short FIR fit (front-end band-limiting and
     # residual timing error are not a second tag); phase and RSSI use the single-tap h
@@ -381,7 +414,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
                  search_s: Optional[Tuple[float, float]] = None,
                  noise: Optional[np.ndarray] = None, pfa: float = 1e-3,
                  blf_range: float = 0.22, max_epc_words: int = 31,
-                 max_candidates: int = 4) -> ReplyDecode:
+                 max_candidates: int = 4, mask: Optional[np.ndarray] = None) -> ReplyDecode:
     """Detect and decode one tag reply in ``x`` (see module docstring).
 
     ``x``: complex IQ at ``rate`` samples/s, index 0 = end of the command, carrier leakage
@@ -394,6 +427,8 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     ``pfa``: per-window false-alarm bound of the presence detector. ``blf_range``: BLF search
     half-width (fraction of the nominal BLF). ``max_candidates``: distinct correlation peaks
     (timing/BLF hypotheses) decoded when the strongest does not give a valid frame.
+    ``mask``: optional 0/1 per sample of ``x``; samples at 0 (e.g. inside the carrier dips of
+    a reader command that overlaps the reply) are left out of every statistic and fit.
     """
     if kind not in ("rn16", "epc", "rn16crc"):
         raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
@@ -411,7 +446,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
                          "that starts well before the reply)")
     out.noise_var = s2
     decim = max(int(ell0 // SAMPLES_PER_CHIP_TARGET), 1)
-    prim = Primitive(x, decim)
+    prim = Primitive(x, decim, mask)
     cands, threshold, best_stat = _search(prim, rate, link, u_lo, u_hi, s2c, pfa, blf_range,
                                           max_candidates)
     out.detect_stat = best_stat
@@ -422,7 +457,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     best: Optional[ReplyDecode] = None
     for stat, start, blf in cands:
         r = _decode_candidate(x, rate, prim, link, kind, stat, start, blf, s2, s2c, len(noise),
-                              max_epc_words)
+                              max_epc_words, mask)
         r.detect_stat, r.detect_threshold = best_stat, threshold
         if r.valid and (kind != "rn16" or r.eye > 2.0 * r.eye_threshold):
             return r
@@ -494,7 +529,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
 
 def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str,
                       stat: float, start: float, blf: float, s2: float, s2c: float, n_noise: int,
-                      max_epc_words: int) -> ReplyDecode:
+                      max_epc_words: int, mask: Optional[np.ndarray] = None) -> ReplyDecode:
     """Steps 3-5 for one timing/BLF hypothesis."""
     out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                       noise_var=s2)
@@ -537,7 +572,7 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
         if np.array_equal(prev, fr.bits):
             break
     fr.refit_channel()
-    fine = _sample_level_fit(x, rate, fr)
+    fine = _sample_level_fit(x, rate, fr, mask)
 
     # ---- step 5: validity
     eye, _ = fr.stats()

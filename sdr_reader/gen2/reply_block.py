@@ -18,8 +18,10 @@ per chip are available), so only reply windows are touched, never the whole stre
 
 Held memory is one window plus 50 ms of history (bounded: about 14 ms at BLF 40 kHz FM0 for a 496-bit EPC).
 A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
-``reply_truncated``) and no read. A reply cut by the *next command* (a reader that does not
-wait for the reply's end) yields a ``Gen2Read`` with ``rn16``/``epc`` None (phase, RSSI, BLF
+``reply_truncated``) and no read. A reply overlapped by the *next command* (a reader that
+does not wait for the reply's end) is decoded again over its whole length with the
+command's carrier dips masked out (the tag keeps backscattering while the carrier is up);
+a valid frame then comes with a ``WarningRecord`` ``reply_under_command``. Otherwise it yields a ``Gen2Read`` with ``rn16``/``epc`` None (phase, RSSI, BLF
 and T1 measured on the part received; ``bits`` the whole data bits before the cut) and a
 ``WarningRecord`` ``reply_cut_by_command``.
 """
@@ -29,6 +31,7 @@ from fractions import Fraction
 from typing import Dict, List, Optional
 
 import numpy as np
+from scipy.ndimage import maximum_filter1d
 
 from dsp.gen2 import tag_encoding as te
 from dsp.gen2.reply import LinkParams, ReplyDecode, decode_reply, t1_search_range_s
@@ -42,6 +45,7 @@ _M_TO_ENC = {1: "FM0", 2: "M2", 4: "M4", 8: "M8", 0: "FM0", 3: "M8"}
 DC_GUARD_S = 4e-6
 HISTORY_S = 0.05
 NOISE_GAPS = 8
+MASK_GUARD_S = 6e-6
 
 
 def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
@@ -65,11 +69,12 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 
 class _Window:
-    __slots__ = ("cmd", "kind", "link", "start", "end", "closed")
+    __slots__ = ("cmd", "kind", "link", "start", "end", "closed", "mask_from")
 
     def __init__(self, cmd, kind, link, start, end):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
         self.closed = False
+        self.mask_from = None      # window offset where an overlapping command begins
 
 
 class Gen2ReplyBlock(Block):
@@ -206,17 +211,31 @@ class Gen2ReplyBlock(Block):
         self.n_windows += 1
         # noise reference: this gap pooled with the last NOISE_GAPS gaps (each around its own
         # DC), so the collision test compares the residual with a precise noise level
-        self._gaps.append(xd[g0:g1])
-        del self._gaps[:-NOISE_GAPS]
+        if w.mask_from is None:
+            self._gaps.append(xd[g0:g1])
+            del self._gaps[:-NOISE_GAPS]
+        mask = self._mask(x, w.mask_from, dc) if w.mask_from is not None else None
         try:
             r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi), noise=np.concatenate(self._gaps),
-                             pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words)
+                             pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words,
+                             mask=mask)
         except ValueError as e:
             self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
             return
         if r.status == "truncated" and not cut:
             # the next command began inside a detected reply (seen in real captures whose
-            # reader ACKs before the RN16 ends): report the partial reply, never as valid
+            # reader ACKs before the RN16 ends): decode again through that command with its
+            # carrier dips masked; if that fails, report the partial reply, never as valid
+            if w.mask_from is None and np.isfinite(r.reply_start):
+                n_bits = self._frame_bits(w.kind, r)
+                if n_bits is not None:
+                    dur = te.reply_duration_s(link.encoding, n_bits, r.blf_hz, link.trext)
+                    w2 = _Window(w.cmd, w.kind, link, w.start,
+                                 w.start + int(np.ceil(r.reply_start + (dur + 40e-6) * rate)))
+                    w2.closed = True
+                    w2.mask_from = w.end - w.start
+                    self._pending.insert(0, w2)
+                    return
             if np.isfinite(r.start) and np.isfinite(abs(r.h)):
                 self.emit("out", self._record(w, r, dc))
                 self._warn(w.start + int(r.start), "reply_cut_by_command",
@@ -231,6 +250,36 @@ class Gen2ReplyBlock(Block):
         if r.status != "ok":
             return
         self.emit("out", self._record(w, r, dc))
+        if w.mask_from is not None:
+            self._warn(w.start + int(r.start), "reply_under_command",
+                       f"reply after {w.cmd.name} decoded through the reader's next command "
+                       f"(its carrier dips left out)")
+
+    @staticmethod
+    def _frame_bits(kind: str, r: ReplyDecode) -> Optional[int]:
+        """Data bits of the whole frame when known from the kind (and a decoded PC)."""
+        if kind == "rn16":
+            return 16
+        if kind == "rn16crc":
+            return 32
+        if r.bits is not None and len(r.bits) >= 16:
+            n_words = int("".join(str(int(b)) for b in r.bits[:5]), 2)
+            n_x = 1 if r.bits[6] else 0
+            return 16 + 16 * n_x + 16 * n_words + 16
+        return None
+
+    def _mask(self, x: np.ndarray, start: int, dc: complex) -> np.ndarray:
+        """1 where the carrier is up, from sample ``start`` of ``x`` on (0 inside command dips,
+        widened by MASK_GUARD_S on both sides)."""
+        mask = np.ones(len(x), dtype=np.uint8)
+        level = abs(dc)
+        if level <= 0 or start >= len(x):
+            return mask
+        low = (np.abs(x[start:]) < 0.5 * level).astype(np.uint8)
+        g = max(1, int(round(MASK_GUARD_S * self.rate)))
+        low = maximum_filter1d(low, size=2 * g + 1)
+        mask[start:] = 1 - low
+        return mask
 
     def _record(self, w: _Window, r: ReplyDecode, dc: complex) -> Gen2Read:
         sample = int(w.start + int(np.floor(r.start + 0.5)))
