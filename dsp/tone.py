@@ -298,7 +298,7 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
 # --------------------------------------------------------------------------- carrier phase
 
 
-def remove_carrier_phase(x: np.ndarray, block: int, min_block_snr_db: float = 20.0) -> Tuple[np.ndarray, bool]:
+def remove_carrier_phase(x: np.ndarray, block: int, min_block_snr_db: float = 20.0) -> Tuple[bool, float]:
     """Strip a strong DC carrier's phase noise from ``x`` (in place), block by block.
 
     ``x`` has its carrier at (or within a few Hz of) DC. Each run of ``block`` samples is
@@ -310,12 +310,16 @@ def remove_carrier_phase(x: np.ndarray, block: int, min_block_snr_db: float = 20
     Applied only when the carrier's power in a block mean is at least ``min_block_snr_db``
     above the rest's contribution (``(mean|x|^2 - P_c) / block``), so the phase estimates are
     good (error ~ 1 / sqrt(2 SNR) rad) and a capture with no strong carrier is left alone
-    (derotating noise by its own phase would fabricate a DC line). Returns (x, applied).
+    (derotating noise by its own phase would fabricate a DC line).
+
+    Returns ``(applied, step_rad)``: whether ``x`` was changed, and the carrier's mean phase
+    advance per block before the change (``step_rad * rate / (2 pi block)`` is its residual
+    frequency in Hz; 0.0 when not applied).
     """
     n = len(x)
     nb = n // block
     if nb < 2:
-        return x, False
+        return False, 0.0
     body = x[:nb * block].reshape(nb, block)
     means = body.sum(axis=1) / np.float32(block)     # (no BLAS: its threading costs here)
     pc = float(np.einsum("i,i->", means.view(np.float32), means.view(np.float32))) / nb
@@ -323,11 +327,12 @@ def remove_carrier_phase(x: np.ndarray, block: int, min_block_snr_db: float = 20
     ptot = float(np.einsum("i,i->", xf, xf)) / n
     rest = max(ptot - pc, 1e-30) / block
     if pc < rest * 10 ** (min_block_snr_db / 10):
-        return x, False
+        return False, 0.0
+    step = float(np.angle(np.sum(means[1:] * np.conj(means[:-1]))))
     mag = np.abs(means)
     mag[mag == 0] = 1.0
     u = np.conj(means / mag).astype(np.complex64)
     body *= u[:, None]
     if nb * block < n:
         x[nb * block:] *= u[-1]
-    return x, True
+    return True, step

@@ -120,17 +120,9 @@ def test_chunking_does_not_change_records(bi):
     dep, _ = deployment_for(sc)
     a = run_block(x, dep.tags, "auto", sizes=(65536,))
     b = run_block(x, dep.tags, "auto", sizes=(1, 7777, 0, 40000, 123457))
-    # identical up to the carrier NCO's float32 rounding, which differs with the chunking
+    # the receiver works on whole windows: the chunking cannot change a single bit
     assert len(a) == len(b) == 12
-    for ra, rb in zip(a, b):
-        da, db = ra.to_dict(), rb.to_dict()
-        for k in ("frequency_hz", "capacitance_pf", "ceff_pf"):
-            assert da["fields"].pop(k) == pytest.approx(db["fields"].pop(k), rel=1e-10, abs=1e-6)
-        for k in ("subcarrier_hz", "cfo_hz", "value"):
-            assert da.pop(k) == pytest.approx(db.pop(k), rel=1e-9, abs=1e-4)
-        for k in ("rssi_dbfs", "snr_db"):   # medians of noise bins: a little more sensitive
-            assert da.pop(k) == pytest.approx(db.pop(k), abs=2e-3)
-        assert da == db
+    assert [r.to_dict() for r in a] == [r.to_dict() for r in b]
 
 
 def test_gap_restarts_the_window_grid(mono):
