@@ -245,3 +245,17 @@ def test_carrier_phase_noise_is_stripped():
     errs = [abs(r.field("frequency_hz") - T[r.tag_id]["windows"][r.seq]["frequency_hz"])
             for r in col.items if r.TYPE == "sensor" and r.field("detected")]
     assert max(errs) > 1.0
+
+
+def test_lost_carrier_warns_once_then_recovers(bi):
+    sc, x = bi
+    dep, _ = deployment_for(sc)
+    y = x.copy()
+    w = int(0.25 * RATE)
+    off = scene("bistatic", carrier=False, duration_s=0.5, seed=9)
+    y[2 * w:4 * w] = np.concatenate(list(generate(off)))      # windows 2 and 3: no carrier
+    recs = run_block(y, dep.tags, "auto")
+    kinds = [(r.TYPE, r.sample) for r in recs]
+    assert kinds.count(("warning", 2 * w)) == 1 and not any(k == ("warning", 3 * w) for k in kinds)
+    sensed = sorted({r.sample for r in recs if r.TYPE == "sensor" and r.field("detected")})
+    assert sensed == [0, w, 4 * w, 5 * w]
