@@ -2,7 +2,10 @@
 
     python benchmarks/localization.py [--quick] [--seed N] [--scenes los2d,library3d,...]
 
-Prints one table row per (scene, method): n tags, n_ok (finite estimates), MAE, RMSE,
+Methods: ``ml``, ``ml-wall`` (known wall planes), ``rdpf1``/``rdpf2`` (particle filter +
+ML refinement; ``+wall``: then the known-wall refinement), ``rdpf1-raw`` (the seed's particle
+mean alone), ``rdpf2-seed`` (the seed's plain mean over theta, no refinement), ``relock``,
+``backpos``, ``hologram``. Prints one table row per (scene, method): n tags, n_ok (finite estimates), MAE, RMSE,
 median, 90th percentile (metres; degrees for DoA rows), mean runtime per tag, notes. Scenes
 (``sdr_reader.localization.scene``): los2d (seed's 2D line of sight, sigma 0.1 rad, 300
 reads), los2d-sparse (read spacing 6-14 cm > lambda/8), los2d-hop (4 channels, unknown
@@ -41,7 +44,7 @@ METHODS = {
     "los2d-hop": ["ml", "rdpf2", "relock", "backpos", "hologram"],
     "los2d-robust": ["ml", "rdpf1-raw", "rdpf1", "relock", "backpos", "hologram"],
     "bookshelf": ["ml", "ml-wall", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
-    "library3d": ["ml", "ml-wall", "rdpf1", "hologram", "relock", "backpos"],
+    "library3d": ["ml", "ml-wall", "rdpf1", "rdpf1+wall", "hologram", "relock", "backpos"],
 }
 QUICK_SKIP = {"rdpf2-seed"}
 
@@ -72,8 +75,9 @@ def run_scene(name: str, seed: int, quick: bool) -> List[Dict]:
                 prob = make_problem(tr, sc.boxes[epc], groups="antenna_channel" if sc.per_channel else "antenna")
                 x = _run_raw(prob, method, sc, seed)
             else:
-                row = estimate_reads(tr, sc.boxes[epc], method if method != "rdpf2" else "rdpf2",
-                                     sigma_m=sc.sigma_m, walls=sc.walls, seed=seed)
+                base, _, extra = method.partition("+")
+                row = estimate_reads(tr, sc.boxes[epc], base, sigma_m=sc.sigma_m,
+                                     walls=sc.walls if (extra == "wall" or base == "ml-wall") else (), seed=seed)
                 x = np.array([np.nan if row[k] is None else row[k] for k in ("x", "y", "z")])
                 unrel += 0 if row["reliable"] else 1
             times.append(time.process_time() - t0)

@@ -65,7 +65,8 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--phase-sigma", type=float, default=None, help="phase noise for ML, rad (default 0.1)")
     p.add_argument("--no-refine", action="store_true", default=None, help="RDPF: skip the ML refinement")
     p.add_argument("--wall", metavar="X,Y,Z,NX,NY,NZ", action="append", default=None,
-                   help="known reflecting plane (point and normal, m) for --method ml-wall (repeatable)")
+                   help="known reflecting plane (point and normal, m; repeatable): used by ml-wall and by the "
+                        "RDPF refinement")
     p.add_argument("--truth", metavar="FILE", help="true positions (JSON {epc: [x,y,z]} or CSV epc,x,y,z)")
     p.add_argument("--plot", metavar="FILE.png", help="draw antennas, estimates with 2-sigma ellipses, truth")
     p.add_argument("--seed", type=int, default=None, help="random seed of the particle searches (default 0)")
@@ -405,6 +406,8 @@ def _run_method(prob, method, particles, sigma_m, phase_sigma, refine, walls, se
         res = rf.refine_if_better(prob, pf.x, phase_sigma) if refine else rf.evaluate_at(prob, pf.x)
         if not refine:
             res.cov = pf.cov
+        elif walls:
+            res = rf.wall_search_and_refine(prob, res.x, walls, sigma_rad=phase_sigma, rng=rng)
         if method == "rdpf2":
             res.notes.append("multipath score %.2f" % rdpf.multipath_score(pf, float(np.median(prob.lam))))
         return res
