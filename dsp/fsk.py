@@ -42,6 +42,7 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.signal import firwin
 
+from .carrier import phasor
 from .crc import bits_to_int, crc16_ccitt_false, int_to_bits
 
 CRC_KINDS = ("crc16_ccitt_false", "none")
@@ -378,7 +379,7 @@ class _Demod:
         cs = self._cache.get(key)
         if cs is None:
             d = self.nu(l, eps) - self.ls.centres[l]
-            w = self.ls.data[l] * np.exp(-2j * np.pi * (d / self.fc) * self.m)
+            w = self.ls.data[l] * phasor(self.n, -2 * np.pi * d / self.fc, block=128)
             cs = np.empty(self.n + 1, dtype=np.complex128)
             cs[0] = 0
             np.cumsum(w, out=cs[1:])
@@ -461,7 +462,22 @@ def estimate_clock_offset(dm: _Demod, eps: float, tau: float, bits: np.ndarray, 
     b = np.repeat(np.asarray(bits, dtype=np.int64), sub)
     phi = np.repeat(_subcarrier_phase(cfg, bits), sub)
     tot = np.zeros(len(grid))
-    for k in sorted({k for (_, k) in y}):
+    if not tones_coherent:
+        # each gated line's spectrum by one zero-padded FFT over the (uniform) sub-bit
+        # sequence, its power interpolated onto the common eps grid
+        nq = nbits * sub
+        L = 1 << int(math.ceil(math.log2(8 * nq)))
+        ls, xs = [], []
+        for (tone, k), v in y.items():
+            ls.append((tone, k))
+            xs.append(np.where(b == tone, v[0] * np.exp(-1j * k * phi), 0))
+        P = np.abs(sfft.fft(np.array(xs), L, axis=1)) ** 2
+        for i, (tone, k) in enumerate(ls):
+            pos = (k * cfg.tones[tone] * (T / sub) / dm.fc * grid * L) % L
+            j0 = np.floor(pos).astype(np.int64)
+            f = pos - j0
+            tot += P[i, j0 % L] * (1 - f) + P[i, (j0 + 1) % L] * f
+    for k in (sorted({k for (_, k) in y}) if tones_coherent else ()):
         A = np.zeros(len(grid), dtype=np.complex128)
         for tone in (0, 1):
             v = y.get((tone, k))
@@ -470,12 +486,8 @@ def estimate_clock_offset(dm: _Demod, eps: float, tau: float, bits: np.ndarray, 
             sel = b == tone
             vv = v[0, sel] * np.exp(-1j * k * phi[sel])
             E = np.exp(-2j * np.pi * (k * cfg.tones[tone] / dm.fc) * np.outer(grid, mq[sel]))
-            if tones_coherent:
-                A += E @ vv
-            else:
-                tot += np.abs(E @ vv) ** 2
-        if tones_coherent:
-            tot += np.abs(A) ** 2
+            A += E @ vv
+        tot += np.abs(A) ** 2
     j = int(np.argmax(tot))
     return float(np.clip(eps + (grid[j] + _parabola(tot, j) * step), -cfg.clock_tolerance, cfg.clock_tolerance))
 
@@ -636,7 +648,9 @@ class _TagState:
     pending: List[Tuple[int, float, float, bool]] = field(default_factory=list)  # (chan index, sigma, eps_h, inverted)
     done: List[Tuple[int, int]] = field(default_factory=list)             # decoded spans
     verified: set = field(default_factory=set)                            # starts with a good header
+    rejected: set = field(default_factory=set)                            # starts whose header check failed
     noise_hist: List[float] = field(default_factory=list)
+    tmpl_fft: Dict[int, np.ndarray] = field(default_factory=dict)                 # detector templates by FFT size
 
 
 class FskReceiver:
@@ -665,6 +679,7 @@ class FskReceiver:
     relative_peak = 0.5         # candidates below this fraction of a stronger peak within a packet are dropped
 
     carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
+    detect_block_bits = 384     # detection runs on batches of at least this many bit periods
 
     def __init__(self, rate: float, tags: Sequence[Tuple[FskConfig, PacketFormat]], try_inverted: bool = False,
                  carrier_hz: Optional[float] = None):
@@ -807,7 +822,10 @@ class FskReceiver:
         if c0 - margin < t.buf0:
             return False
         res = self._decode_at(t, c0, H, margin, end, header_only=True, eps0=eps0)
-        return res is not None and res.header_errors <= self.max_header_errors
+        ok = res is not None and res.header_errors <= self.max_header_errors
+        if not ok:
+            t.rejected.add(c0)
+        return ok
 
     def process(self, x: np.ndarray) -> List[PacketResult]:
         y = self.chan.process(x)
@@ -823,7 +841,7 @@ class FskReceiver:
         for t in self.tags:
             t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
             t.buf0 = t.det_next = 0
-            t.pending, t.done, t.noise_hist, t.verified = [], [], [], set()
+            t.pending, t.done, t.noise_hist, t.verified, t.rejected = [], [], [], set(), set()
 
     def _consume(self, y: np.ndarray, final: bool) -> List[PacketResult]:
         n = y.shape[1]
@@ -863,7 +881,7 @@ class FskReceiver:
         results = []
         # ---- detection over [det_next, lim)
         lim = end - H - W if not final else end - H
-        if lim > t.det_next:
+        if lim > t.det_next and (final or lim - t.det_next >= self.detect_block_bits * nb):
             a = max(t.buf0, t.det_next - W)
             self._detect(t, a, end, t.det_next, lim, nb, H)
             t.det_next = lim
@@ -875,6 +893,8 @@ class FskReceiver:
             if not ready:
                 keep.append(cand)
                 continue
+            if c0 in t.rejected:
+                continue  # its header was checked (as a possible collision) and is not one
             res = self._decode_at(t, c0, P, margin, end, invert_first=cand[3], eps0=cand[2])
             if res is None or res.header_errors > self.max_header_errors:
                 continue  # not a packet (a partial match or noise)
@@ -892,6 +912,8 @@ class FskReceiver:
             t.done.append((c0, c0 + P))
             results.append(res)
         t.done = [d for d in t.done if d[1] + P > end - 4 * P]
+        t.verified = {s for s in t.verified if s > end - 8 * P}
+        t.rejected = {s for s in t.rejected if s > end - 8 * P}
         t.pending = keep
         # ---- trim
         lo = t.det_next - W - H - margin
@@ -942,10 +964,13 @@ class FskReceiver:
         if m > 0:
             # correlation with every hypothesis' sparse template at once, by FFT
             nfft = 1 << int(math.ceil(math.log2(g + pos.max() + 1)))
-            tmpl = np.zeros((len(hyps), nfft))
-            for h in range(len(hyps)):
-                np.add.at(tmpl[h], pos[h], header)
-            c = sfft.irfft(sfft.rfft(d, nfft)[None, :] * np.conj(sfft.rfft(tmpl, axis=1)), nfft, axis=1)[:, :m]
+            TF = t.tmpl_fft.get(nfft)
+            if TF is None:
+                tmpl = np.zeros((len(hyps), nfft))
+                for h in range(len(hyps)):
+                    np.add.at(tmpl[h], pos[h], header)
+                TF = t.tmpl_fft[nfft] = np.conj(sfft.rfft(tmpl, axis=1))
+            c = sfft.irfft(sfft.rfft(d, nfft)[None, :] * TF, nfft, axis=1)[:, :m]
             if self.try_inverted:  # inverted polarity: the pattern appears with the opposite sign
                 c = np.concatenate([c, -c])
             k = np.argmax(c, axis=0)
