@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sdr_reader.commands.localize import estimate_reads  # noqa: E402
-from sdr_reader.localization import metrics, rdpf, refine, scene  # noqa: E402
+from sdr_reader.localization import metrics, rdpf, scene  # noqa: E402
 from sdr_reader.localization.reads import make_problem  # noqa: E402
 
 METHODS = {

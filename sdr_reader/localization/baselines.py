@@ -194,7 +194,6 @@ def backpos(prob: TagProblem, n_anchors: int = 7, max_combos: int = 200000) -> R
             F[:, j] = ni[:, 0] - nref[:, 0] - dd[:, j]
             Jm[:, j, :] = (di / ni - dref / nref)[:, ii]
         try:
-            step = np.linalg.lstsq if False else None
             delta = np.linalg.solve(Jm + 1e-9 * np.eye(nf)[None], F[..., None])[..., 0]
         except np.linalg.LinAlgError:
             delta = np.einsum("nij,nj->ni", np.linalg.pinv(Jm), F)

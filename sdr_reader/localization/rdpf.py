@@ -262,7 +262,7 @@ def rdpf2(prob: TagProblem, n_particles: int = 10000, sigma_m: Optional[float] =
         n_theta, thetas = 1, np.array([0.0])
     else:
         thetas = theta_range[0] + np.arange(n_theta) * (theta_range[1] - theta_range[0]) / n_theta
-    g0 = rows_g0 = np.nonzero(geo.group == 0)[0]
+    rows_g0 = np.nonzero(geo.group == 0)[0]
     rest = np.nonzero(geo.group != 0)[0]
     trace, logz, covs, bests = [], [], [], []
     for th0 in thetas:
@@ -273,7 +273,7 @@ def rdpf2(prob: TagProblem, n_particles: int = 10000, sigma_m: Optional[float] =
             th[:, 0] = np.nan
         fixed = np.full(G, np.nan)
         fixed[0] = th0
-        logw = _loglik_blocks(pos, None, geo, rows_g0, c, fixed) if len(g0) else np.zeros(m)
+        logw = _loglik_blocks(pos, None, geo, rows_g0, c, fixed) if len(rows_g0) else np.zeros(m)
         if len(rest):
             logw = logw + _loglik_blocks(pos, th, geo, rest, c)
         mx = logw.max()

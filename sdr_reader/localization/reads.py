@@ -23,7 +23,7 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -484,7 +484,7 @@ def import_adarf(path: str) -> Reads:
         files = [path]
     if not files:
         raise InputError("%s: no .csv files" % path)
-    epc, ph, f, ant, x, ch, rssi = [], [], [], [], [], [], []
+    epc, ph, f, ant, x, rssi = [], [], [], [], [], []
     for fn in files:
         with open(fn, "r", encoding="utf-8-sig", newline="") as fh:
             rd = csv.reader(fh)

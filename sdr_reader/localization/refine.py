@@ -19,7 +19,6 @@ block is returned (fixed axes get zero variance). Quality: the mean resultant le
 sum_g |sum_{k in g} e^{j (phi_k - 2 pi d'_k(x))}| (the hologram), used for candidate search.
 """
 
-import math
 from dataclasses import dataclass, field
 from typing import List, Optional
 

@@ -23,7 +23,7 @@ for the other localization modules (multistatic, wall estimation).
 
 import math
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
