@@ -139,3 +139,10 @@ def test_fixed_offsets_path():
     r = rdpf.rdpf1(p, 50000, sigma_m=0.035, seed=0)
     assert np.isnan(r.theta).all() and np.linalg.norm(r.x - sc.truth[epc]) < 0.03
     assert np.linalg.norm(refine.search_and_refine(p).x - sc.truth[epc]) < 0.005
+
+
+def test_ml_robust_to_outliers_pi_flips_and_quantization():
+    sc = scene.scene_by_name("los2d-robust", seed=3, quick=True)
+    errs = [np.linalg.norm(refine.search_and_refine(make_problem(sc.reads.for_epc(e), sc.boxes[e])).x - sc.truth[e])
+            for e in sc.reads.epcs()]
+    assert np.mean(errs) < 0.01
