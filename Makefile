@@ -20,18 +20,19 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+SDR = $(VENV)/bin/sdr-reader
+
 demo: setup
 	@mkdir -p $(OUT)
-	@for proto in gen2 fsk analog; do \
-	  cap=captures/$${proto}_demo.sigmf-meta; \
-	  if [ -f $$cap ]; then \
-	    echo "== sdr-reader process $$cap --protocol $$proto --out $(OUT)/$${proto}_reads.jsonl"; \
-	    $(VENV)/bin/sdr-reader process $$cap --protocol $$proto --out $(OUT)/$${proto}_reads.jsonl || exit $$?; \
-	  fi; \
-	done
-	@echo "== sdr-reader simulate channel + info (foundation check)"
-	@$(VENV)/bin/sdr-reader simulate channel --out $(OUT)/channel --duration 0.05 --quiet
-	@$(VENV)/bin/sdr-reader info $(OUT)/channel.sigmf-meta
+	@echo "== Gen2: decode the bundled reader/tag capture (link parameters from the reader's Query)"
+	$(SDR) info captures/gen2_demo.sigmf-meta
+	$(SDR) process captures/gen2_demo.sigmf-meta --protocol gen2 --out $(OUT)/gen2_reads.jsonl
+	@echo "== FSK sensor tags (fsk-v1, bistatic)"
+	$(SDR) process captures/fsk_demo.sigmf-meta --protocol fsk --out $(OUT)/fsk_reads.jsonl
+	@echo "== Analog 555 soil-moisture tags (bistatic), calibrated through the deployment"
+	$(SDR) process captures/analog_demo.sigmf-meta --protocol analog \
+	    --deployment captures/analog_demo.truth.json --out $(OUT)/analog_reads.jsonl
+	@echo "records in $(OUT)/"
 
 test: setup
 	$(PY) -m pytest -q -p no:cacheprovider tests

@@ -29,16 +29,8 @@ from sdr_reader.sensors.analog_profile import check_rate, load_analog_profile
 from sdr_reader.sensors.deployment import load_deployment
 
 
-def _add_once(group, *names, **kw) -> None:
-    """Add an option unless another protocol module already added it (shared --profile etc.)."""
-    if any(n in getattr(group, "_option_string_actions", {}) for n in names):
-        return
-    group.add_argument(*names, **kw)
-
-
 def add_arguments(group) -> None:
-    _add_once(group, "--profile", help="tag profile file (TOML/JSON); default fsk-v1 / analog-555")
-    _add_once(group, "--deployment", help="deployment file (TOML/JSON): tags, bands, calibrations")
+    """Analog-only options; ``--profile`` and ``--deployment`` are the process command's."""
     group.add_argument("--analog-geometry", choices=GEOMETRIES, default="auto",
                        help="carrier geometry: auto (acquire within the search range), monostatic (DC), bistatic")
     group.add_argument("--analog-window", type=float, default=None,

@@ -61,6 +61,10 @@ def add_arguments(p) -> None:
                    help="what to decode")
     p.add_argument("--out", required=True, help="output records: .jsonl, .csv or .db (SQLite)")
     p.add_argument("--chunk", type=int, default=1 << 16, help="samples per chunk (default 65536)")
+    sensors = p.add_argument_group("sensor tag options (fsk, analog)")
+    sensors.add_argument("--profile", help="tag profile file (TOML/JSON); default fsk-v1 / analog-555")
+    sensors.add_argument("--deployment", help="deployment file (TOML/JSON, or a simulator's .truth.json):"
+                                              " tags, subcarriers/bands, calibrations")
     for name, mod in protos:
         mod.add_arguments(p.add_argument_group(f"{name} options"))
 
