@@ -159,7 +159,10 @@ def fir_fit_residual_var(x: np.ndarray, w: np.ndarray, half_taps: int) -> float:
     A short FIR channel absorbs the receiver's own band-limiting (e.g. a capture that was
     boxcar-filtered before decimation) and residual timing error, so what is left is noise
     plus anything the tag's waveform cannot explain (a second tag: the collision test).
-    Degrees of freedom are accounted for (divides by N - 2 half_taps - 2).
+    Means are removed first (the constant term); the Gram matrix of the shifted waveforms is
+    taken as Toeplitz from the waveform's autocorrelation (edge terms of ``half_taps``
+    samples out of N are ignored), so the cost is O(N half_taps). Degrees of freedom are
+    accounted for (divides by N - 2 half_taps - 2).
     """
     x = np.asarray(x, dtype=np.complex128)
     w = np.asarray(w, dtype=np.float64)
@@ -168,15 +171,16 @@ def fir_fit_residual_var(x: np.ndarray, w: np.ndarray, half_taps: int) -> float:
     p = 2 * L + 2
     if n <= p + 4:
         return float("nan")
-    wp = np.concatenate((np.zeros(L), w, np.zeros(L)))
-    cols = np.lib.stride_tricks.sliding_window_view(wp, n)[::-1] if L else w[None, :]
-    a = np.vstack((cols, np.ones(n))).T
-    # normal equations with einsum (no threaded BLAS; p is at most 34)
-    g = np.einsum("ni,nj->ij", a, a)
-    rhs = np.einsum("ni,n->i", a, x)
+    xc = x - x.mean()
+    wc = w - w.mean()
+    r = np.array([(wc[k:] * wc[:n - k]).sum() for k in range(2 * L + 1)])
+    g = r[np.abs(np.arange(2 * L + 1)[:, None] - np.arange(2 * L + 1)[None, :])]
+    # b_k = sum_n x[n] w[n - k] for k = -L..L
+    b = np.array([(xc[k:] * wc[:n - k]).sum() if k >= 0 else (xc[:n + k] * wc[-k:]).sum()
+                  for k in range(-L, L + 1)])
     try:
-        coef = np.linalg.solve(g + 1e-12 * np.trace(g) / p * np.eye(p), rhs)
+        coef = np.linalg.solve(g + 1e-12 * max(g[0, 0], 1e-300) * np.eye(2 * L + 1), b)
     except np.linalg.LinAlgError:
         return float("nan")
-    r = x - np.einsum("ni,i->n", a, coef)
-    return float((r.real ** 2 + r.imag ** 2).sum() / (n - p))
+    rss = float((xc.real ** 2 + xc.imag ** 2).sum() - np.real(np.vdot(b, coef)))
+    return max(rss, 0.0) / (n - p)
