@@ -307,9 +307,14 @@ class _Frame:
             self.decode(nb, final and nb == n_bits)
             if nb == n_bits:
                 return seg
+            start0, blf0 = self.start, self.blf
             self.refine_timing()
             self.refit_channel()
-            seg *= 2
+            # when the refit barely moved the timing, the remaining drift over the whole frame
+            # is far below a chip: decode the rest at once (saves passes at high SNR)
+            n_left = 2 * self.m * (n_bits - nb)
+            moved = abs(self.start - start0) / self.ell() + abs(self.blf / blf0 - 1.0) * n_left
+            seg = n_bits if moved < 0.03 else seg * 2
 
     def stats(self) -> Tuple[float, float]:
         """(eye in noise std, residual power ratio) over the whole frame (template + data)."""
