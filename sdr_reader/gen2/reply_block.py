@@ -151,7 +151,7 @@ class Gen2ReplyBlock(Block):
             if not w.closed and cmd.sample > w.start:
                 w.end = min(w.end, int(cmd.sample))
                 w.closed = True
-        if cmd.name == "Query":
+        if cmd.name == "Query" and cmd.crc_ok is not False:
             link = link_from_query(cmd)
             if link is not None:
                 self._link = link
