@@ -815,7 +815,7 @@ class FskReceiver:
 
     def _hyp_step(self, t: _TagState) -> float:
         h = self._hyps(t.cfg, len(t.fmt.header))
-        return float(h[1] - h[0]) if len(h) > 1 else t.cfg.clock_tolerance
+        return 1.5 * float(h[1] - h[0]) if len(h) > 1 else t.cfg.clock_tolerance   # a neighbour's lobe too
 
     def _header_ok(self, t: _TagState, c0: int, H: int, margin: int, end: int, eps0: float = 0.0) -> bool:
         """Does a genuine header start at channel index ``c0``? (few header-bit errors)"""
@@ -935,26 +935,33 @@ class FskReceiver:
         on that grid of ``r`` samples (cheap; the correlation peak is a bit wide).
         """
         cfg, fmt = t.cfg, t.fmt
-        # complex boxcar of r samples first: detection bandwidth ~ fc / r instead of fc
-        need = 3.3 * (cfg.clock_tolerance * max(cfg.tones) + cfg.bit_rate)
-        r = max(1, min(int(self.fc // need), int(nb // 4)))
-        g = (b - a) // r
-        diff = np.zeros(g)
-        for l in t.lines:
-            if abs(l[1]) == 1:
-                v = t.buf[l][a - t.buf0:a - t.buf0 + g * r]
-                v = v.reshape(g, r).sum(axis=1) if r > 1 else v
-                p = v.real.astype(np.float64) ** 2 + v.imag.astype(np.float64) ** 2
-                diff += p if l[0] == 1 else -p
-        L = max(1, int(round(nb / r)))
-        cs = np.concatenate([[0.0], np.cumsum(diff)])
-        n = b - a
-        grid = np.arange(g) * r
-        j = np.arange(g)
-        d = (cs[np.clip(j - L // 2 + L, 0, g)] - cs[np.clip(j - L // 2, 0, g)]) / L
         header = np.asarray(fmt.header, dtype=np.float64) * 2 - 1
         nh = len(header)
         hyps = self._hyps(cfg, nh)
+        step = float(hyps[1] - hyps[0]) if len(hyps) > 1 else 2 * cfg.clock_tolerance
+        # per hypothesis: each line moved to ~DC (residual <= F step / 2), then a complex
+        # boxcar of r samples (bandwidth ~ fc / r passes the residual and the keying)
+        need = 3.3 * (max(cfg.tones) * step / 2 + cfg.bit_rate)
+        r = max(1, min(int(self.fc // need), int(nb // 4)))
+        g = (b - a) // r
+        cc = float(self.chan.centres[self.carrier_chan]) if self.carrier_chan is not None else 0.0
+        L = max(1, int(round(nb / r)))
+        j = np.arange(g)
+        grid = j * r
+        Dh = np.zeros((len(hyps), g))
+        for h, eh in enumerate(hyps):
+            diff = np.zeros(g)
+            for l in t.lines:
+                if abs(l[1]) != 1:
+                    continue
+                off = cc + l[1] * cfg.tones[l[0]] * (1 + eh) - float(self.chan.centres[t.chan_idx[l]])
+                v = t.buf[l][a - t.buf0:a - t.buf0 + g * r] * phasor(g * r, -2 * np.pi * off / self.fc, block=256)
+                v = v.reshape(g, r).sum(axis=1) if r > 1 else v
+                p = v.real.astype(np.float64) ** 2 + v.imag.astype(np.float64) ** 2
+                diff += p if l[0] == 1 else -p
+            cs = np.concatenate([[0.0], np.cumsum(diff)])
+            Dh[h] = (cs[np.clip(j - L // 2 + L, 0, g)] - cs[np.clip(j - L // 2, 0, g)]) / L
+        d = Dh[len(hyps) // 2]
 
         best = np.full(g, -np.inf)
         best_h = np.zeros(g)
@@ -970,7 +977,7 @@ class FskReceiver:
                 for h in range(len(hyps)):
                     np.add.at(tmpl[h], pos[h], header)
                 TF = t.tmpl_fft[nfft] = np.conj(sfft.rfft(tmpl, axis=1))
-            c = sfft.irfft(sfft.rfft(d, nfft)[None, :] * TF, nfft, axis=1)[:, :m]
+            c = sfft.irfft(sfft.rfft(Dh, nfft, axis=1) * TF, nfft, axis=1)[:, :m]
             if self.try_inverted:  # inverted polarity: the pattern appears with the opposite sign
                 c = np.concatenate([c, -c])
             k = np.argmax(c, axis=0)

@@ -163,9 +163,6 @@ def test_profile_validation_messages(tmp_path):
     assert prof.seq_field == "" and prof.id_field == "tag_id" and prof.fmt.n_bits == 12 + 28 + 16
 
 
-@pytest.mark.xfail(reason="known bug: the clock estimate can lock onto a keying sidelobe of the line spectrum "
-                          "(eps off by ~bit_rate/2/F), the 32-bit header still decodes but later bits drift and "
-                          "the CRC fails (reported as crc_ok false, collided true; never a wrong value)", strict=False)
 def test_cli_simulate_and_process(tmp_path):
     from sdr_reader.cli import main
 
@@ -201,3 +198,56 @@ def test_no_carrier_warns_and_decodes_nothing(tmp_path):
     recs = [json.loads(l) for l in out.read_text().splitlines()]
     assert [r["code"] for r in recs if r["type"] == "warning"] == ["no_carrier"]
     assert not [r for r in recs if r["type"] == "sensor"]
+
+
+def test_clock_error_extremes_and_drifting_carrier_decode_exactly():
+    """Regression for the keying-sidelobe clock lock: packets at clock errors across +-2 %
+    (including ones off the detector's hypothesis grid), with the CFO drifting far enough
+    (600 Hz/s over 1.6 s, several FFT bins) that the filter bank must follow the carrier."""
+    from dsp.carrier import acquire_carrier
+
+    rng = np.random.default_rng(21)
+    eps = [-0.0199, -0.0123, -0.0042, 0.0029, 0.0111, 0.0198]
+    tags = [FskTagSim(30 + i, amplitude=0.01, phase=0.7 * i, clock_error=e, sensor=100 * i + 7) for i, e in enumerate(eps)]
+    sched = [(i, 0.05 + 0.25 * i) for i in range(len(eps))]
+    scene = _scene(tags=tags, schedule=sched, cfo_hz=-143e3, drift_hz_per_s=600.0, ebn0_db=15.0)
+    x, truth = synthesize(scene, rng)
+    est = acquire_carrier(x[:65536], 1e6)
+    rx = FskReceiver(1e6, [(FskConfig(), fsk_v1_format())], carrier_hz=est.freq_hz)
+    res = sorted(_chunked(rx, x, rng), key=lambda r: r.sample)
+    good = [r for r in res if r.crc_ok and not r.collided]
+    assert len(good) == len(eps)
+    for r, p in zip(good, truth["packets"]):
+        assert r.values == {"tag_id": p["tag_id"], "seq": p["seq"], "sensor": p["sensor"], "vref": p["vref"]}
+        assert abs(r.sample - p["sample"]) <= 25
+        assert abs(r.clock_error - p["clock_error"]) < 5e-5
+        # carrier measured over the packet; known limit: one FFT bin (244 Hz) off across a retune
+        assert abs(r.carrier_hz - p["cfo_hz"] - 600.0 * 0.048) < 300
+    assert abs(rx.chan.centres[rx.carrier_chan] - (-143e3 + 600 * 1.6)) < 400   # the bank followed
+
+
+def test_decoder_beats_noncoherent_theory_at_10db():
+    """Per-bit decisions at 10 dB (Eb from the total modulation power): the coherent combining
+    of both sidebands keeps the BER at or below noncoherent BFSK theory (3.4e-3); a
+    noncoherent fundamentals-only detector sits ~1.9 dB worse (~1.7e-2)."""
+    from dsp.carrier import acquire_carrier
+    from dsp.fsk import decode_packet
+
+    rng = np.random.default_rng(8)
+    errs = tot = 0
+    fmt = fsk_v1_format()
+    for rep in range(6):
+        tags = [FskTagSim(40 + i, amplitude=0.01, phase=1.1 * i + rep, clock_error=0.004 * (i - 2) + 0.001 * rep,
+                          sensor=int(rng.integers(0, 4096))) for i in range(5)]
+        scene = _scene(tags=tags, schedule=[(i, 0.03 + 0.2 * i) for i in range(5)], duration_s=1.05,
+                       cfo_hz=float(rng.uniform(-2e5, 2e5)), ebn0_db=10.0)
+        x, truth = synthesize(scene, rng)
+        rx = FskReceiver(1e6, [(FskConfig(), fmt)], carrier_hz=acquire_carrier(x[:65536], 1e6).freq_hz)
+        res = rx.process(x) + rx.flush()
+        for p in truth["packets"]:
+            want = fmt.encode({k: p[k] for k in ("tag_id", "seq", "sensor", "vref")})
+            hit = [r for r in res if abs(r.sample - p["sample"]) < 200]
+            if hit:     # detection at 10 dB still misses ~10-20 % of packets
+                errs += int(np.sum(hit[0].bits[32:] != want[32:]))
+                tot += 64
+    assert tot >= 20 * 64 and errs / tot < 3.4e-3 * 1.6

@@ -1,10 +1,12 @@
 """Streaming FSK sensor-tag receiver block: carrier handling + multi-tag FSK decoding -> records.
 
 ``FskSensorBlock`` (input ``in``: complex64 stream at the capture rate; output ``out``:
-records) runs :class:`dsp.carrier.CarrierTracker` (acquire within +-``search_hz``, track drift,
-shift the carrier to DC with a phase-continuous NCO; monostatic: carrier assumed at DC) and
-:class:`dsp.fsk.FskReceiver` (one FFT filter bank for every line of every subcarrier pair,
-detection, decoding). Packets spanning chunk seams are decoded exactly once: the receiver
+records) acquires the carrier on the first ~65 ms (:func:`dsp.carrier.acquire_carrier`, within
++-``search_hz``; monostatic: carrier assumed at DC) and runs :class:`dsp.fsk.FskReceiver` on the
+raw stream with ``carrier_hz`` = the acquired offset: one FFT filter bank extracts every line
+of every subcarrier pair plus the carrier itself, whose phasor is the lines' phase reference
+(so the carrier's drift and phase noise cancel without a full-rate NCO) and which the bank
+follows as it drifts. Packets spanning chunk seams are decoded exactly once: the receiver
 keeps a packet of channel history and finalizes a detection only when its whole span is in.
 
 Records:
@@ -15,7 +17,7 @@ Records:
   (raw codes by name) and ``value``/``unit``/``vref_ok`` through
   :class:`~sdr_reader.sensors.decoder.SensorDecoder` with the deployment's calibration;
   ``subcarrier_hz`` = the tag's measured F0 (nominal F0 x (1 + clock error));
-  ``cfo_hz`` = carrier offset (0 monostatic); ``rssi_dbfs`` = 20 log10 of the estimated
+  ``cfo_hz`` = carrier offset measured over the packet (from the carrier channel); ``rssi_dbfs`` = 20 log10 of the estimated
   modulation amplitude (full-scale square wave = 0 dBFS); ``snr_db`` = per-bit SNR of the
   fundamental lines. A packet whose CRC fails, or that collided with another on the same
   pair (``collided`` True), carries no fields, tag_id or value -- never a wrong value.
@@ -30,7 +32,8 @@ from typing import Optional
 
 import numpy as np
 
-from dsp.carrier import STATUS_NO_CARRIER, STATUS_OK, STATUS_OUT_OF_RANGE, CarrierTracker
+from dsp.carrier import (STATUS_NO_CARRIER, STATUS_OK, STATUS_OUT_OF_RANGE, STATUS_PENDING, CarrierEstimate,
+                         acquire_carrier)
 from dsp.fsk import FskReceiver, PacketResult
 
 from ..records import Record, WarningRecord
@@ -74,11 +77,43 @@ class FskSensorBlock(Block):
     def _make(self) -> None:
         inv = self.profile.polarity == "inverted"   # bit 0 on F1: the same as swapping the tones
         tags = [(self.profile.config_for((p[1], p[0]) if inv else p), self.profile.fmt) for p in self.pairs]
-        self.tracker = CarrierTracker(self.rate, mode=self.geometry, search_hz=self.search_hz)
-        self.rx = FskReceiver(self.rate, tags, try_inverted=self.profile.polarity == "auto")
+        self._tags = tags
+        self.acquire_samples = int(np.clip(1 << int(round(np.log2(self.rate * 0.065))), 1 << 14, 1 << 18))
+        self.status = STATUS_OK if self.geometry == "monostatic" else STATUS_PENDING
+        self.estimate: Optional[CarrierEstimate] = None
+        self.cfo_hz = 0.0
+        self._held, self._held_n = [], 0
+        self.rx = self._receiver(0.0) if self.status == STATUS_OK else None
         self._i0 = None          # absolute index of the first sample since the last reset
         self._anchor = None
         self._warned = False
+
+    def _receiver(self, carrier_hz: float) -> FskReceiver:
+        self.cfo_hz = float(carrier_hz)
+        return FskReceiver(self.rate, self._tags, try_inverted=self.profile.polarity == "auto", carrier_hz=carrier_hz)
+
+    def _acquire(self, x: np.ndarray, final: bool) -> np.ndarray:
+        """Hold samples until ``acquire_samples`` are in (or the stream ends), then acquire;
+        returns the samples to pass on (all held ones once acquired, else none)."""
+        if self.status != STATUS_PENDING:
+            return x
+        if len(x):
+            self._held.append(np.asarray(x, dtype=np.complex64))
+            self._held_n += len(x)
+        if self._held_n < self.acquire_samples and not final:
+            return np.zeros(0, dtype=np.complex64)
+        x = np.concatenate(self._held) if self._held else np.zeros(0, dtype=np.complex64)
+        self._held, self._held_n = [], 0
+        n = min(len(x), self.acquire_samples)
+        n = 1 << int(np.floor(np.log2(n))) if n >= 16 else 0
+        if n < 16:
+            self.status = STATUS_NO_CARRIER
+            return x
+        est = acquire_carrier(x, self.rate, self.search_hz, nfft=n)
+        self.estimate, self.status = est, est.status
+        if est.ok:
+            self.rx = self._receiver(est.freq_hz)
+        return x
 
     # -- stream
     def process(self, port, chunk) -> None:
@@ -88,8 +123,7 @@ class FskSensorBlock(Block):
         if self._i0 is None:
             self._i0 = chunk.start
         self._anchor = chunk.anchor
-        y = self.tracker.process(chunk.data)
-        self._feed(y)
+        self._feed(self._acquire(chunk.data, final=False))
 
     def finish(self) -> None:
         if self._i0 is None:
@@ -97,18 +131,17 @@ class FskSensorBlock(Block):
         self._drain(final=True)
 
     def _drain(self, final: bool) -> None:
-        y = self.tracker.flush()
-        self._feed(y)
-        if self.tracker.status == STATUS_OK:
+        self._feed(self._acquire(np.zeros(0, dtype=np.complex64), final=True))
+        if self.status == STATUS_OK and self.rx is not None:
             for r in self.rx.flush():
                 self._emit_packet(r)
 
     def _feed(self, y: np.ndarray) -> None:
-        st = self.tracker.status
+        st = self.status
         if st in (STATUS_NO_CARRIER, STATUS_OUT_OF_RANGE):
             if not self._warned:
                 self._warned = True
-                est = self.tracker.estimate
+                est = self.estimate
                 idx = self._i0
                 code = "no_carrier" if st == STATUS_NO_CARRIER else "carrier_out_of_range"
                 msg = est.message() if est is not None else code
@@ -146,4 +179,4 @@ class FskSensorBlock(Block):
             sample=idx, time_s=a.seconds(idx), utc=a.utc_at(idx), protocol="fsk", profile=prof.name,
             tag_id=tag_id, seq=seq, fields=fields, value=value, unit=unit, crc_ok=r.crc_ok, vref_ok=vok,
             collided=bool(r.collided), subcarrier_hz=f0 * (1 + r.clock_error),
-            cfo_hz=float(self.tracker.cfo_hz), rssi_dbfs=rssi, snr_db=float(r.snr_db)))
+            cfo_hz=float(r.carrier_hz if math.isfinite(r.carrier_hz) else self.cfo_hz), rssi_dbfs=rssi, snr_db=float(r.snr_db)))
