@@ -481,7 +481,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     """Step 2: template correlation over (BLF, start); returns (candidates, threshold, best).
 
     Candidates are ``(stat, start, blf)`` for up to ``max_candidates`` distinct peaks (more
-    than one chip or two BLF steps apart) with at least half the strongest statistic, each
+    than half a chip or one BLF step apart) with at least half the strongest statistic, each
     refined on a local grid; ``None`` when the window is too short for any template.
     """
     m = te.miller_m(link.encoding)
@@ -520,7 +520,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
         peak = float(work[fi, ti])
         if peak < 0.5 * top or peak < 0.7 * threshold:
             break
-        work[max(fi - 2, 0):fi + 3, max(ti - 6, 0):ti + 7] = -1.0
+        work[max(fi - 1, 0):fi + 2, max(ti - 3, 0):ti + 4] = -1.0
         bl2 = blfs[fi] * (1.0 + dfs)
         el2 = rate / (2.0 * bl2)
         u = (taus[ti] + dts)[None, :, None] + el2[:, None, None] * idx[None, None, :]
