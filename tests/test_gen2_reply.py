@@ -138,3 +138,26 @@ def test_channel_fit_is_exact_without_noise():
     f = fit_channel(4.0 * (d + h * c), c, 4.0)
     assert abs(f.h - h) < 1e-12 and abs(f.d - d) < 1e-12 and f.residual_var < 1e-20
     assert phase_rad(-1 - 1e-18j) == pytest.approx(np.pi)
+
+
+def test_req_rn_reply_with_crc_and_xpc_w2():
+    rng = np.random.default_rng(18)
+    handle = rng.integers(0, 2, 16).astype(np.uint8)
+    bits = np.concatenate((handle, int_to_bits(crc16_gen2(handle), 16)))
+    x, _ = reply_window(2e6, "M2", bits, 0.01, 18.0, 41e3, 250e-6, rng)
+    r = decode_reply(x, 2e6, LinkParams("M2", False, 40e3), kind="rn16crc")
+    assert r.valid and r.crc_ok and r.rn16 == format(int("".join(map(str, handle)), 2), "04X")
+    bad = bits.copy()
+    bad[-1] ^= 1
+    x, _ = reply_window(2e6, "M2", bad, 0.01, 18.0, 41e3, 250e-6, rng)
+    r = decode_reply(x, 2e6, LinkParams("M2", False, 40e3), kind="rn16crc")
+    assert r.status == "ok" and r.crc_ok is False and not r.valid and r.rn16 is None
+    # PC with XI, XPC_W1 with XEB set, then XPC_W2, then a 2-word EPC
+    pc = int_to_bits((2 << 11) | 0x0200, 16)
+    w1 = int_to_bits(0x8001, 16)
+    w2 = int_to_bits(0x00FF, 16)
+    data = np.concatenate((pc, w1, w2, int_to_bits(0xBEEFCAFE, 32))).astype(np.uint8)
+    frame = np.concatenate((data, int_to_bits(crc16_gen2(data), 16)))
+    x, _ = reply_window(2e6, "FM0", frame, 0.01, 18.0, 40e3, 250e-6, rng)
+    r = decode_reply(x, 2e6, LinkParams("FM0", False, 40e3), kind="epc")
+    assert r.valid and r.xpc == "800100FF" and r.epc == "BEEFCAFE" and r.pc == "1200"

@@ -141,7 +141,8 @@ def reply_levels(encoding: str, bits: Sequence[int], trext: bool = False,
 
 def levels_to_chips(encoding: str, levels: Sequence[int]) -> np.ndarray:
     """Expand half-symbol levels to chips (``kron(levels, q)``)."""
-    return np.kron(np.asarray(levels, dtype=np.int8), half_symbol_pattern(encoding)).astype(np.int8)
+    q = half_symbol_pattern(encoding)
+    return (np.asarray(levels, dtype=np.int8)[:, None] * q[None, :]).ravel()
 
 
 def reply_chips(encoding: str, bits: Sequence[int], trext: bool = False,
