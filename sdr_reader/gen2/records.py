@@ -33,6 +33,8 @@ class Gen2Read(Record):
     xpc: Optional[str] = None          # XPC_W1 (and W2) as hex when the PC's XI bit is set
     crc_ok: Optional[bool] = None      # None for RN16 (no CRC)
     collided: bool = False
+    status: str = "ok"                 # "ok" | "crc_fail" | "collided" | "partial" (cut by a command
+                                       # or the end of the capture) | "undecoded"; only "ok" EPCs are valid
     phase_rad: Optional[float] = None
     rssi_dbfs: Optional[float] = None
     rssi_dbm: Optional[float] = None
