@@ -7,13 +7,13 @@ cu16_le; ``.rf32`` ``.f32`` -> rf32_le; ``.ri16`` ``.s16`` -> ri16_le. Any other
 ``datatype=``. A raw file has one segment starting at sample 0 and no UTC.
 """
 
-import os
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, Optional
 
 from sdr_reader.errors import InputError
+from sdr_reader.fileio import readable_size
 
 from .datatypes import DataType, lookup, parse_freq, parse_rate
 
@@ -48,19 +48,7 @@ def datatype_for_suffix(path: Any) -> Optional[str]:
 
 def check_readable(path: Path) -> int:
     """Size in bytes of the regular, readable file ``path``; InputError otherwise."""
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, not a capture file")
-    if not path.is_file():
-        raise InputError(f"{path}: not a regular file")
-    if not os.access(path, os.R_OK):
-        raise InputError(f"{path}: cannot read (permission denied)")
-    return st.st_size
+    return readable_size(path)
 
 
 def open_raw(path: Any, rate: Any = None, freq: Any = None, datatype: Optional[str] = None,

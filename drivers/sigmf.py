@@ -37,6 +37,7 @@ from typing import Any, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tu
 import numpy as np
 
 from sdr_reader.errors import InputError
+from sdr_reader.fileio import readable_size
 
 from .datatypes import DataType, lookup, parse_freq, parse_rate
 
@@ -300,17 +301,7 @@ def _parse_annotations(doc: Dict[str, Any], where: str) -> List[Annotation]:
 
 
 def _data_size(data_path: Path) -> int:
-    try:
-        st = data_path.stat()
-    except FileNotFoundError:
-        raise InputError(f"{data_path}: no such file (the SigMF data file is missing)") from None
-    except OSError as e:
-        raise InputError(f"{data_path}: cannot read ({e.strerror or e})") from None
-    if not data_path.is_file():
-        raise InputError(f"{data_path}: not a regular file")
-    if not os.access(data_path, os.R_OK):
-        raise InputError(f"{data_path}: cannot read (permission denied)")
-    return st.st_size
+    return readable_size(data_path, " (the SigMF data file is missing)")
 
 
 def _plan(segs: List[Segment], headers: List[int], n_samples: int, rate: Fraction,

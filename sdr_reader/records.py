@@ -55,6 +55,14 @@ class Record:
     def type(self) -> str:
         return self.TYPE
 
+    def field(self, key: str, default=None):
+        """Value of decoded field ``key`` for records with a ``fields`` tuple of (name, value)
+        pairs (pairs rather than a dict keep records frozen and hashable)."""
+        for k, v in getattr(self, "fields", ()):
+            if k == key:
+                return v
+        return default
+
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready dict: ``type`` first, ``utc`` as ISO 8601 text, NaN -> None.
 

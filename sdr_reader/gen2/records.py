@@ -75,10 +75,3 @@ class Gen2Command(Record):
     end_sample: Optional[int] = None
     freq_hz: Optional[float] = None
     channel: Optional[int] = None
-
-    def field(self, key: str, default=None):
-        """Value of decoded field ``key`` (fields are a tuple of pairs to keep records hashable)."""
-        for k, v in self.fields:
-            if k == key:
-                return v
-        return default

@@ -45,13 +45,14 @@ subcarrier inside an analog tag's occupied interval is an error too. Every probl
 
 import json
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 from dsp.capacitance import frequency_range
 
 from ..errors import InputError
+from ..fileio import read_text
 
 DEFAULT_VREF_CODE = 1638
 DEFAULT_VREF_TOLERANCE = 0.03
@@ -273,12 +274,7 @@ def read_mapping(path: Union[str, Path]) -> Dict[str, Any]:
     """Parse a TOML (or ``.json``) file into a dict; InputError for unreadable or invalid files."""
     p = Path(path)
     where = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{where}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{where}: cannot read ({e.__class__.__name__}: {e})") from None
+    text = read_text(p)
     if p.suffix.lower() == ".json":
         try:
             data = json.loads(text)

@@ -41,9 +41,3 @@ class SensorRead(Record):
     cfo_hz: Optional[float] = None
     rssi_dbfs: Optional[float] = None
     snr_db: Optional[float] = None
-
-    def field(self, key: str, default=None):
-        for k, v in self.fields:
-            if k == key:
-                return v
-        return default
