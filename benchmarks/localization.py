@@ -160,13 +160,13 @@ def _f(v, w=7, p=4):
 
 
 def print_table(rows: List[Dict]) -> None:
-    print("%-14s %-22s %4s %4s %8s %8s %8s %8s %9s  %s" % ("scene", "method", "n", "ok", "MAE", "RMSE", "median",
+    print("%-18s %-22s %4s %4s %8s %8s %8s %8s %9s  %s" % ("scene", "method", "n", "ok", "MAE", "RMSE", "median",
                                                           "p90", "cpu s/tag", "notes"))
     for r in rows:
         mae = r.get("mae_m", r.get("mae_deg"))
         unit = "" if "mae_m" in r else " (deg)"
-        print("%-14s %-22s %4d %4s %8s %8s %8s %8s %9s  %s%s" % (
-            str(r["scene"])[:14], str(r["method"])[:22], int(r.get("n", 0)), str(r.get("n_ok", "")),
+        print("%-18s %-22s %4d %4s %8s %8s %8s %8s %9s  %s%s" % (
+            str(r["scene"])[:18], str(r["method"])[:22], int(r.get("n", 0)), str(r.get("n_ok", "")),
             _f(mae, 8), _f(r.get("rmse"), 8), _f(r.get("median"), 8), _f(r.get("p90"), 8),
             _f(r.get("runtime_s"), 9, 3), r.get("notes", ""), unit))
 
