@@ -23,7 +23,7 @@ import numpy as np
 
 from dsp.aggregate import robust_mean
 from sdr_reader.errors import InputError
-from sdr_reader.runtime import FunctionSink, Flowgraph, Messages
+from sdr_reader.runtime import Flowgraph
 from sdr_reader.sensors.analog_block import GEOMETRIES, NYQUIST_USE, AnalogSensorBlock
 from sdr_reader.sensors.analog_profile import check_rate, load_analog_profile
 from sdr_reader.sensors.deployment import load_deployment
@@ -84,11 +84,7 @@ def _default_tag(profile, rate: float):
 
 def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     """Source -> AnalogSensorBlock -> on_record."""
-    block = make_block(float(source.rate), args)
-    fg = Flowgraph(source)
-    fg.connect(Flowgraph.SOURCE, block)
-    fg.connect(block, FunctionSink(on_record, Messages(object)))
-    return fg
+    return Flowgraph.records_from(source, make_block(float(source.rate), args), on_record)
 
 
 class Summary:

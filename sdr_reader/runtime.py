@@ -17,7 +17,7 @@ The model (see README "Architecture" and ``../shared/docs/architecture.md``):
 Blocks never share mutable state; everything flows through ports.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple
 
@@ -274,6 +274,16 @@ class Flowgraph:
                 raise TypeError(f"{src.name}.{src_port} ({have}) cannot feed {dst.name}.{dst_port} ({want})")
         self._edges.setdefault((src, src_port), []).append(_Edge(dst, dst_port))
         return self
+
+    @classmethod
+    def records_from(cls, source: "Source", block: Block, on_record: Callable[[Any], None],
+                     port: str = "out") -> "Flowgraph":
+        """The common decoder shape: source -> ``block`` -> ``on_record(msg)`` for each message
+        on ``block.port``."""
+        fg = cls(source)
+        fg.connect(cls.SOURCE, block)
+        fg.connect(block, FunctionSink(on_record, Messages(object)), port)
+        return fg
 
     def chain(self, *blocks: Block, src=SOURCE) -> Block:
         """Connect ``src`` -> blocks[0] -> blocks[1] ... on the default ports; returns the last."""

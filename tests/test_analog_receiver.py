@@ -179,10 +179,11 @@ def test_usable_harmonics_avoid_other_tags_and_nyquist():
 
 def test_protocol_module_options_and_errors(tmp_path):
     import argparse
+    from sdr_reader.commands import process
+
     p = argparse.ArgumentParser()
-    analog_sensor.add_arguments(p)
-    analog_sensor.add_arguments(argparse.ArgumentParser())
-    a = p.parse_args(["--analog-window", "0.25"])
+    process.add_arguments(p)  # --profile/--deployment come from the process command
+    a = p.parse_args(["cap.sigmf-meta", "--protocol", "analog", "--out", "x.jsonl", "--analog-window", "0.25"])
     assert a.profile is None and a.deployment is None and a.analog_geometry == "auto"
     blk = analog_sensor.make_block(1e6, a)
     assert blk.tags[0].id == "analog-555" and blk.profile.window_s == 0.25
