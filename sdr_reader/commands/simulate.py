@@ -5,6 +5,7 @@ Kinds are command modules ``sdr_reader.commands.simulate_<kind>``; each writes
 """
 
 import importlib
+from typing import Optional, Sequence
 
 from ..errors import InputError
 
@@ -16,6 +17,21 @@ KINDS = {
     "fsk": "sdr_reader.commands.simulate_fsk",
     "analog": "sdr_reader.commands.simulate_analog",
 }
+
+
+def add_output_arguments(p, rate: float, freq: float, duration: Optional[float] = None,
+                         datatypes: Sequence[str] = ("ci16_le", "cf32_le"), seed: int = 0,
+                         extra_outputs: str = "") -> None:
+    """The options every simulate kind shares: --out, --rate, --freq, [--duration], --datatype, --seed."""
+    p.add_argument("--out", required=True,
+                   help=f"output base path (BASE.sigmf-meta/-data, BASE.truth.json{extra_outputs})")
+    p.add_argument("--rate", type=float, default=rate, help=f"sample rate, samples/s (default {rate:g})")
+    p.add_argument("--freq", type=float, default=freq, help=f"RF centre frequency, Hz (default {freq:g})")
+    if duration is not None:
+        p.add_argument("--duration", type=float, default=duration, help=f"seconds (default {duration:g})")
+    p.add_argument("--datatype", choices=tuple(datatypes), default=datatypes[0],
+                   help=f"sample format written (default {datatypes[0]})")
+    p.add_argument("--seed", type=int, default=seed, help=f"random seed (default {seed})")
 
 
 def _kind_modules():

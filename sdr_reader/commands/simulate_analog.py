@@ -21,6 +21,7 @@ from drivers.simulator.channel import write_truth
 
 from ..errors import InputError
 from ..sensors.deployment import Calibration, Deployment, TagSpec, dump_deployment
+from .simulate import add_output_arguments
 
 HELP = "frequency-coded (analog-555) sensor tags: square waves with harmonics, jitter, CFO/drift"
 
@@ -28,10 +29,8 @@ DEMO_CALIBRATION = Calibration((-10.0, 0.25), "capacitance", "%VWC")  # value = 
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output base path (BASE.sigmf-meta/-data, .truth.json, .deployment.toml)")
-    p.add_argument("--rate", type=float, default=1e6, help="sample rate, samples/s (default 1e6)")
-    p.add_argument("--freq", type=float, default=868e6, help="RF centre frequency, Hz (default 868e6)")
-    p.add_argument("--duration", type=float, default=2.0, help="seconds (default 2)")
+    add_output_arguments(p, rate=1e6, freq=868e6, duration=2.0, datatypes=("cf32_le", "ci16_le"), seed=1,
+                         extra_outputs=", BASE.deployment.toml")
     p.add_argument("--tags", type=int, default=3, help="number of tags (default 3)")
     p.add_argument("--first-center", type=float, default=60e3, help="first band centre, Hz (default 60000)")
     p.add_argument("--spacing", type=float, default=2500.0, help="band centre spacing, Hz (default 2500)")
@@ -46,8 +45,6 @@ def add_arguments(p) -> None:
     p.add_argument("--jitter", type=float, default=0.05, help="tag clock Wiener phase-noise linewidth, Hz (default 0.05)")
     p.add_argument("--ramp-pf", type=float, default=0.02, help="sensor capacitance change over the capture, pF")
     p.add_argument("--window", type=float, default=0.5, help="truth window, seconds (default 0.5)")
-    p.add_argument("--datatype", choices=("cf32_le", "ci16_le"), default="cf32_le")
-    p.add_argument("--seed", type=int, default=1)
 
 
 def make_scene(a):

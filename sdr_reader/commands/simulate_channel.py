@@ -11,15 +11,13 @@ import numpy as np
 
 from drivers.simulator import channel as ch
 from ..errors import InputError
+from .simulate import add_output_arguments
 
 HELP = "generic channel: carrier leakage, ASK envelope, backscatter, CFO, phase noise, AWGN, ci16"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output base path (writes BASE.sigmf-meta/-data, BASE.truth.json)")
-    p.add_argument("--rate", type=float, default=2e6, help="sample rate, samples/s (default 2e6)")
-    p.add_argument("--freq", type=float, default=866.9e6, help="RF centre frequency, Hz (default 866.9e6)")
-    p.add_argument("--duration", type=float, default=0.1, help="seconds (default 0.1)")
+    add_output_arguments(p, rate=2e6, freq=866.9e6, duration=0.1)
     p.add_argument("--leakage", type=float, default=0.5, help="carrier leakage amplitude, full scale = 1")
     p.add_argument("--tag-amplitude", type=float, default=0.01, help="|h| of the tag's backscatter")
     p.add_argument("--tag-phase", type=float, default=1.0, help="arg(h), radians")
@@ -33,8 +31,6 @@ def add_arguments(p) -> None:
     p.add_argument("--ask-period", type=float, default=0.0, help="period of reader ASK dips, s (0: none)")
     p.add_argument("--ask-width", type=float, default=12.5e-6, help="width of each ASK dip, s")
     p.add_argument("--ask-depth", type=float, default=0.9, help="ASK modulation depth 0..1")
-    p.add_argument("--datatype", choices=("ci16_le", "cf32_le"), default="ci16_le")
-    p.add_argument("--seed", type=int, default=0)
 
 
 def synthesize(a, rng: np.random.Generator):
