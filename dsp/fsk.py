@@ -677,6 +677,7 @@ class FskReceiver:
     interference_limit = 0.35   # second-signal energy / packet energy that flags a collision
     collision_peak = 0.6        # a second header this strong (relative) inside a packet marks a collision
     relative_peak = 0.5         # candidates below this fraction of a stronger peak within a packet are dropped
+    self_margin = 0.25          # a peak inside a packet is its own bits' partial match unless it exceeds that by this
 
     carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
     detect_block_bits = 384     # detection runs on batches of at least this many bit periods
@@ -827,6 +828,39 @@ class FskReceiver:
             t.rejected.add(c0)
         return ok
 
+    def _self_explained(self, t: _TagState, res: PacketResult, cand, other) -> bool:
+        """Is the detector peak ``other`` (start, sigma, eps, inverted) inside the decoded
+        packet ``res`` (detected as ``cand``) explained by ``res``'s own bits?
+
+        The detector correlates the tone-energy difference (~ +-1 per bit, smoothed over a
+        bit) with the header pattern, so ``res``'s own tone sequence ``s`` produces a peak of
+        ``rho(d) cand_sigma`` at a shift of ``d`` bits, ``rho(d) = sum_i h_i s_(i+d) / n_h``
+        (linearly interpolated between whole bits; zero outside the packet; negated for an
+        inverted-polarity peak). The peak is explained when what remains,
+        ``sigma - rho cand_sigma``, is below ``max(threshold, self_margin cand_sigma)``
+        (noise sigmas): a real second header adds its own full-strength peak."""
+        fmt = t.fmt
+        h = np.asarray(fmt.header, dtype=np.float64) * 2 - 1
+        nh = len(h)
+        tones = np.asarray(res.bits, dtype=np.int64) ^ int(res.inverted)
+        s = tones * 2.0 - 1.0
+        T = self.fc / t.cfg.bit_rate / (1 + res.clock_error)
+        d = (other[0] - res.chan_start) / T
+        d0 = int(math.floor(d))
+        f = d - d0
+
+        def rho(k: int) -> float:
+            i = np.arange(nh)
+            j = i + k
+            ok = (j >= 0) & (j < len(s))
+            return float(np.sum(h[i[ok]] * s[j[ok]])) / nh
+
+        r = (1 - f) * rho(d0) + f * rho(d0 + 1)
+        if other[3] != cand[3]:
+            r = -r
+        resid = other[1] - r * cand[1]
+        return resid < max(t.cfg.threshold, self.self_margin * cand[1])
+
     def process(self, x: np.ndarray) -> List[PacketResult]:
         y = self.chan.process(x)
         return self._consume(y, final=False)
@@ -900,13 +934,20 @@ class FskReceiver:
                 continue  # not a packet (a partial match or noise)
             res.detection_sigma = cand[1]
             # a second genuine header within this packet's span (or before, overlapping it)
-            for other in t.pending + [(s0, 0.0, 0.0, False) for s0, _ in t.done]:
+            for other in t.pending:
                 if other is cand or not (W < abs(other[0] - c0) < P):
+                    continue
+                if res.crc_ok and self._self_explained(t, res, cand, other):
+                    t.rejected.add(other[0])   # a partial match of this packet's own bits
                     continue
                 # a second header as strong as this one's, or one that demodulates cleanly
                 strong = other[1] >= self.collision_peak * cand[1]
                 if strong or other[0] in t.verified or self._header_ok(t, other[0], H, margin, end, other[2]):
                     t.verified.add(other[0])
+                    res.collided = True
+            for s0, _ in t.done:   # an already decoded packet overlapping this one
+                if W < abs(s0 - c0) < P and (s0 in t.verified or self._header_ok(t, s0, H, margin, end)):
+                    t.verified.add(s0)
                     res.collided = True
             res.collided = res.collided or res.interference > self.interference_limit
             t.done.append((c0, c0 + P))
