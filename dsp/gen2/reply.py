@@ -337,7 +337,42 @@ class _Frame:
         return eye, float(ratio)
 
 
-def _noise_estimates(noise: Optional[np.ndarray], ell0: float) -> Tuple[float, float]:
+@dataclass(frozen=True)
+class NoiseStats:
+    """Noise reference of a reply window, measured once per noise record.
+
+    ``var``: per-sample complex noise variance (robust, see ``robust_noise_var``);
+    ``block_var``: variance of sums of ``block_len`` consecutive samples (NaN if unmeasured);
+    ``n``: samples behind the estimates. Pool several records with :func:`pool_noise_stats`.
+    """
+
+    var: float
+    block_var: float
+    block_len: float
+    n: int
+
+
+def noise_stats(noise: np.ndarray, ell0: float) -> NoiseStats:
+    """:class:`NoiseStats` of one noise-only record for chips of ``ell0`` samples."""
+    if noise is None or len(noise) < 16:
+        return NoiseStats(float("nan"), float("nan"), float(ell0), 0 if noise is None else len(noise))
+    return NoiseStats(robust_noise_var(noise), block_sum_noise_var(noise, ell0), float(ell0), len(noise))
+
+
+def pool_noise_stats(stats: Sequence[NoiseStats]) -> NoiseStats:
+    """Sample-weighted mean of per-record estimates (records with NaN left out)."""
+    ok = [s for s in stats if s.n >= 16 and np.isfinite(s.var)]
+    if not ok:
+        return NoiseStats(float("nan"), float("nan"), float("nan"), 0)
+    n = sum(s.n for s in ok)
+    var = sum(s.var * s.n for s in ok) / n
+    okb = [s for s in ok if np.isfinite(s.block_var)]
+    nb = sum(s.n for s in okb)
+    bv = sum(s.block_var * s.n for s in okb) / nb if nb else float("nan")
+    return NoiseStats(float(var), float(bv), ok[0].block_len, int(n))
+
+
+def _noise_estimates(ns: NoiseStats, ell0: float) -> Tuple[float, float]:
     """(per-sample noise variance, chip-integral variance per sample of chip length).
 
     The second is ``kappa * sigma^2`` where ``kappa`` is the noise colouring factor measured
@@ -345,13 +380,13 @@ def _noise_estimates(noise: Optional[np.ndarray], ell0: float) -> Tuple[float, f
     taken as 1 unless it differs from 1 by more than 1.5 dB (the estimate's own scatter for
     white noise), e.g. for pre-filtered captures.
     """
-    if noise is None or len(noise) < 16:
+    if ns.n < 16 or not np.isfinite(ns.var):
         return float("nan"), float("nan")
-    s2 = robust_noise_var(noise)
-    bs = block_sum_noise_var(noise, ell0)
+    s2 = ns.var
+    bs = ns.block_var
     kappa = 1.0
-    if np.isfinite(bs) and s2 > 0 and len(noise) >= 100 * ell0:
-        k = bs / (ell0 * s2)
+    if np.isfinite(bs) and s2 > 0 and ns.n >= 100 * ell0:
+        k = bs / (ns.block_len * s2)
         if abs(10 * np.log10(max(k, 1e-12))) > 1.5:
             kappa = k
     return s2, kappa * s2
@@ -375,29 +410,43 @@ def _collided(ratio: float, h: complex, s2: float, n_frame: float, n_noise: int)
     return bool(significant and excess > COLLISION_REL * abs(h) ** 2)
 
 
+#: the final fit runs on block means of about this many blocks per chip (the waveform model
+#: is block-averaged the same way, so the fit stays exact; the cost falls by the block length)
+FINE_BLOCKS_PER_CHIP = 6.0
+
+
 def _sample_level_fit(x: np.ndarray, rate: float, fr: "_Frame",
                       mask: Optional[np.ndarray] = None) -> Optional[ChannelFit]:
-    """Final LS fit of x = d + h b(t) at the input rate over the frame's samples (exact
-    waveform model with the estimated start and BLF, no decimation smear)."""
+    """Final LS fit of x = d + h b(t) over the frame's samples (exact waveform model with the
+    estimated start and BLF, no chip-integral smear at the frame's timing).
+
+    The samples are averaged in blocks of ``D = floor(ell / FINE_BLOCKS_PER_CHIP)`` (>= 1)
+    and the model waveform is averaged over the same blocks, so the LS estimates of h and d
+    are those of the input-rate fit up to the within-block information (negligible for
+    D << ell). ``residual_var`` is returned per *input* sample (block-mean residual x D,
+    exact for white noise). Masked samples: a block counts only when all its samples are usable.
+    """
     chips = fr.chips_all()
     i0 = max(int(np.floor(fr.start)), 0)
     i1 = min(int(np.ceil(fr.end_pos(len(chips)))), len(x))
-    if i1 - i0 < 4:
+    D = max(int(fr.ell() // FINE_BLOCKS_PER_CHIP), 1)
+    nb = (i1 - i0) // D
+    if nb < 4:
         return None
-    wv = te.chips_to_waveform(chips, rate, fr.blf, i1 - i0, t0_s=(fr.start - i0) / rate)
-    seg = np.asarray(x[i0:i1], dtype=np.complex128)
+    seg = np.asarray(x[i0:i0 + nb * D], dtype=np.complex64).reshape(nb, D).mean(axis=1, dtype=np.complex128)
+    wv = te.chips_to_waveform(chips, rate / D, fr.blf, nb, t0_s=(fr.start - i0) / rate)
     if mask is not None:
-        keep = np.asarray(mask[i0:i1]) > 0
+        keep = np.asarray(mask[i0:i0 + nb * D]).reshape(nb, D).min(axis=1) > 0
         seg, wv = seg[keep], wv[keep]
         if seg.size < 4:
             return None
     fit = fit_channel(seg, wv, 1.0)
     # the collision test uses the residual of a short FIR fit (front-end band-limiting and
     # residual timing error are not a second tag); phase and RSSI use the single-tap h
-    half = int(min(np.ceil(fr.ell() / 2.0), 16))
+    half = int(min(np.ceil(fr.ell() / D / 2.0), 16))
     rv = fir_fit_residual_var(seg, wv, half)
-    return ChannelFit(h=fit.h, d=fit.d, residual_var=rv if np.isfinite(rv) else fit.residual_var,
-                      n_chips=fit.n_chips, ell=1.0)
+    rv = rv * D if np.isfinite(rv) else fit.residual_var * D
+    return ChannelFit(h=fit.h, d=fit.d, residual_var=rv, n_chips=fit.n_chips, ell=1.0)
 
 
 def _epc_frame_bits(bits: np.ndarray, max_words: int) -> Tuple[int, int]:
@@ -419,7 +468,8 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
                  search_s: Optional[Tuple[float, float]] = None,
                  noise: Optional[np.ndarray] = None, pfa: float = 1e-3,
                  blf_range: float = 0.22, max_epc_words: int = 31,
-                 max_candidates: int = 4, mask: Optional[np.ndarray] = None) -> ReplyDecode:
+                 max_candidates: int = 4, mask: Optional[np.ndarray] = None,
+                 noise_ref: Optional[NoiseStats] = None) -> ReplyDecode:
     """Detect and decode one tag reply in ``x`` (see module docstring).
 
     ``x``: complex IQ at ``rate`` samples/s, index 0 = end of the command, carrier leakage
@@ -434,6 +484,8 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     (timing/BLF hypotheses) decoded when the strongest does not give a valid frame.
     ``mask``: optional 0/1 per sample of ``x``; samples at 0 (e.g. inside the carrier dips of
     a reader command that overlaps the reply) are left out of every statistic and fit.
+    ``noise_ref``: precomputed :class:`NoiseStats` (e.g. pooled over the gaps of previous
+    windows, each measured once); when given, ``noise`` is not used.
     """
     if kind not in ("rn16", "epc", "rn16crc"):
         raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
@@ -443,9 +495,11 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     if search_s is None:
         search_s = t1_search_range_s(link)
     u_lo, u_hi = search_s[0] * rate, search_s[1] * rate
-    if noise is None:
-        noise = x[: max(int(u_lo) - 1, 0)]
-    s2, s2c = _noise_estimates(noise, ell0)
+    if noise_ref is None:
+        if noise is None:
+            noise = x[: max(int(u_lo) - 1, 0)]
+        noise_ref = noise_stats(noise, ell0)
+    s2, s2c = _noise_estimates(noise_ref, ell0)
     if not np.isfinite(s2c) or s2c <= 0:
         raise ValueError("decode_reply needs >= 16 noise-only samples (pass noise= or a window "
                          "that starts well before the reply)")
@@ -461,7 +515,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
         return out
     best: Optional[ReplyDecode] = None
     for stat, start, blf in cands:
-        r = _decode_candidate(x, rate, prim, link, kind, stat, start, blf, s2, s2c, len(noise),
+        r = _decode_candidate(x, rate, prim, link, kind, stat, start, blf, s2, s2c, noise_ref.n,
                               max_epc_words, mask)
         r.detect_stat, r.detect_threshold = best_stat, threshold
         if r.valid and (kind != "rn16" or r.eye > 2.0 * r.eye_threshold):

@@ -63,53 +63,143 @@ def viterbi_decode(a: np.ndarray, b: np.ndarray, encoding: str,
     ``encoding``: "FM0" or "M2"/"M4"/"M8" (all Miller share one trellis). When
     ``last_bit_one`` the final bit is forced to 1 (the dummy data-1 that ends every reply).
     Returns ``(bits uint8, half-symbol levels int8, path metric)``.
+
+    Cost: the branch metrics ``+-a +- b`` are formed once with numpy; the add-compare-select
+    recursion is a hand-unrolled loop over bits on Python floats (about 0.3 us per bit for
+    FM0, 0.8 us for Miller) and the traceback and level expansion are vectorized lookups.
     """
-    table = _TABLES["fm0" if encoding == "FM0" else "miller"]
-    ns = len(table)
-    n = len(a)
-    neg = -1e300
-    metric = [neg] * ns
-    metric[initial_state(encoding)] = 0.0
-    back_state = []
-    back_bit = []
-    al = np.asarray(a, dtype=np.float64).tolist()
-    bl = np.asarray(b, dtype=np.float64).tolist()
-    for j in range(n):
-        A = al[j]
-        B = bl[j]
-        new = [neg] * ns
-        bs = [0] * ns
-        bb = [0] * ns
-        bits_allowed = (1,) if (last_bit_one and j == n - 1) else (0, 1)
-        for s in range(ns):
-            m = metric[s]
-            if m == neg:
-                continue
-            for bit in bits_allowed:
-                nxt, ca, cb = table[s][bit]
-                v = m + ca * A + cb * B
-                if v > new[nxt]:
-                    new[nxt] = v
-                    bs[nxt] = s
-                    bb[nxt] = bit
-        metric = new
-        back_state.append(bs)
-        back_bit.append(bb)
-    state = int(np.argmax(metric))
-    best = metric[state]
-    bits = np.zeros(n, dtype=np.uint8)
-    states = np.zeros(n + 1, dtype=np.int64)
-    states[n] = state
-    for j in range(n - 1, -1, -1):
-        bits[j] = back_bit[j][state]
-        state = back_state[j][state]
-        states[j] = state
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    n = a.size
+    if n == 0:
+        return np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int8), 0.0
+    if encoding == "FM0":
+        states, bits_path, best = _acs_fm0(a, b, last_bit_one)
+        tab = _TAB_ARR["fm0"]
+    else:
+        states, bits_path, best = _acs_miller(a, b, last_bit_one)
+        tab = _TAB_ARR["miller"]
     levels = np.empty(2 * n, dtype=np.int8)
+    levels[0::2] = tab[states[:-1], bits_path, 1]
+    levels[1::2] = tab[states[:-1], bits_path, 2]
+    return bits_path.astype(np.uint8), levels, float(best)
+
+
+def _table_array(table) -> np.ndarray:
+    """(state, bit) -> (next_state, coefA, coefB) as an int array."""
+    return np.array([[list(t) for t in row] for row in table], dtype=np.int64)
+
+
+_TAB_ARR = {k: _table_array(v) for k, v in _TABLES.items()}
+
+
+def _acs_fm0(a: np.ndarray, b: np.ndarray, last_bit_one: bool):
+    """FM0 add-compare-select. State 0 = last half-bit +1, state 1 = -1. With u = a + b and
+    v = a - b: into state 0 from 0 by data-0 (halves -,+ : -v), from 1 by data-1 (+,+ : +u);
+    into state 1 from 0 by data-1 (-,- : -u), from 1 by data-0 (+,- : +v)."""
+    n = a.size
+    u = (a + b).tolist()
+    v = (a - b).tolist()
+    neg = -1e300
+    m0, m1 = 0.0, neg                     # initial state 0 (preamble ends at +1)
+    p0 = bytearray(n)                     # predecessor of state 0 at bit j (0/1)
+    p1 = bytearray(n)
+    last = n - 1 if last_bit_one else n
+    for j in range(last):
+        uj = u[j]
+        vj = v[j]
+        x0 = m0 - vj
+        y0 = m1 + uj
+        x1 = m0 - uj
+        y1 = m1 + vj
+        if y0 > x0:
+            p0[j] = 1
+            x0 = y0
+        if y1 > x1:
+            p1[j] = 1
+            x1 = y1
+        m0, m1 = x0, x1
+    if last_bit_one:
+        # last bit forced to data-1: into 0 only from 1 (+u), into 1 only from 0 (-u)
+        j = n - 1
+        x0 = m1 + u[j]
+        x1 = m0 - u[j]
+        p0[j] = 1
+        p1[j] = 0
+        m0, m1 = x0, x1
+    state = 0 if m0 >= m1 else 1
+    best = m0 if state == 0 else m1
+    pred = np.stack((np.frombuffer(bytes(p0), dtype=np.uint8), np.frombuffer(bytes(p1), dtype=np.uint8)))
+    states = _traceback(pred, state)
+    # data-1 changes the state (level inverts at the boundary, stays within the bit)
+    bits_path = (states[1:] != states[:-1]).astype(np.int64)
+    return states, bits_path, best
+
+
+def _traceback(pred: np.ndarray, final_state: int) -> np.ndarray:
+    """States 0..n along the survivor path from predecessor table ``pred[state, j]``."""
+    n = pred.shape[1]
+    states = np.empty(n + 1, dtype=np.int64)
+    s = int(final_state)
+    states[n] = s
+    pl = [pred[k].tolist() for k in range(pred.shape[0])]
+    for j in range(n - 1, -1, -1):
+        s = pl[s][j]
+        states[j] = s
+    return states
+
+
+# Miller transitions into each state: (from_state, bit, coefA, coefB), from _MILLER_STATES
+def _miller_into():
+    into = [[] for _ in _MILLER_STATES]
+    for s, row in enumerate(_TABLES["miller"]):
+        for bit, (nxt, ca, cb) in enumerate(row):
+            into[nxt].append((s, bit, ca, cb))
+    return into
+
+
+_MILLER_INTO = _miller_into()
+
+
+def _acs_miller(a: np.ndarray, b: np.ndarray, last_bit_one: bool):
+    """Miller add-compare-select over the 4 states (L, p); the state's ``p`` is the bit that
+    led into it, so the bits follow from the state path."""
+    n = a.size
+    u = (a + b).tolist()
+    v = (a - b).tolist()
+    nu = [-x for x in u]
+    nv = [-x for x in v]
+    br = {(1, 1): u, (-1, -1): nu, (1, -1): v, (-1, 1): nv}
+    neg = -1e300
+    m = [neg] * 4
+    m[initial_state("M2")] = 0.0
+    pred = np.zeros((4, n), dtype=np.int64)
+    # two candidate predecessors per state; each with its branch-metric list
+    plan = []
+    for t in range(4):
+        (s_a, bit_a, ca_a, cb_a), (s_b, bit_b, ca_b, cb_b) = _MILLER_INTO[t]
+        plan.append((s_a, br[(ca_a, cb_a)], bit_a, s_b, br[(ca_b, cb_b)], bit_b))
+    preds = [[0] * n for _ in range(4)]
     for j in range(n):
-        _, ca, cb = table[int(states[j])][int(bits[j])]
-        levels[2 * j] = ca
-        levels[2 * j + 1] = cb
-    return bits, levels, float(best)
+        forced = last_bit_one and j == n - 1
+        new = [neg] * 4
+        for t in range(4):
+            s_a, ba, bit_a, s_b, bb, bit_b = plan[t]
+            xa = m[s_a] + ba[j] if not (forced and bit_a == 0) else neg
+            xb = m[s_b] + bb[j] if not (forced and bit_b == 0) else neg
+            if xb > xa:
+                new[t] = xb
+                preds[t][j] = s_b
+            else:
+                new[t] = xa
+                preds[t][j] = s_a
+        m = new
+    state = int(np.argmax(m))
+    best = m[state]
+    pred = np.array(preds, dtype=np.int64)
+    states = _traceback(pred, state)
+    bits_path = np.array([s[1] for s in _MILLER_STATES], dtype=np.int64)[states[1:]]
+    return states, bits_path, best
 
 
 def halves_inverted(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -34,7 +34,8 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2.reply import LinkParams, ReplyDecode, decode_reply, t1_search_range_s
+from dsp.gen2.reply import (LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats, pool_noise_stats,
+                            t1_search_range_s)
 from ..records import WarningRecord
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command, Gen2Read
@@ -119,7 +120,7 @@ class Gen2ReplyBlock(Block):
         self._anchor = None
         self._link = self.default_link
         self._pending: List[_Window] = []
-        self._gaps: List[np.ndarray] = []
+        self._gaps: List[tuple] = []     # (gap samples, NoiseStats)
 
     def process(self, port: str, item) -> None:
         if port == "commands":
@@ -211,14 +212,16 @@ class Gen2ReplyBlock(Block):
         self.n_windows += 1
         # noise reference: this gap pooled with the last NOISE_GAPS gaps (each around its own
         # DC), so the collision test compares the residual with a precise noise level
+        ell0 = rate / (2.0 * link.blf_hz)
         if w.mask_from is None:
-            self._gaps.append(xd[g0:g1])
+            gap = xd[g0:g1].copy()
+            self._gaps.append((gap, noise_stats(gap, ell0)))
             del self._gaps[:-NOISE_GAPS]
         mask = self._mask(x, w.mask_from, dc) if w.mask_from is not None else None
         try:
-            r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi), noise=np.concatenate(self._gaps),
+            r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi),
                              pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                             mask=mask)
+                             mask=mask, noise_ref=self._noise_ref(ell0))
         except ValueError as e:
             self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
             return
@@ -254,6 +257,14 @@ class Gen2ReplyBlock(Block):
             self._warn(w.start + int(r.start), "reply_under_command",
                        f"reply after {w.cmd.name} decoded through the reader's next command "
                        f"(its carrier dips left out)")
+
+    def _noise_ref(self, ell0: float) -> NoiseStats:
+        """Pooled noise statistics of the last NOISE_GAPS gaps; each gap's statistics are
+        computed once (again only when the chip length changes with a new Query)."""
+        for k, (gap, st) in enumerate(self._gaps):
+            if st.block_len != ell0:
+                self._gaps[k] = (gap, noise_stats(gap, ell0))
+        return pool_noise_stats([st for _, st in self._gaps])
 
     @staticmethod
     def _frame_bits(kind: str, r: ReplyDecode) -> Optional[int]:
