@@ -84,6 +84,7 @@ class Gen2SimConfig:
     t2_tpri: float = 10.0      # reader turnaround after a reply, in Tpri
     idle_s: float = 400e-6     # gap after a slot without reply before the next command
     round_gap_s: float = 0.0   # carrier-only time after each inventory round
+    closing_rep: bool = False  # a QueryRep ends each round (the last ACKed tag leaves; no reply)
     lead_s: float = 300e-6     # carrier-on time before the first command
     tail_s: float = 300e-6
 
@@ -178,6 +179,10 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
             i = who[0]
             end = add_command(Ack(rn16=rn[i]))
             t = add_reply(i, tags[i].epc_reply_bits(), "epc", end, False) + cfg.t2_tpri * tpri
+        if cfg.closing_rep:
+            # the QueryRep that moves the last acknowledged tag to its inventoried state: the
+            # tags' slot counters are exhausted, so nobody replies
+            t = add_command(QueryRep()) + cfg.idle_s
     t_total = t + cfg.tail_s
     n = int(np.ceil(t_total * rate))
     env = np.ones(n, dtype=np.float64)

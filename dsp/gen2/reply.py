@@ -252,33 +252,54 @@ class _Frame:
         z = self.prim.chip_integrals(self.start, self.ell(), 0, len(c))
         self.fit = fit_channel(z, c, self.prim.lengths(self.start, self.ell(), 0, len(c)))
 
-    def refine_timing(self, rounds: int = 3) -> None:
-        """Decision-directed 2-D search of (start, BLF) maximizing |sum c'_k z_k|^2 over the span."""
+    def refine_timing(self, rounds: int = 2) -> None:
+        """Decision-directed timing and BLF update from early/on/late correlations.
+
+        With the decided chips ``c`` (mean removed) the correlation ``C(tau) = sum c'_k z_k``
+        of a rectangular-chip reply shifted by ``tau`` is a symmetric triangle around the true
+        offset (slope set by the chip transitions). For the front and the back half of the
+        span, ``C`` is evaluated at offsets ``-delta, 0, +delta`` (projected on the phase of
+        ``C(0)``) and the exact triangle-peak formula
+        ``tau = delta (C+ - C-) / (2 (C0 - min(C+, C-)))`` (clipped to +-delta) gives each
+        half's offset; their mean moves the centre, their difference over the halves'
+        distance scales the chip length (BLF). ``rounds`` passes with delta = ell/3, ell/6.
+        One correlation evaluation (6 x edges points) per pass.
+        """
         c = self.chips_all()
         c = c - c.mean()
         k = len(c)
         idx, w = _edge_weights(c)
-        centre = self.start + self.ell() * k / 2.0
-        rel = 0.0
-        half_t = 0.25 * self.ell()
-        half_f = 0.5 / k
+        ell = self.ell()
+        r = (idx - k / 2.0)                     # edge positions from the centre, in chips
+        front = r < 0
+        if front.all() or not front.any():
+            return
+        wf = np.where(front, w, 0.0)
+        wb = np.where(front, 0.0, w)
+        aw = np.abs(w)
+        r_f = float((aw * r)[front].sum() / aw[front].sum())
+        r_b = float((aw * r)[~front].sum() / aw[~front].sum())
+        W = np.stack((wf, wb), axis=1)          # (E, 2)
+        centre = self.start + ell * k / 2.0
+        delta = ell / 3.0
+        offs = np.array([-1.0, 0.0, 1.0])
         for _ in range(rounds):
-            dt = np.linspace(-half_t, half_t, 7)
-            df = np.linspace(-half_f, half_f, 7)
-            blfs = self.blf * (1.0 + rel + df)
-            ells = self.rate / (2.0 * blfs)                       # (F,)
-            centres = centre + dt                                 # (T,)
-            starts = centres[None, :] - ells[:, None] * (k / 2.0)  # (F, T)
-            u = starts[:, :, None] + ells[:, None, None] * idx[None, None, :]
-            corr = _wsum(self.prim.value(u), w)
-            s = np.abs(corr) ** 2 / ells[:, None]
-            fi, ti = np.unravel_index(int(np.argmax(s)), s.shape)
-            rel = rel + df[fi]
-            centre = centres[ti]
-            half_t /= 3.0
-            half_f /= 3.0
-        self.blf = self.blf * (1.0 + rel)
-        self.start = centre - self.ell() * k / 2.0
+            u = centre + ell * r[None, :] + delta * offs[:, None]       # (3, E)
+            C = np.einsum("ie,ej->ij", self.prim.value(u), W)          # (3, 2) complex, no BLAS
+            ref = C[1] / np.maximum(np.abs(C[1]), 1e-300)
+            cm = (C * np.conj(ref)).real                                # (3, 2)
+            cmin = np.minimum(cm[0], cm[2])
+            den = 2.0 * (cm[1] - cmin)
+            tau = np.where(den > 0, delta * (cm[2] - cm[0]) / np.where(den > 0, den, 1.0), 0.0)
+            tau = np.clip(tau, -delta, delta)
+            # edges at centre + s * ell * r: offsets tau_f at r_f, tau_b at r_b
+            s = 1.0 + (tau[1] - tau[0]) / (ell * (r_b - r_f))
+            s = min(max(s, 0.9), 1.1)
+            centre = centre + tau[0] - (s - 1.0) * ell * r_f
+            ell = ell * s
+            delta /= 2.0
+        self.blf = self.rate / (2.0 * ell)
+        self.start = centre - ell * k / 2.0
 
     # -- detection
     def half_stats(self, n_bits: int) -> Tuple[np.ndarray, np.ndarray]:
