@@ -33,7 +33,8 @@ def add_arguments(parser) -> None:
     g.add_argument("--wall", metavar="X0,Y0,ANGLE_DEG", help="known wall line")
     g.add_argument("--wall-search", metavar="X0,Y0,ANGLE_DEG,OFFMIN,OFFMAX,STEP",
                    help="search walls parallel to the reference line")
-    parser.add_argument("--orders", default="1", help="reflection orders besides LoS: 1, 2 or 1,2")
+    parser.add_argument("--orders", default="1,2",
+                        help="reflection orders besides LoS: 1, 2 or 1,2 (default; the round trip h^2 holds both)")
     parser.add_argument("--phase-sign", choices=["+", "-"], default="+")
     parser.add_argument("--freq-hz", type=float, help="carrier frequency if reads lack freq_hz")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random wall refinement")

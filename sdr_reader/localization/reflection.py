@@ -258,80 +258,117 @@ def solve_known_wall(y, reader, freqs, grid, wall: Wall, orders: Sequence[int] =
     return _fit(y, reader, freqs, grid, wall, orders, tau, refine, t0)
 
 
-def joint_wall_tag(y, reader, freqs, grid, wall_ref: Wall, offsets: Sequence[float],
-                   orders: Sequence[int] = (1,), angles: Sequence[float] = (0.0,),
-                   n_random: int = 15, tau_frac: float = 0.2, seed: int = 0,
-                   polish: bool = True, criterion: str = "residual") -> ReflectionFit:
-    """Joint wall + tag estimation (eq. 3.27): outer search over the wall, inner SpaRSA.
+def _refit_xy(xy0, y, reader, freqs, wall, orders, radius=0.1):
+    """Tag position minimising the concentrated residual for a fixed wall (warm start)."""
+    xy0 = np.asarray(xy0, dtype=float)
 
-    Candidate walls are ``wall_ref.shifted(t, da)`` for ``t`` in ``offsets`` (metres along
-    the normal) and ``da`` in ``angles`` (rad) — the coarse grid; then ``n_random`` random
-    perturbations around the best (Gaussian, radius starting at the grid step and halving
-    after every 4 failures) are kept when they score better. Score (``criterion``):
-    ``"objective"`` — the SpaRSA objective of eq. 3.27 itself; ``"residual"`` (default) —
-    the relative residual of the continuous K-path fit at the best SpaRSA peaks, which
-    separates walls far better on simulated scenes. With ``polish``, a final Nelder-Mead on
-    that residual over (tag x, y, wall offset) starts from the best candidate. The same tau
-    (from the LoS matrix) is used for every wall so objectives compare.
+    def f(v):
+        if np.linalg.norm(v - xy0) > radius:
+            return 10.0
+        return concentrated_residual(v, y, reader, freqs, wall, orders)[0]
+
+    r = minimize(f, xy0, method="Nelder-Mead",
+                 options={"xatol": 1e-4, "fatol": 1e-11, "initial_simplex":
+                          np.array([xy0, xy0 + [0.005, 0], xy0 + [0, 0.005]])})
+    return r.x, float(r.fun)
+
+
+def joint_wall_tags(ys: Sequence[np.ndarray], readers: Sequence[np.ndarray], freqs,
+                    grids: Sequence[np.ndarray], wall_ref: Wall, offsets: Sequence[float],
+                    orders: Sequence[int] = (1, 2), angles: Sequence[float] = (0.0,),
+                    n_random: int = 15, tau_frac: float = 0.2, seed: int = 0,
+                    polish: bool = True, criterion: str = "residual") -> List[ReflectionFit]:
+    """Joint wall + tag estimation (eq. 3.27) for one or more tags sharing one wall.
+
+    Outer search over the wall, inner SpaRSA per tag. Candidate walls are
+    ``wall_ref.shifted(t, da)`` for ``t`` in ``offsets`` (metres along the wall normal) and
+    ``da`` in ``angles`` (rad): the coarse grid; then ``n_random`` random perturbations
+    around the best (Gaussian, radius starting at the grid step, halved after every 4
+    failures) are kept when they score better. A wall's score (``criterion``):
+    ``"objective"`` — the SpaRSA objective of eq. 3.27 summed over tags; ``"residual"``
+    (default) — the summed squared relative residual of each tag's continuous K-path fit at
+    its best SpaRSA peaks, which separates walls far better. With ``polish``, the offset is
+    then refined by a bounded 1-D minimisation (within one grid step) whose every evaluation
+    re-fits each tag's position for that wall (alternating optimisation). tau is fixed per
+    tag (from its LoS matrix) so objectives compare across walls. Returns one fit per tag,
+    all with the same ``wall``.
     """
+    from scipy.optimize import minimize_scalar
+
     if criterion not in ("residual", "objective"):
         raise ValueError("joint_wall_tag: criterion must be 'residual' or 'objective'")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    tau = _tau(y, reader, freqs, grid, tau_frac)
     orders = tuple(orders)
+    taus = [_tau(y, r, freqs, g, tau_frac) for y, r, g in zip(ys, readers, grids)]
     offsets = np.asarray(offsets, dtype=float)
     angles = np.asarray(angles, dtype=float)
-    history = []
+    history: List[Tuple[float, float]] = []
 
     def score(t, da):
-        fit = _fit(y, reader, freqs, grid, wall_ref.shifted(t, da), orders, tau,
-                   criterion == "residual", t0)
-        val = fit.residual if criterion == "residual" else fit.objective
-        history.append((float(t), float(val)))
-        return val, fit
+        w = wall_ref.shifted(t, da)
+        fits = [_fit(y, r, freqs, g, w, orders, tau, criterion == "residual", t0)
+                for y, r, g, tau in zip(ys, readers, grids, taus)]
+        val = float(sum(f.residual ** 2 if criterion == "residual" else f.objective for f in fits))
+        history.append((float(t), val))
+        return val, fits
 
-    best = None  # (score, t, da, fit)
+    best = None  # (score, t, da, fits)
     for da in angles:
         for t in offsets:
-            v, fit = score(float(t), float(da))
+            v, fits = score(float(t), float(da))
             if best is None or v < best[0]:
-                best = (v, float(t), float(da), fit)
+                best = (v, float(t), float(da), fits)
     step_t = float(np.median(np.diff(np.sort(offsets)))) if offsets.size > 1 else 0.1
     step_a = float(np.median(np.diff(np.sort(angles)))) if angles.size > 1 else 0.0
     rt, ra, fails = step_t, step_a, 0
     for _ in range(n_random):
         t = best[1] + rt * rng.standard_normal()
         da = best[2] + ra * rng.standard_normal() if ra > 0 else best[2]
-        v, fit = score(float(t), float(da))
+        v, fits = score(float(t), float(da))
         if v < best[0]:
-            best = (v, float(t), float(da), fit)
+            best = (v, float(t), float(da), fits)
             fails = 0
         else:
             fails += 1
             if fails % 4 == 0:
                 rt, ra = rt / 2, ra / 2
-    fit = best[3]
+    fits = best[3]
+    wall = wall_ref.shifted(best[1], best[2])
     if polish:
-        xy0, t_best = fit.xy.copy(), best[1]
+        xys = [f.xy.copy() for f in fits]
 
-        def f(v):
-            if np.linalg.norm(v[:2] - xy0) > 0.1 or abs(v[2] - t_best) > step_t:
-                return 10.0
-            return concentrated_residual(v[:2], y, reader, freqs, wall_ref.shifted(v[2], best[2]), orders)[0]
+        def total(t):
+            w = wall_ref.shifted(float(t), best[2])
+            return sum(_refit_xy(xy, y, r, freqs, w, orders)[1] for xy, y, r in zip(xys, ys, readers))
 
-        v0 = np.r_[xy0, t_best]
-        res = minimize(f, v0, method="Nelder-Mead",
-                       options={"xatol": 1e-4, "fatol": 1e-10, "initial_simplex":
-                                np.array([v0, v0 + [0.01, 0, 0], v0 + [0, 0.01, 0], v0 + [0, 0, 0.02]])})
-        if res.fun <= fit.residual ** 2:
-            wall = wall_ref.shifted(float(res.x[2]), best[2])
-            _, b = concentrated_residual(res.x[:2], y, reader, freqs, wall, orders)
-            B = model_matrix(reader, freqs, res.x[None, :2], wall, orders)
-            pw = np.array([np.linalg.norm(B[:, k] * b[k]) ** 2 for k in range(len(b))])
-            fit = replace(fit, xy=np.asarray(res.x[:2]), wall=wall, residual=math.sqrt(res.fun),
-                          path_power=pw / max(pw.sum(), 1e-300))
-    fit.n_solves = len(history)
-    fit.history = history
-    fit.runtime_s = time.perf_counter() - t0
-    return fit
+        r = minimize_scalar(total, bounds=(best[1] - step_t, best[1] + step_t), method="bounded",
+                            options={"xatol": 2e-3})
+        base = sum(f.residual ** 2 for f in fits)
+        if r.fun <= base:
+            wall = wall_ref.shifted(float(r.x), best[2])
+            new = []
+            for f, xy, y, rd in zip(fits, xys, ys, readers):
+                p, res = _refit_xy(xy, y, rd, freqs, wall, orders)
+                _, b = concentrated_residual(p, y, rd, freqs, wall, orders)
+                B = model_matrix(rd, freqs, p[None, :], wall, orders)
+                pw = np.array([np.linalg.norm(B[:, k] * b[k]) ** 2 for k in range(len(b))])
+                new.append(replace(f, xy=np.asarray(p), wall=wall, residual=math.sqrt(res),
+                                   path_power=pw / max(pw.sum(), 1e-300)))
+            fits = new
+    dt = time.perf_counter() - t0
+    for f in fits:
+        f.wall = wall
+        f.n_solves = len(history)
+        f.history = list(history)
+        f.runtime_s = dt
+    return fits
+
+
+def joint_wall_tag(y, reader, freqs, grid, wall_ref: Wall, offsets: Sequence[float],
+                   orders: Sequence[int] = (1, 2), angles: Sequence[float] = (0.0,),
+                   n_random: int = 15, tau_frac: float = 0.2, seed: int = 0,
+                   polish: bool = True, criterion: str = "residual") -> ReflectionFit:
+    """:func:`joint_wall_tags` for a single tag."""
+    return joint_wall_tags([y], [reader], freqs, [grid], wall_ref, offsets, orders, angles,
+                           n_random, tau_frac, seed, polish, criterion)[0]

@@ -48,10 +48,15 @@ def _mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("ij,j->i", M, v)
 
 
+def _sq(v: np.ndarray) -> float:
+    """Squared l2 norm without BLAS (np.vdot calls a threaded zdotc, slow under contention)."""
+    return float(np.sum(v.real ** 2 + v.imag ** 2))
+
+
 def objective(A: np.ndarray, y: np.ndarray, x: np.ndarray, tau: float) -> float:
     """0.5 ||y - A x||^2 + tau ||x||_{2,1} for x (K, P)."""
     r = _mv(A, x.ravel()) - y
-    return float(0.5 * np.vdot(r, r).real + tau * np.sum(np.sqrt(np.sum(np.abs(x) ** 2, axis=0))))
+    return float(0.5 * _sq(r) + tau * np.sum(np.sqrt(np.sum(np.abs(x) ** 2, axis=0))))
 
 
 def tau_max(A: np.ndarray, y: np.ndarray, K: int) -> float:
@@ -98,20 +103,20 @@ def sparsa_group(A: np.ndarray, y: np.ndarray, tau: float, K: int = 1,
             Adx = _mv(A, dx.ravel())
             Ax_new = Ax + Adx
             r = Ax_new - y
-            f_new = float(0.5 * np.vdot(r, r).real
+            f_new = float(0.5 * _sq(r)
                           + tau * np.sum(np.sqrt(np.sum(np.abs(x_new) ** 2, axis=0))))
-            dd = float(np.vdot(dx, dx).real)
+            dd = _sq(dx)
             if f_new <= f_ref - 0.5 * sigma * alpha * dd or alpha >= alpha_max:
                 break
             alpha = min(alpha * eta, alpha_max)
         grad_new = _mv(AH, r).reshape(K, P)
         x, Ax, grad = x_new, Ax_new, grad_new
         f_hist.append(f_new)
-        nx = float(np.sqrt(np.vdot(x, x).real))
+        nx = float(np.sqrt(_sq(x)))
         if dd == 0.0 or np.sqrt(dd) <= tol * max(nx, 1e-300):
             converged = True
             break
-        alpha = float(np.vdot(Adx, Adx).real) / dd        # Barzilai-Borwein
+        alpha = _sq(Adx) / dd        # Barzilai-Borwein
         alpha = min(max(alpha, alpha_min), alpha_max)
     return GroupSolution(x, f_hist[-1], it, converged)
 
