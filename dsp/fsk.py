@@ -676,8 +676,8 @@ class FskReceiver:
     max_header_errors = 3       # a candidate with more wrong header bits is not a packet
     interference_limit = 0.35   # second-signal energy / packet energy that flags a collision
     collision_peak = 0.6        # a second header this strong (relative) inside a packet marks a collision
-    relative_peak = 0.5         # candidates below this fraction of a stronger peak within a packet are dropped
-    self_margin = 0.25          # a peak inside a packet is its own bits' partial match unless it exceeds that by this
+    relative_peak = 0.0         # candidates below this fraction of a stronger peak within a packet are dropped
+    self_margin = 0.15          # a peak inside a packet is its own bits' partial match unless it exceeds that by this
 
     carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
     detect_block_bits = 384     # detection runs on batches of at least this many bit periods

@@ -251,3 +251,32 @@ def test_decoder_beats_noncoherent_theory_at_10db():
                 errs += int(np.sum(hit[0].bits[32:] != want[32:]))
                 tot += 64
     assert tot >= 20 * 64 and errs / tot < 3.4e-3 * 1.6
+
+
+def test_payload_repeating_the_header_is_not_a_collision():
+    """A packet whose payload repeats the whole header (tag_id 0xAAAA, seq 0x2D, sensor
+    0xD4x: bits 32-63 = AAAA 2DD4) gives a detector peak as strong as its own 32 bits
+    later; that peak is explained by the packet's own bits, so the packet is not flagged.
+    The same packet under an equal-power packet of another tag 40 bits later is flagged,
+    and nothing CRC-good and unflagged carries a value that was not sent."""
+    from dsp.carrier import acquire_carrier
+
+    rng = np.random.default_rng(12)
+    vals = dict(tag_id=0xAAAA, seq=0x2D, sensor=0xD45, vref=1638)
+    for other in (False, True):
+        tags = [FskTagSim(0xAAAA, amplitude=0.01, phase=0.2, clock_error=0.007, sensor=0xD45, seq=0x2D),
+                FskTagSim(77, amplitude=0.01, phase=1.9, clock_error=-0.011, sensor=3000)]
+        sched = [(0, 0.05)] + ([(1, 0.09)] if other else [])
+        scene = _scene(tags=tags, schedule=sched, duration_s=0.4, cfo_hz=83e3, ebn0_db=16.0)
+        x, truth = synthesize(scene, rng)
+        p = truth["packets"][0]
+        vals["seq"] = p["seq"]
+        rx = FskReceiver(1e6, [(FskConfig(), fsk_v1_format())], carrier_hz=acquire_carrier(x[:65536], 1e6).freq_hz)
+        res = _chunked(rx, x, rng)
+        sent = [{k: q[k] for k in ("tag_id", "seq", "sensor", "vref")} for q in truth["packets"]]
+        assert not [r for r in res if r.crc_ok and not r.collided and r.values not in sent]
+        if not other:
+            assert len(res) == 1 and res[0].crc_ok and not res[0].collided
+            assert res[0].values == sent[0] and abs(res[0].sample - p["sample"]) <= 20
+        else:
+            assert res and all(r.collided or not r.crc_ok for r in res)

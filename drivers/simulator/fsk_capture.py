@@ -30,7 +30,8 @@ from .sensor_tags import add_fsk_packet, band_lines
 @dataclass
 class FskTagSim:
     """One simulated tag: packet ``tag_id``, subcarrier pair, amplitude/phase of its channel,
-    clock error (relative), sensor and vref codes (vref default 1638 = 1.2 V of 3.0 V)."""
+    clock error (relative), sensor and vref codes (vref default 1638 = 1.2 V of 3.0 V),
+    ``seq``: the first packet's counter (None: random)."""
 
     tag_id: int
     f0_hz: float = 100e3
@@ -40,6 +41,7 @@ class FskTagSim:
     clock_error: float = 0.0
     sensor: int = 812
     vref: int = 1638
+    seq: Optional[int] = None
 
 
 @dataclass
@@ -79,6 +81,9 @@ def synthesize(scene: FskScene, rng: np.random.Generator):
     n = int(round(scene.rate * scene.duration_s))
     x = np.zeros(n, dtype=np.complex64)
     seqs = {i: int(rng.integers(0, 256)) for i in range(len(scene.tags))}
+    for i, t in enumerate(scene.tags):
+        if t.seq is not None:
+            seqs[i] = int(t.seq) % 256
     cfo_max = abs(scene.cfo_hz) + abs(scene.drift_hz_per_s) * scene.duration_s
     packets = []
     for i, t0 in packet_times(scene, rng):
