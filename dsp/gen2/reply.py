@@ -180,7 +180,9 @@ class Primitive:
         self.limit = float(n * d)
 
     def value(self, u: np.ndarray) -> np.ndarray:
-        v = np.clip(np.asarray(u, dtype=np.float64) / self.decim, 0.0, float(self.n))
+        v = np.asarray(u, dtype=np.float64) / self.decim      # a new array: clipped in place
+        np.maximum(v, 0.0, out=v)
+        np.minimum(v, float(self.n), out=v)
         i = v.astype(np.int64)
         return self.c[i] + (v - i) * self.y[i]
 
@@ -266,20 +268,22 @@ class _Frame:
         One correlation evaluation (6 x edges points) per pass.
         """
         c = self.chips_all()
-        c = c - c.mean()
         k = len(c)
-        idx, w = _edge_weights(c)
-        ell = self.ell()
-        r = (idx - k / 2.0)                     # edge positions from the centre, in chips
-        front = r < 0
-        if front.all() or not front.any():
+        kf = k // 2
+        if kf < 2 or k - kf < 2:
             return
-        wf = np.where(front, w, 0.0)
-        wb = np.where(front, 0.0, w)
-        aw = np.abs(w)
-        r_f = float((aw * r)[front].sum() / aw[front].sum())
-        r_b = float((aw * r)[~front].sum() / aw[~front].sum())
-        W = np.stack((wf, wb), axis=1)          # (E, 2)
+        # each half mean-removed on its own: its weights sum to zero, so neither the DC nor
+        # the primitive's absolute value enters (a correlation of chips, not of edges)
+        idx_f, w_f = _edge_weights(c[:kf] - c[:kf].mean())
+        idx_b, w_b = _edge_weights(c[kf:] - c[kf:].mean())
+        ell = self.ell()
+        r = np.concatenate((idx_f, kf + idx_b)) - k / 2.0        # edge positions from the centre, chips
+        ne = len(idx_f)
+        W = np.zeros((len(r), 2))
+        W[:ne, 0] = w_f
+        W[ne:, 1] = w_b
+        r_f = kf / 2.0 - k / 2.0                                 # centres of the halves, chips
+        r_b = kf + (k - kf) / 2.0 - k / 2.0
         centre = self.start + ell * k / 2.0
         delta = ell / 3.0
         offs = np.array([-1.0, 0.0, 1.0])
@@ -585,26 +589,53 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
         corr = _wsum(prim.value(u), w)
         stat[f0:f0 + chunk] = np.abs(corr) ** 2 / (ec * s2c * el[:, None])
     threshold = float(np.log(stat.size / pfa))
-    cands = []
     work = stat.copy()
     top = float(work.max())
     dts = np.linspace(-step_t, step_t, 9)
     dfs = np.linspace(-step_f, step_f, 9)
+    peaks = []
     for _ in range(max_candidates):
         fi, ti = np.unravel_index(int(np.argmax(work)), work.shape)
         peak = float(work[fi, ti])
         if peak < 0.5 * top or peak < 0.7 * threshold:
             break
         work[max(fi - 1, 0):fi + 2, max(ti - 3, 0):ti + 4] = -1.0
+        peaks.append((int(fi), int(ti)))
+
+    def refine(p):
+        fi, ti = p
         bl2 = blfs[fi] * (1.0 + dfs)
         el2 = rate / (2.0 * bl2)
         u = (taus[ti] + dts)[None, :, None] + el2[:, None, None] * idx[None, None, :]
         s = np.abs(_wsum(prim.value(u), w)) ** 2 / (ec * s2c * el2[:, None])
         a, b = np.unravel_index(int(np.argmax(s)), s.shape)
-        cands.append((float(s[a, b]), float(taus[ti] + dts[b]), float(bl2[a])))
-    cands.sort(key=lambda t: -t[0])
-    best = cands[0][0] if cands else top
+        return float(s[a, b]), float(taus[ti] + dts[b]), float(bl2[a])
+
+    cands = _LazyCandidates(peaks, refine)
+    best = cands[0][0] if peaks else top
     return cands, threshold, best
+
+
+class _LazyCandidates:
+    """Search peaks in decreasing coarse statistic, each refined on its local 9 x 9 grid only
+    when first accessed (a window whose first candidate decodes refines just that one)."""
+
+    def __init__(self, peaks, refine):
+        self._peaks = peaks
+        self._refine = refine
+        self._done = {}
+
+    def __len__(self):
+        return len(self._peaks)
+
+    def __getitem__(self, i):
+        if i not in self._done:
+            self._done[i] = self._refine(self._peaks[i])
+        return self._done[i]
+
+    def __iter__(self):
+        for i in range(len(self._peaks)):
+            yield self[i]
 
 
 def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str,
