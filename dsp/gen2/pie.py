@@ -218,6 +218,7 @@ class PieCommand:
     low: float
     depth: float
     symbols: Tuple[float, ...] = field(default=(), repr=False)
+    margin: float = 0.5
 
 
 def _mean(a: np.ndarray) -> float:
@@ -229,6 +230,8 @@ def _mean(a: np.ndarray) -> float:
 # pulse tuple fields
 _TF, _TR, _LOW, _HIGH = 0, 1, 2, 3
 _NEED_MORE = object()
+# candidate status in the parser
+_REJECT, _FAST, _SLOW = 0, 1, 2
 
 
 class PieDecoder:
@@ -249,6 +252,9 @@ class PieDecoder:
     """
 
     HISTORY_BLOCKS = 256
+    FAST_PARSE = True    # False: every candidate through the one-pulse-at-a-time parser (tests)
+    DATA1_TOL = 0.25     # mean data-1 within this many Tari of RTcal - Tari
+    MIN_DELIM_PW = 0.7   # the delimiter is at least this many PW wide (12.5 us; PW <= 0.525 Tari <= 13.1 us)
 
     def __init__(self, rate: float, min_depth: float = 0.5, block_s: float = 100e-6,
                  tari_range_s: Tuple[float, float] = (5e-6, 30e-6), check_absolute: bool = True,
@@ -263,6 +269,8 @@ class PieDecoder:
         self.floor_frac = float(floor_frac)
         # delimiter (12.5 us nominal) as measured on a possibly band-limited envelope
         self.delim_lo, self.delim_hi = 0.4 * DELIMITER_S * self.rate, 2.5 * DELIMITER_S * self.rate
+        # accepted delimiter width of a complete frame (samples), with check_absolute
+        self.delim_spec = (self.delim_lo, self.delim_hi)
         # low pulses narrower than this (samples) are noise glitches and dropped (0: keep all)
         self.min_pulse = float(min_pulse_s) * self.rate if (min_pulse_s and check_absolute) else 0.0
         # longest wait for the data-0 / RTcal pulses after a delimiter (samples)
@@ -496,27 +504,166 @@ class PieDecoder:
         return self._scan - 2 > t_fall_prev + span
 
     def _parse(self, final: bool) -> List[PieCommand]:
+        """Group the pending pulses into frames, measure and validate them, emit the commands.
+
+        Every pulse ``i`` is a candidate delimiter. Its *structure* (TRcal pulse, symbol pulses)
+        comes from :meth:`_fast_structures` (all candidates at once) or, for the few it cannot
+        settle (a narrow glitch pulse to skip, a frame reaching the end of the pending pulses,
+        the first pulse), from :meth:`_slow_structure`; both give the same structure. Frames are
+        then measured and validated by :meth:`_measure` (vectorized over frames), and accepted
+        in order, a frame starting inside an accepted one being skipped.
+        """
         P = self._P
-        out = []
-        i = 0
         n = P.shape[0]
-        while i < n:
-            res = self._try_command(P, i, final)
-            if res is _NEED_MORE:
-                break
-            if res is None:
-                i += 1
+        if n == 0:
+            return []
+        status, fast = self._fast_structures(P)
+        cand = np.flatnonzero(status != _REJECT).tolist()
+        if not cand:
+            self._consume(P, n)
+            return []
+        meas_fast = self._measure(P, *fast) if fast is not None else None
+        fast_row = {}
+        if fast is not None:
+            for r, i in enumerate(fast[0].tolist()):
+                fast_row[i] = r
+        accepted = []   # (measurement dict, row)
+        nxt = 0
+        stop = n
+        for i in cand:
+            if i < nxt:
                 continue
-            cmd, used = res
-            out.append(cmd)
-            i += used
+            r = fast_row.get(i)
+            if r is not None:
+                meas, row = meas_fast, r
+            else:
+                st = self._slow_structure(P, i, final)
+                if st is _NEED_MORE:
+                    stop = i
+                    break
+                if st is None:
+                    continue
+                trk, kk, pp = st
+                meas = self._measure(P, np.array([i]), np.array([trk]), np.array(kk, dtype=np.int64),
+                                     np.array(pp, dtype=np.int64), np.array([0, len(kk)]))
+                row = 0
+            if not meas["valid"][row]:
+                continue
+            accepted.append((meas, row))
+            nxt = meas["jend"][row]
+        self._consume(P, stop)
+        return [self._command(m, r) for m, r in accepted]
+
+    def _consume(self, P, i: int) -> None:
         if i:
             self._prev_rise = float(P[i - 1, _TR])
             self._P = P[i:]
-        return out
 
-    def _try_command(self, P, i, final):
-        """Parse a command whose delimiter is pulse ``i`` (pure-Python floats: commands are short)."""
+    def _fast_structures(self, P):
+        """Vectorized frame structure for every candidate delimiter.
+
+        Returns (status per pulse, fast frames): status ``_REJECT`` (cannot start a command),
+        ``_FAST`` (structure in the fast frames) or ``_SLOW`` (left to :meth:`_slow_structure`).
+        Fast frames: (i, TRcal pulse or -1, symbol pulse indices, their previous pulses,
+        per-frame offsets into those), symbol pulses being d0+1 .. brk-1 for each frame.
+        """
+        n = P.shape[0]
+        status = np.full(n, _SLOW, dtype=np.int8)
+        m = n - 3                       # candidates with pulses i..i+3 present
+        if m <= 0 or not self.FAST_PARSE:
+            return status, None
+        tf, tr = P[:, _TF], P[:, _TR]
+        w = tr - tf
+        f0, r0, f1, r1, f2, r2 = tf[:m], tr[:m], tf[1:m + 1], tr[1:m + 1], tf[2:m + 2], tr[2:m + 2]
+        delim = r0 - f0
+        tari = r1 - r0
+        rtcal = 0.5 * ((f2 - f1) + (r2 - r1))
+        ok = (f2 - f0 <= self.max_head_wait) & (tari > 0) & (2.0 * tari <= rtcal) & (rtcal <= 3.8 * tari)
+        ok &= (0.2 * tari <= delim) & (delim <= 3.0 * tari)
+        if self.check_absolute:
+            ok &= (0.8 * self.tari_lo <= tari) & (tari <= 1.2 * self.tari_hi)
+            ok &= (self.delim_lo <= delim) & (delim <= self.delim_hi)
+        wmin = 0.2 * (w[1:m + 1] + w[2:m + 2])
+        st = np.where(ok, _SLOW, _REJECT).astype(np.int8)
+        # carrier high for >= RTcal before the delimiter: decidable here when the previous
+        # pulse is no glitch (else the slow path looks further back)
+        prev_ok = np.zeros(m, dtype=bool)
+        prev_ok[1:] = w[:m - 1] >= wmin[1:]
+        gap_fail = np.zeros(m, dtype=bool)
+        gap_fail[1:] = f0[1:] - tr[:m - 1] < rtcal[1:]
+        st[ok & prev_ok & gap_fail] = _REJECT
+        go = ok & prev_ok & ~gap_fail & (w[3:m + 3] >= wmin)
+        ci = np.flatnonzero(go)
+        status[:m] = st
+        if ci.size == 0:
+            return status, None
+        rt, lim = rtcal[ci], 0.9 * rtcal[ci]
+        ff3 = tf[ci + 3] - tf[ci + 2]
+        has_tr = ff3 >= lim
+        no_sym = has_tr & (ff3 > 3.3 * rt)             # neither TRcal nor a data symbol: no frame
+        status[ci[no_sym]] = _REJECT
+        keep = ~no_sym
+        ci, lim, has_tr = ci[keep], lim[keep], has_tr[keep]
+        if ci.size == 0:
+            return status, None
+        d0 = ci + 2 + has_tr
+        # break: first pulse k > d0 whose fall is >= 0.9 RTcal after the previous fall
+        g = np.empty(n)
+        g[0] = np.inf
+        g[1:] = tf[1:] - tf[:-1]
+        brk = np.full(ci.size, -1, dtype=np.int64)
+        # candidates grouped by limit (within 1.25x), one search of the long intervals per group
+        order = np.argsort(lim, kind="stable")
+        ls = lim[order]
+        gstart = [0]
+        for q in range(1, ls.size):
+            if ls[q] > 1.25 * ls[gstart[-1]]:
+                gstart.append(q)
+        gstart.append(ls.size)
+        for ga, gb in zip(gstart[:-1], gstart[1:]):
+            grp = order[ga:gb]
+            hits = np.flatnonzero(g >= ls[ga])
+            pos = d0[grp] + 1
+            todo = np.arange(grp.size)
+            for _ in range(4):
+                if todo.size == 0 or hits.size == 0:
+                    break
+                j = np.searchsorted(hits, pos[todo])
+                found = j < hits.size
+                k = hits[np.minimum(j, hits.size - 1)]
+                good = found & (g[k] >= lim[grp[todo]])
+                brk[grp[todo[good]]] = k[good]
+                retry = found & ~good
+                pos[todo[retry]] = k[retry] + 1
+                todo = todo[retry]
+        nsym = brk - d0 - 1
+        fine = (brk >= 0) & (brk <= ci + 2 + self.MAX_PULSES)
+        # no glitch to skip among the pulses up to and including the break pulse
+        if fine.any():
+            s0 = ci[fine] + 3
+            s1 = brk[fine] + 1
+            idx = np.column_stack([s0, s1]).ravel()
+            wz = np.concatenate([w, [np.inf]])
+            wmin_seg = np.minimum.reduceat(wz, idx)[0::2]
+            f_idx = np.flatnonzero(fine)
+            fine[f_idx[wmin_seg < wmin[ci[fine]]]] = False
+        few = fine & (nsym < MIN_BITS)
+        status[ci[few]] = _REJECT
+        fine &= ~few
+        if not fine.any():
+            return status, None
+        ci, has_tr, d0, brk, nsym = ci[fine], has_tr[fine], d0[fine], brk[fine], nsym[fine]
+        status[ci] = _FAST
+        offs = np.concatenate([[0], np.cumsum(nsym)])
+        kk = np.arange(offs[-1]) - np.repeat(offs[:-1] - (d0 + 1), nsym)
+        trk = np.where(has_tr, ci + 3, -1)
+        return status, (ci, trk, kk, kk - 1, offs)
+
+    def _slow_structure(self, P, i, final):
+        """Structure of the frame whose delimiter is pulse ``i``, one pulse at a time: None (no
+        frame), ``_NEED_MORE`` (pulses may still arrive) or (TRcal pulse or -1, symbol pulse
+        indices, previous-pulse indices). Pulses narrower than 0.4 x the head's PW are noise
+        glitches inside a high and are skipped (not consumed)."""
         n = P.shape[0]
         head = P[i:i + 4, :2].tolist()
         if len(head) < 3:
@@ -527,7 +674,6 @@ class PieDecoder:
         delim = r0 - f0
         tari = r1 - r0
         rtcal = 0.5 * ((f2 - f1) + (r2 - r1))
-        # loose first check: the delimiter-rise -> data-0-rise interval is the least reliable
         if not (tari > 0 and 2.0 * tari <= rtcal <= 3.8 * tari):
             return None
         if self.check_absolute and not (0.8 * self.tari_lo <= tari <= 1.2 * self.tari_hi):
@@ -536,7 +682,6 @@ class PieDecoder:
             return None
         if self.check_absolute and not (self.delim_lo <= delim <= self.delim_hi):
             return None
-        # carrier high for >= RTcal before the delimiter (narrow noise glitches do not count)
         wmin = 0.2 * ((r1 - f1) + (r2 - f2))
         gi = i - 1
         while gi >= 0 and gi >= i - 8 and P[gi, _TR] - P[gi, _TF] < wmin:
@@ -544,19 +689,15 @@ class PieDecoder:
         gap_ref = float(P[gi, _TR]) if gi >= 0 else self._prev_rise
         if gap_ref is not None and f0 - gap_ref < rtcal:
             return None
-        # After RTcal: an optional TRcal (Query preamble: 0.9-3.3 RTcal, fall to fall), then data
-        # symbols while consecutive falls are < 0.9 RTcal apart. Pulses narrower than 0.4 x the
-        # head's PW are noise glitches inside a high and are skipped (not consumed).
         limit = 0.9 * rtcal
         lo_k = i + 2                                  # list index 0 = the RTcal pulse
         cap = min(n, lo_k + 1 + self.MAX_PULSES)
         top = min(cap, lo_k + 41)                     # convert pulses to floats in growing windows
         tfl = P[lo_k:top, _TF].tolist()
         trl = P[lo_k:top, _TR].tolist()
-        sym: List[float] = []
-        acc: List[int] = []
-        trcal = None
-        trcal_k = None
+        kk: List[int] = []
+        pp: List[int] = []
+        trcal_k = -1
         first = True
         prev = 0
         k = 1
@@ -571,8 +712,7 @@ class PieDecoder:
                     first = False
                     if ff >= limit:
                         if ff <= 3.3 * rtcal:
-                            trcal = 0.5 * (ff + trl[k] - trl[prev])
-                            trcal_k = k
+                            trcal_k = lo_k + k
                             prev = k
                             k += 1
                             continue
@@ -581,8 +721,8 @@ class PieDecoder:
                 if ff >= limit:
                     ended = True
                     break
-                sym.append(0.5 * (ff + trl[k] - trl[prev]))
-                acc.append(k)
+                kk.append(lo_k + k)
+                pp.append(lo_k + prev)
                 prev = k
                 k += 1
             if ended or top >= cap:
@@ -595,39 +735,103 @@ class PieDecoder:
             span = 3.3 * rtcal if first else limit
             if not self._closed_after(tfl[prev], span, final):
                 return _NEED_MORE
-        if len(sym) < MIN_BITS:
+        if len(kk) < MIN_BITS:
             return None
-        jend = lo_k + acc[-1] + 1
-        pivot = 0.5 * rtcal
-        zeros = [v for v in sym if v <= pivot]
-        ones = [v for v in sym if v > pivot]
-        if zeros:  # Tari = data-0 length: mean over the frame's data-0 symbols (fsum: exact)
-            tari = math.fsum(zeros) / len(zeros)
-        if not 2.2 * tari <= rtcal <= 3.3 * tari:
-            return None
-        if self.check_absolute and not (self.tari_lo <= tari <= self.tari_hi):
-            return None
-        # consistency: data-0 ~ Tari, data-1 ~ 1.5-2 Tari, uniform pulse widths
-        if zeros and (min(zeros) < 0.7 * tari or max(zeros) > 1.35 * tari):
-            return None
-        if ones and (min(ones) < 1.2 * tari or max(ones) > 2.5 * tari):
-            return None
-        rows = [i + 1, i + 2] + ([lo_k + trcal_k] if trcal_k is not None else []) + [lo_k + a for a in acc]
-        sub = P[rows].tolist()
-        widths = [r - f for f, r, _, _ in sub]
-        pw = math.fsum(widths) / len(widths)
-        if pw > 0.8 * tari or min(widths) < 0.4 * pw or max(widths) > 1.8 * pw:
-            return None
-        highs = [h for _, _, _, h in sub if h == h]
-        lows = [lo for _, _, lo, _ in sub if lo == lo]
-        high = math.fsum(highs) / len(highs) if highs else float("nan")
-        low = math.fsum(lows) / len(lows) if lows else float("nan")
-        depth = min(1.0, max(0.0, 1.0 - low / high)) if high > 0 else float("nan")
-        bits = "".join(["1" if v > pivot else "0" for v in sym])
-        cmd = PieCommand(start=f0, end=trl[acc[-1]], bits=bits, preamble=trcal is not None,
-                         delimiter=delim, tari=tari, rtcal=rtcal, trcal=trcal, pw=pw, high=high, low=low,
-                         depth=depth, symbols=tuple(sym))
-        return cmd, jend - i
+        return trcal_k, kk, pp
+
+    def _measure(self, P, ci, trk, kk, pp, offs):
+        """Measure and validate frames (vectorized over frames).
+
+        ``ci``: delimiter pulse of each frame; ``trk``: its TRcal pulse or -1; ``kk``/``pp``:
+        concatenated symbol pulses and the pulse before each; ``offs``: frame f owns
+        kk[offs[f]:offs[f+1]]. Every quantity is a function of the frame's own pulses only
+        (sums per segment), so results do not depend on which frames share a call.
+
+        Validity (all must hold): RTcal 2.2-3.3 Tari; Tari within ``tari_range_s`` (with
+        ``check_absolute``); data-0 symbols within 0.7-1.35 Tari and data-1 within 1.2-2.5
+        Tari; the mean data-1 within ``DATA1_TOL`` Tari of RTcal - Tari (PIE: RTcal = data-0
+        + data-1); PW <= 0.8 Tari, every pulse within 0.4-1.8 x PW; the delimiter within
+        ``delim_spec`` (with ``check_absolute``) and at least ``MIN_DELIM_PW`` x PW.
+        ``margin``: the smallest |symbol - RTcal/2| / (RTcal - 2 Tari) (0.5 for ideal symbols).
+        """
+        tf, tr, lo_v, hi_v = P[:, _TF], P[:, _TR], P[:, _LOW], P[:, _HIGH]
+        nf = ci.size
+        nsym = np.diff(offs)
+        seg = offs[:-1]
+        rtcal = 0.5 * ((tf[ci + 2] - tf[ci + 1]) + (tr[ci + 2] - tr[ci + 1]))
+        tari_head = tr[ci + 1] - tr[ci]
+        sym = 0.5 * ((tf[kk] - tf[pp]) + (tr[kk] - tr[pp]))
+        pivot = np.repeat(0.5 * rtcal, nsym)
+        one = sym > pivot
+        zero = ~one
+        nz = np.add.reduceat(zero.astype(np.int64), seg)
+        n1 = nsym - nz
+        sz = np.add.reduceat(np.where(zero, sym, 0.0), seg)
+        s1 = np.add.reduceat(np.where(one, sym, 0.0), seg)
+        tari = np.where(nz > 0, sz / np.maximum(nz, 1), tari_head)
+        zmin = np.minimum.reduceat(np.where(zero, sym, np.inf), seg)
+        zmax = np.maximum.reduceat(np.where(zero, sym, -np.inf), seg)
+        omin = np.minimum.reduceat(np.where(one, sym, np.inf), seg)
+        omax = np.maximum.reduceat(np.where(one, sym, -np.inf), seg)
+        valid = (2.2 * tari <= rtcal) & (rtcal <= 3.3 * tari)
+        if self.check_absolute:
+            valid &= (self.tari_lo <= tari) & (tari <= self.tari_hi)
+        valid &= (zmin >= 0.7 * tari) & (zmax <= 1.35 * tari) & (omin >= 1.2 * tari) & (omax <= 2.5 * tari)
+        mean1 = s1 / np.maximum(n1, 1)
+        valid &= (n1 == 0) | (np.abs(mean1 - (rtcal - tari)) <= self.DATA1_TOL * tari)
+        # pulse widths, low and high levels over the head pulses (data-0, RTcal, TRcal) and symbols
+        has_tr = trk >= 0
+        trs = np.where(has_tr, trk, ci + 1)
+        w = tr - tf
+        wk = w[kk]
+        w1, w2, w3 = w[ci + 1], w[ci + 2], np.where(has_tr, w[trs], 0.0)
+        cnt = 2 + has_tr + nsym
+        pw = (w1 + w2 + w3 + np.add.reduceat(wk, seg)) / cnt
+        wmin_ = np.minimum(np.minimum(w1, w2), np.minimum(np.where(has_tr, w3, np.inf), np.minimum.reduceat(wk, seg)))
+        wmax_ = np.maximum(np.maximum(w1, w2), np.maximum(w3, np.maximum.reduceat(wk, seg)))
+        valid &= (pw <= 0.8 * tari) & (wmin_ >= 0.4 * pw) & (wmax_ <= 1.8 * pw)
+        delim = w[ci]
+        valid &= delim >= self.MIN_DELIM_PW * pw
+        if self.check_absolute:
+            valid &= (self.delim_spec[0] <= delim) & (delim <= self.delim_spec[1])
+
+        def level(v):
+            vk = v[kk]
+            okk = ~np.isnan(vk)
+            h1, h2, h3 = v[ci + 1], v[ci + 2], np.where(has_tr, v[trs], np.nan)
+            num = (np.nan_to_num(h1) + np.nan_to_num(h2) + np.nan_to_num(h3)
+                   + np.add.reduceat(np.where(okk, vk, 0.0), seg))
+            den = ((~np.isnan(h1)).astype(np.int64) + (~np.isnan(h2)) + (~np.isnan(h3))
+                   + np.add.reduceat(okk.astype(np.int64), seg))
+            return np.where(den > 0, num / np.maximum(den, 1), np.nan)
+
+        high = level(hi_v)
+        low = level(lo_v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(high > 0, np.clip(1.0 - low / high, 0.0, 1.0), np.nan)
+        trcal = np.where(has_tr, 0.5 * ((tf[trs] - tf[ci + 2]) + (tr[trs] - tr[ci + 2])), np.nan)
+        spread = rtcal - 2.0 * tari
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist = np.abs(sym - pivot) / np.repeat(np.where(spread > 0, spread, np.nan), nsym)
+        margin = np.minimum.reduceat(np.nan_to_num(dist, nan=0.0), seg)
+        last = kk[offs[1:] - 1]
+        chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
+        return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "start": tf[ci].tolist(),
+                "end": tr[last].tolist(), "bits": chars, "offs": offs.tolist(), "sym": sym.tolist(),
+                "has_tr": has_tr.tolist(), "delimiter": delim.tolist(), "tari": tari.tolist(),
+                "rtcal": rtcal.tolist(), "trcal": trcal.tolist(), "pw": pw.tolist(), "high": high.tolist(),
+                "low": low.tolist(), "depth": depth.tolist(), "margin": margin.tolist()}
+
+    @staticmethod
+    def _command(m, r) -> "PieCommand":
+        o0, o1 = m["offs"][r], m["offs"][r + 1]
+        c = object.__new__(PieCommand)
+        c.__dict__.update(start=m["start"][r], end=m["end"][r], bits=m["bits"][o0:o1], preamble=m["has_tr"][r],
+                          delimiter=m["delimiter"][r], tari=m["tari"][r], rtcal=m["rtcal"][r],
+                          trcal=m["trcal"][r] if m["has_tr"][r] else None, pw=m["pw"][r], high=m["high"][r],
+                          low=m["low"][r], depth=m["depth"][r], symbols=tuple(m["sym"][o0:o1]),
+                          margin=m["margin"][r])
+        return c
 
 
 def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:

@@ -44,16 +44,87 @@ the decoder restarts at the new chunk (a command cut by the gap is dropped).
 """
 
 from fractions import Fraction
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from dsp import crc as _crc
 from dsp.gen2 import commands as _cmd
 from dsp.gen2 import timing as _timing
 from dsp.gen2.pie import PieCommand, PieDecoder
 
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command
+
+# commands without a CRC: a bit error cannot be detected, so their frames must also pass the
+# decoder's timing margin (every symbol clear of the data-0/data-1 pivot)
+_NO_CRC = frozenset(("ACK", "QueryRep", "QueryAdjust", "NAK"))
+# smallest accepted distance of any symbol from the pivot, as a fraction of (data-1 - data-0)
+MIN_NO_CRC_MARGIN = 0.2
+
+_RECORD_FIELDS = tuple(f for f in Gen2Command.__dataclass_fields__)
+# records are built by filling __dict__ (5x cheaper than the frozen dataclass __init__); only
+# when the record class has no __post_init__/__slots__ that this would skip
+_FAST_RECORDS = (not hasattr(Gen2Command, "__post_init__") and "__slots__" not in Gen2Command.__dict__
+                 and set(_RECORD_FIELDS) == {"sample", "time_s", "utc", "name", "bits", "fields", "crc_ok",
+                                             "tari_s", "rtcal_s", "trcal_s", "pw_s", "depth", "end_sample",
+                                             "freq_hz", "channel"})
+
+
+def _make_record(values: dict) -> Gen2Command:
+    if _FAST_RECORDS:
+        r = object.__new__(Gen2Command)
+        r.__dict__.update(values)
+        return r
+    return Gen2Command(**values)
+
+
+class _Parser:
+    """:func:`dsp.gen2.commands.parse_command` with a bounded cache and an ACK fast path.
+
+    Returns (name, fields tuple, crc_ok) exactly as ``parse_command`` gives them. Unknown
+    frames whose last 16 bits are a valid CRC-16 (an 8-bit-prefix command this parser does
+    not decode: Write, Kill, Lock, ...) get ``crc_ok`` True; other unknown frames ``False``
+    (the block drops those)."""
+
+    MAX = 4096
+
+    def __init__(self):
+        self._cache: Dict[str, Tuple[str, tuple, Optional[bool]]] = {}
+
+    def __call__(self, bits: str) -> Tuple[str, tuple, Optional[bool]]:
+        if len(bits) == 18 and bits[1] == "1" and bits[0] == "0":
+            return "ACK", (("RN16", int(bits[2:], 2)),), None
+        r = self._cache.get(bits)
+        if r is None:
+            p = _cmd.parse_command(bits)
+            ok = p.crc_ok
+            if p.name == "unknown":
+                ok = len(bits) >= 24 and bool(_crc.crc16_gen2_ok(_cmd.as_bits(bits)))
+            r = (p.name, tuple(p.fields.items()), ok)
+            if len(self._cache) >= self.MAX:
+                self._cache.clear()
+            self._cache[bits] = r
+        return r
+
+
+class _Clock:
+    """Exact sample -> seconds for one anchor: the same value as ``TimeAnchor.seconds`` (one
+    correctly rounded integer division instead of Fraction arithmetic)."""
+
+    def __init__(self, anchor):
+        self.anchor = anchor
+        s = Fraction(anchor.sample)
+        r = Fraction(anchor.rate)
+        # (index - s) / r = (index * s.den - s.num) * r.den / (s.den * r.num)
+        self._sd, self._sn = s.denominator, s.numerator
+        self._rd = r.denominator
+        self._den = s.denominator * r.numerator
+        self.t_s = anchor.t_s
+        self.utc = anchor.utc
+
+    def offset(self, index: int) -> float:
+        return ((index * self._sd - self._sn) * self._rd) / self._den
 
 
 class Gen2CommandBlock(Block):
@@ -63,6 +134,11 @@ class Gen2CommandBlock(Block):
     ``freq_hz``/``channel``: copied into every record; ``reply_margin_s``: margin of the
     reply window given in Query fields; ``decoder_options``: passed to ``PieDecoder``
     (``min_depth``, ``block_s``, ``tari_range_s``, ``floor_frac``).
+
+    ``rejected`` counts the decoded frames that were not emitted, by reason: "unknown" (no
+    command layout matches the bit count/prefix and no valid CRC-16), "margin" (a command
+    without CRC with a symbol too close to the data-0/data-1 decision pivot), "updn" (a
+    QueryAdjust with an UpDn code the standard does not define).
     """
 
     inputs = {"in": Stream(np.complex64)}
@@ -80,6 +156,9 @@ class Gen2CommandBlock(Block):
         self.D = 1
         self._dec: Optional[PieDecoder] = None
         self._anchor = None
+        self._clock: Optional[_Clock] = None
+        self._parse = _Parser()
+        self.rejected: Dict[str, int] = {"unknown": 0, "margin": 0, "updn": 0}
         self._pend = np.zeros(0, dtype=np.float32)
         self._pend_start: Optional[int] = None
 
@@ -104,7 +183,9 @@ class Gen2CommandBlock(Block):
         if self._dec is not None and (chunk.lost_before or chunk.start != expected):
             self._emit_all(self._dec.flush())          # a gap: end the stream segment here
             self.reset()
-        self._anchor = chunk.anchor
+        if chunk.anchor is not self._anchor:
+            self._anchor = chunk.anchor
+            self._clock = _Clock(chunk.anchor)
         start = chunk.start
         D = self.D
         if self._pend_start is None:
@@ -135,33 +216,49 @@ class Gen2CommandBlock(Block):
     # ------------------------------------------------------------------ records
     def _emit_all(self, cmds: List[PieCommand]) -> None:
         for c in cmds:
-            self.emit("out", self.to_record(c))
+            r = self.to_record(c)
+            if r is not None:
+                self.emit("out", r)
 
     def _in_pos(self, env_pos: float) -> float:
         return env_pos * self.D + (self.D - 1) / 2.0
 
-    def to_record(self, c: PieCommand) -> Gen2Command:
-        """Turn a decoded PIE frame (envelope positions) into a record (input-rate indices)."""
-        D, rate = self.D, float(self.rate)
+    def to_record(self, c: PieCommand) -> Optional[Gen2Command]:
+        """Turn a decoded PIE frame (envelope positions) into a record (input-rate indices);
+        None for a frame that is not a valid command (counted in ``rejected``)."""
+        name, pfields, crc_ok = self._parse(c.bits)
+        if name == "unknown" and not crc_ok:
+            self.rejected["unknown"] += 1
+            return None
+        if crc_ok is None and name in _NO_CRC:
+            if c.margin < MIN_NO_CRC_MARGIN:
+                self.rejected["margin"] += 1
+                return None
+            if name == "QueryAdjust" and pfields[1][1] is None:
+                self.rejected["updn"] += 1
+                return None
+        D = self.D
+        rate = float(self.rate)
         s_dur = D / rate                                   # seconds per envelope sample
-        start_pos, end_pos = self._in_pos(c.start), self._in_pos(c.end)
+        half = (D - 1) / 2.0
+        start_pos, end_pos = c.start * D + half, c.end * D + half
         sample = int(np.ceil(start_pos - 1e-9))
         end_sample = int(np.floor(end_pos + 0.5))
-        p = _cmd.parse_command(c.bits)
         fields = [("start_pos", float(start_pos)), ("end_pos", float(end_pos)),
                   ("delimiter_s", c.delimiter * s_dur)]
-        fields += list(p.fields.items())
+        fields += pfields
         rtcal_s = c.rtcal * s_dur
         trcal_s = c.trcal * s_dur if c.trcal is not None else None
-        if p.name == "Query" and p.crc_ok and trcal_s:
-            t = _timing.link_timing(p.fields["DR"], rtcal_s, trcal_s)
+        if name == "Query" and crc_ok and trcal_s:
+            t = _timing.link_timing(pfields[0][1], rtcal_s, trcal_s)
             w0, w1 = _timing.reply_window(t, self.reply_margin_s)
             fields += [("BLF_hz", t.blf_hz), ("FT", t.ft), ("T1_nom_s", t.t1_nom_s), ("T1_min_s", t.t1_min_s),
                        ("T1_max_s", t.t1_max_s), ("T2_max_s", t.t2_max_s), ("window_start_s", w0),
                        ("window_end_s", w1), ("blf_in_spec", t.in_spec)]
-        anchor = self._anchor
-        return Gen2Command(
-            sample=sample, time_s=anchor.seconds(sample), utc=anchor.utc_at(sample),
-            name=p.name, bits=c.bits, fields=tuple(fields), crc_ok=p.crc_ok,
-            tari_s=c.tari * s_dur, rtcal_s=rtcal_s, trcal_s=trcal_s, pw_s=c.pw * s_dur,
-            depth=c.depth, end_sample=end_sample, freq_hz=self.freq_hz, channel=self.channel)
+        clk = self._clock
+        off = clk.offset(sample)
+        return _make_record({
+            "sample": sample, "time_s": clk.t_s + off, "utc": None if clk.utc is None else clk.utc + off,
+            "name": name, "bits": c.bits, "fields": tuple(fields), "crc_ok": crc_ok,
+            "tari_s": c.tari * s_dur, "rtcal_s": rtcal_s, "trcal_s": trcal_s, "pw_s": c.pw * s_dur,
+            "depth": c.depth, "end_sample": end_sample, "freq_hz": self.freq_hz, "channel": self.channel})
