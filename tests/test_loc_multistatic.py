@@ -70,10 +70,10 @@ def test_bench_rows_quick():
     keys = {"scene", "method", "n", "rmse", "median", "p90", "runtime_s", "notes"}
     assert all(keys <= set(r) and ("mae_m" in r or "mae_deg" in r) for r in rows)
     by = {(r["scene"], r["method"]): r for r in rows}
-    doa_e = by[("multistatic_doa_h1.2_noise10deg", "elldoa")]["mae_deg"]
-    doa_m = by[("multistatic_doa_h1.2_noise10deg", "music")]["mae_deg"]
+    doa_e = by[("multistatic_doa_h1.2_noise10deg_20reads", "elldoa")]["mae_deg"]
+    doa_m = by[("multistatic_doa_h1.2_noise10deg_20reads", "music")]["mae_deg"]
     assert doa_e <= 4.0 and doa_e <= doa_m + 0.05
-    assert by[("multistatic_3d_h1.2_noise1deg_noground", "equating")]["mae_m"] < 0.05
+    assert by[("multistatic_3d_h1.2_noise1deg_20reads_noground", "equating")]["mae_m"] < 0.05
 
 
 class _UI:

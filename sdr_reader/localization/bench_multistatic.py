@@ -55,7 +55,7 @@ def doa_rows(height: float, noise_deg: float, n_pos: int, n_reads: int, seed: in
                               amplitudes=sc.amplitudes[p][:, :2])
             times.append(time.perf_counter() - t0)
             errs.append(abs(np.rad2deg(th - truth[p])))
-        rows.append(_row(f"multistatic_doa_h{height:.1f}_noise{noise_deg:g}deg", method, errs, times,
+        rows.append(_row(f"multistatic_doa_h{height:.1f}_noise{noise_deg:g}deg_{n_reads}reads", method, errs, times,
                          "mae_deg", sc.notes))
     return rows
 
@@ -78,27 +78,29 @@ def loc_rows(height: float, n_rx: int, noise_deg: float, n_pos: int, n_reads: in
                            z_window=(height - 0.8, height + 0.8))
             times.append(time.perf_counter() - t0)
             errs.append(float(np.linalg.norm(e.xyz - sc.tags[p])))
-        scene = f"multistatic_{dim}_h{height:.1f}_noise{noise_deg:g}deg" + ("" if ground else "_noground")
+        scene = (f"multistatic_{dim}_h{height:.1f}_noise{noise_deg:g}deg_{n_reads}reads"
+                 + ("" if ground else "_noground"))
         rows.append(_row(scene, method, errs, times, "mae_m", sc.notes))
     return rows
 
 
 def run(seed: int = 0, quick: bool = False) -> List[Dict]:
-    """All multistatic rows (DoA in degrees, 2D/3D in metres)."""
-    n_pos = 30 if quick else 200
-    n_reads = 20
+    """All multistatic rows (DoA in degrees, 2D/3D in metres); ``n`` counts the positions
+    with a solution (the notes say how many had none)."""
+    n_pos = 30 if quick else 100
     heights = (1.2,) if quick else (0.9, 1.2, 1.5)
     rows: List[Dict] = []
     for h in heights:
-        for noise in ((10.0,) if quick else (1.0, 10.0, 25.0)):
-            rows += doa_rows(h, noise, n_pos, n_reads, seed)
+        for noise, reads in (((10.0, 20),) if quick else ((1.0, 20), (10.0, 20), (25.0, 20), (10.0, 1))):
+            rows += doa_rows(h, noise, n_pos, reads, seed)
     for h in heights:
-        for noise in ((1.0, 10.0) if quick else (1.0, 10.0, 25.0)):
-            rows += loc_rows(h, 3, noise, n_pos, n_reads, seed)
+        for noise, reads in (((1.0, 20), (10.0, 20)) if quick else
+                             ((1.0, 20), (10.0, 20), (25.0, 20), (10.0, 100))):
+            rows += loc_rows(h, 3, noise, n_pos, reads, seed)
     for h in heights:
         for noise in ((1.0,) if quick else (1.0, 25.0)):
-            rows += loc_rows(h, 4, noise, n_pos, n_reads, seed)
-            rows += loc_rows(h, 4, noise, n_pos, n_reads, seed, ground=False)
+            rows += loc_rows(h, 4, noise, n_pos, 20, seed)
+            rows += loc_rows(h, 4, noise, n_pos, 20, seed, ground=False)
     return rows
 
 

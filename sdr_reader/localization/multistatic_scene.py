@@ -13,7 +13,8 @@ weaker for higher antennas, as the seed observed. Bistatic:
 ``exp(j psi_i)`` (hardware offset, unknown, uniform); the reader reports the "+" phase
 ``phi_i = (-arg(h_i exp(j psi_i)) + c_n + n_i) mod 2 pi`` where ``c_n`` is a common phase of
 read n (tag phase, carrier emitter phase; random per read, it cancels in differences) and
-``n_i ~ N(0, sigma^2)`` independent per read and receiver.
+``n_i ~ N(0, sigma^2)`` independent per read and receiver; amplitudes ``|h_i|`` carry
+log-normal RSSI noise (``rssi_sigma_db``, default 0.5 dB).
 
 Before interrogation a tone 1 m in front of the Rx1-Rx2 midpoint (at antenna height) is
 recorded on every receiver through the same ground channel plus complex noise; the scene
@@ -139,7 +140,7 @@ def simulate_scene(setup: MultistaticSetup, n_positions: int = 50, n_reads: int 
                    range_m: Tuple[float, float] = (0.6, 1.7),
                    angle_deg: Tuple[float, float] = (-40.0, 40.0),
                    dz_m: Tuple[float, float] = (0.0, 0.0),
-                   tone_samples: int = 4096, tone_snr_db: float = 20.0,
+                   tone_samples: int = 4096, tone_snr_db: float = 20.0, rssi_sigma_db: float = 0.5,
                    tags: Optional[np.ndarray] = None) -> MultistaticScene:
     """Seeded scene: random tag positions, reads with noise, a tone calibration record."""
     rng = np.random.default_rng(seed)
@@ -153,7 +154,7 @@ def simulate_scene(setup: MultistaticSetup, n_positions: int = 50, n_reads: int 
     common = rng.uniform(0, TWO_PI, size=(P, n_reads, 1))
     noise = np.deg2rad(noise_deg) * rng.standard_normal((P, n_reads, M))
     phases = np.mod(-np.angle(h)[:, None, :] + common + noise, TWO_PI)
-    amps = np.broadcast_to(np.abs(h)[:, None, :], phases.shape).copy()
+    amps = np.abs(h)[:, None, :] * 10 ** (rssi_sigma_db * rng.standard_normal(phases.shape) / 20)
     # tone calibration: 1 m in front of the Rx1-Rx2 midpoint, at antenna height
     mid = 0.5 * (setup.rx_xyz[0] + setup.rx_xyz[1])
     tone_xyz = mid + np.array([0.0, 1.0, 0.0])
