@@ -60,7 +60,7 @@ def test_demo_capture_decodes_every_epc_with_phase_and_sample():
     for r in epcs:
         w = min(by_sample.values(), key=lambda w: abs(w["sample"] - r.sample))
         assert abs(w["sample"] - r.sample) <= 1
-        assert r.epc == w["epc"] and r.crc_ok and not r.collided
+        assert r.epc == w["epc"] and r.crc_ok and not r.collided and r.status == "ok"
         assert abs(np.angle(np.exp(1j * (r.phase_rad - w["phase_rad"])))) < 0.1
         assert abs(r.rssi_dbfs - w["rssi_dbfs"]) < 0.5
         assert abs(r.t1_s - w["t1_s"]) < 2e-6 and abs(r.blf_hz / w["blf_hz"] - 1) < 0.005
@@ -71,7 +71,10 @@ def test_demo_capture_decodes_every_epc_with_phase_and_sample():
     for r in rn16:
         s = min(rn16_true, key=lambda s: abs(s - r.sample))
         assert rn16_true[s] == r.rn16
-    # collided RN16 slots are never reported as an RN16
+    # collided RN16 slots are never reported as an RN16; status says why a read is not valid
+    assert all(r.status == "collided" for r in reads if r.collided)
+    assert all(r.status == "ok" for r in rn16)
+    assert any(r.status == "collided" for r in reads)
     coll = [w for w in truth["replies"] if w["collided"]]
     for w in coll:
         assert not any(abs(r.sample - w["sample"]) < 5 and r.rn16 == w["rn16"] and not r.collided for r in rn16)
@@ -116,7 +119,7 @@ def test_cut_by_end_of_file_no_carrier_and_clipping():
     epc = [w for w in truth["replies"] if w["kind"] == "epc"][0]
     cut = x[: epc["sample"] + 2000]
     recs = _run(ArraySource(cut, 2e6))
-    assert not any(r.TYPE == "gen2" and r.epc for r in recs)
+    assert not any(r.TYPE == "gen2" and (r.epc or r.status == "ok") and r.kind == "epc" for r in recs)
     assert any(r.TYPE == "warning" and r.code == "reply_truncated" for r in recs)
     rng = np.random.default_rng(1)
     noise = (1e-5 * (rng.standard_normal(50000) + 1j * rng.standard_normal(50000))).astype(np.complex64)

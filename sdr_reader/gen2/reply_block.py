@@ -299,12 +299,25 @@ class Gen2ReplyBlock(Block):
         return Gen2Read(
             sample=sample, time_s=anchor.seconds(sample), utc=anchor.utc_at(sample),
             kind="epc" if w.kind == "epc" else "rn16", epc=r.epc, rn16=r.rn16, pc=r.pc, xpc=r.xpc,
-            crc_ok=r.crc_ok, collided=r.collided, phase_rad=r.phase_rad, rssi_dbfs=rssi,
+            crc_ok=r.crc_ok, collided=r.collided, status=self._status(r), phase_rad=r.phase_rad, rssi_dbfs=rssi,
             rssi_dbm=(rssi + self.gain_db) if self.gain_db is not None and np.isfinite(rssi) else None,
             snr_db=r.snr_db, blf_hz=r.blf_hz, encoding=w.link.encoding, trext=w.link.trext,
             freq_hz=self.freq_hz, channel=self.channel, t1_s=r.reply_start / self.rate,
             dc_i=dc.real, dc_q=dc.imag,
             bits="".join(str(int(b)) for b in r.bits) if (self.keep_bits and r.bits is not None) else None)
+
+    @staticmethod
+    def _status(r: ReplyDecode) -> str:
+        """``Gen2Read.status``: "partial" (cut by a command or the end of the data), else
+        "collided", "crc_fail" (EPC / RN16+CRC failing its CRC), "ok" for a valid read and
+        "undecoded" for anything else (detected but no valid payload)."""
+        if r.status == "truncated":
+            return "partial"
+        if r.collided:
+            return "collided"
+        if r.crc_ok is False:
+            return "crc_fail"
+        return "ok" if r.valid else "undecoded"
 
     def _warn(self, sample: int, code: str, message: str) -> None:
         anchor = self._anchor
