@@ -31,18 +31,22 @@ ENCODINGS = ("FM0", "M2", "M4", "M8")
 def add_arguments(group) -> None:
     group.add_argument("--commands", action="store_true",
                        help="also write one record per decoded reader command")
-    group.add_argument("--gen2-gain-db", type=float, default=None,
+    group.add_argument("--gen2-gain-db", type=float, default=None, metavar="DB",
                        help="receive-chain calibration: dBm at the antenna = dBFS + this (enables rssi_dbm)")
-    group.add_argument("--gen2-pfa", type=float, default=1e-3,
+    group.add_argument("--gen2-pfa", type=float, default=1e-3, metavar="P",
                        help="false-alarm bound of the reply presence detector per window (default 1e-3)")
-    group.add_argument("--gen2-blf-range", type=float, default=0.22,
+    group.add_argument("--gen2-blf-range", type=float, default=0.22, metavar="FRAC",
                        help="tag BLF search half-width as a fraction of the Query's BLF (default 0.22)")
-    group.add_argument("--gen2-link", default=None,
-                       help="link to assume before the first Query, ENC:TREXT:BLF (e.g. M2:1:40000)")
-    group.add_argument("--gen2-bits", action="store_true", help="records carry the decoded bits")
-    group.add_argument("--gen2-carrier-min", type=float, default=None,
-                       help="carrier amplitude (full scale = 1) below which the carrier counts as off "
-                            "(default: 20 %% of the running median carrier level)")
+    group.add_argument("--gen2-link", default=None, metavar="ENC:TREXT:BLF",
+                       help="tag link to assume until the first Query is decoded, ENC:TREXT:BLF with ENC one of "
+                            "FM0/M2/M4/M8, TREXT 0/1 and BLF in Hz (e.g. M2:1:40000); default: replies are "
+                            "decoded only after a Query")
+    group.add_argument("--gen2-bits", action="store_true",
+                       help="records carry the decoded payload bits as 0/1 text (bits field)")
+    group.add_argument("--gen2-carrier-min", type=float, default=None, metavar="AMP",
+                       help="median carrier amplitude per chunk (full scale = 1) below which the capture "
+                            "counts as having no carrier (no_carrier warning; default 1e-3). Drop-outs are "
+                            "runs below 20 %% of the running carrier level for more than 50 us")
 
 
 def _parse_link(text: Optional[str]) -> Optional[LinkParams]:
