@@ -989,19 +989,24 @@ class FskReceiver:
         L = max(1, int(round(nb / r)))
         j = np.arange(g)
         grid = j * r
-        Dh = np.zeros((len(hyps), g))
-        for h, eh in enumerate(hyps):
-            diff = np.zeros(g)
-            for l in t.lines:
-                if abs(l[1]) != 1:
-                    continue
-                off = cc + l[1] * cfg.tones[l[0]] * (1 + eh) - float(self.chan.centres[t.chan_idx[l]])
-                v = t.buf[l][a - t.buf0:a - t.buf0 + g * r] * phasor(g * r, -2 * np.pi * off / self.fc, block=256)
-                v = v.reshape(g, r).sum(axis=1) if r > 1 else v
-                p = v.real.astype(np.float64) ** 2 + v.imag.astype(np.float64) ** 2
-                diff += p if l[0] == 1 else -p
-            cs = np.concatenate([[0.0], np.cumsum(diff)])
-            Dh[h] = (cs[np.clip(j - L // 2 + L, 0, g)] - cs[np.clip(j - L // 2, 0, g)]) / L
+        # per line: the r-sample blocks times the (r, n_hyp) matrix of derotators, i.e. each
+        # block's DFT at every hypothesis' offset in one product (the block's own phase
+        # drops out of the energy)
+        diff = np.zeros((g, len(hyps)))
+        n_r = np.arange(r, dtype=np.float64)
+        for l in t.lines:
+            if abs(l[1]) != 1:
+                continue
+            off = cc + l[1] * cfg.tones[l[0]] * (1 + hyps) - float(self.chan.centres[t.chan_idx[l]])
+            E = np.exp(-2j * np.pi * np.outer(n_r, off) / self.fc).astype(np.complex64)
+            V = t.buf[l][a - t.buf0:a - t.buf0 + g * r].reshape(g, r) @ E           # (g, n_hyp)
+            p = V.real.astype(np.float64) ** 2 + V.imag.astype(np.float64) ** 2
+            if l[0] == 1:
+                diff += p
+            else:
+                diff -= p
+        cs = np.concatenate([np.zeros((1, len(hyps))), np.cumsum(diff, axis=0)])
+        Dh = ((cs[np.clip(j - L // 2 + L, 0, g)] - cs[np.clip(j - L // 2, 0, g)]) / L).T
         d = Dh[len(hyps) // 2]
 
         best = np.full(g, -np.inf)
