@@ -97,8 +97,19 @@ def robust_noise_var(x: np.ndarray) -> float:
     x = np.asarray(x)
     if x.size < 8:
         return float("nan")
-    med = np.median(x.real) + 1j * np.median(x.imag)
-    return float(np.median(np.abs(x - med) ** 2) / LN2)
+    med = _median(x.real) + 1j * _median(x.imag)
+    d = x - med
+    return float(_median(d.real * d.real + d.imag * d.imag) / LN2)
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a 1-D real array through one ``np.partition`` (same value, less overhead)."""
+    n = a.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, (k - 1, k))
+    return 0.5 * (float(p[k - 1]) + float(p[k]))
 
 
 def block_sum_noise_var(x: np.ndarray, length: float) -> float:

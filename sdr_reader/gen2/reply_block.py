@@ -260,9 +260,10 @@ class Gen2ReplyBlock(Block):
 
     def _noise_ref(self, ell0: float) -> NoiseStats:
         """Pooled noise statistics of the last NOISE_GAPS gaps; each gap's statistics are
-        computed once (again only when the chip length changes with a new Query)."""
+        computed once (again only when a new Query changes the chip length by > 2 %)."""
         for k, (gap, st) in enumerate(self._gaps):
-            if st.block_len != ell0:
+            # each Query's measured TRcal moves ell0 slightly: recompute only on a real change
+            if not abs(st.block_len / ell0 - 1.0) < 0.02:
                 self._gaps[k] = (gap, noise_stats(gap, ell0))
         return pool_noise_stats([st for _, st in self._gaps])
 
