@@ -22,10 +22,14 @@ Algorithm (all loops are over grid candidates, chips or bits, never over samples
    half-symbol statistics ``Re((H - ell d sum q) conj h)`` feed the FM0 / Miller Viterbi
    decoder (``viterbi.py``). Decoding grows in segments (8, 16, 32, ... bits): after each
    segment the reply start and BLF are re-estimated from the whole known-so-far waveform
-   (decision-directed, 2-D search around the centre of the span) and h, d are refitted,
-   so timing is tracked through the frame and a BLF error of several percent costs nothing.
-4. **Final refit.** Timing, BLF and (d, h) are refitted by least squares over the complete
-   frame (pilot, preamble, data, dummy), the Viterbi pass is repeated with the refit channel,
+   (decision-directed early/on/late correlations of the front and back halves of the span,
+   whose triangle peaks give the timing at two points, hence start and BLF; one
+   correlation evaluation per pass) and h, d are refitted, so timing is tracked through the
+   frame and a BLF error of several percent costs nothing.
+4. **Final refit.** Timing, BLF and (d, h) are refitted over the complete frame (pilot,
+   preamble, data, dummy), the Viterbi pass is repeated with the refit channel, h and d come
+   from a least-squares fit of the exact waveform model on block means of about 6 blocks
+   per chip (``_sample_level_fit``),
    and the frame's bits are parsed: RN16, or PC (+ XPC_W1/W2 when XI/XEB are set) + EPC of
    the length given in the PC + CRC-16.
 5. **Validity.** A frame-level test (the mean decision-directed "eye" over all half-symbols,

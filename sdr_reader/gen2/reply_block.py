@@ -11,7 +11,9 @@ last Query (``default_link`` until one is seen). The window runs from the comman
 the next command's start, or to T1max + the longest possible reply when no command follows.
 The carrier leakage (DC) is measured in the gap before the earliest reply start (from 4 us
 after the command's end) and subtracted; that gap, pooled with the gaps of the previous 7
-windows, is the decoder's noise reference (thresholds, SNR, collision test).
+windows, is the decoder's noise reference (thresholds, SNR, collision test): each gap's
+statistics (``dsp.gen2.reply.noise_stats``) are computed once and pooled by sample count.
+Every ``Gen2Read`` carries ``status`` ("ok", "partial", "collided", "crc_fail", "undecoded").
 The window is handed once to :func:`dsp.gen2.reply.decode_reply` (which integrates chips at
 the input rate through one cumulative sum, decimating by boxcar when more than 24 samples
 per chip are available), so only reply windows are touched, never the whole stream.
