@@ -4,12 +4,15 @@ Writes a bistatic two-tag capture (ci16 SigMF, CFO 61 kHz drifting 30 Hz/s, cloc
 Eb/N0 16 dB) of ``--short`` seconds and one ``--factor`` times longer (the same samples
 repeated), then runs the whole CLI pipeline (capture reader, FSK block, JSONL sink) on each
 in a *fresh* subprocess with single-threaded BLAS, and prints CPU seconds, real-time factor
-(capture seconds / CPU seconds, start-up and imports included) and peak RSS, then the
+(capture seconds / CPU seconds, Python start-up excluded, imports included) and peak RSS, then the
 marginal rate from the difference of the two runs. Flat memory: the two peaks should agree.
 
     python benchmarks/fsk_speed.py [--short 8] [--factor 4]
 
 CPU time (not wall time) is reported because the machine may be shared; still indicative.
+Peak RSS is the child's ``VmHWM`` (/proc/self/status): ``ru_maxrss`` is not usable here,
+since Linux carries the parent's high-water mark across fork+exec (the parent holds the
+synthesized capture, which made earlier runs report a ~420 MB "baseline").
 """
 
 import argparse
@@ -25,13 +28,14 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 CHILD = r"""
-import os, sys, time, resource, json
+import os, sys, time, json
+t0 = time.process_time()
 sys.path.insert(0, {root!r})
 from sdr_reader.cli import main
-t0 = time.process_time()
 rc = main(["process", {meta!r}, "--protocol", "fsk", "--out", {out!r}, "--quiet"])
 cpu = time.process_time() - t0
-print(json.dumps({{"rc": rc, "cpu": cpu, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
+print(json.dumps({{"rc": rc, "cpu": cpu, "rss_mb": int(hwm) / 1024}}))
 """
 
 

@@ -651,6 +651,7 @@ class _TagState:
     rejected: set = field(default_factory=set)                            # starts whose header check failed
     noise_hist: List[float] = field(default_factory=list)
     tmpl_fft: Dict[int, np.ndarray] = field(default_factory=dict)                 # detector templates by FFT size
+    zs: list = field(default_factory=list)       # detector statistic segments (start, step, z), channel samples
 
 
 class FskReceiver:
@@ -828,38 +829,63 @@ class FskReceiver:
             t.rejected.add(c0)
         return ok
 
+    def _own_pred(self, t: _TagState, res: PacketResult, cand, pos: np.ndarray) -> np.ndarray:
+        """Detector statistic (noise sigmas) that packet ``res``'s own bits alone make at
+        header starts ``pos`` (channel samples), by running the detector on a model: the
+        tone-energy difference is ~ +-1 per bit (``res``'s tone sequence, 0 outside the
+        packet), smoothed over a bit (linear between bit centres); it is correlated with every
+        clock hypothesis' header template and the best taken (sign-free with
+        ``try_inverted``), scaled so the packet's own peak is ``cand``'s sigma."""
+        cfg = t.cfg
+        h = np.asarray(t.fmt.header, dtype=np.float64) * 2 - 1
+        nh = len(h)
+        s = (np.asarray(res.bits, dtype=np.int64) ^ int(res.inverted)) * 2.0 - 1.0
+        T = self.fc / cfg.bit_rate / (1 + res.clock_error)
+        tk = res.chan_start + (np.arange(-1, len(s) + 1) + 0.5) * T
+        sk = np.concatenate([[0.0], s, [0.0]])
+        nb = self.fc / cfg.bit_rate
+        hyps = self._hyps(cfg, nh)
+        off = (np.arange(nh)[None, :] + 0.5) * nb / (1 + hyps[:, None])      # (n_hyp, nh) channel samples
+
+        def corr(q: np.ndarray) -> np.ndarray:
+            v = np.interp(q[:, None, None] + off[None], tk, sk, left=0.0, right=0.0)   # (n_q, n_hyp, nh)
+            c = v @ h
+            return np.max(np.abs(c) if self.try_inverted else c, axis=1)
+
+        own = float(np.max(corr(res.chan_start + np.linspace(-0.5, 0.5, 11) * nb / 4)))
+        # below zero the measured statistic is noise (and the other hypotheses), not the model
+        return np.maximum(corr(np.asarray(pos, dtype=np.float64)), 0.0) * (cand[1] / max(own, 1e-9))
+
+    def _self_limit(self, t: _TagState, cand) -> float:
+        return max(t.cfg.threshold, self.self_margin * cand[1])
+
     def _self_explained(self, t: _TagState, res: PacketResult, cand, other) -> bool:
         """Is the detector peak ``other`` (start, sigma, eps, inverted) inside the decoded
-        packet ``res`` (detected as ``cand``) explained by ``res``'s own bits?
+        packet ``res`` (detected as ``cand``) explained by ``res``'s own bits
+        (:meth:`_own_pred`)? It is when what remains is below :meth:`_self_limit` (noise
+        sigmas): a real second header adds its own full-strength peak."""
+        pred = float(self._own_pred(t, res, cand, np.array([other[0]]))[0])
+        return other[1] - pred < self._self_limit(t, cand)
 
-        The detector correlates the tone-energy difference (~ +-1 per bit, smoothed over a
-        bit) with the header pattern, so ``res``'s own tone sequence ``s`` produces a peak of
-        ``rho(d) cand_sigma`` at a shift of ``d`` bits, ``rho(d) = sum_i h_i s_(i+d) / n_h``
-        (linearly interpolated between whole bits; zero outside the packet; negated for an
-        inverted-polarity peak). The peak is explained when what remains,
-        ``sigma - rho cand_sigma``, is below ``max(threshold, self_margin cand_sigma)``
-        (noise sigmas): a real second header adds its own full-strength peak."""
-        fmt = t.fmt
-        h = np.asarray(fmt.header, dtype=np.float64) * 2 - 1
-        nh = len(h)
-        tones = np.asarray(res.bits, dtype=np.int64) ^ int(res.inverted)
-        s = tones * 2.0 - 1.0
-        T = self.fc / t.cfg.bit_rate / (1 + res.clock_error)
-        d = (other[0] - res.chan_start) / T
-        d0 = int(math.floor(d))
-        f = d - d0
-
-        def rho(k: int) -> float:
-            i = np.arange(nh)
-            j = i + k
-            ok = (j >= 0) & (j < len(s))
-            return float(np.sum(h[i[ok]] * s[j[ok]])) / nh
-
-        r = (1 - f) * rho(d0) + f * rho(d0 + 1)
-        if other[3] != cand[3]:
-            r = -r
-        resid = other[1] - r * cand[1]
-        return resid < max(t.cfg.threshold, self.self_margin * cand[1])
+    def _unexplained_peak(self, t: _TagState, res: PacketResult, cand, W: int, P: int) -> bool:
+        """Does the stored detector statistic within a packet length after ``res``'s start
+        (outside its own peak, ``W < pos - start < P``; earlier packets overlapping it are
+        the decoded ones, checked apart, and their bits would not be modelled here) exceed what ``res``'s own bits explain by
+        :meth:`_self_limit` or more? (A second header that peak picking hid under a partial
+        match of the stronger packet's bits.)"""
+        c0 = cand[0]
+        ps, zs = [], []
+        for st, step, z in t.zs:
+            pos = st + step * np.arange(len(z))
+            m = (pos - c0 > W) & (pos - c0 < P)
+            if m.any():
+                ps.append(pos[m])
+                zs.append(z[m])
+        if not ps:
+            return False
+        pos, z = np.concatenate(ps), np.concatenate(zs)
+        pred = self._own_pred(t, res, cand, pos)
+        return bool(np.max(z - pred) >= self._self_limit(t, cand))
 
     def process(self, x: np.ndarray) -> List[PacketResult]:
         y = self.chan.process(x)
@@ -875,7 +901,7 @@ class FskReceiver:
         for t in self.tags:
             t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
             t.buf0 = t.det_next = 0
-            t.pending, t.done, t.noise_hist, t.verified, t.rejected = [], [], [], set(), set()
+            t.pending, t.done, t.noise_hist, t.verified, t.rejected, t.zs = [], [], [], set(), set(), []
 
     def _consume(self, y: np.ndarray, final: bool) -> List[PacketResult]:
         n = y.shape[1]
@@ -934,6 +960,8 @@ class FskReceiver:
                 continue  # not a packet (a partial match or noise)
             res.detection_sigma = cand[1]
             # a second genuine header within this packet's span (or before, overlapping it)
+            if res.crc_ok and self._unexplained_peak(t, res, cand, W, P):
+                res.collided = True   # a header-like pattern this packet's own bits do not make
             for other in t.pending:
                 if other is cand or not (W < abs(other[0] - c0) < P):
                     continue
@@ -955,6 +983,7 @@ class FskReceiver:
         t.done = [d for d in t.done if d[1] + P > end - 4 * P]
         t.verified = {s for s in t.verified if s > end - 8 * P}
         t.rejected = {s for s in t.rejected if s > end - 8 * P}
+        t.zs = [z for z in t.zs if z[0] + z[1] * len(z[2]) > end - 8 * P]
         t.pending = keep
         # ---- trim
         lo = t.det_next - W - H - margin
@@ -1039,6 +1068,8 @@ class FskReceiver:
         W = int(round(nh * nb / 2 / r))
         i0, i1 = -(-(lo - a) // r), -(-(hi - a) // r)
         i0 = max(i0, 0)
+        if i1 > i0:   # kept for the collision check of the packets decoded later
+            t.zs.append((int(a + i0 * r), r, zsc[i0:i1].copy()))
         cand = np.flatnonzero(zsc[i0:max(i1, i0)] > cfg.threshold) + i0
         taken = []
         Pg = int(math.ceil(fmt.n_bits * nb / r))
