@@ -99,7 +99,11 @@ def main(argv=None):
     ap.add_argument("--commands", type=int, default=50)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--speed", action="store_true", help="only the speed table")
     a = ap.parse_args(argv)
+    if a.speed:
+        speed_table(np.random.default_rng(a.seed), quick=a.quick)
+        return
     depths = [0.8, 0.9, 1.0]
     taris = [6.25e-6, 12.5e-6, 25e-6]
     rates = [0.4e6, 1e6, 2e6, 10e6]
@@ -128,30 +132,53 @@ def main(argv=None):
                     print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} {false:5d}{note}")
     print(f"all cells: {total_ok}/{total}")
 
-    # throughput at 2 MS/s: commands every 0.3-0.6 ms (dense) and every 1-2 ms (inventory-like:
-    # a reply window after each command), and carrier only
-    rate = 2e6
+    speed_table(rng, quick=a.quick)
+
+
+def inventory_stream(rate, seconds, rng):
+    """An inventory-like capture: Query/QueryRep/ACK with FM0 40 kHz tag replies between them
+    (``drivers.simulator.gen2_capture.simulate_inventory``: 3 tags, Q=1, Tari 25 us), ~400
+    commands/s. Rounds are simulated until ``seconds`` of signal exist."""
+    from drivers.simulator.gen2_capture import Gen2SimConfig, default_tags, simulate_inventory
+    cfg = Gen2SimConfig(rate=rate, q=1, ebn0_db=20.0)
+    tags = default_tags(3, rng)
+    x, truth = simulate_inventory(cfg, tags, max(1, int(seconds / 0.011)), rng)
+    return x, len(truth["commands"])
+
+
+def dense_stream(rate, seconds, rng):
+    """Reader commands back to back (0.3-0.6 ms apart, Tari 12.5 us, 25 dB carrier SNR),
+    ~1500 commands/s, no replies."""
     timing = PieTiming(tari_s=12.5e-6, depth=0.9, trcal_s=75e-6)
+    n = max(6, int(seconds * 1500))
+    x, truth = make_capture(command_mix(n, rng), rate, timing, 25.0, rng)
+    return x, len(truth)
+
+
+def carrier_stream(rate, seconds, rng):
+    n = int(seconds * rate)
+    return (np.ones(n) + 0.03 * (rng.normal(size=n) + 1j * rng.normal(size=n))).astype(np.complex64), 0
+
+
+def speed_table(rng, quick=False, seconds=None, repeats=3):
+    """x real time of Gen2CommandBlock (65536-sample chunks, best of ``repeats``)."""
+    seconds = seconds or (0.5 if quick else 2.0)
     print()
-    print("Throughput of Gen2CommandBlock at 2 MS/s input (one core; the machine is shared, figures are noisy)")
-    print(f"{'stream':>22} {'MS':>5} {'cmd/s':>7} {'MS/s':>7} {'x real time':>11}")
-    for label, gaps in (("dense (0.3-0.6 ms)", (300e-6, 600e-6)), ("inventory (1-2 ms)", (1e-3, 2e-3)),
-                        ("carrier only", None)):
-        if gaps is None:
-            n = 4_000_000
-            xx = (np.ones(n) + 0.03 * (rng.normal(size=n) + 1j * rng.normal(size=n))).astype(np.complex64)
-        else:
-            cmds = command_mix(200 if not a.quick else 60, rng)
-            x, truth = make_capture(cmds, rate, timing, 25.0, rng, gap_s=gaps)
-            xx = np.tile(x, max(1, int(4e6 // x.size)))
-        best = None
-        for _ in range(2):
-            t0 = time.perf_counter()
-            recs, D = run_block(xx, rate)
-            dt = time.perf_counter() - t0
-            best = dt if best is None else min(best, dt)
-        cps = len(recs) / (xx.size / rate)
-        print(f"{label:>22} {xx.size / 1e6:5.1f} {cps:7.0f} {xx.size / best / 1e6:7.1f} {xx.size / best / rate:11.0f}")
+    print("Speed of Gen2CommandBlock, x real time (one core; best of %d; the machine is shared, "
+          "figures are noisy)" % repeats)
+    print(f"{'rate MS/s':>9} {'stream':>10} {'cmd/s':>7} {'decoded':>8} {'x real time':>11}")
+    for rate in (0.4e6, 2e6, 10e6):
+        secs = seconds if rate < 5e6 else seconds / 2
+        for label, make in (("carrier", carrier_stream), ("inventory", inventory_stream), ("dense", dense_stream)):
+            x, nsent = make(rate, secs, rng)
+            best = None
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                recs, D = run_block(x, rate)
+                dt = time.perf_counter() - t0
+                best = dt if best is None else min(best, dt)
+            dur = x.size / rate
+            print(f"{rate / 1e6:9.1f} {label:>10} {nsent / dur:7.0f} {len(recs):4d}/{nsent:<4d} {dur / best:11.0f}")
 
 
 if __name__ == "__main__":

@@ -337,20 +337,34 @@ class PieDecoder:
         self._next_block = upto_block
 
     def _levels(self, b0: int, b1: int):
-        """Per-block (high, low, carrier floor) for blocks b0..b1-1 (stats must be known for b0-1..b1)."""
+        """Per-block (high, low, carrier floor) for blocks b0..b1-1 (stats must be known for b0-1..b1).
+
+        high/low: max/min over the block and its two neighbours; floor: ``floor_frac`` x the
+        largest block maximum over blocks b - HISTORY .. b + 1."""
         n = self._bmax.size
-        i = np.arange(b0, b1) - self._bfirst
-        nb = i.size
-        pad_max = np.concatenate([[-np.inf], self._bmax, [-np.inf]])
-        pad_min = np.concatenate([[np.inf], self._bmin, [np.inf]])
-        ip = i + 1
-        hi = np.maximum(np.maximum(pad_max[np.clip(ip - 1, 0, n + 1)], pad_max[ip]), pad_max[np.clip(ip + 1, 0, n + 1)])
-        lo = np.minimum(np.minimum(pad_min[np.clip(ip - 1, 0, n + 1)], pad_min[ip]), pad_min[np.clip(ip + 1, 0, n + 1)])
-        # carrier floor: largest block max over [b - HISTORY, b + 1]
+        i0, i1 = b0 - self._bfirst, b1 - self._bfirst
+        if i0 < 0 or i1 > n:                    # not expected: stats always cover the region
+            raise RuntimeError("PIE level statistics do not cover the trigger region")
+        bmax, bmin = self._bmax, self._bmin
+        lo_i, hi_i = max(0, i0 - 1), min(n, i1 + 1)
+        pm = bmax[lo_i:hi_i]
+        pn = bmin[lo_i:hi_i]
+        if i0 == 0:
+            pm = np.concatenate([[-np.inf], pm])
+            pn = np.concatenate([[np.inf], pn])
+        if i1 == n:
+            pm = np.concatenate([pm, [-np.inf]])
+            pn = np.concatenate([pn, [np.inf]])
+        nb = i1 - i0
+        hi = np.maximum(np.maximum(pm[:nb], pm[1:nb + 1]), pm[2:nb + 2])
+        lo = np.minimum(np.minimum(pn[:nb], pn[1:nb + 1]), pn[2:nb + 2])
         H = self.HISTORY_BLOCKS
-        ext = np.concatenate([np.full(H, -np.inf), self._bmax, [-np.inf]])
-        run = maximum_filter1d(ext, size=H + 2, mode="nearest")  # centred: run[c] = max ext[c-(H+2)//2 .. +H+1]
-        floor = self.floor_frac * run[np.clip(i, 0, n - 1) + (H + 2) // 2]
+        f0 = max(0, i0 - H)
+        seg = bmax[f0:min(n, i1 + 1)]
+        run = maximum_filter1d(seg, size=H + 2, origin=(H + 2) // 2 - 2, mode="nearest")
+        # run[c] = max seg[c - H .. c + 1] (clipped to the segment; -inf/+inf padding does not matter)
+        idx = np.arange(i0, i1) - f0
+        floor = self.floor_frac * run[np.minimum(idx, seg.size - 1)]
         return hi, lo, floor
 
     # ------------------------------------------------------------------ trigger
@@ -376,8 +390,8 @@ class PieDecoder:
         hi_b, lo_b, fl_b = self._levels(b0, b1)
         d_b = hi_b - lo_b
         valid_b = (d_b >= self.min_depth * hi_b) & (hi_b >= fl_b) & (hi_b > 0)
-        fall_b = lo_b + FALL_FRAC * d_b
-        rise_b = lo_b + RISE_FRAC * d_b
+        fall_b = (lo_b + FALL_FRAC * d_b).astype(np.float32)     # compared with float32 samples
+        rise_b = (lo_b + RISE_FRAC * d_b).astype(np.float32)
         edge_b = lo_b + EDGE_FRAC * d_b
         x = self._buf[a0 - self._buf0:b - self._buf0]       # region [a0, b), relative index r = abs - a0
         ta = a // B - b0                                     # first trigger block (relative)
@@ -386,38 +400,74 @@ class PieDecoder:
         self._scan = b
         if state == 1 and not vt.any():
             return
-        # --- trigger, vectorized over the valid samples plus the first invalid sample after each
-        # valid stretch (invalid samples force the state high; later ones cannot change it)
-        reps_t = np.diff(np.clip(np.arange(b0 + ta, b1 + 1) * B, a, b) - a)
-        vs = np.repeat(vt, reps_t)
-        after = np.empty_like(vs)
-        after[0] = state == -1
-        after[1:] = vs[:-1]
-        sel = np.flatnonzero(vs | after)
-        if sel.size == 0:
+        # --- trigger over whole blocks: the valid blocks, the block after each valid run (forced
+        # high: an invalid block ends any low pulse) and, with a pulse open, the first block
+        tb0 = a // B
+        nt = vt.size
+        sel_b = vt.copy()
+        sel_b[1:] |= vt[:-1]
+        if state == -1:
+            sel_b[0] = True
+        rows = np.flatnonzero(sel_b)
+        if rows.size == 0:
             return
-        xs = x[sel + L]
-        blk = (sel + a) // B - b0
-        ev = np.where(vs[sel], np.where(xs < fall_b[blk], -1, np.where(xs > rise_b[blk], 1, 0)), 1).astype(np.int8)
-        idx = np.where(ev != 0, np.arange(sel.size), -1)
-        np.maximum.accumulate(idx, out=idx)
-        st = np.where(idx >= 0, ev[np.maximum(idx, 0)], state).astype(np.int8)
-        prev = np.empty_like(st)
-        prev[0] = state
-        prev[1:] = st[:-1]
-        t = np.flatnonzero(st != prev)
-        self._state = state = int(st[-1])
-        trans = (sel[t] + L).astype(np.int64)               # relative to a0
-        kinds = st[t]
-        if trans.size == 0:
+        nr = rows.size
+        # the trigger blocks as rows of B samples (NaN outside [a, b): no event there)
+        pre = a - tb0 * B
+        xr = x[L - pre:] if pre <= L else None
+        if xr is None or xr.size != nt * B:
+            xr = np.full(nt * B, np.nan, dtype=np.float32)
+            seg_ = x[L:]
+            xr[pre:pre + seg_.size] = seg_
+        X = xr.reshape(nt, B)[rows]
+        rb = tb0 + rows - b0
+        ev = (X > rise_b[rb][:, None]).view(np.int8) - (X < fall_b[rb][:, None]).view(np.int8)
+        forced = ~vt[rows]
+        if forced.any():
+            ev[forced] = (X[forced] == X[forced]).view(np.int8)
+        e = np.empty(nr * B + 1, dtype=np.int8)
+        e[0] = state
+        e[1:] = ev.ravel()
+        c = np.flatnonzero(e[1:] != e[:-1]) + 1
+        cv = e[c]
+        nzc = cv != 0
+        c, cv = c[nzc], cv[nzc]
+        if c.size == 0:
             return
+        prevv = np.empty_like(cv)
+        prevv[0] = state
+        prevv[1:] = cv[:-1]
+        chg = cv != prevv
+        self._state = state = int(cv[-1])
+        f = c[chg] - 1
+        kinds = cv[chg]
+        if f.size == 0:
+            return
+        trans = ((tb0 + rows[f // B]) * B + f % B - a0).astype(np.int64)   # relative to a0
         # --- edge positions: last crossing of the edge level m at or before each trigger index
         W = min(self.EDGE_SEARCH, B)
         pos = (trans + a0).astype(float)   # absolute positions (integer part exact: chunk-independent)
         falling = kinds == -1
-        active = np.arange(trans.size)
         m_k = edge_b[(trans + a0) // B - b0]     # one edge level per edge: the level at its trigger sample
-        for o in range(W + 1):            # step back one sample at a time; most edges resolve at o <= 2
+        # first the last K samples before each trigger point at once (nearly every edge is there),
+        # then one sample at a time for the rest; the crossing nearest the trigger point wins
+        K = min(4, W + 1)
+        J = trans[:, None] - np.arange(K)
+        inside_m = J >= 1
+        Jc = np.maximum(J, 1)
+        Y1, Y0 = x[Jc], x[Jc - 1]
+        M = m_k[:, None]
+        F = falling[:, None]
+        H = np.where(F, (Y0 >= M) & (Y1 < M), (Y0 < M) & (Y1 >= M)) & inside_m
+        anyh = H.any(axis=1)
+        oh = H.argmax(axis=1)
+        h = np.flatnonzero(anyh)
+        if h.size:
+            oo = oh[h]
+            y0h, y1h, mh = Y0[h, oo].astype(float), Y1[h, oo].astype(float), m_k[h]
+            pos[h] = (J[h, oo] - 1 + a0) + np.minimum(np.maximum((y0h - mh) / (y0h - y1h), 0.0), 1.0)
+        active = np.flatnonzero(~anyh & inside_m[:, -1])
+        for o in range(K, W + 1):         # the few edges not resolved within K samples
             if active.size == 0:
                 break
             j = trans[active] - o
@@ -428,9 +478,9 @@ class PieDecoder:
             fa = falling[active]
             hit = np.where(fa, (y0 >= mm) & (y1 < mm), (y0 < mm) & (y1 >= mm)) & inside
             if hit.any():
-                h = active[hit]
+                hh = active[hit]
                 y0h, y1h, mh = y0[hit].astype(float), y1[hit].astype(float), mm[hit]
-                pos[h] = (j[hit] - 1 + a0) + np.clip((y0h - mh) / (y0h - y1h), 0.0, 1.0)
+                pos[hh] = (j[hit] - 1 + a0) + np.minimum(np.maximum((y0h - mh) / (y0h - y1h), 0.0), 1.0)
             active = active[~hit & inside]
         # --- pair falls with rises (they alternate); a leading rise closes the carried pulse
         fall_k, fall_t = trans[kinds == -1], pos[kinds == -1]
@@ -456,24 +506,32 @@ class PieDecoder:
             self._last_rise_k = int(rise_k[-1] + a0)
         if tf.size == 0:
             return
-        # --- level means over interior samples (one excluded at each end)
+        # --- level means over interior samples (one excluded at each end): the high segment
+        # before each fall and the low pulse, in one pass (segment sums depend on the segment's
+        # own samples only, not on where the region started)
         w = 4 * B
-        xz = np.concatenate([x, np.zeros(1, x.dtype)]).astype(np.float64)
+        hs0 = np.maximum(np.maximum(prev_r, kf - w), 0)
+        ls0, ls1 = np.maximum(kf, kr - w), kr
+        hs1 = kf
 
-        def seg_mean(s0, s1):
+        def inner(s0, s1):
             s0 = np.maximum(s0, 0)
-            inner = s1 - s0 > 2
-            s0i = np.where(inner, s0 + 1, s0)
-            s1i = np.where(inner, s1 - 1, s1)
-            n = s1i - s0i
-            # per-segment sums (reduceat adds each segment's own samples in order: the result
-            # does not depend on where the region started, unlike differences of a cumsum)
-            idx = np.column_stack([np.clip(s0i, 0, x.size), np.clip(s1i, 0, x.size)]).ravel()
-            sums = np.add.reduceat(xz, idx)[0::2]
-            return np.where(n > 0, sums / np.maximum(n, 1), np.nan)
+            ins = s1 - s0 > 2
+            return np.where(ins, s0 + 1, s0), np.where(ins, s1 - 1, s1)
 
-        low = seg_mean(np.maximum(kf, kr - w), kr)
-        high = seg_mean(np.maximum(prev_r, kf - w), kf)
+        h0, h1 = inner(hs0, hs1)
+        l0, l1 = inner(ls0, ls1)
+        idx = np.minimum(np.maximum(np.column_stack([h0, h1, l0, l1]).ravel(), 0), x.size)
+        if idx.size and idx.max() >= x.size:
+            xs_ = np.concatenate([x, np.zeros(1, x.dtype)])
+        else:
+            xs_ = x
+        sums = np.add.reduceat(xs_, idx, dtype=np.float64)
+        nh, nl = h1 - h0, l1 - l0
+        high = np.full(nh.size, np.nan)
+        np.divide(sums[0::4], nh, out=high, where=nh > 0)
+        low = np.full(nl.size, np.nan)
+        np.divide(sums[2::4], nl, out=low, where=nl > 0)
         new = np.column_stack([tf, tr, low, high])
         if self.min_pulse > 0:            # noise glitches: narrower than any PIE low pulse (PW >= 2 us)
             new = new[(tr - tf) >= self.min_pulse]
@@ -587,9 +645,11 @@ class PieDecoder:
         st = np.where(ok, _SLOW, _REJECT).astype(np.int8)
         # carrier high for >= RTcal before the delimiter: decidable here when the previous
         # pulse is no glitch (else the slow path looks further back)
-        prev_ok = np.zeros(m, dtype=bool)
+        prev_ok = np.empty(m, dtype=bool)
+        prev_ok[0] = True                # pulse 0: the slow path compares with the consumed pulse's rise
         prev_ok[1:] = w[:m - 1] >= wmin[1:]
-        gap_fail = np.zeros(m, dtype=bool)
+        gap_fail = np.empty(m, dtype=bool)
+        gap_fail[0] = self._prev_rise is not None and f0[0] - self._prev_rise < rtcal[0]
         gap_fail[1:] = f0[1:] - tr[:m - 1] < rtcal[1:]
         st[ok & prev_ok & gap_fail] = _REJECT
         go = ok & prev_ok & ~gap_fail & (w[3:m + 3] >= wmin)
@@ -779,30 +839,33 @@ class PieDecoder:
         valid &= (zmin >= 0.7 * tari) & (zmax <= 1.35 * tari) & (omin >= 1.2 * tari) & (omax <= 2.5 * tari)
         mean1 = s1 / np.maximum(n1, 1)
         valid &= (n1 == 0) | (np.abs(mean1 - (rtcal - tari)) <= self.DATA1_TOL * tari)
-        # pulse widths, low and high levels over the head pulses (data-0, RTcal, TRcal) and symbols
+        # pulse widths, low and high levels over each frame's rows: data-0, RTcal, [TRcal], symbols
         has_tr = trk >= 0
         trs = np.where(has_tr, trk, ci + 1)
+        hc = 2 + has_tr.astype(np.int64)
+        cnt = hc + nsym
+        ro = np.zeros(nf + 1, dtype=np.int64)
+        np.cumsum(cnt, out=ro[1:])
+        r0 = ro[:-1]
+        rows = np.empty(ro[-1], dtype=np.int64)
+        rows[r0] = ci + 1
+        rows[r0 + 1] = ci + 2
+        rows[r0[has_tr] + 2] = trk[has_tr]
+        rows[np.arange(kk.size) + np.repeat(r0 + hc - seg, nsym)] = kk
         w = tr - tf
-        wk = w[kk]
-        w1, w2, w3 = w[ci + 1], w[ci + 2], np.where(has_tr, w[trs], 0.0)
-        cnt = 2 + has_tr + nsym
-        pw = (w1 + w2 + w3 + np.add.reduceat(wk, seg)) / cnt
-        wmin_ = np.minimum(np.minimum(w1, w2), np.minimum(np.where(has_tr, w3, np.inf), np.minimum.reduceat(wk, seg)))
-        wmax_ = np.maximum(np.maximum(w1, w2), np.maximum(w3, np.maximum.reduceat(wk, seg)))
-        valid &= (pw <= 0.8 * tari) & (wmin_ >= 0.4 * pw) & (wmax_ <= 1.8 * pw)
+        wr = w[rows]
+        pw = np.add.reduceat(wr, r0) / cnt
+        valid &= (pw <= 0.8 * tari) & (np.minimum.reduceat(wr, r0) >= 0.4 * pw) & (np.maximum.reduceat(wr, r0) <= 1.8 * pw)
         delim = w[ci]
         valid &= delim >= self.MIN_DELIM_PW * pw
         if self.check_absolute:
             valid &= (self.delim_spec[0] <= delim) & (delim <= self.delim_spec[1])
 
         def level(v):
-            vk = v[kk]
-            okk = ~np.isnan(vk)
-            h1, h2, h3 = v[ci + 1], v[ci + 2], np.where(has_tr, v[trs], np.nan)
-            num = (np.nan_to_num(h1) + np.nan_to_num(h2) + np.nan_to_num(h3)
-                   + np.add.reduceat(np.where(okk, vk, 0.0), seg))
-            den = ((~np.isnan(h1)).astype(np.int64) + (~np.isnan(h2)) + (~np.isnan(h3))
-                   + np.add.reduceat(okk.astype(np.int64), seg))
+            vr = v[rows]
+            ok = vr == vr
+            den = np.add.reduceat(ok.astype(np.int64), r0)
+            num = np.add.reduceat(np.where(ok, vr, 0.0), r0)
             return np.where(den > 0, num / np.maximum(den, 1), np.nan)
 
         high = level(hi_v)
@@ -813,7 +876,7 @@ class PieDecoder:
         spread = rtcal - 2.0 * tari
         with np.errstate(divide="ignore", invalid="ignore"):
             dist = np.abs(sym - pivot) / np.repeat(np.where(spread > 0, spread, np.nan), nsym)
-        margin = np.minimum.reduceat(np.nan_to_num(dist, nan=0.0), seg)
+        margin = np.minimum.reduceat(np.where(dist == dist, dist, 0.0), seg)
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "start": tf[ci].tolist(),

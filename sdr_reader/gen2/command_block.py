@@ -61,6 +61,11 @@ from .records import Gen2Command
 _NO_CRC = frozenset(("ACK", "QueryRep", "QueryAdjust", "NAK"))
 # smallest accepted distance of any symbol from the pivot, as a fraction of (data-1 - data-0)
 MIN_NO_CRC_MARGIN = 0.2
+# envelope held before each decoder call (s): the decoder's cost is mostly per call, so small
+# chunks (high sample rates) are gathered; a record leaves at most this long (plus the decoder's
+# look-ahead of a few blocks) after its command's samples arrived. Kept below the 50 ms of
+# history the reply block holds (sdr_reader.gen2.reply_block.HISTORY_S).
+BATCH_S = 0.035
 
 _RECORD_FIELDS = tuple(f for f in Gen2Command.__dataclass_fields__)
 # records are built by filling __dict__ (5x cheaper than the frozen dataclass __init__); only
@@ -145,8 +150,12 @@ class Gen2CommandBlock(Block):
     outputs = {"out": Messages(Gen2Command)}
 
     def __init__(self, env_rate_hz: float = 1e6, freq_hz: Optional[float] = None,
-                 channel: Optional[int] = None, reply_margin_s: float = 20e-6, **decoder_options):
+                 channel: Optional[int] = None, reply_margin_s: float = 20e-6, batch_s: float = BATCH_S,
+                 **decoder_options):
         super().__init__()
+        self.batch_s = float(batch_s)
+        self._held: List[np.ndarray] = []      # envelope not yet pushed to the decoder
+        self._held_n = 0
         self.env_rate_hz = float(env_rate_hz)
         self.freq_hz = freq_hz
         self.channel = channel
@@ -170,18 +179,31 @@ class Gen2CommandBlock(Block):
 
     def reset(self) -> None:
         self._dec = None
+        self._held = []
+        self._held_n = 0
         self._pend = np.zeros(0, dtype=np.float32)
         self._pend_start = None
 
     def finish(self) -> None:
-        if self._dec is not None:
-            self._emit_all(self._dec.flush())
+        self._end_segment()
         self.reset()
+
+    def _end_segment(self) -> None:
+        if self._dec is not None:
+            self._push_held()
+            self._emit_all(self._dec.flush())
+
+    def _push_held(self) -> None:
+        if self._held:
+            env = self._held[0] if len(self._held) == 1 else np.concatenate(self._held)
+            self._held = []
+            self._held_n = 0
+            self._emit_all(self._dec.push(env))
 
     def process(self, port: str, chunk: Chunk) -> None:
         expected = None if self._pend_start is None else self._pend_start + self._pend.size
         if self._dec is not None and (chunk.lost_before or chunk.start != expected):
-            self._emit_all(self._dec.flush())          # a gap: end the stream segment here
+            self._end_segment()                         # a gap: end the stream segment here
             self.reset()
         if chunk.anchor is not self._anchor:
             self._anchor = chunk.anchor
@@ -211,7 +233,12 @@ class Gen2CommandBlock(Block):
             env *= np.float32(1.0 / D)
             self._pend = buf[ng * D:].copy()
             self._pend_start += ng * D
-        self._emit_all(self._dec.push(env))
+        # hold the envelope until batch_s of it is pending (the decoder's cost is mostly per call)
+        if env.size:
+            self._held.append(env)
+            self._held_n += env.size
+        if self._held_n * D >= self.batch_s * float(self.rate):
+            self._push_held()
 
     # ------------------------------------------------------------------ records
     def _emit_all(self, cmds: List[PieCommand]) -> None:
