@@ -24,16 +24,8 @@ from sdr_reader.sensors.fsk_block import GEOMETRIES, FskSensorBlock
 from sdr_reader.sensors.fsk_profile import load_profile
 
 
-def _add_once(group, *names, **kw) -> None:
-    """Add an option unless another protocol module already added it (shared --profile etc.)."""
-    if any(n in getattr(group, "_option_string_actions", {}) for n in names):
-        return
-    group.add_argument(*names, **kw)
-
-
 def add_arguments(group) -> None:
-    _add_once(group, "--profile", help="tag profile file (TOML/JSON); default fsk-v1 / analog-555")
-    _add_once(group, "--deployment", help="deployment file (TOML/JSON): tags, bands, calibrations")
+    """FSK options (``--profile``/``--deployment`` are defined by sdr_reader.commands.process)."""
     group.add_argument("--fsk-geometry", choices=GEOMETRIES, default="auto",
                        help="carrier geometry: auto (acquire within the search range), monostatic (DC), bistatic")
     group.add_argument("--fsk-cfo-search", type=float, default=250e3,
