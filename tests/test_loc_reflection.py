@@ -114,3 +114,25 @@ def test_cli_known_wall_and_bad_input(tmp_path):
                  .replace("NaN", "NaN") + "\n")
     with pytest.raises(InputError, match="non-finite"):
         _run([str(reads), "--search", box, "--out", str(out)])
+
+
+def test_cli_wall_search_shares_one_wall(tmp_path):
+    rng = np.random.default_rng(5)
+    reads = tmp_path / "w.jsonl"
+    truth = {}
+    with open(reads, "w") as fh:
+        for epc, tag in (("T1", (0.84, 2.8)), ("T2", (1.3, 2.9))):
+            y, reader, t, wall, _ = bench_wall.foil_wall_trial(rng, tag, track_m=2.0, gamma=-0.6)
+            truth[epc] = t
+            for (x, yy), v in zip(reader, y):
+                fh.write(json.dumps({"epc": epc, "phase_rad": float(-np.angle(v) % (2 * np.pi)),
+                                     "rssi_dbm": float(20 * np.log10(abs(v))), "antenna_xyz": [x, yy],
+                                     "freq_hz": FREQ}) + "\n")
+    out = tmp_path / "o.jsonl"
+    assert _run([str(reads), "--search=0.5,1.7,2.3,3.4", "--grid-step", "0.04",
+                 "--wall-search=-0.5,0,90,0,1,0.25", "--out", str(out)]) == 0
+    recs = {r["epc"]: r for r in map(json.loads, open(out))}
+    assert recs["T1"]["wall_x0"] == recs["T2"]["wall_x0"]
+    assert abs(recs["T1"]["wall_x0"]) < 0.05
+    for epc, t in truth.items():
+        assert math.dist([recs[epc]["x"], recs[epc]["y"]], t) < 0.06

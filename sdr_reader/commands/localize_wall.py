@@ -7,7 +7,8 @@ metres; z is ignored: the model is 2D), ``freq_hz`` (or ``--freq-hz``), optional
 Wall: ``--wall x0,y0,angle_deg`` (a point and the wall's direction from +x) or
 ``--wall-search x0,y0,angle_deg,offmin,offmax,step`` (walls parallel to that reference,
 shifted along its normal (sin a, -cos a) by offmin..offmax in ``step`` metres, then random
-refinement). Without either, LoS only. Output per EPC: ``epc``, ``x``, ``y`` (m), ``method``,
+refinement; all EPCs of the file share the one wall and are searched together). Without
+either, LoS only. Output per EPC: ``epc``, ``x``, ``y`` (m), ``method``,
 ``orders``, ``n_reads``, ``residual`` (relative fit residual), ``path_power``, wall
 (``wall_x0``, ``wall_y0``, ``wall_angle_deg``) when used, ``reliable``, ``runtime_s``.
 """
@@ -96,7 +97,7 @@ def run(args, ui) -> int:
     if not per:
         raise InputError(f"{args.reads}: no usable reads")
 
-    out = []
+    out, todo = [], []
     for epc in sorted(per):
         r = np.array(per[epc])
         reader, ph, amp = r[:, :2], r[:, 2], r[:, 3]
@@ -109,29 +110,36 @@ def run(args, ui) -> int:
         if len(r) < 3 or spread < 0.01:
             rec.update(method="none", reliable=False,
                        notes="fewer than 3 reads" if len(r) < 3 else "all reads from one point")
-            out.append(rec)
-            continue
-        y = rf.measurements(ph, amp)
-        if search is not None:
-            fit = rf.joint_wall_tag(y, reader, freqs, grid, wall, search, orders, seed=args.seed)
-            method = "joint_wall_tag"
-        elif wall is not None:
-            fit = rf.solve_known_wall(y, reader, freqs, grid, wall, orders)
-            method = "sparsa_known_wall"
         else:
-            fit = rf.solve_los(y, reader, freqs, grid)
-            method = "sparsa_los"
+            todo.append((rec, rf.measurements(ph, amp), reader, freqs))
+        out.append(rec)
+    if search is not None and todo:
+        # one wall shared by every tag: the search uses all of them at once
+        if any(abs(t[3][0] - todo[0][3][0]) > 1.0 for t in todo):
+            raise InputError(f"{args.reads}: a wall search needs every EPC on one frequency")
+        fits = rf.joint_wall_tags([t[1] for t in todo], [t[2] for t in todo], todo[0][3],
+                                  [grid] * len(todo), wall, search, orders, seed=args.seed)
+        method = "joint_wall_tag" if len(todo) == 1 else f"joint_wall_tag({len(todo)} tags)"
+    else:
+        fits, method = [], None
+        for rec, y, reader, freqs in todo:
+            if wall is not None:
+                fits.append(rf.solve_known_wall(y, reader, freqs, grid, wall, orders))
+                method = "sparsa_known_wall"
+            else:
+                fits.append(rf.solve_los(y, reader, freqs, grid))
+                method = "sparsa_los"
+    for (rec, _y, _r, _f), fit in zip(todo, fits):
         edge = (min(fit.xy[0] - box[0], box[1] - fit.xy[0], fit.xy[1] - box[2], box[3] - fit.xy[1])
                 < args.grid_step)
         rec.update(method=method, x=float(fit.xy[0]), y=float(fit.xy[1]),
                    residual=fit.residual, path_power=[float(p) for p in fit.path_power],
                    reliable=bool(fit.residual < 0.5 and not edge),
                    notes="estimate on the search-box edge" if edge else None,
-                   runtime_s=fit.runtime_s)
+                   runtime_s=fit.runtime_s / (len(todo) if search is not None else 1))
         if fit.wall is not None:
             rec.update(wall_x0=fit.wall.point[0], wall_y0=fit.wall.point[1],
                        wall_angle_deg=math.degrees(fit.wall.angle_rad))
-        out.append(rec)
     write_jsonl(args.out, out)
     ui.info(f"{len(out)} estimate(s) -> {args.out}")
     return 0
