@@ -14,7 +14,7 @@ Figures: CPU seconds (``process_time``, one thread, BLAS threads pinned to 1), x
 input MS/s, and the per-stage split measured *exclusively* inside the one run (time spent in
 each block's ``process``/``finish`` minus the blocks it called): source (file read),
 command decoder, reply decoder, carrier monitor. ``ms/window``: reply-decoder CPU per
-reader-command window. Memory: peak RSS (``ru_maxrss``) of a fresh subprocess per capture
+reader-command window. Memory: peak RSS (``VmHWM``, see benchmarks/memory.py) of a fresh subprocess per capture
 length (flat = the same for both). Under contention (2 cores shared by several jobs) the
 speed figures are noisy.
 
@@ -120,9 +120,10 @@ def run_full(meta, timer=None):
 
 def _child_rss(meta):
     """Run once in this (fresh) process and print the peak RSS in MB."""
-    import resource
+    from benchmarks.memory import peak_rss_mb as own_peak
+
     run_full(meta)
-    print(json.dumps({"rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+    print(json.dumps({"rss_mb": own_peak()}))
 
 
 def peak_rss_mb(meta):

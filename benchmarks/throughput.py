@@ -11,7 +11,7 @@ capture, runs ``open_capture(...).chunks()`` through a Flowgraph of ``sdr_reader
 
 * throughput in MS/s of input samples (best of ``--repeat`` runs) by wall clock, as x real
   time, and by the process's CPU time (robust to other processes sharing the core),
-* peak RSS of that subprocess (``resource.getrusage(RUSAGE_SELF).ru_maxrss``), and the peak
+* peak RSS of that subprocess (``VmHWM``, see benchmarks/memory.py), and the peak
   RSS difference between the long and the short capture (target: < 20 MB, i.e. memory does
   not grow with the capture length).
 
@@ -24,7 +24,6 @@ when the machine is idle for figures to quote. Temporary files are removed at th
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -35,6 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from benchmarks.memory import peak_rss_mb  # noqa: E402
 
 CHAINS = ("read", "dc+polyphase", "dc+boxcar")
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -81,7 +82,7 @@ def measure(meta: str, chain: str, chunk: int, repeat: int) -> dict:
     from sdr_reader.runtime import FunctionSink, Flowgraph, Stream
 
     cpu = _pin_one_core()
-    rss_base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_base = peak_rss_mb() * 1024
     best = best_cpu = None
     n_in = n_out = 0
     for _ in range(repeat):
@@ -106,7 +107,7 @@ def measure(meta: str, chain: str, chunk: int, repeat: int) -> dict:
         best = dt if best is None else min(best, dt)
         best_cpu = dc if best_cpu is None else min(best_cpu, dc)
         n_in, n_out = src.n_samples, counted[0]
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    peak = peak_rss_mb() * 1024  # KiB
     return {"chain": chain, "n_in": n_in, "n_out": n_out, "seconds": best, "cpu_seconds": best_cpu, "rate": float(src.rate),
             "peak_rss_kib": peak, "rss_after_import_kib": rss_base, "cpu": cpu}
 
