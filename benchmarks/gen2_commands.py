@@ -82,6 +82,9 @@ def run_block(x, rate, chunk=65536):
 
 
 def score(recs, truth, D):
+    """(decoded, flagged, false): records with the sent bits at the sent place; other records
+    flagged invalid by a failing CRC (``crc_ok`` False); other records (wrong or invented commands
+    reported as valid)."""
     ok = 0
     used = set()
     for start, bits in truth:
@@ -90,8 +93,9 @@ def score(recs, truth, D):
                 ok += 1
                 used.add(i)
                 break
-    false = len(recs) - len(used)
-    return ok, false
+    rest = [r for i, r in enumerate(recs) if i not in used]
+    flagged = sum(1 for r in rest if r.crc_ok is False)
+    return ok, flagged, len(rest) - flagged
 
 
 def main(argv=None):
@@ -104,17 +108,18 @@ def main(argv=None):
     if a.speed:
         speed_table(np.random.default_rng(a.seed), quick=a.quick)
         return
-    depths = [0.8, 0.9, 1.0]
+    depths = [0.8, 1.0]
     taris = [6.25e-6, 12.5e-6, 25e-6]
     rates = [0.4e6, 1e6, 2e6, 10e6]
-    snrs = [20.0, 12.0]
+    snrs = [20.0, 12.0, 8.0]
     if a.quick:
-        depths, rates, snrs = [0.8, 1.0], [0.4e6, 2e6, 10e6], [20.0]
+        rates, snrs = [0.4e6, 2e6], [20.0, 12.0]
     rng = np.random.default_rng(a.seed)
     print(f"Command decoding: decoded/sent ({a.commands} commands per cell, half with long data-0 runs); "
-          "false = records not matching a sent command")
-    print(f"{'rate MS/s':>9} {'Tari us':>7} {'depth':>5} {'SNR dB':>6} {'decoded':>9} {'false':>5}")
-    total_ok = total = 0
+          "flagged = other records with a failing CRC; false = other records reported valid "
+          "(wrong bits or invented commands)")
+    print(f"{'rate MS/s':>9} {'Tari us':>7} {'depth':>5} {'SNR dB':>6} {'decoded':>9} {'flagged':>7} {'false':>5}")
+    total_ok = total = total_false = total_flag = 0
     for rate in rates:
         for tari in taris:
             for depth in depths:
@@ -125,13 +130,15 @@ def main(argv=None):
                     cmds = command_mix(a.commands, rng)
                     x, truth = make_capture(cmds, rate, timing, snr, rng)
                     recs, D = run_block(x, rate)
-                    ok, false = score(recs, truth, D)
+                    ok, flagged, false = score(recs, truth, D)
                     total_ok += ok
                     total += len(truth)
+                    total_false += false
+                    total_flag += flagged
                     note = "  (PW < 2 samples)" if timing.pw * rate < 2.0 else ""
-                    print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} {false:5d}{note}")
-    print(f"all cells: {total_ok}/{total}")
-
+                    print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} "
+                          f"{flagged:7d} {false:5d}{note}")
+    print(f"all cells: {total_ok}/{total} decoded, {total_flag} flagged, {total_false} false")
     speed_table(rng, quick=a.quick)
 
 
@@ -164,8 +171,8 @@ def speed_table(rng, quick=False, seconds=None, repeats=3):
     """x real time of Gen2CommandBlock (65536-sample chunks, best of ``repeats``)."""
     seconds = seconds or (0.5 if quick else 2.0)
     print()
-    print("Speed of Gen2CommandBlock, x real time (one core; best of %d; the machine is shared, "
-          "figures are noisy)" % repeats)
+    print("Speed of Gen2CommandBlock, x real time = signal duration / CPU time of the decode (one core; "
+          "best of %d; a shared machine still makes the figures noisy)" % repeats)
     print(f"{'rate MS/s':>9} {'stream':>10} {'cmd/s':>7} {'decoded':>8} {'x real time':>11}")
     for rate in (0.4e6, 2e6, 10e6):
         secs = seconds if rate < 5e6 else seconds / 2
@@ -173,9 +180,9 @@ def speed_table(rng, quick=False, seconds=None, repeats=3):
             x, nsent = make(rate, secs, rng)
             best = None
             for _ in range(repeats):
-                t0 = time.perf_counter()
+                t0 = time.process_time()      # CPU time of this process: less noisy on a shared machine
                 recs, D = run_block(x, rate)
-                dt = time.perf_counter() - t0
+                dt = time.process_time() - t0
                 best = dt if best is None else min(best, dt)
             dur = x.size / rate
             print(f"{rate / 1e6:9.1f} {label:>10} {nsent / dur:7.0f} {len(recs):4d}/{nsent:<4d} {dur / best:11.0f}")

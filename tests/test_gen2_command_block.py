@@ -122,5 +122,109 @@ def test_noisy_commands_at_80_percent_depth_with_long_data0_runs():
     cmds = bench.command_mix(50, rng)
     x, truth = bench.make_capture(cmds, 2e6, timing, 12.0, rng)
     recs, D = bench.run_block(x, 2e6)
-    ok, false = bench.score(recs, truth, D)
-    assert ok >= 45 and false <= 2
+    ok, flagged, false = bench.score(recs, truth, D)
+    assert ok >= 45 and false == 0
+
+
+def test_chunk_invariance_at_10_msps_with_batching():
+    """D = 10 (one-pass group sums) and the envelope held in batches: records do not depend on
+    the chunking nor on the batch length."""
+    rate = 10e6
+    x, truth, _ = make_iq(rate, noise=0.03, seed=8)
+    ref = run_block(x, rate, [x.size], start=3)
+    assert [r.name for r in ref] == [c.NAME for _, _, c in truth]
+    rng = np.random.default_rng(4)
+    sizes = [int(v) for v in rng.integers(1, 40000, 60)]
+    sizes.append(max(0, x.size - sum(sizes)))
+    assert run_block(x, rate, sizes, start=3) == ref
+    assert run_block(x, rate, sizes, start=3, batch_s=0.0) == ref
+    assert run_block(x, rate, [65536] * (x.size // 65536 + 1), start=3, batch_s=0.2) == ref
+
+
+def test_records_leave_within_the_batch_latency():
+    """A record is emitted at most batch_s (plus one chunk and the decoder's look-ahead) after
+    its command's last sample arrived: the reply block keeps 50 ms of history for this."""
+    rate = 2e6
+    x, truth, _ = make_iq(rate)
+    x = np.concatenate([x] * 6)
+    blk = Gen2CommandBlock()
+    emitted = []
+    state = {"end": 0}
+    blk._emit = lambda port, item: emitted.append((item, state["end"]))
+    blk.start({"in": Fraction(rate)})
+    anchor = TimeAnchor(0, Fraction(rate))
+    n = 16384
+    for s in range(0, x.size, n):
+        state["end"] = min(x.size, s + n)
+        blk.process("in", Chunk(x[s:s + n], s, anchor))
+    state["end"] = x.size
+    blk.finish()
+    assert len(emitted) == 6 * len(CMDS)
+    lag = max((arrived - r.end_sample) / rate for r, arrived in emitted[:-len(CMDS)])
+    assert 0 < lag <= blk.batch_s + n / rate + 1e-3 < 0.05
+
+
+def _frame_iq(bits, rate=2e6, tari=12.5e-6):
+    timing = PieTiming(tari_s=tari, depth=0.9)
+    from dsp.gen2.pie import pie_waveform
+    w = pie_waveform(bits, rate, timing, preamble=False, lead_s=300e-6, tail_s=300e-6)
+    return (0.5 * w.samples).astype(np.complex64)
+
+
+def test_frames_without_a_command_layout_are_dropped_unless_their_crc16_passes():
+    from dsp.crc import crc16_gen2, int_to_bits
+    garbage = "1011001"              # 7 bits: no Gen2 command has this length and prefix
+    body = "11000011" + "0101" * 8 + "1111000011110000"     # an 8-bit-code command we do not parse
+    b = C.as_bits(body)
+    good = C.bits_str(np.concatenate([b, int_to_bits(crc16_gen2(b), 16)]))
+    bad = good[:-1] + ("0" if good[-1] == "1" else "1")
+    x = np.concatenate([_frame_iq(garbage), _frame_iq(good), _frame_iq(bad)])
+    blk = Gen2CommandBlock()
+    out = []
+    blk._emit = lambda port, item: out.append(item)
+    blk.start({"in": Fraction(2000000)})
+    blk.process("in", Chunk(x, 0, TimeAnchor(0, Fraction(2000000))))
+    blk.finish()
+    assert [(r.name, r.bits, r.crc_ok) for r in out] == [("unknown", good, True)]
+    assert out[0].field("code") == 0b11000011 and out[0].field("nbits") == len(good)
+    assert blk.rejected["unknown"] == 2
+
+
+def test_commands_without_crc_need_clear_symbols():
+    """An ACK with a data-1 symbol near the data-0/data-1 pivot is not reported (it could be the
+    wrong RN16); the same ACK with clean symbols is."""
+    from dsp.gen2.pie import pie_edges
+    rate, tari = 2e6, 12.5e-6
+    timing = PieTiming(tari_s=tari, depth=0.9)
+    bits = C.bits_str(C.Ack(0xA5A5).bits())
+
+    def iq(squeeze):
+        falls, rises = pie_edges(bits, timing, preamble=False)
+        # shorten the first data-1 symbol by moving its pulse (and all later ones) earlier
+        lengths = np.diff(rises[2:])
+        first_one = int(np.argmax(lengths > 1.5 * tari))
+        shift = np.zeros(rises.size)
+        shift[3 + first_one:] = squeeze * tari
+        falls, rises = falls - shift, rises - shift
+        t = np.arange(int((rises[-1] + 600e-6) * rate)) / rate - 300e-6
+        low = np.zeros(t.size, bool)
+        for f, r in zip(falls, rises):
+            low |= (t >= f) & (t < r)
+        return (0.5 * np.where(low, 0.1, 1.0)).astype(np.complex64)
+
+    res = {}
+    for squeeze in (0.0, 0.42):
+        blk = Gen2CommandBlock()
+        out = []
+        blk._emit = lambda port, item: out.append(item)
+        blk.start({"in": Fraction(2000000)})
+        blk.process("in", Chunk(iq(squeeze), 0, TimeAnchor(0, Fraction(2000000))))
+        blk.finish()
+        res[squeeze] = (out, blk.rejected["margin"])
+    assert [r.bits for r in res[0.0][0]] == [bits] and res[0.0][1] == 0
+    assert res[0.42][0] == [] and res[0.42][1] == 1
+    # the decoder still returns the frame, with its margin: |1.58 - 1.5| / (3 - 2) Tari
+    from dsp.gen2.pie import decode_pie
+    cm = decode_pie(np.abs(iq(0.42)), rate)
+    assert [c.bits for c in cm] == [bits] and cm[0].margin == pytest.approx(0.08, abs=0.03)
+    assert decode_pie(np.abs(iq(0.0)), rate)[0].margin == pytest.approx(0.5, abs=0.03)

@@ -114,3 +114,47 @@ def test_noise_and_carrier_off_give_no_commands():
     # carrier steps (on/off drop-outs) are no commands either
     env = np.concatenate([np.ones(5000), np.zeros(3000), np.ones(5000), 0.05 * np.ones(40), np.ones(5000)])
     assert decode_pie(env, 2e6) == []
+
+
+class _SlowDecoder(PieDecoder):
+    FAST_PARSE = False
+
+
+@pytest.mark.parametrize("rate,tari,depth,noise", [(1e6, 12.5e-6, 0.8, 0.12), (2e6, 6.25e-6, 0.9, 0.08),
+                                                   (0.4e6, 25e-6, 1.0, 0.05), (1.3e6, 25e-6, 0.8, 0.15)])
+def test_vectorized_parser_equals_the_pulse_by_pulse_parser(rate, tari, depth, noise):
+    """The vectorized frame parser and the one-pulse-at-a-time parser give identical commands,
+    including on noisy streams (glitch pulses, broken frames) and for any chunking."""
+    rng = np.random.default_rng(int(rate) % 1000 + int(tari * 1e7))
+    cmds = [ALL[int(k)] for k in rng.integers(0, len(ALL), 24)]
+    timing = _timing(tari, depth=depth, data1_tari=1.5 if tari < 10e-6 else 2.0)
+    env, truth = _train(cmds, rate, timing, gap_s=250e-6, noise=noise, seed=int(rng.integers(1000)))
+    fast = decode_pie(env, rate)
+    slow = _SlowDecoder(rate)
+    ref = slow.push(env) + slow.flush()
+    assert fast == ref
+    assert len(fast) >= len(truth) // 2          # the comparison is not vacuous
+    dec = PieDecoder(rate)
+    out, i = [], 0
+    while i < env.size:
+        n = int(rng.integers(1, 30000))
+        out += dec.push(env[i:i + n])
+        i += n
+    assert out + dec.flush() == ref
+
+
+def test_frames_with_inconsistent_timing_are_rejected():
+    """PIE ties RTcal to the symbols (RTcal = data-0 + data-1) and Gen2 fixes the delimiter at
+    12.5 us: frames breaking either are not commands."""
+    rate = 2e6
+    good = PieTiming(tari_s=12.5e-6, data1_tari=2.0, depth=0.9)
+    rtcal_off = PieTiming(tari_s=12.5e-6, data1_tari=1.5, rtcal_s=3.0 * 12.5e-6, depth=0.9)   # data-1 1.5, RTcal 3 Tari
+    long_delim = PieTiming(tari_s=12.5e-6, data1_tari=2.0, depth=0.9, delimiter_s=25e-6)
+    cmds = [C.Ack(0x5A5A), C.QueryRep(1), C.Nak()]
+    for timing, n_expected in ((good, 3), (rtcal_off, 0), (long_delim, 0)):
+        env, truth = _train(cmds, rate, timing, noise=0.01)
+        got = decode_pie(env, rate)
+        assert len(got) == n_expected, timing
+        if n_expected:
+            assert [g.bits for g in got] == [t[2] for t in truth]
+            assert all(g.margin == pytest.approx(0.5, abs=0.05) for g in got)

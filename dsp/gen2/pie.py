@@ -44,6 +44,8 @@ DELIMITER_S = 12.5e-6
 FALL_FRAC, RISE_FRAC, EDGE_FRAC = 0.30, 0.45, 0.42
 # the shortest Gen2 command (QueryRep) has 4 bits: shorter frames are not reported
 MIN_BITS = 4
+# accepted delimiter width of a complete frame, in units of the nominal 12.5 us (check_absolute)
+DELIM_SPEC = (0.6, 1.6)
 
 
 # =========================================================================== encoder
@@ -270,7 +272,9 @@ class PieDecoder:
         # delimiter (12.5 us nominal) as measured on a possibly band-limited envelope
         self.delim_lo, self.delim_hi = 0.4 * DELIMITER_S * self.rate, 2.5 * DELIMITER_S * self.rate
         # accepted delimiter width of a complete frame (samples), with check_absolute
-        self.delim_spec = (self.delim_lo, self.delim_hi)
+        # (Gen2: 12.5 us +-5 %; the margin covers edge measurement at low rates and band-limited
+        # envelopes: the real ibk23 capture measures 10.9-14.9 us)
+        self.delim_spec = (DELIM_SPEC[0] * DELIMITER_S * self.rate, DELIM_SPEC[1] * DELIMITER_S * self.rate)
         # low pulses narrower than this (samples) are noise glitches and dropped (0: keep all)
         self.min_pulse = float(min_pulse_s) * self.rate if (min_pulse_s and check_absolute) else 0.0
         # longest wait for the data-0 / RTcal pulses after a delimiter (samples)
@@ -449,25 +453,8 @@ class PieDecoder:
         pos = (trans + a0).astype(float)   # absolute positions (integer part exact: chunk-independent)
         falling = kinds == -1
         m_k = edge_b[(trans + a0) // B - b0]     # one edge level per edge: the level at its trigger sample
-        # first the last K samples before each trigger point at once (nearly every edge is there),
-        # then one sample at a time for the rest; the crossing nearest the trigger point wins
-        K = min(4, W + 1)
-        J = trans[:, None] - np.arange(K)
-        inside_m = J >= 1
-        Jc = np.maximum(J, 1)
-        Y1, Y0 = x[Jc], x[Jc - 1]
-        M = m_k[:, None]
-        F = falling[:, None]
-        H = np.where(F, (Y0 >= M) & (Y1 < M), (Y0 < M) & (Y1 >= M)) & inside_m
-        anyh = H.any(axis=1)
-        oh = H.argmax(axis=1)
-        h = np.flatnonzero(anyh)
-        if h.size:
-            oo = oh[h]
-            y0h, y1h, mh = Y0[h, oo].astype(float), Y1[h, oo].astype(float), m_k[h]
-            pos[h] = (J[h, oo] - 1 + a0) + np.minimum(np.maximum((y0h - mh) / (y0h - y1h), 0.0), 1.0)
-        active = np.flatnonzero(~anyh & inside_m[:, -1])
-        for o in range(K, W + 1):         # the few edges not resolved within K samples
+        active = np.arange(trans.size)
+        for o in range(W + 1):            # step back one sample at a time; most edges resolve at o <= 2
             if active.size == 0:
                 break
             j = trans[active] - o

@@ -227,9 +227,12 @@ class Gen2CommandBlock(Block):
         else:
             buf = np.concatenate([self._pend, a]) if self._pend.size else a
             ng = buf.size // D
-            env = buf[0:ng * D:D].copy()
-            for k in range(1, D):                       # strided adds: faster than reshape().mean(1)
-                env += buf[k:ng * D:D]
+            if D < 4:
+                env = buf[0:ng * D:D].copy()
+                for k in range(1, D):                   # strided adds: faster than reshape().mean(1)
+                    env += buf[k:ng * D:D]
+            else:                                       # one pass; each group summed on its own
+                env = np.add.reduceat(buf[:ng * D], np.arange(0, ng * D, D)) if ng else buf[:0].copy()
             env *= np.float32(1.0 / D)
             self._pend = buf[ng * D:].copy()
             self._pend_start += ng * D
