@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 MAD_TO_SIGMA = 1.4826
 
@@ -150,6 +149,8 @@ def densest_histogram_sg(values, bin_width: Optional[float] = None, neighbours: 
     m = kept.size
     win = min(sg_window, m if m % 2 == 1 else m - 1)
     if win > sg_order:
+        from scipy.signal import savgol_filter  # the baseline only; keeps scipy.signal off the import path
+
         kept = savgol_filter(kept, win, sg_order, mode="interp")
     value = float(np.mean(kept))
     se = float(np.std(v[keep], ddof=1) / np.sqrt(m)) if m > 1 else float("nan")

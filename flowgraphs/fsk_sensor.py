@@ -18,10 +18,10 @@ from typing import Any, Callable, Dict
 import numpy as np
 
 from sdr_reader.errors import InputError
-from sdr_reader.runtime import Flowgraph, FunctionSink, Messages
+from sdr_reader.runtime import Flowgraph
 from sdr_reader.sensors.deployment import load_deployment
-from sdr_reader.sensors.fsk_block import GEOMETRIES, FskSensorBlock
-from sdr_reader.sensors.fsk_profile import load_profile
+
+GEOMETRIES = ("auto", "monostatic", "bistatic")  # as sdr_reader.sensors.fsk_block.GEOMETRIES
 
 
 def add_arguments(group) -> None:
@@ -32,8 +32,14 @@ def add_arguments(group) -> None:
                        help="carrier search range +-Hz (default 250000)")
 
 
-def make_block(args) -> FskSensorBlock:
-    """The configured receiver block (InputError on bad options or files)."""
+def make_block(args):
+    """The configured FskSensorBlock (InputError on bad options or files).
+
+    The receiver (dsp.fsk, scipy.signal) is imported here, not at module load, so other
+    protocols' runs do not pay for it."""
+    from sdr_reader.sensors.fsk_block import FskSensorBlock
+    from sdr_reader.sensors.fsk_profile import load_profile
+
     profile = load_profile(getattr(args, "profile", None))
     dep = None
     dep_path = getattr(args, "deployment", None)
@@ -51,11 +57,7 @@ def make_block(args) -> FskSensorBlock:
 
 def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     """Source -> FskSensorBlock -> on_record."""
-    block = make_block(args)
-    fg = Flowgraph(source)
-    fg.connect(Flowgraph.SOURCE, block)
-    fg.connect(block, FunctionSink(on_record, Messages(object)))
-    return fg
+    return Flowgraph.records_from(source, make_block(args), on_record)
 
 
 class Summary:

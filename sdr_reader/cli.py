@@ -62,7 +62,17 @@ def _load(module_name: str):
         raise
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _chosen_command(argv: List[str]) -> Optional[str]:
+    """The command named in ``argv`` (the first argument that is not an option), if known."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in COMMANDS else None
+    return None
+
+
+def build_parser(only: Optional[str] = None) -> argparse.ArgumentParser:
+    """The full parser; with ``only``, just that command's module is imported (a run of
+    ``process`` should not pay for importing the simulators)."""
     common = common_options()
     parser = _Parser(prog="sdr-reader", parents=[common],
                      description="Software reader for UHF backscatter: EPC Gen2 RFID and backscatter "
@@ -70,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sdr-reader {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, module_name in COMMANDS.items():
+        if only is not None and name != only:
+            continue
         mod = _load(module_name)
         if mod is None:
             continue
@@ -84,7 +96,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = "-v" in argv or "--verbose" in argv
     try:
-        parser = build_parser()
+        parser = build_parser(only=_chosen_command(argv))
         args = parser.parse_args(argv)
         args.quiet = getattr(args, "quiet", False)
         args.verbose = getattr(args, "verbose", False)
