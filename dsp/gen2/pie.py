@@ -513,7 +513,7 @@ class PieDecoder:
             xs_ = np.concatenate([x, np.zeros(1, x.dtype)])
         else:
             xs_ = x
-        sums = np.add.reduceat(xs_, idx, dtype=np.float64)
+        sums = np.add.reduceat(xs_, idx).astype(np.float64)   # float32 sums (a casting reduceat is slow)
         nh, nl = h1 - h0, l1 - l0
         high = np.full(nh.size, np.nan)
         np.divide(sums[0::4], nh, out=high, where=nh > 0)
@@ -562,7 +562,7 @@ class PieDecoder:
         n = P.shape[0]
         if n == 0:
             return []
-        status, fast = self._fast_structures(P)
+        status, fast = self._fast_structures(P, final)
         cand = np.flatnonzero(status != _REJECT).tolist()
         if not cand:
             self._consume(P, n)
@@ -604,7 +604,7 @@ class PieDecoder:
             self._prev_rise = float(P[i - 1, _TR])
             self._P = P[i:]
 
-    def _fast_structures(self, P):
+    def _fast_structures(self, P, final: bool = False):
         """Vectorized frame structure for every candidate delimiter.
 
         Returns (status per pulse, fast frames): status ``_REJECT`` (cannot start a command),
@@ -672,6 +672,8 @@ class PieDecoder:
             hits = np.flatnonzero(g >= ls[ga])
             pos = d0[grp] + 1
             todo = np.arange(grp.size)
+            if hits.size == 0:
+                brk[grp] = -2
             for _ in range(4):
                 if todo.size == 0 or hits.size == 0:
                     break
@@ -680,15 +682,28 @@ class PieDecoder:
                 k = hits[np.minimum(j, hits.size - 1)]
                 good = found & (g[k] >= lim[grp[todo]])
                 brk[grp[todo[good]]] = k[good]
+                brk[grp[todo[~found]]] = -2                  # the run reaches the last pending pulse
                 retry = found & ~good
                 pos[todo[retry]] = k[retry] + 1
                 todo = todo[retry]
+        # a run reaching the last pulse ends there when no pulse can still come within its limit
+        # (the test of the pulse-by-pulse parser)
+        end_run = brk == -2
+        if end_run.any():
+            t_last = tf[n - 1]
+            if final:
+                closed = np.ones(ci.size, dtype=bool)
+            elif self._open is not None:
+                closed = self._open[0] >= t_last + lim
+            else:
+                closed = self._scan - 2 > t_last + lim
+            brk = np.where(end_run & closed, n, np.where(end_run, -1, brk))
         nsym = brk - d0 - 1
         fine = (brk >= 0) & (brk <= ci + 2 + self.MAX_PULSES)
         # no glitch to skip among the pulses up to and including the break pulse
         if fine.any():
             s0 = ci[fine] + 3
-            s1 = brk[fine] + 1
+            s1 = np.minimum(brk[fine] + 1, n)         # through the break pulse (if any)
             idx = np.column_stack([s0, s1]).ravel()
             wz = np.concatenate([w, [np.inf]])
             wmin_seg = np.minimum.reduceat(wz, idx)[0::2]

@@ -43,6 +43,7 @@ On a chunk with ``lost_before`` > 0 the commands complete before the gap are emi
 the decoder restarts at the new chunk (a command cut by the gap is dropped).
 """
 
+import math
 from fractions import Fraction
 from typing import Dict, List, Optional, Tuple
 
@@ -74,6 +75,9 @@ _FAST_RECORDS = (not hasattr(Gen2Command, "__post_init__") and "__slots__" not i
                  and set(_RECORD_FIELDS) == {"sample", "time_s", "utc", "name", "bits", "fields", "crc_ok",
                                              "tari_s", "rtcal_s", "trcal_s", "pw_s", "depth", "end_sample",
                                              "freq_hz", "channel"})
+
+
+_new = object.__new__
 
 
 def _make_record(values: dict) -> Gen2Command:
@@ -175,6 +179,7 @@ class Gen2CommandBlock(Block):
     def start(self, rates: Dict[str, Optional[Fraction]]):
         self.rate = Fraction(rates["in"])
         self.D = max(1, int(float(self.rate) // self.env_rate_hz))
+        self._s_dur = self.D / float(self.rate)
         return {}
 
     def reset(self) -> None:
@@ -268,14 +273,12 @@ class Gen2CommandBlock(Block):
                 self.rejected["updn"] += 1
                 return None
         D = self.D
-        rate = float(self.rate)
-        s_dur = D / rate                                   # seconds per envelope sample
+        s_dur = self._s_dur                                # seconds per envelope sample
         half = (D - 1) / 2.0
         start_pos, end_pos = c.start * D + half, c.end * D + half
-        sample = int(np.ceil(start_pos - 1e-9))
-        end_sample = int(np.floor(end_pos + 0.5))
-        fields = [("start_pos", float(start_pos)), ("end_pos", float(end_pos)),
-                  ("delimiter_s", c.delimiter * s_dur)]
+        sample = math.ceil(start_pos - 1e-9)
+        end_sample = math.floor(end_pos + 0.5)
+        fields = [("start_pos", start_pos), ("end_pos", end_pos), ("delimiter_s", c.delimiter * s_dur)]
         fields += pfields
         rtcal_s = c.rtcal * s_dur
         trcal_s = c.trcal * s_dur if c.trcal is not None else None
@@ -287,8 +290,13 @@ class Gen2CommandBlock(Block):
                        ("window_end_s", w1), ("blf_in_spec", t.in_spec)]
         clk = self._clock
         off = clk.offset(sample)
-        return _make_record({
+        values = {
             "sample": sample, "time_s": clk.t_s + off, "utc": None if clk.utc is None else clk.utc + off,
             "name": name, "bits": c.bits, "fields": tuple(fields), "crc_ok": crc_ok,
             "tari_s": c.tari * s_dur, "rtcal_s": rtcal_s, "trcal_s": trcal_s, "pw_s": c.pw * s_dur,
-            "depth": c.depth, "end_sample": end_sample, "freq_hz": self.freq_hz, "channel": self.channel})
+            "depth": c.depth, "end_sample": end_sample, "freq_hz": self.freq_hz, "channel": self.channel}
+        if _FAST_RECORDS:
+            r = _new(Gen2Command)
+            r.__dict__.update(values)
+            return r
+        return Gen2Command(**values)
