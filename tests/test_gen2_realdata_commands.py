@@ -32,22 +32,31 @@ def ibk_records():
     if not IBK.exists():
         pytest.skip(f"real capture {IBK} not available (needs ../shared/realdata beside the repo)")
     x = np.fromfile(IBK, dtype=np.complex64)
+    out, rejected = _run(x, 65536)      # chunked like a file source
+    return out, rejected, x
+
+
+def _run(x, chunk):
     blk = Gen2CommandBlock(freq_hz=910e6)
     out = []
     blk._emit = lambda port, item: out.append(item)
     rate = Fraction(400000)
     blk.start({"in": rate})
     anchor = TimeAnchor(0, rate)
-    for s in range(0, x.size, 65536):   # chunked like a file source
-        blk.process("in", Chunk(x[s:s + 65536], s, anchor))
+    for s in range(0, x.size, chunk):
+        blk.process("in", Chunk(x[s:s + chunk], s, anchor))
     blk.finish()
-    return out
+    return out, dict(blk.rejected)
 
 
 def test_ibk23_every_query_and_ack(ibk_records):
-    recs = ibk_records
+    recs, rejected, _ = ibk_records
     counts = Counter(r.name for r in recs)
     assert counts == {"Query": 108, "ACK": 108}
+    # nothing else was decoded and dropped: no frame failed the validity checks
+    assert rejected == {"unknown": 0, "margin": 0, "updn": 0}
+    d = np.array([r.field("delimiter_s") for r in recs])
+    assert 10e-6 < d.min() and d.max() < 16e-6
     queries = [r for r in recs if r.name == "Query"]
     for q in queries:
         assert q.crc_ok is True and q.bits == "1000001100000000010101"
@@ -92,3 +101,8 @@ def test_hackathon_envelope_command_timing():
         assert c.pw / c.tari == pytest.approx(0.26, abs=0.04)
         assert c.depth > 0.75
     assert cmds[0].start == pytest.approx(247, abs=2) and cmds[1].end == pytest.approx(9455, abs=2)
+
+
+def test_ibk23_records_do_not_depend_on_chunking(ibk_records):
+    recs, _, x = ibk_records
+    assert _run(x, 9973)[0] == recs

@@ -20,12 +20,24 @@ on absolute indices (max and min over the block and its two neighbours), so a lo
 data-0 at 80 % depth (whose mean sits far below the carrier) does not move the threshold,
 and the result is identical for any chunking of the input. A Schmitt trigger (fall below
 ``low + 0.30 d``, rise above ``low + 0.45 d``, d = high - low, only where d >= ``min_depth``
-x high) finds low pulses; the parser groups pulses into commands from their delimiter,
-measures Tari (delimiter rise -> data-0 rise, then the mean data-0 symbol), RTcal, TRcal,
-PW, and decides each bit by comparing the symbol length with RTcal / 2 (the pivot). A frame
-is reported only when its timing is self-consistent (RTcal 2.2-3.3 Tari, data-0 within
-0.7-1.35 Tari, data-1 within 1.2-2.5 Tari, uniform PW, delimiter 5-31 us with absolute
-checks on) and it has at least 4 bits.
+x high) finds low pulses, evaluated over whole blocks (valid blocks only) in a few array
+operations per call. The parser treats every pulse as a candidate delimiter and settles the
+structure of all candidates at once (head timing, optional TRcal, the run of data symbols up
+to the first fall-to-fall interval >= 0.9 RTcal); the few it cannot settle (a noise glitch to
+skip, a frame that may still grow) go through a pulse-by-pulse parser that gives the same
+structure. Tari is the mean data-0 symbol, each bit compares its symbol length with RTcal / 2
+(the pivot). A frame is reported only when it is self-consistent:
+
+* RTcal 2.2-3.3 Tari and mean data-1 within 0.25 Tari of RTcal - Tari (PIE: RTcal = data-0
+  + data-1); data-0 symbols within 0.7-1.35 Tari, data-1 within 1.2-2.5 Tari;
+* PW <= 0.8 Tari and every pulse within 0.4-1.8 PW; the delimiter >= 0.7 PW and, with
+  absolute checks on, 7.5-20 us (Gen2: 12.5 us +-5 %) and Tari within ``tari_range_s``;
+* at least 4 bits and carrier high for >= RTcal before the delimiter.
+
+Each command carries ``margin``, the smallest distance of a symbol from the pivot in units of
+data-1 - data-0 (0.5 for ideal symbols): commands without a CRC should be trusted only when it
+is comfortable (``sdr_reader.gen2.command_block`` requires 0.2). Whether the bit count and
+prefix match a command layout is for the parser (:func:`dsp.gen2.commands.parse_command`).
 """
 
 import math
@@ -205,7 +217,9 @@ class PieCommand:
     ``start`` delimiter falling edge, ``end`` rising edge ending the last symbol. Durations in
     samples: ``delimiter`` (low width), ``tari`` (data-0 length), ``rtcal``, ``trcal`` (None
     without preamble), ``pw`` (mean low-pulse width of the symbols). ``high``/``low``:
-    envelope levels; ``depth`` = 1 - low / high. ``symbols``: each data symbol's length."""
+    envelope levels; ``depth`` = 1 - low / high. ``symbols``: each data symbol's length.
+    ``margin``: min over symbols of |symbol - RTcal / 2| / (RTcal - 2 Tari) (0.5 when ideal;
+    near 0: a bit may be wrong)."""
 
     start: float
     end: float

@@ -33,11 +33,24 @@ Record (:class:`sdr_reader.gen2.records.Gen2Command`) contents:
     ``T1_max_s`` (per the standard, :func:`dsp.gen2.timing.link_timing`), ``T2_max_s``,
     ``window_start_s``/``window_end_s`` (:func:`dsp.gen2.timing.reply_window`, seconds
     after ``end_pos``), ``blf_in_spec`` (bool).
-  - QueryRep: ``Session``. QueryAdjust: ``Session``, ``UpDn`` (+1/0/-1/None), ``UpDn_code``.
+  - QueryRep: ``Session``. QueryAdjust: ``Session``, ``UpDn`` (+1/0/-1; other codes are dropped), ``UpDn_code``.
     ACK: ``RN16`` (int). Req_RN: ``RN16``, ``CRC16``. Read: ``MemBank``, ``WordPtr``,
     ``WordCount``, ``RN16``, ``CRC16``. Select: ``Target``, ``TargetName``, ``Action``,
     ``MemBank``, ``Pointer``, ``Length``, ``Mask``, ``Truncate``, ``CRC16``.
   - unknown: ``nbits`` (and ``code`` for 11xxxxxx prefixes).
+
+Validity: a frame is emitted only when it is a command. Frames whose bits fit no layout
+(``name`` "unknown") are dropped unless their last 16 bits are a valid CRC-16 (an 8-bit-code
+command this parser does not decode, e.g. Write or Lock: emitted as "unknown" with
+``crc_ok`` True); commands without a CRC (ACK, QueryRep, QueryAdjust, NAK) are dropped when a
+symbol lies near the data-0/data-1 pivot (``PieCommand.margin`` < 0.2) and a QueryAdjust with
+an undefined UpDn code is dropped; commands with a CRC that fails are emitted with
+``crc_ok`` False (flagged). ``Gen2CommandBlock.rejected`` counts the drops by reason.
+
+Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (35 ms;
+the decoder's cost is mostly per call), so a record leaves at most ``batch_s`` plus one
+chunk and a few 100 us blocks after its command's last sample arrived. Consumers that hold
+history for late commands (the reply block holds 50 ms) must cover that.
 
 On a chunk with ``lost_before`` > 0 the commands complete before the gap are emitted and
 the decoder restarts at the new chunk (a command cut by the gap is dropped).
