@@ -243,23 +243,49 @@ class Gen2CommandBlock(Block):
             env = a
             self._pend_start = start + a.size
         else:
-            buf = np.concatenate([self._pend, a]) if self._pend.size else a
-            ng = buf.size // D
-            if D < 4:
-                env = buf[0:ng * D:D].copy()
-                for k in range(1, D):                   # strided adds: faster than reshape().mean(1)
-                    env += buf[k:ng * D:D]
-            else:                                       # one pass; each group summed on its own
-                env = np.add.reduceat(buf[:ng * D], np.arange(0, ng * D, D)) if ng else buf[:0].copy()
-            env *= np.float32(1.0 / D)
-            self._pend = buf[ng * D:].copy()
-            self._pend_start += ng * D
+            env = self._group_means(a)
         # hold the envelope until batch_s of it is pending (the decoder's cost is mostly per call)
         if env.size:
             self._held.append(env)
             self._held_n += env.size
         if self._held_n * D >= self.batch_s * float(self.rate):
             self._push_held()
+
+    def _group_means(self, a: np.ndarray) -> np.ndarray:
+        """Means of the complete groups of D envelope samples in (pending samples + ``a``).
+
+        Every group's sum is formed from its own D samples in a fixed order (strided adds for
+        D < 4, one pairwise reduction per group otherwise), so the result does not depend on
+        where chunks were cut; only the group straddling the previous chunk is copied."""
+        D = self.D
+        p = self._pend.size
+        head = None
+        if p:
+            k = D - p
+            if a.size < k:
+                self._pend = np.concatenate([self._pend, a])
+                return a[:0]
+            head = np.concatenate([self._pend, a[:k]])
+            a = a[k:]
+        ng = a.size // D
+        n = ng * D
+        if D < 4:
+            env = a[0:n:D].copy()
+            for j in range(1, D):                       # strided adds: faster than reshape().mean(1)
+                env += a[j:n:D]
+            if head is not None:
+                h = head[0:1].copy()
+                for j in range(1, D):
+                    h += head[j:j + 1]
+                env = np.concatenate([h, env])
+        else:
+            env = np.add.reduceat(a[:n], np.arange(0, n, D)) if ng else a[:0].copy()
+            if head is not None:
+                env = np.concatenate([np.add.reduceat(head, [0]), env])
+        env *= np.float32(1.0 / D)
+        self._pend = a[n:].copy()
+        self._pend_start += (ng + (head is not None)) * D
+        return env
 
     # ------------------------------------------------------------------ records
     def _emit_all(self, cmds: List[PieCommand]) -> None:
