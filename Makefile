@@ -10,7 +10,12 @@ PY      = $(VENV)/bin/python
 OUT    ?= out
 EXTRAS ?= test,sigmf,mavlink,plot
 
-.PHONY: demo test bench setup clean
+# The oldest supported stack (Ubuntu 22.04 / the Odroid's distro packages): Python 3.9,
+# numpy 1.21, scipy 1.8. `make test-min` runs the suite on it when python3.9 exists.
+PYTHON_MIN ?= python3.9
+VENV_MIN   ?= .venv-min
+
+.PHONY: demo test test-min bench setup clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv --system-site-packages $(VENV)
@@ -37,8 +42,20 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q -p no:cacheprovider tests
 
+$(VENV_MIN)/.installed: pyproject.toml
+	$(PYTHON_MIN) -m venv $(VENV_MIN)
+	$(VENV_MIN)/bin/python -m pip install --quiet "numpy==1.21.6" "scipy==1.8.1"
+	$(VENV_MIN)/bin/python -m pip install --quiet -e ".[test]"
+	touch $@
+
+test-min:
+	@if command -v $(PYTHON_MIN) >/dev/null 2>&1; then \
+	  $(MAKE) --no-print-directory $(VENV_MIN)/.installed && \
+	  $(VENV_MIN)/bin/python -m pytest -q -p no:cacheprovider tests; \
+	else echo "test-min: $(PYTHON_MIN) not found, skipped"; fi
+
 bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b --quick"; $(PY) $$b --quick || exit $$?; done
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache
+	rm -rf $(VENV) $(VENV_MIN) $(OUT) .pytest_cache

@@ -13,6 +13,7 @@ Conventions
   ``i * r`` (a Fraction, not necessarily an integer).
 """
 
+import numbers
 from dataclasses import dataclass, replace
 from fractions import Fraction
 from typing import Optional, Union
@@ -40,6 +41,13 @@ def as_rate(rate: Number) -> Fraction:
     return r
 
 
+def _exact(index: Number) -> Fraction:
+    """An index as an exact Fraction (numpy integers become Python ints first)."""
+    if isinstance(index, numbers.Integral):
+        return Fraction(int(index))
+    return Fraction(index)
+
+
 @dataclass(frozen=True)
 class TimeAnchor:
     """Ties absolute sample index ``sample`` of a stream to a time.
@@ -61,13 +69,13 @@ class TimeAnchor:
 
     def seconds(self, index: Number) -> float:
         """Seconds since capture start of absolute sample ``index`` (int or Fraction)."""
-        return self.t_s + float((Fraction(index) - self.sample) / self.rate)
+        return self.t_s + float((_exact(index) - self.sample) / self.rate)
 
     def utc_at(self, index: Number) -> Optional[float]:
         """POSIX UTC seconds of sample ``index``, or None when the anchor has no UTC."""
         if self.utc is None:
             return None
-        return self.utc + float((Fraction(index) - self.sample) / self.rate)
+        return self.utc + float((_exact(index) - self.sample) / self.rate)
 
     def index_at(self, t_s: float) -> Fraction:
         """Absolute (fractional) sample index at ``t_s`` seconds since capture start."""
@@ -80,7 +88,7 @@ class TimeAnchor:
 
     def moved_to(self, index: Number) -> "TimeAnchor":
         """An equivalent anchor re-expressed at another sample ``index`` of the same stream."""
-        idx = Fraction(index)
+        idx = _exact(index)
         dt = float((idx - self.sample) / self.rate)
         return replace(
             self,
