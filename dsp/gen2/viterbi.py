@@ -217,3 +217,119 @@ def sbs_decode(a: np.ndarray, b: np.ndarray, encoding: str) -> np.ndarray:
     """
     inverted = halves_inverted(a, b)
     return (1 - inverted).astype(np.uint8) if encoding == "FM0" else inverted
+
+
+def viterbi_decode_batch(a: np.ndarray, b: np.ndarray, encoding: str,
+                         last_bit_one: bool = True) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`viterbi_decode` for several frames at once.
+
+    ``a``, ``b``: (W, n) half-symbol statistics of W frames of n bits each. Returns
+    ``(bits (W, n) uint8, levels (W, 2n) int8)``, the same paths as ``viterbi_decode`` on
+    each row (same tie rules). The loop runs over bits with the (windows x states) metrics
+    as numpy arrays.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    W, n = a.shape
+    if n == 0:
+        return np.zeros((W, 0), dtype=np.uint8), np.zeros((W, 0), dtype=np.int8)
+    if W <= SCALAR_ROWS_MAX:       # a few frames: the scalar ACS is cheaper than array ops
+        out = [viterbi_decode(a[w], b[w], encoding, last_bit_one)[:2] for w in range(W)]
+        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+    if encoding == "FM0":
+        return _batch_fm0(a, b, last_bit_one)
+    fm0 = encoding == "FM0"
+    tab = _TAB_ARR["fm0" if fm0 else "miller"]
+    ns = tab.shape[0]
+    # transitions into each state t: two (from, bit, coefA, coefB) entries
+    into = [[] for _ in range(ns)]
+    for s in range(ns):
+        for bit in (0, 1):
+            nxt, ca, cb = tab[s, bit]
+            into[nxt].append((s, bit, ca, cb))
+    sa = np.array([into[t][0][0] for t in range(ns)])
+    sb = np.array([into[t][1][0] for t in range(ns)])
+    ba = np.array([into[t][0][1] for t in range(ns)])
+    bb = np.array([into[t][1][1] for t in range(ns)])
+    caa = np.array([into[t][0][2] for t in range(ns)], dtype=np.float64)
+    cba = np.array([into[t][0][3] for t in range(ns)], dtype=np.float64)
+    cab = np.array([into[t][1][2] for t in range(ns)], dtype=np.float64)
+    cbb = np.array([into[t][1][3] for t in range(ns)], dtype=np.float64)
+    # FM0's scalar ACS lists predecessor 0 first and takes 1 only when strictly better;
+    # Miller's takes the second listed (into[t][1]) only when strictly better: same here
+    neg = -1e300
+    m = np.full((W, ns), neg)
+    m[:, initial_state(encoding)] = 0.0
+    ga = a[:, :, None] * caa + b[:, :, None] * cba          # (W, n, ns) branch metric via sa
+    gb = a[:, :, None] * cab + b[:, :, None] * cbb          # via sb
+    pred = np.empty((n, W, ns), dtype=np.int64)
+    for j in range(n):
+        xa = m[:, sa] + ga[:, j]
+        xb = m[:, sb] + gb[:, j]
+        if last_bit_one and j == n - 1:
+            xa = np.where(ba == 0, neg, xa)
+            xb = np.where(bb == 0, neg, xb)
+        take_b = xb > xa
+        m = np.where(take_b, xb, xa)
+        pred[j] = np.where(take_b, sb, sa)
+    state = np.argmax(m, axis=1)
+    if fm0:
+        state = np.where(m[:, 0] >= m[:, 1], 0, 1)
+    states = np.empty((n + 1, W), dtype=np.int64)
+    states[n] = state
+    rw = np.arange(W)
+    for j in range(n - 1, -1, -1):
+        state = pred[j, rw, state]
+        states[j] = state
+    prev = states[:-1].T
+    nxt = states[1:].T
+    # the bit of each step: the one whose table entry leads prev -> nxt
+    bits = (tab[prev, 1, 0] == nxt).astype(np.int64)
+    levels = np.empty((W, 2 * n), dtype=np.int8)
+    levels[:, 0::2] = tab[prev, bits, 1]
+    levels[:, 1::2] = tab[prev, bits, 2]
+    return bits.astype(np.uint8), levels
+
+
+def _batch_fm0(a: np.ndarray, b: np.ndarray, last_bit_one: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """Two-state FM0 ACS of :func:`_acs_fm0` with the window axis vectorized."""
+    W, n = a.shape
+    u = np.ascontiguousarray((a + b).T)          # (n, W)
+    v = np.ascontiguousarray((a - b).T)
+    m0 = np.zeros(W)
+    m1 = np.full(W, -1e300)
+    p0 = np.zeros((n, W), dtype=bool)
+    p1 = np.zeros((n, W), dtype=bool)
+    last = n - 1 if last_bit_one else n
+    for j in range(last):
+        x0 = m0 - v[j]
+        y0 = m1 + u[j]
+        x1 = m0 - u[j]
+        y1 = m1 + v[j]
+        np.greater(y0, x0, out=p0[j])
+        np.greater(y1, x1, out=p1[j])
+        m0 = np.maximum(x0, y0)
+        m1 = np.maximum(x1, y1)
+    if last_bit_one:
+        j = n - 1
+        m0, m1 = m1 + u[j], m0 - u[j]
+        p0[j] = True
+        p1[j] = False
+    state = np.where(m0 >= m1, 0, 1)
+    states = np.empty((n + 1, W), dtype=np.int64)
+    states[n] = state
+    for j in range(n - 1, -1, -1):
+        state = np.where(state == 0, p0[j], p1[j]).astype(np.int64)
+        states[j] = state
+    st = states.T
+    bits = (st[:, 1:] != st[:, :-1]).astype(np.int64)
+    tab = _TAB_ARR["fm0"]
+    prev = st[:, :-1]
+    levels = np.empty((W, 2 * n), dtype=np.int8)
+    levels[:, 0::2] = tab[prev, bits, 1]
+    levels[:, 1::2] = tab[prev, bits, 2]
+    return bits.astype(np.uint8), levels
+
+
+#: up to this many frames :func:`viterbi_decode_batch` runs the scalar ACS per frame
+SCALAR_ROWS_MAX = 3

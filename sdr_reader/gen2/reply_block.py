@@ -36,6 +36,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 from dsp.gen2 import tag_encoding as te
+from dsp.gen2.batch import decode_replies
 from dsp.gen2.reply import (LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats, pool_noise_stats,
                             t1_search_range_s)
 from ..records import WarningRecord
@@ -49,6 +50,8 @@ DC_GUARD_S = 4e-6
 HISTORY_S = 0.05
 NOISE_GAPS = 8
 MASK_GUARD_S = 6e-6
+#: batched mode: drain on a command message too once this many windows wait
+MAX_PENDING = 256
 
 
 def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
@@ -72,12 +75,13 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 
 class _Window:
-    __slots__ = ("cmd", "kind", "link", "start", "end", "closed", "mask_from")
+    __slots__ = ("cmd", "kind", "link", "start", "end", "closed", "mask_from", "result")
 
     def __init__(self, cmd, kind, link, start, end):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
         self.closed = False
         self.mask_from = None      # window offset where an overlapping command begins
+        self.result = None         # (ReplyDecode or error text or None, dc, cut) once batch-decoded
 
 
 class Gen2ReplyBlock(Block):
@@ -86,7 +90,10 @@ class Gen2ReplyBlock(Block):
     Options: ``default_link`` (LinkParams used before the first Query), ``gain_db`` (receive
     chain calibration: dBm = dBFS + gain_db; None -> no dBm), ``freq_hz``/``channel``
     (copied into records), ``pfa`` (presence-detector false-alarm bound per window),
-    ``blf_range`` (BLF search half-width, default 0.22), ``keep_bits`` (records carry the bits).
+    ``blf_range`` (BLF search half-width, default 0.22), ``keep_bits`` (records carry the bits),
+    ``batch`` (decode the windows that are complete in a chunk together through
+    :func:`dsp.gen2.batch.decode_replies`, which falls back to ``decode_reply`` per window
+    when not confident; False: every window through ``decode_reply``).
     """
 
     inputs = {"in": Stream(np.complex64), "commands": Messages(Gen2Command)}
@@ -94,8 +101,10 @@ class Gen2ReplyBlock(Block):
 
     def __init__(self, default_link: Optional[LinkParams] = None, gain_db: Optional[float] = None,
                  freq_hz: Optional[float] = None, channel: Optional[int] = None, pfa: float = 1e-3,
-                 blf_range: float = 0.22, keep_bits: bool = False, max_epc_words: int = 31):
+                 blf_range: float = 0.22, keep_bits: bool = False, max_epc_words: int = 31,
+                 batch: bool = True):
         super().__init__()
+        self.batch = batch
         self.default_link = default_link
         self.gain_db = gain_db
         self.freq_hz = freq_hz
@@ -127,9 +136,13 @@ class Gen2ReplyBlock(Block):
     def process(self, port: str, item) -> None:
         if port == "commands":
             self._on_command(item)
+            # batched: windows are decoded when a chunk arrives (all that completed in it at
+            # once); a long run of commands without a chunk still drains
+            if not self.batch or len(self._pending) > MAX_PENDING:
+                self._drain(final=False)
         else:
             self._on_chunk(item)
-        self._drain(final=False)
+            self._drain(final=False)
 
     def finish(self) -> None:
         self._drain(final=True)
@@ -190,25 +203,69 @@ class Gen2ReplyBlock(Block):
             w = self._pending[0]
             if w.end > buf_end and not final:
                 break
-            self._pending.pop(0)
-            self._decode(w, min(w.end, buf_end), cut=w.end > buf_end)
+            if w.result is not None:
+                self._pending.pop(0)
+                r, dc, cut = w.result
+                if isinstance(r, str):
+                    self._warn(w.start, "reply_undecodable", r)
+                elif r is not None:
+                    self._handle(w, r, dc, cut)
+                continue
+            if not self.batch or w.mask_from is not None:
+                self._pending.pop(0)
+                self._decode(w, min(w.end, buf_end), cut=w.end > buf_end)
+                continue
+            self._decode_batch(buf_end, final)
         self._trim()
 
-    def _decode(self, w: _Window, end: int, cut: bool) -> None:
+    def _decode_batch(self, buf_end: int, final: bool) -> None:
+        """Decode the leading run of ready, unmasked windows together; results are stored on
+        the windows and handled in order by ``_drain`` (so records keep the window order)."""
+        ready = []
+        for v in self._pending:
+            if (v.end > buf_end and not final) or v.result is not None or v.mask_from is not None:
+                break
+            ready.append(v)
+        groups: Dict[tuple, list] = {}
+        for v in ready:
+            cut = v.end > buf_end
+            prep = self._prepare(v, min(v.end, buf_end))
+            v.result = (None, 0j, cut)
+            if prep is not None:
+                xd, dc, noise_ref, t_lo, t_hi = prep
+                v.result = (None, dc, cut)
+                groups.setdefault((v.link, v.kind, t_lo, t_hi), []).append((v, xd, noise_ref))
+        for (link, kind, t_lo, t_hi), items in groups.items():
+            res = decode_replies([it[1] for it in items], self.rate, link, kind, [it[2] for it in items],
+                                 search_s=(t_lo, t_hi), pfa=self.pfa, blf_range=self.blf_range,
+                                 max_epc_words=self.max_epc_words, fallback=False)
+            for (v, xd, noise_ref), r in zip(items, res):
+                if r is None:
+                    try:
+                        r = decode_reply(xd, self.rate, link, kind=kind, search_s=(t_lo, t_hi), pfa=self.pfa,
+                                         blf_range=self.blf_range, max_epc_words=self.max_epc_words,
+                                         noise_ref=noise_ref)
+                    except ValueError as e:
+                        r = f"after {v.cmd.name}: {e}"
+                v.result = (r, v.result[1], v.result[2])
+
+    def _prepare(self, w: _Window, end: int):
+        """Carrier removal and noise reference of a window: (xd, dc, noise_ref, t_lo, t_hi),
+        or None (after a warning) when the window cannot be decoded."""
         rate = self.rate
         link = w.link
         i0 = w.start - self._buf_start
         i1 = end - self._buf_start
         if i0 < 0 or i1 <= i0:
             self._warn(w.start, "reply_truncated", f"no samples for the reply window after {w.cmd.name}")
-            return
+            return None
         x = self._buf[i0:i1]
         t_lo, t_hi = t1_search_range_s(link)
         g0 = int(round(DC_GUARD_S * rate))
         g1 = int(t_lo * rate) - 1
         if g1 - g0 < 16 or len(x) < g1:
             self._warn(w.start, "reply_truncated", f"window after {w.cmd.name} too short to measure the carrier")
-            return
+            return None
         dc = complex(np.mean(x[g0:g1]))
         xd = x - np.complex64(dc)
         self.n_windows += 1
@@ -219,14 +276,27 @@ class Gen2ReplyBlock(Block):
             gap = xd[g0:g1].copy()
             self._gaps.append((gap, noise_stats(gap, ell0)))
             del self._gaps[:-NOISE_GAPS]
-        mask = self._mask(x, w.mask_from, dc) if w.mask_from is not None else None
+        return xd, dc, self._noise_ref(ell0), t_lo, t_hi
+
+    def _decode(self, w: _Window, end: int, cut: bool) -> None:
+        prep = self._prepare(w, end)
+        if prep is None:
+            return
+        xd, dc, noise_ref, t_lo, t_hi = prep
+        mask = self._mask(self._buf[w.start - self._buf_start:end - self._buf_start], w.mask_from, dc) if w.mask_from is not None else None
         try:
-            r = decode_reply(xd, rate, link, kind=w.kind, search_s=(t_lo, t_hi),
+            r = decode_reply(xd, self.rate, w.link, kind=w.kind, search_s=(t_lo, t_hi),
                              pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                             mask=mask, noise_ref=self._noise_ref(ell0))
+                             mask=mask, noise_ref=noise_ref)
         except ValueError as e:
             self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
             return
+        self._handle(w, r, dc, cut)
+
+    def _handle(self, w: _Window, r: ReplyDecode, dc: complex, cut: bool) -> None:
+        """Records and warnings for a decoded window (may queue a masked re-decode first)."""
+        rate = self.rate
+        link = w.link
         if r.status == "truncated" and not cut:
             # the next command began inside a detected reply (seen in real captures whose
             # reader ACKs before the RN16 ends): decode again through that command with its

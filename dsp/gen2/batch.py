@@ -1,0 +1,459 @@
+"""Batched fast path of the Gen2 reply decoder: many reply windows decoded in one set of numpy calls.
+
+Entry point: :func:`decode_replies`. It takes the windows of one link and reply kind (each
+the carrier-removed IQ after a reader command, index 0 = the command's end, exactly what
+:func:`dsp.gen2.reply.decode_reply` takes) and returns one :class:`~dsp.gen2.reply.ReplyDecode`
+per window. The work is done with the window axis vectorized:
+
+1. The windows are zero-padded to a common length and boxcar-decimated by the same ``D`` as
+   ``decode_reply`` (only when more than 24 samples per chip remain); one cumulative sum per
+   window gives a 2-D integrate-and-dump primitive (:class:`BatchPrimitive`, values identical
+   to ``reply.Primitive`` of each window: the zero padding keeps the cumulative sum constant
+   past a window's end, which is what the per-window primitive's clipping does).
+2. The presence search evaluates the same (BLF, start) grid, statistic and threshold
+   ``ln(N_candidates / pfa)`` as ``reply._search`` for every window at once (starts beyond a
+   window's own end are excluded per window, so each window's threshold is its own), then the
+   strongest peak is refined on the same local 9 x 9 grid.
+3. Detected windows are decoded on that peak's hypothesis by a fixed schedule: channel fit
+   on the template, Viterbi on doubling segments (16, 32, 64, ... bits) with a batched
+   early/late timing + BLF update (``reply._Frame.refine_timing``'s formula) and channel
+   refit after each, then two whole-frame refit + Viterbi rounds. The Viterbi pass is
+   :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
+4. The final least-squares fit of (h, d) on block means, the collision test and the eye test
+   are those of ``decode_reply`` (``reply._sample_level_fit``, ``reply._collided``,
+   ``reply._eye_threshold``), so a record means the same whichever path produced it.
+
+A window's fast result is kept only when it is a *confident* valid frame: detected, complete,
+not collided, CRC-passing (EPC, RN16+CRC) and, for an RN16 (no CRC), an eye above twice its
+threshold (the rule by which ``decode_reply`` accepts its first candidate). Every other
+detected window (borderline detection, collision, CRC failure, XPC present, truncated frame,
+a PC whose length moves in the final pass, masked windows, Miller-8) is decoded again by
+``decode_reply``, so accuracy cannot fall below the per-window decoder. A window whose
+search statistic stays below the threshold gets the same "no_reply" result as
+``decode_reply`` (same grid, same statistic, same threshold).
+
+Positions are fractional input-sample indices from each window's first sample.
+"""
+
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..crc import crc16_gen2_ok
+from . import tag_encoding as te
+from .reply import (SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _collided, _edge_weights,
+                    _epc_frame_bits, _eye_threshold, _hex, _noise_estimates, _sample_level_fit,
+                    decode_reply, t1_search_range_s)
+from .viterbi import viterbi_decode_batch
+
+#: points per search pass (several windows at once; small enough for the temporaries to stay in cache)
+SEARCH_POINTS_MAX = 50000
+
+
+class BatchPrimitive:
+    """Integrals of several zero-padded windows between fractional sample positions.
+
+    ``xs``: list of 1-D complex arrays (input rate); ``decim``: boxcar decimation.
+    ``value(u)`` takes positions of shape (W, ...) (row w for window w) and returns the sum
+    of window w over [0, u) samples, exact at multiples of ``decim``, linear in between,
+    clipped to [0, its own length rounded down to ``decim``]. ``limit[w]`` is that length.
+    """
+
+    def __init__(self, xs: Sequence[np.ndarray], decim: int):
+        d = max(int(decim), 1)
+        ns = np.array([len(x) // d for x in xs], dtype=np.int64)
+        n = int(ns.max()) if len(xs) else 0
+        buf = np.zeros((len(xs), n * d), dtype=np.complex64)
+        for w, x in enumerate(xs):
+            buf[w, :ns[w] * d] = x[:ns[w] * d]
+        y = buf.reshape(len(xs), n, d).sum(axis=2, dtype=np.complex128)
+        self.decim = d
+        self.n = n
+        self.limit = (ns * d).astype(np.float64)
+        self.y = np.concatenate((y, np.zeros((len(xs), 1))), axis=1).ravel()
+        self.c = np.concatenate((np.zeros((len(xs), 1)), np.cumsum(y, axis=1)), axis=1).ravel()
+        self.rows = np.arange(len(xs), dtype=np.int64) * (n + 1)
+
+    def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
+        """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all)."""
+        r = self.rows if rows is None else self.rows[rows]
+        v = np.asarray(u, dtype=np.float64) / self.decim
+        np.maximum(v, 0.0, out=v)
+        np.minimum(v, float(self.n), out=v)
+        i = v.astype(np.int64)
+        frac = v - i
+        i += r.reshape((-1,) + (1,) * (v.ndim - 1))
+        return self.c[i] + frac * self.y[i]
+
+    def chip_integrals(self, start: np.ndarray, ell: np.ndarray, k0: int, k: int,
+                       rows: Optional[np.ndarray] = None) -> np.ndarray:
+        """(W', k) integrals over chips k0 .. k0+k-1 of length ``ell[w]`` from ``start[w]``."""
+        edges = start[:, None] + ell[:, None] * (k0 + np.arange(k + 1))[None, :]
+        return np.diff(self.value(edges, rows), axis=1)
+
+
+# --------------------------------------------------------------------------- search
+def _template(link: LinkParams):
+    pil = te.pilot_levels(link.encoding, link.trext)
+    lv = np.concatenate((pil, te.preamble_levels(link.encoding))).astype(np.int8)
+    chips = te.levels_to_chips(link.encoding, lv).astype(np.float64)
+    return lv, chips, len(pil) * te.miller_m(link.encoding)
+
+
+def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, u_lo: float, u_hi: float,
+                 s2c: np.ndarray, pfa: float, blf_range: float):
+    """``reply._search`` for every window: returns (threshold, best, start, blf, status) arrays.
+
+    ``status`` per window: 0 = no candidate (``decode_reply``'s "no_reply"), 1 = detected
+    (refined peak at ``start``/``blf`` with statistic ``best`` >= ``threshold``), 2 = no start
+    fits in the window ("truncated"), 3 = the strongest coarse peak passes 0.7 x threshold but
+    its refined statistic does not (other peaks might: left to ``decode_reply``).
+    """
+    W = len(prim.limit)
+    _, chips, _ = _template(link)
+    c = chips - chips.mean()
+    kt = len(c)
+    ec = float((c * c).sum())
+    idx, w = _edge_weights(c)
+    ell0 = rate / (2.0 * link.blf_hz)
+    step_f = min(0.02, 0.25 / kt)
+    nf = int(np.ceil(blf_range / step_f))
+    blfs = link.blf_hz * (1.0 + np.arange(-nf, nf + 1) * step_f)
+    ells = rate / (2.0 * blfs)
+    step_t = ell0 / 6.0
+    taus = np.arange(u_lo, u_hi + step_t / 2, step_t)
+    valid = taus[None, :] + kt * ells.min() <= prim.limit[:, None]          # (W, T)
+    n_valid = valid.sum(axis=1)
+    status = np.where(n_valid > 0, 0, 2)
+    threshold = np.full(W, np.inf)
+    best = np.full(W, np.nan)
+    start = np.full(W, np.nan)
+    blf = np.full(W, np.nan)
+    if taus.size == 0 or not n_valid.any():
+        return threshold, best, start, blf, status
+    threshold = np.where(n_valid > 0, np.log(np.maximum(len(blfs) * n_valid, 1) / pfa), np.inf)
+    pts = len(blfs) * len(taus) * len(idx)
+    step_w = max(1, SEARCH_POINTS_MAX // max(pts, 1))
+    u = taus[None, :, None] + ells[:, None, None] * idx[None, None, :]          # (F, T, E)
+    wc = w.astype(np.complex128)
+    top = np.empty(W)
+    arg = np.empty(W, dtype=np.int64)
+    for w0 in range(0, W, step_w):
+        rows = np.arange(w0, min(W, w0 + step_w))
+        corr = np.einsum("wfte,e->wft", prim.value(np.broadcast_to(u, (len(rows),) + u.shape), rows), wc)
+        st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * ells[None, :, None])
+        st = np.where(valid[rows, None, :], st, -np.inf).reshape(len(rows), -1)
+        arg[rows] = np.argmax(st, axis=1)
+        top[rows] = st[np.arange(len(rows)), arg[rows]]
+    best = np.where(n_valid > 0, top, np.nan)
+    has = (n_valid > 0) & (top >= 0.7 * threshold)
+    if not has.any():
+        return threshold, best, start, blf, status
+    rows = np.nonzero(has)[0]
+    fi, ti = np.unravel_index(arg[rows], (len(blfs), len(taus)))
+    dts = np.linspace(-step_t, step_t, 9)
+    dfs = np.linspace(-step_f, step_f, 9)
+    bl2 = blfs[fi][:, None] * (1.0 + dfs)[None, :]                                  # (R, 9)
+    el2 = rate / (2.0 * bl2)
+    t2 = taus[ti][:, None] + dts[None, :]                                           # (R, 9)
+    u2 = t2[:, None, :, None] + el2[:, :, None, None] * idx[None, None, None, :]    # (R, 9f, 9t, E)
+    corr = np.einsum("rfte,e->rft", prim.value(u2, rows), wc)
+    s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * el2[:, :, None])
+    s = s.reshape(len(rows), -1)
+    k = np.argmax(s, axis=1)
+    a, b = np.unravel_index(k, (9, 9))
+    rb = s[np.arange(len(rows)), k]
+    best[rows] = rb
+    start[rows] = t2[np.arange(len(rows)), b]
+    blf[rows] = bl2[np.arange(len(rows)), a]
+    status[rows] = np.where(rb >= threshold[rows], 1, 3)
+    return threshold, best, start, blf, status
+
+
+# --------------------------------------------------------------------------- frames
+class _Frames:
+    """Decoding state of one hypothesis per window (vectorized ``reply._Frame``)."""
+
+    def __init__(self, prim: BatchPrimitive, rows: np.ndarray, link: LinkParams, rate: float,
+                 start: np.ndarray, blf: np.ndarray, s2c: np.ndarray):
+        self.prim = prim
+        self.rows = rows
+        self.rate = float(rate)
+        self.enc = link.encoding
+        self.m = te.miller_m(link.encoding)
+        self.q = te.half_symbol_pattern(link.encoding).astype(np.float64)
+        self.start = start.astype(np.float64).copy()
+        self.blf = blf.astype(np.float64).copy()
+        self.tmpl_levels, self.tmpl_chips, self.n_pilot_chips = _template(link)
+        self.kt = len(self.tmpl_chips)
+        self.s2c = s2c
+        W = len(rows)
+        self.levels = np.zeros((W, 0), dtype=np.int8)
+        self.bits = np.zeros((W, 0), dtype=np.uint8)
+        self.h = np.zeros(W, dtype=np.complex128)
+        self.d = np.zeros(W, dtype=np.complex128)
+
+    def subset(self, keep: np.ndarray) -> "_Frames":
+        f = object.__new__(_Frames)
+        f.__dict__.update(self.__dict__)
+        for name in ("rows", "start", "blf", "s2c", "levels", "bits", "h", "d"):
+            setattr(f, name, getattr(self, name)[keep])
+        return f
+
+    def ell(self) -> np.ndarray:
+        return self.rate / (2.0 * self.blf)
+
+    def chips_all(self) -> np.ndarray:
+        data = (self.levels[:, :, None].astype(np.float64) * self.q[None, None, :]).reshape(len(self.rows), -1)
+        return np.concatenate((np.broadcast_to(self.tmpl_chips, (len(self.rows), self.kt)), data), axis=1)
+
+    def needed_end(self, n_bits: int) -> np.ndarray:
+        return self.start + self.ell() * (self.kt + 2 * self.m * n_bits) + 2.0 * self.prim.decim
+
+    def refit_channel(self) -> None:
+        """LS fit of z_k = ell (d + h c_k) over all known chips (``channel_fit.fit_channel``)."""
+        c = self.chips_all()
+        ell = self.ell()
+        z = self.prim.chip_integrals(self.start, ell, 0, c.shape[1], self.rows)
+        cm = c.mean(axis=1)
+        cc = c - cm[:, None]
+        den = (cc * cc).sum(axis=1)
+        h = (cc * z).sum(axis=1) / (ell * den)
+        self.h = h
+        self.d = z.mean(axis=1) / ell - h * cm
+
+    def refine_timing(self, rounds: int = 2) -> None:
+        """``reply._Frame.refine_timing`` for every window (dense edge weights: zero weights
+        add nothing, so the estimate is the same)."""
+        c = self.chips_all()
+        W, k = c.shape
+        kf = k // 2
+        if kf < 2 or k - kf < 2:
+            return
+        cf = c[:, :kf] - c[:, :kf].mean(axis=1, keepdims=True)
+        cb = c[:, kf:] - c[:, kf:].mean(axis=1, keepdims=True)
+        wf = np.concatenate((-cf[:, :1], cf[:, :-1] - cf[:, 1:], cf[:, -1:]), axis=1)     # edges 0..kf
+        wb = np.concatenate((-cb[:, :1], cb[:, :-1] - cb[:, 1:], cb[:, -1:]), axis=1)     # edges kf..k
+        ne = kf + 1
+        r = np.concatenate((np.arange(kf + 1), kf + np.arange(k - kf + 1))) - k / 2.0
+        r_f = kf / 2.0 - k / 2.0
+        r_b = kf + (k - kf) / 2.0 - k / 2.0
+        ell = self.ell()
+        centre = self.start + ell * k / 2.0
+        delta = ell / 3.0
+        offs = np.array([-1.0, 0.0, 1.0])
+        for _ in range(rounds):
+            u = centre[:, None, None] + ell[:, None, None] * r[None, None, :] + delta[:, None, None] * offs[None, :, None]
+            v = self.prim.value(u, self.rows)                                   # (W, 3, E)
+            C = np.stack((np.einsum("wie,we->wi", v[:, :, :ne], wf.astype(np.complex128)),
+                          np.einsum("wie,we->wi", v[:, :, ne:], wb.astype(np.complex128))), axis=2)
+            ref = C[:, 1] / np.maximum(np.abs(C[:, 1]), 1e-300)                  # (W, 2)
+            cm = (C * np.conj(ref)[:, None, :]).real                             # (W, 3, 2)
+            cmin = np.minimum(cm[:, 0], cm[:, 2])
+            den = 2.0 * (cm[:, 1] - cmin)
+            pos = den > 0
+            tau = np.where(pos, delta[:, None] * (cm[:, 2] - cm[:, 0]) / np.where(pos, den, 1.0), 0.0)
+            tau = np.clip(tau, -delta[:, None], delta[:, None])
+            s = 1.0 + (tau[:, 1] - tau[:, 0]) / (ell * (r_b - r_f))
+            s = np.clip(s, 0.9, 1.1)
+            centre = centre + tau[:, 0] - (s - 1.0) * ell * r_f
+            ell = ell * s
+            delta = delta / 2.0
+        self.blf = self.rate / (2.0 * ell)
+        self.start = centre - ell * k / 2.0
+
+    def half_stats(self, n_bits: int) -> Tuple[np.ndarray, np.ndarray]:
+        ell = self.ell()
+        m = self.m
+        z = self.prim.chip_integrals(self.start, ell, self.kt, 2 * m * n_bits, self.rows)
+        z = z - (ell * self.d)[:, None]
+        hs = (z.reshape(len(self.rows), -1, m) * self.q).sum(axis=2)
+        y = (hs * np.conj(self.h)[:, None]).real
+        return y[:, 0::2], y[:, 1::2]
+
+    def decode(self, n_bits: int, final: bool) -> None:
+        a, b = self.half_stats(n_bits)
+        self.bits, self.levels = viterbi_decode_batch(a, b, self.enc, last_bit_one=final)
+
+    def grow(self, n_bits: int, final: bool, seg: int) -> None:
+        """Decode ``n_bits`` on doubling segments from ``seg``, timing + channel refit between."""
+        while True:
+            nb = min(n_bits, seg)
+            self.decode(nb, final and nb == n_bits)
+            if nb == n_bits:
+                return
+            self.refine_timing()
+            self.refit_channel()
+            seg *= 2
+
+    def eye(self) -> np.ndarray:
+        """``reply._Frame.stats``'s eye (mean decision-directed half-symbol level in noise std)."""
+        ell = self.ell()
+        m = self.m
+        W = len(self.rows)
+        lv = np.concatenate((np.broadcast_to(self.tmpl_levels, (W, len(self.tmpl_levels))), self.levels),
+                            axis=1).astype(np.float64)
+        z = self.prim.chip_integrals(self.start, ell, 0, lv.shape[1] * m, self.rows)
+        z = z - (ell * self.d)[:, None]
+        hs = (z.reshape(W, -1, m) * self.q).sum(axis=2)
+        ah = np.abs(self.h)
+        y = (hs * (np.conj(self.h) / np.where(ah > 0, ah, 1.0))[:, None]).real
+        sig_h = np.sqrt(m * self.s2c * ell / 2.0)
+        return np.where(ah > 0, (lv * y).mean(axis=1) / sig_h, 0.0)
+
+
+class _FrameView:
+    """One window of :class:`_Frames` with the attributes ``reply._sample_level_fit`` reads."""
+
+    def __init__(self, frames: _Frames, j: int):
+        self.start = float(frames.start[j])
+        self.blf = float(frames.blf[j])
+        self.rate = frames.rate
+        self._chips = frames.chips_all()[j]
+
+    def ell(self) -> float:
+        return self.rate / (2.0 * self.blf)
+
+    def chips_all(self) -> np.ndarray:
+        return self._chips
+
+    def end_pos(self, n_chips: int) -> float:
+        return self.start + self.ell() * n_chips
+
+
+# --------------------------------------------------------------------------- entry
+def decode_replies(xs: Sequence[np.ndarray], rate: float, link: LinkParams, kind: str,
+                   noise_refs: Sequence[NoiseStats], search_s: Optional[Tuple[float, float]] = None,
+                   pfa: float = 1e-3, blf_range: float = 0.22, max_epc_words: int = 31,
+                   fallback: bool = True) -> List[Optional[ReplyDecode]]:
+    """Decode the windows ``xs`` (same link and kind) together; one ``ReplyDecode`` each.
+
+    Arguments as :func:`dsp.gen2.reply.decode_reply` (``noise_refs``: each window's pooled
+    noise statistics). A window the fast path is not confident about is decoded by
+    ``decode_reply`` when ``fallback`` (else its entry is None). ``decode_reply`` raises
+    ValueError for a window without a usable noise reference; here such a window is always
+    handed to ``decode_reply`` (which raises it) when ``fallback``.
+    """
+    if kind not in ("rn16", "epc", "rn16crc"):
+        raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
+    rate = float(rate)
+    W = len(xs)
+    out: List[Optional[ReplyDecode]] = [None] * W
+    if W == 0:
+        return out
+    if search_s is None:
+        search_s = t1_search_range_s(link)
+    u_lo, u_hi = search_s[0] * rate, search_s[1] * rate
+    ell0 = rate / (2.0 * link.blf_hz)
+    est = [_noise_estimates(ns, ell0) for ns in noise_refs]
+    s2 = np.array([e[0] for e in est], dtype=np.float64)
+    s2c = np.array([e[1] for e in est], dtype=np.float64)
+    usable = np.isfinite(s2c) & (s2c > 0)
+    slow = [j for j in range(W) if not usable[j]]
+    fast_idx = np.nonzero(usable)[0]
+    if link.encoding not in ("M8",) and fast_idx.size:
+        xs_f = [xs[j] for j in fast_idx]
+        res = _fast(xs_f, rate, link, kind, s2[fast_idx], s2c[fast_idx],
+                    np.array([noise_refs[j].n for j in fast_idx]), u_lo, u_hi, pfa, blf_range, max_epc_words)
+        for j, r in zip(fast_idx, res):
+            if r is None:
+                slow.append(int(j))
+            else:
+                out[int(j)] = r
+    else:
+        slow.extend(int(j) for j in fast_idx)
+    if fallback:
+        for j in sorted(slow):
+            out[j] = decode_reply(xs[j], rate, link, kind=kind, search_s=search_s, pfa=pfa,
+                                  blf_range=blf_range, max_epc_words=max_epc_words, noise_ref=noise_refs[j])
+    return out
+
+
+def _fast(xs, rate, link, kind, s2, s2c, n_noise, u_lo, u_hi, pfa, blf_range, max_epc_words):
+    """Fast path proper; None for every window it leaves to ``decode_reply``."""
+    W = len(xs)
+    res: List[Optional[ReplyDecode]] = [None] * W
+    ell0 = rate / (2.0 * link.blf_hz)
+    decim = max(int(ell0 // SAMPLES_PER_CHIP_TARGET), 1)
+    prim = BatchPrimitive(xs, decim)
+    threshold, best, start, blf, status = batch_search(prim, rate, link, u_lo, u_hi, s2c, pfa, blf_range)
+    for j in np.nonzero(status == 0)[0]:
+        res[j] = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
+                             detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
+                             noise_var=float(s2[j]))
+    det = np.nonzero(status == 1)[0]
+    if det.size == 0:
+        return res
+    fr = _Frames(prim, det, link, rate, start[det], blf[det], s2c[det])
+    fr.refit_channel()
+    if kind == "epc":
+        ok = prim.limit[fr.rows] >= fr.needed_end(16)
+        fr = fr.subset(ok)
+        if len(fr.rows) == 0:
+            return res
+        fr.grow(16, final=False, seg=16)
+        n_tot = np.array([_epc_frame_bits(b, max_epc_words)[0] for b in fr.bits])
+        no_xpc = fr.bits[:, 6] == 0
+        groups = [(int(n), fr.subset(no_xpc & (n_tot == n))) for n in np.unique(n_tot[no_xpc])]
+    else:
+        groups = [(32 if kind == "rn16crc" else 16, fr)]
+    for n_total, g in groups:
+        ok = prim.limit[g.rows] >= g.needed_end(n_total + 1)
+        g = g.subset(ok)
+        if len(g.rows) == 0:
+            continue
+        if kind == "epc":       # the PC is known: refit timing on it before the rest
+            g.refine_timing()
+            g.refit_channel()
+        g.grow(n_total + 1, final=True, seg=32)
+        for _ in range(2):
+            g.refine_timing()
+            g.refit_channel()
+            g.decode(n_total + 1, final=True)
+        g.refit_channel()
+        _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)
+    return res
+
+
+def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words):
+    """Final fine fit, validity and payload per window; keeps only confident valid frames."""
+    eye = g.eye()
+    ell = g.ell()
+    n_half = len(g.tmpl_levels) + g.levels.shape[1]
+    eye_thr = float(_eye_threshold(n_half))
+    n_chips = g.kt + g.levels.shape[1] * g.m
+    for j, w in enumerate(g.rows):
+        if not eye[j] > 2.0 * eye_thr and kind == "rn16":
+            continue
+        if not eye[j] >= eye_thr:
+            continue
+        bits = g.bits[j, :n_total].copy()
+        if kind == "epc":
+            if _epc_frame_bits(g.bits[j], max_epc_words)[0] != n_total or not crc16_gen2_ok(bits):
+                continue
+        elif kind == "rn16crc" and not crc16_gen2_ok(bits):
+            continue
+        fine = _sample_level_fit(xs[w], rate, _FrameView(g, j))
+        if fine is None:
+            continue
+        ratio = fine.residual_var / s2[w]
+        n_samples = float(ell[j] * n_chips)
+        if _collided(ratio, fine.h, float(s2[w]), n_samples, int(n_noise[w])):
+            continue
+        start = float(g.start[j])
+        r = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
+                        detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
+                        start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
+                        end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(fine.h),
+                        d=complex(fine.d), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
+                        residual_ratio=float(ratio), collided=False, bits=bits, n_samples=n_samples)
+        if kind == "rn16":
+            r.rn16 = _hex(bits)
+        elif kind == "rn16crc":
+            r.crc_ok = True
+            r.rn16 = _hex(bits[:16])
+        else:
+            r.pc = _hex(bits[:16])
+            r.crc_ok = True
+            r.epc = _hex(bits[16:n_total - 16])
+        res[w] = r
