@@ -4,17 +4,21 @@ Each configuration sends ``--commands`` (default 50) reader commands through the
 path (complex IQ with a random carrier phase and complex white noise ->
 ``sdr_reader.gen2.command_block.Gen2CommandBlock``, fed in 65536-sample chunks) and counts
 the commands decoded with exactly the transmitted bits, at the right place (start within
-2 input samples + 1 envelope sample). Half the commands hold long runs of data-0 (ACK with
-RN16 0x0000, Select with a 32-bit all-zero mask, Query with Q=0), which is what defeats a
-gate whose threshold is a fixed fraction of a running level (the reference reader decodes
-40 of 50 such commands at 80 % depth, issue 3).
+2 input samples + 1 envelope sample + 3 us), the other records flagged by a failing CRC, and
+the *false* ones: other records reported as valid (wrong bits, invented commands). Half
+the commands hold long runs of data-0 (ACK with RN16 0x0000, Select with a 32-bit all-zero
+mask, Query with Q=0), which is what defeats a gate whose threshold is a fixed fraction of a
+running level (the reference reader decodes 40 of 50 such commands at 80 % depth, issue 3).
 
 ``snr_db`` is the per-sample carrier SNR at the input rate: |carrier|^2 / E|noise|^2.
-A second table gives the block's throughput (input MS/s, one core; shared machine, so
-noisy) on a sparse command stream at 2 MS/s.
 
-    python benchmarks/gen2_commands.py            # full table
-    python benchmarks/gen2_commands.py --quick    # fewer configurations
+The speed table gives x real time (signal seconds per CPU second of the block, one core) at
+0.4, 2 and 10 MS/s for a carrier-only stream, an inventory-like stream (simulated inventory
+with FM0 tag replies, ~400 commands/s) and a dense command stream (~1100 commands/s).
+
+    python benchmarks/gen2_commands.py            # full tables
+    python benchmarks/gen2_commands.py --quick    # fewer configurations, shorter streams
+    python benchmarks/gen2_commands.py --speed    # speed table only
 """
 
 import argparse
@@ -81,15 +85,17 @@ def run_block(x, rate, chunk=65536):
     return out, blk.D
 
 
-def score(recs, truth, D):
-    """(decoded, flagged, false): records with the sent bits at the sent place; other records
-    flagged invalid by a failing CRC (``crc_ok`` False); other records (wrong or invented commands
-    reported as valid)."""
+def score(recs, truth, D, rate=None):
+    """(decoded, flagged, false): records with the sent bits at the sent place (start within
+    2 input samples + 1 envelope sample, plus 3 us when ``rate`` is given: the delimiter edge
+    moves by a few us at 8 dB); other records flagged invalid by a failing CRC (``crc_ok``
+    False); other records (wrong or invented commands reported as valid)."""
     ok = 0
     used = set()
+    tol = 2 + D + (3e-6 * rate if rate else 0.0)
     for start, bits in truth:
         for i, r in enumerate(recs):
-            if i not in used and r.bits == bits and abs(r.sample - start) <= 2 + D:
+            if i not in used and r.bits == bits and abs(r.sample - start) <= tol:
                 ok += 1
                 used.add(i)
                 break
@@ -130,7 +136,7 @@ def main(argv=None):
                     cmds = command_mix(a.commands, rng)
                     x, truth = make_capture(cmds, rate, timing, snr, rng)
                     recs, D = run_block(x, rate)
-                    ok, flagged, false = score(recs, truth, D)
+                    ok, flagged, false = score(recs, truth, D, rate)
                     total_ok += ok
                     total += len(truth)
                     total_false += false
