@@ -1,6 +1,6 @@
 """Batched fast path of the Gen2 reply decoder: many reply windows decoded in one set of numpy calls.
 
-Entry point: :func:`decode_replies`. It takes the windows of one link and reply kind (each
+Entry point: :func:`decode_replies`. It takes the windows of one reply kind (each
 the carrier-removed IQ after a reader command, index 0 = the command's end, exactly what
 :func:`dsp.gen2.reply.decode_reply` takes) and returns one :class:`~dsp.gen2.reply.ReplyDecode`
 per window. The work is done with the window axis vectorized:
@@ -15,9 +15,11 @@ per window. The work is done with the window axis vectorized:
    window's own end are excluded per window, so each window's threshold is its own), then the
    strongest peak is refined on the same local 9 x 9 grid.
 3. Detected windows are decoded on that peak's hypothesis by a fixed schedule: channel fit
-   on the template, Viterbi on doubling segments (16, 32, 64, ... bits) with a batched
+   on the template; for an EPC, Viterbi over the 16 PC bits (frame length), then a batched
    early/late timing + BLF update (``reply._Frame.refine_timing``'s formula) and channel
-   refit after each, then two whole-frame refit + Viterbi rounds. The Viterbi pass is
+   refit; Viterbi over the whole frame, timing + channel refit, Viterbi again, channel refit.
+   (A frame whose timing this short schedule gets wrong fails its CRC or eye test and goes
+   to ``decode_reply``, which tracks timing on doubling segments.) The Viterbi pass is
    :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
 4. The final least-squares fit of (h, d) on block means, the collision test and the eye test
    are those of ``decode_reply`` (``reply._sample_level_fit``, ``reply._collided``,
@@ -100,10 +102,13 @@ def _template(link: LinkParams):
     return lv, chips, len(pil) * te.miller_m(link.encoding)
 
 
-def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, u_lo: float, u_hi: float,
-                 s2c: np.ndarray, pfa: float, blf_range: float):
+def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, blf_nom: np.ndarray,
+                 u_lo: np.ndarray, u_hi: np.ndarray, s2c: np.ndarray, pfa: float, blf_range: float):
     """``reply._search`` for every window: returns (threshold, best, start, blf, status) arrays.
 
+    ``link`` gives the encoding and TRext (shared); ``blf_nom``, ``u_lo``, ``u_hi`` (per
+    window) the nominal BLF and the reply-start search range in samples, so each window's
+    grid is exactly the one ``decode_reply`` would search.
     ``status`` per window: 0 = no candidate (``decode_reply``'s "no_reply"), 1 = detected
     (refined peak at ``start``/``blf`` with statistic ``best`` >= ``threshold``), 2 = no start
     fits in the window ("truncated"), 3 = the strongest coarse peak passes 0.7 x threshold but
@@ -115,33 +120,40 @@ def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, u_lo: floa
     kt = len(c)
     ec = float((c * c).sum())
     idx, w = _edge_weights(c)
-    ell0 = rate / (2.0 * link.blf_hz)
+    ell0 = rate / (2.0 * blf_nom)                                     # (W,)
     step_f = min(0.02, 0.25 / kt)
     nf = int(np.ceil(blf_range / step_f))
-    blfs = link.blf_hz * (1.0 + np.arange(-nf, nf + 1) * step_f)
+    rels = np.arange(-nf, nf + 1) * step_f
+    blfs = blf_nom[:, None] * (1.0 + rels)[None, :]                   # (W, F)
     ells = rate / (2.0 * blfs)
     step_t = ell0 / 6.0
-    taus = np.arange(u_lo, u_hi + step_t / 2, step_t)
-    valid = taus[None, :] + kt * ells.min() <= prim.limit[:, None]          # (W, T)
+    tl = [np.arange(u_lo[j], u_hi[j] + step_t[j] / 2, step_t[j]) for j in range(W)]
+    nt = np.array([len(t) for t in tl])
+    T = int(nt.max()) if W else 0
+    taus = np.zeros((W, max(T, 1)))
+    for j, t in enumerate(tl):
+        taus[j, :len(t)] = t
+    valid = ((np.arange(taus.shape[1])[None, :] < nt[:, None])
+             & (taus + kt * ells.min(axis=1)[:, None] <= prim.limit[:, None]))      # (W, T)
     n_valid = valid.sum(axis=1)
     status = np.where(n_valid > 0, 0, 2)
-    threshold = np.full(W, np.inf)
+    threshold = np.where(n_valid > 0, np.log(np.maximum(blfs.shape[1] * n_valid, 1) / pfa), np.inf)
     best = np.full(W, np.nan)
     start = np.full(W, np.nan)
     blf = np.full(W, np.nan)
-    if taus.size == 0 or not n_valid.any():
+    if T == 0 or not n_valid.any():
         return threshold, best, start, blf, status
-    threshold = np.where(n_valid > 0, np.log(np.maximum(len(blfs) * n_valid, 1) / pfa), np.inf)
-    pts = len(blfs) * len(taus) * len(idx)
+    F = blfs.shape[1]
+    pts = F * T * len(idx)
     step_w = max(1, SEARCH_POINTS_MAX // max(pts, 1))
-    u = taus[None, :, None] + ells[:, None, None] * idx[None, None, :]          # (F, T, E)
     wc = w.astype(np.complex128)
-    top = np.empty(W)
-    arg = np.empty(W, dtype=np.int64)
+    top = np.full(W, -np.inf)
+    arg = np.zeros(W, dtype=np.int64)
     for w0 in range(0, W, step_w):
         rows = np.arange(w0, min(W, w0 + step_w))
-        corr = np.einsum("wfte,e->wft", prim.value(np.broadcast_to(u, (len(rows),) + u.shape), rows), wc)
-        st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * ells[None, :, None])
+        u = taus[rows, None, :, None] + ells[rows, :, None, None] * idx[None, None, None, :]   # (R, F, T, E)
+        corr = np.einsum("wfte,e->wft", prim.value(u, rows), wc)
+        st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * ells[rows, :, None])
         st = np.where(valid[rows, None, :], st, -np.inf).reshape(len(rows), -1)
         arg[rows] = np.argmax(st, axis=1)
         top[rows] = st[np.arange(len(rows)), arg[rows]]
@@ -150,22 +162,23 @@ def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, u_lo: floa
     if not has.any():
         return threshold, best, start, blf, status
     rows = np.nonzero(has)[0]
-    fi, ti = np.unravel_index(arg[rows], (len(blfs), len(taus)))
-    dts = np.linspace(-step_t, step_t, 9)
+    R = np.arange(len(rows))
+    fi, ti = np.unravel_index(arg[rows], (F, T))
+    dts = np.linspace(-step_t[rows], step_t[rows], 9, axis=1)                       # (R, 9)
     dfs = np.linspace(-step_f, step_f, 9)
-    bl2 = blfs[fi][:, None] * (1.0 + dfs)[None, :]                                  # (R, 9)
+    bl2 = blfs[rows, fi][:, None] * (1.0 + dfs)[None, :]                            # (R, 9)
     el2 = rate / (2.0 * bl2)
-    t2 = taus[ti][:, None] + dts[None, :]                                           # (R, 9)
+    t2 = taus[rows, ti][:, None] + dts                                              # (R, 9)
     u2 = t2[:, None, :, None] + el2[:, :, None, None] * idx[None, None, None, :]    # (R, 9f, 9t, E)
     corr = np.einsum("rfte,e->rft", prim.value(u2, rows), wc)
     s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * el2[:, :, None])
     s = s.reshape(len(rows), -1)
     k = np.argmax(s, axis=1)
     a, b = np.unravel_index(k, (9, 9))
-    rb = s[np.arange(len(rows)), k]
+    rb = s[R, k]
     best[rows] = rb
-    start[rows] = t2[np.arange(len(rows)), b]
-    blf[rows] = bl2[np.arange(len(rows)), a]
+    start[rows] = t2[R, b]
+    blf[rows] = bl2[R, a]
     status[rows] = np.where(rb >= threshold[rows], 1, 3)
     return threshold, best, start, blf, status
 
@@ -322,61 +335,63 @@ class _FrameView:
 
 
 # --------------------------------------------------------------------------- entry
-def decode_replies(xs: Sequence[np.ndarray], rate: float, link: LinkParams, kind: str,
-                   noise_refs: Sequence[NoiseStats], search_s: Optional[Tuple[float, float]] = None,
+def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind: str,
+                   noise_refs: Sequence[NoiseStats], search_s=None,
                    pfa: float = 1e-3, blf_range: float = 0.22, max_epc_words: int = 31,
                    fallback: bool = True) -> List[Optional[ReplyDecode]]:
-    """Decode the windows ``xs`` (same link and kind) together; one ``ReplyDecode`` each.
+    """Decode the windows ``xs`` (one reply kind) together; one ``ReplyDecode`` each.
 
-    Arguments as :func:`dsp.gen2.reply.decode_reply` (``noise_refs``: each window's pooled
-    noise statistics). A window the fast path is not confident about is decoded by
-    ``decode_reply`` when ``fallback`` (else its entry is None). ``decode_reply`` raises
-    ValueError for a window without a usable noise reference; here such a window is always
-    handed to ``decode_reply`` (which raises it) when ``fallback``.
+    Arguments as :func:`dsp.gen2.reply.decode_reply`, per window: ``links`` one
+    ``LinkParams`` for all or one per window (each Query's measured TRcal gives its own
+    nominal BLF), ``search_s`` None (T1's full range), one (lo, hi) in seconds, or one per
+    window; ``noise_refs`` each window's noise statistics. Windows are batched by encoding,
+    TRext and decimation. A window the fast path is not confident about is decoded by
+    ``decode_reply`` when ``fallback`` (else its entry is None; so is the entry of a window
+    without a usable noise reference, for which ``decode_reply`` raises ValueError).
     """
     if kind not in ("rn16", "epc", "rn16crc"):
         raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
     rate = float(rate)
     W = len(xs)
-    out: List[Optional[ReplyDecode]] = [None] * W
-    if W == 0:
-        return out
+    links = list(links) if isinstance(links, (list, tuple)) else [links] * W
     if search_s is None:
-        search_s = t1_search_range_s(link)
-    u_lo, u_hi = search_s[0] * rate, search_s[1] * rate
-    ell0 = rate / (2.0 * link.blf_hz)
-    est = [_noise_estimates(ns, ell0) for ns in noise_refs]
+        search_s = [t1_search_range_s(lk) for lk in links]
+    elif np.ndim(search_s) == 1:
+        search_s = [tuple(search_s)] * W
+    out: List[Optional[ReplyDecode]] = [None] * W
+    ell0 = np.array([rate / (2.0 * lk.blf_hz) for lk in links])
+    est = [_noise_estimates(ns, e) for ns, e in zip(noise_refs, ell0)]
     s2 = np.array([e[0] for e in est], dtype=np.float64)
     s2c = np.array([e[1] for e in est], dtype=np.float64)
     usable = np.isfinite(s2c) & (s2c > 0)
-    slow = [j for j in range(W) if not usable[j]]
-    fast_idx = np.nonzero(usable)[0]
-    if link.encoding not in ("M8",) and fast_idx.size:
-        xs_f = [xs[j] for j in fast_idx]
-        res = _fast(xs_f, rate, link, kind, s2[fast_idx], s2c[fast_idx],
-                    np.array([noise_refs[j].n for j in fast_idx]), u_lo, u_hi, pfa, blf_range, max_epc_words)
-        for j, r in zip(fast_idx, res):
-            if r is None:
-                slow.append(int(j))
-            else:
-                out[int(j)] = r
-    else:
-        slow.extend(int(j) for j in fast_idx)
+    groups = {}
+    for j in range(W):
+        if usable[j] and links[j].encoding != "M8":
+            key = (links[j].encoding, links[j].trext, max(int(ell0[j] // SAMPLES_PER_CHIP_TARGET), 1))
+            groups.setdefault(key, []).append(j)
+    for (enc, trext, decim), idx in groups.items():
+        idx = np.array(idx)
+        res = _fast([xs[j] for j in idx], rate, links[idx[0]], kind, decim,
+                    np.array([links[j].blf_hz for j in idx]),
+                    np.array([search_s[j][0] * rate for j in idx]), np.array([search_s[j][1] * rate for j in idx]),
+                    s2[idx], s2c[idx], np.array([noise_refs[j].n for j in idx]), pfa, blf_range, max_epc_words)
+        for j, r in zip(idx, res):
+            out[int(j)] = r
     if fallback:
-        for j in sorted(slow):
-            out[j] = decode_reply(xs[j], rate, link, kind=kind, search_s=search_s, pfa=pfa,
-                                  blf_range=blf_range, max_epc_words=max_epc_words, noise_ref=noise_refs[j])
+        for j in range(W):
+            if out[j] is None:
+                out[j] = decode_reply(xs[j], rate, links[j], kind=kind, search_s=search_s[j], pfa=pfa,
+                                      blf_range=blf_range, max_epc_words=max_epc_words, noise_ref=noise_refs[j])
     return out
 
 
-def _fast(xs, rate, link, kind, s2, s2c, n_noise, u_lo, u_hi, pfa, blf_range, max_epc_words):
-    """Fast path proper; None for every window it leaves to ``decode_reply``."""
+def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pfa, blf_range, max_epc_words):
+    """Fast path proper (windows of one encoding/TRext); None for every window it leaves to
+    ``decode_reply``."""
     W = len(xs)
     res: List[Optional[ReplyDecode]] = [None] * W
-    ell0 = rate / (2.0 * link.blf_hz)
-    decim = max(int(ell0 // SAMPLES_PER_CHIP_TARGET), 1)
     prim = BatchPrimitive(xs, decim)
-    threshold, best, start, blf, status = batch_search(prim, rate, link, u_lo, u_hi, s2c, pfa, blf_range)
+    threshold, best, start, blf, status = batch_search(prim, rate, link, blf_nom, u_lo, u_hi, s2c, pfa, blf_range)
     for j in np.nonzero(status == 0)[0]:
         res[j] = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                              detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
@@ -391,7 +406,7 @@ def _fast(xs, rate, link, kind, s2, s2c, n_noise, u_lo, u_hi, pfa, blf_range, ma
         fr = fr.subset(ok)
         if len(fr.rows) == 0:
             return res
-        fr.grow(16, final=False, seg=16)
+        fr.decode(16, final=False)
         n_tot = np.array([_epc_frame_bits(b, max_epc_words)[0] for b in fr.bits])
         no_xpc = fr.bits[:, 6] == 0
         groups = [(int(n), fr.subset(no_xpc & (n_tot == n))) for n in np.unique(n_tot[no_xpc])]
@@ -405,11 +420,10 @@ def _fast(xs, rate, link, kind, s2, s2c, n_noise, u_lo, u_hi, pfa, blf_range, ma
         if kind == "epc":       # the PC is known: refit timing on it before the rest
             g.refine_timing()
             g.refit_channel()
-        g.grow(n_total + 1, final=True, seg=32)
-        for _ in range(2):
-            g.refine_timing()
-            g.refit_channel()
-            g.decode(n_total + 1, final=True)
+        g.decode(n_total + 1, final=True)
+        g.refine_timing()
+        g.refit_channel()
+        g.decode(n_total + 1, final=True)
         g.refit_channel()
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)
     return res

@@ -234,15 +234,15 @@ class Gen2ReplyBlock(Block):
             if prep is not None:
                 xd, dc, noise_ref, t_lo, t_hi = prep
                 v.result = (None, dc, cut)
-                groups.setdefault((v.link, v.kind, t_lo, t_hi), []).append((v, xd, noise_ref))
-        for (link, kind, t_lo, t_hi), items in groups.items():
-            res = decode_replies([it[1] for it in items], self.rate, link, kind, [it[2] for it in items],
-                                 search_s=(t_lo, t_hi), pfa=self.pfa, blf_range=self.blf_range,
-                                 max_epc_words=self.max_epc_words, fallback=False)
-            for (v, xd, noise_ref), r in zip(items, res):
+                groups.setdefault(v.kind, []).append((v, xd, noise_ref, (t_lo, t_hi)))
+        for kind, items in groups.items():
+            res = decode_replies([it[1] for it in items], self.rate, [it[0].link for it in items], kind,
+                                 [it[2] for it in items], search_s=[it[3] for it in items], pfa=self.pfa,
+                                 blf_range=self.blf_range, max_epc_words=self.max_epc_words, fallback=False)
+            for (v, xd, noise_ref, (t_lo, t_hi)), r in zip(items, res):
                 if r is None:
                     try:
-                        r = decode_reply(xd, self.rate, link, kind=kind, search_s=(t_lo, t_hi), pfa=self.pfa,
+                        r = decode_reply(xd, self.rate, v.link, kind=kind, search_s=(t_lo, t_hi), pfa=self.pfa,
                                          blf_range=self.blf_range, max_epc_words=self.max_epc_words,
                                          noise_ref=noise_ref)
                     except ValueError as e:
