@@ -228,3 +228,21 @@ def test_commands_without_crc_need_clear_symbols():
     cm = decode_pie(np.abs(iq(0.42)), rate)
     assert [c.bits for c in cm] == [bits] and cm[0].margin == pytest.approx(0.08, abs=0.03)
     assert decode_pie(np.abs(iq(0.0)), rate)[0].margin == pytest.approx(0.5, abs=0.03)
+
+
+def test_non_finite_samples_do_not_poison_the_levels():
+    """An inf sample (or NaN bursts) must not blank the carrier floor for the next 25 ms nor
+    produce commands: it is ignored by the level statistics."""
+    rate = 2e6
+    x, truth, _ = make_iq(rate)
+    names = [c.NAME for _, _, c in truth]
+    n = x.size
+    chunks = [65536] * (n // 65536 + 1)
+    inf_before = np.where(np.arange(n) == 1000, np.inf, x).astype(np.complex64)
+    inf_inside = np.where(np.arange(n) == int(truth[2][0]) + 40, np.inf, x).astype(np.complex64)
+    for y in (inf_before, inf_inside):
+        assert [r.name for r in run_block(y, rate, chunks)] == names
+    bursts = np.where(np.arange(n) % 5000 < 50, np.nan, x).astype(np.complex64)
+    recs = run_block(bursts, rate, chunks)
+    sent = {C.bits_str(c.bits()) for _, _, c in truth}
+    assert len(recs) >= len(truth) - 2 and all(r.bits in sent for r in recs)

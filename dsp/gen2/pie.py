@@ -315,6 +315,10 @@ class PieDecoder:
     # ------------------------------------------------------------------ public
     def push(self, env: np.ndarray) -> List[PieCommand]:
         env = np.asarray(env, dtype=np.float32).ravel()
+        if env.size and not np.isfinite(env.sum(dtype=np.float64)):
+            # non-finite samples carry no envelope: NaN is ignored by the level statistics and
+            # never crosses a threshold (a low pulse holding NaN samples stays low)
+            env = np.where(np.isfinite(env), env, np.float32(np.nan))
         if env.size:
             self._buf = np.concatenate([self._buf, env]) if self._buf.size else env.copy()
         end = self._buf0 + self._buf.size
@@ -348,8 +352,8 @@ class PieDecoder:
         starts = np.concatenate([[0], edges]).astype(np.int64)
         if seg.size == 0:
             return
-        bmax = np.maximum.reduceat(seg, starts)
-        bmin = np.minimum.reduceat(seg, starts)
+        bmax = np.fmax.reduceat(seg, starts)          # fmax/fmin: NaN samples are ignored
+        bmin = np.fmin.reduceat(seg, starts)
         self._bmax = np.concatenate([self._bmax, bmax])
         self._bmin = np.concatenate([self._bmin, bmin])
         self._next_block = upto_block
