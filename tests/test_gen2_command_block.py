@@ -71,6 +71,12 @@ def test_records_at_any_rate(rate):
     assert recs[2].field("RN16") == 0x3A5C and recs[3].field("UpDn") == -1
     d = q.to_dict()
     assert d["type"] == "gen2_command" and d["fields"]["Q"] == 3
+    # records are built without the dataclass __init__: they equal (and hash like) built ones
+    from dataclasses import fields as dc_fields
+    from sdr_reader.gen2.records import Gen2Command
+    for r in recs:
+        twin = Gen2Command(**{f.name: getattr(r, f.name) for f in dc_fields(Gen2Command)})
+        assert r == twin and hash(r) == hash(twin) and r.to_dict() == twin.to_dict()
 
 
 def test_chunk_invariance_including_empty_and_single_sample_chunks():

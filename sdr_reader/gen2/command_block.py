@@ -93,14 +93,6 @@ _FAST_RECORDS = (not hasattr(Gen2Command, "__post_init__") and "__slots__" not i
 _new = object.__new__
 
 
-def _make_record(values: dict) -> Gen2Command:
-    if _FAST_RECORDS:
-        r = object.__new__(Gen2Command)
-        r.__dict__.update(values)
-        return r
-    return Gen2Command(**values)
-
-
 class _Parser:
     """:func:`dsp.gen2.commands.parse_command` with a bounded cache and an ACK fast path.
 
