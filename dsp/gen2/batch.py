@@ -21,8 +21,9 @@ per window. The work is done with the window axis vectorized:
    (A frame whose timing this short schedule gets wrong fails its CRC or eye test and goes
    to ``decode_reply``, which tracks timing on doubling segments.) The Viterbi pass is
    :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
-4. The final least-squares fit of (h, d) on block means, the collision test and the eye test
-   are those of ``decode_reply`` (``reply._sample_level_fit``, ``reply._collided``,
+4. The final least-squares fit of (h, d) on block means with its short-FIR residual
+   (:func:`batch_fine_fit`: ``reply._sample_level_fit`` for all frames at once), the collision
+   test and the eye test are those of ``decode_reply`` (``reply._collided``,
    ``reply._eye_threshold``), so a record means the same whichever path produced it.
 
 A window's fast result is kept only when it is a *confident* valid frame: detected, complete,
@@ -43,13 +44,14 @@ import numpy as np
 
 from ..crc import crc16_gen2_ok
 from . import tag_encoding as te
+from .channel_fit import LN2
 from .reply import (SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _collided, _edge_weights,
-                    _epc_frame_bits, _eye_threshold, _hex, _noise_estimates, _sample_level_fit,
-                    decode_reply, t1_search_range_s)
+                    _epc_frame_bits, _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, _noise_estimates,
+                    decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 
 #: points per search pass (several windows at once; small enough for the temporaries to stay in cache)
-SEARCH_POINTS_MAX = 50000
+SEARCH_POINTS_MAX = 100000
 
 
 class BatchPrimitive:
@@ -72,26 +74,77 @@ class BatchPrimitive:
         self.decim = d
         self.n = n
         self.limit = (ns * d).astype(np.float64)
-        self.y = np.concatenate((y, np.zeros((len(xs), 1))), axis=1).ravel()
-        self.c = np.concatenate((np.zeros((len(xs), 1)), np.cumsum(y, axis=1)), axis=1).ravel()
+        # (cumulative sum, next block) pairs side by side: one gather fetches both
+        cy = np.empty((len(xs), n + 1, 2), dtype=np.complex128)
+        cy[:, 0, 0] = 0.0
+        np.cumsum(y, axis=1, out=cy[:, 1:, 0])
+        cy[:, :n, 1] = y
+        cy[:, n, 1] = 0.0
+        self.cy = cy.reshape(-1, 2)
         self.rows = np.arange(len(xs), dtype=np.int64) * (n + 1)
 
     def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
         """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all)."""
         r = self.rows if rows is None else self.rows[rows]
-        v = np.asarray(u, dtype=np.float64) / self.decim
-        np.maximum(v, 0.0, out=v)
-        np.minimum(v, float(self.n), out=v)
+        v = np.array(u, dtype=np.float64) if self.decim == 1 else np.asarray(u, dtype=np.float64) / self.decim
+        np.clip(v, 0.0, float(self.n), out=v)
         i = v.astype(np.int64)
-        frac = v - i
+        v -= i
         i += r.reshape((-1,) + (1,) * (v.ndim - 1))
-        return self.c[i] + frac * self.y[i]
+        g = self.cy[i]
+        return g[..., 0] + v * g[..., 1]
 
     def chip_integrals(self, start: np.ndarray, ell: np.ndarray, k0: int, k: int,
                        rows: Optional[np.ndarray] = None) -> np.ndarray:
         """(W', k) integrals over chips k0 .. k0+k-1 of length ``ell[w]`` from ``start[w]``."""
         edges = start[:, None] + ell[:, None] * (k0 + np.arange(k + 1))[None, :]
         return np.diff(self.value(edges, rows), axis=1)
+
+
+# --------------------------------------------------------------------------- noise
+def _median_rows(a: np.ndarray) -> np.ndarray:
+    """Row medians through one ``np.partition`` (``np.median(a, axis=1)``'s values)."""
+    n = a.shape[1]
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k, axis=1)[:, k]
+    p = np.partition(a, (k - 1, k), axis=1)
+    return 0.5 * (p[:, k - 1].astype(np.float64) + p[:, k].astype(np.float64))
+
+
+def _robust_var_rows(x: np.ndarray) -> np.ndarray:
+    """``channel_fit.robust_noise_var`` of every row of ``x`` (rows of >= 8 samples)."""
+    # a Python complex scalar (as in robust_noise_var) keeps x's precision: cast to it
+    med = (_median_rows(x.real).astype(np.float64) + 1j * _median_rows(x.imag).astype(np.float64)).astype(x.dtype)
+    d = x - med[:, None]
+    return _median_rows(d.real * d.real + d.imag * d.imag).astype(np.float64) / LN2
+
+
+def noise_stats_batch(gaps: Sequence[np.ndarray], ell0s: Sequence[float]) -> List[NoiseStats]:
+    """``reply.noise_stats(gap, ell0)`` of many noise records at once (records of equal
+    length and equal ``floor(ell0)`` share one set of numpy calls); the same values."""
+    out: List[Optional[NoiseStats]] = [None] * len(gaps)
+    keys = {}
+    for j, (g, e) in enumerate(zip(gaps, ell0s)):
+        if len(g) < 16:
+            out[j] = noise_stats(g, e)
+        else:
+            keys.setdefault((len(g), int(np.floor(e))), []).append(j)
+    for (n, L0), idx in keys.items():
+        x = np.stack([np.asarray(gaps[j], dtype=np.complex128) for j in idx])
+        ell = np.array([float(ell0s[j]) for j in idx])
+        var = _robust_var_rows(np.stack([np.asarray(gaps[j]) for j in idx]))
+        if L0 < 1 or n < 4 * (L0 + 1):
+            bv = np.full(len(idx), np.nan)
+        else:
+            cs = np.concatenate((np.zeros((len(idx), 1)), np.cumsum(x - x.mean(axis=1, keepdims=True), axis=1)), axis=1)
+            v0 = _robust_var_rows(cs[:, L0:] - cs[:, :-L0])
+            v1 = _robust_var_rows(cs[:, L0 + 1:] - cs[:, :-(L0 + 1)])
+            w = ell - L0
+            bv = (1 - w) * v0 + w * v1
+        for r, j in enumerate(idx):
+            out[j] = NoiseStats(float(var[r]), float(bv[r]), float(ell[r]), n)
+    return out
 
 
 # --------------------------------------------------------------------------- search
@@ -152,7 +205,7 @@ def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, blf_nom: n
     for w0 in range(0, W, step_w):
         rows = np.arange(w0, min(W, w0 + step_w))
         u = taus[rows, None, :, None] + ells[rows, :, None, None] * idx[None, None, None, :]   # (R, F, T, E)
-        corr = np.einsum("wfte,e->wft", prim.value(u, rows), wc)
+        corr = prim.value(u, rows) @ wc
         st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * ells[rows, :, None])
         st = np.where(valid[rows, None, :], st, -np.inf).reshape(len(rows), -1)
         arg[rows] = np.argmax(st, axis=1)
@@ -170,7 +223,7 @@ def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, blf_nom: n
     el2 = rate / (2.0 * bl2)
     t2 = taus[rows, ti][:, None] + dts                                              # (R, 9)
     u2 = t2[:, None, :, None] + el2[:, :, None, None] * idx[None, None, None, :]    # (R, 9f, 9t, E)
-    corr = np.einsum("rfte,e->rft", prim.value(u2, rows), wc)
+    corr = prim.value(u2, rows) @ wc
     s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * el2[:, :, None])
     s = s.reshape(len(rows), -1)
     k = np.argmax(s, axis=1)
@@ -315,25 +368,6 @@ class _Frames:
         return np.where(ah > 0, (lv * y).mean(axis=1) / sig_h, 0.0)
 
 
-class _FrameView:
-    """One window of :class:`_Frames` with the attributes ``reply._sample_level_fit`` reads."""
-
-    def __init__(self, frames: _Frames, j: int):
-        self.start = float(frames.start[j])
-        self.blf = float(frames.blf[j])
-        self.rate = frames.rate
-        self._chips = frames.chips_all()[j]
-
-    def ell(self) -> float:
-        return self.rate / (2.0 * self.blf)
-
-    def chips_all(self) -> np.ndarray:
-        return self._chips
-
-    def end_pos(self, n_chips: int) -> float:
-        return self.start + self.ell() * n_chips
-
-
 # --------------------------------------------------------------------------- entry
 def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind: str,
                    noise_refs: Sequence[NoiseStats], search_s=None,
@@ -429,6 +463,82 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     return res
 
 
+def batch_fine_fit(xs, rate: float, g: "_Frames"):
+    """``reply._sample_level_fit`` for every frame of ``g`` (unmasked windows): returns
+    (h, d, residual_var per input sample, ok) arrays, ``ok`` False where the frame spans
+    fewer than 4 blocks. Frames are handled in groups of equal block length ``D`` and FIR
+    half-length; blocks past a frame's end are zero-weighted."""
+    W = len(g.rows)
+    chips = g.chips_all()
+    K = chips.shape[1]
+    ell = g.ell()
+    h = np.full(W, np.nan + 0j)
+    d = np.full(W, np.nan + 0j)
+    rv_out = np.full(W, np.nan)
+    okv = np.zeros(W, dtype=bool)
+    i0 = np.maximum(np.floor(g.start).astype(np.int64), 0)
+    lens = np.array([len(xs[w]) for w in g.rows])
+    i1 = np.minimum(np.ceil(g.start + ell * K).astype(np.int64), lens)
+    D = np.maximum((ell // FINE_BLOCKS_PER_CHIP).astype(np.int64), 1)
+    nb = (i1 - i0) // D
+    half = np.minimum(np.ceil(ell / D / 2.0), 16).astype(np.int64)
+    cum = np.concatenate((np.zeros((W, 1)), np.cumsum(chips, axis=1)), axis=1)
+    for key in sorted(set(zip(D[nb >= 4].tolist(), half[nb >= 4].tolist()))):
+        Dk, L = key
+        sel = np.nonzero((D == Dk) & (half == L) & (nb >= 4))[0]
+        nbk = nb[sel]
+        N = int(nbk.max())
+        buf = np.zeros((len(sel), N * Dk), dtype=np.complex64)
+        for r, j in enumerate(sel):
+            w = g.rows[j]
+            buf[r, :nbk[r] * Dk] = xs[w][i0[j]:i0[j] + nbk[r] * Dk]
+        seg = buf.reshape(len(sel), N, Dk).mean(axis=2, dtype=np.complex128)
+        # block-averaged model waveform (tag_encoding.chips_to_waveform, "average" mode)
+        rate_b = rate / Dk
+        tc = 1.0 / (2.0 * g.blf[sel])
+        t0 = (g.start[sel] - i0[sel]) / rate
+        edges = (np.arange(N + 1)[None, :] / rate_b - t0[:, None]) / tc[:, None]
+        pp = np.clip(edges, 0.0, float(K))
+        kk = np.minimum(np.floor(pp).astype(np.int64), K - 1)
+        rr = np.arange(len(sel))[:, None]
+        prim = cum[sel][rr, kk] + (pp - kk) * chips[sel][rr, kk]
+        wv = np.diff(prim, axis=1) * (rate_b * tc)[:, None]
+        valid = np.arange(N)[None, :] < nbk[:, None]
+        wv = np.where(valid, wv, 0.0)
+        nv = nbk.astype(np.float64)
+        # single-tap LS fit (channel_fit.fit_channel with ell = 1)
+        cm = wv.sum(axis=1) / nv
+        sm = seg.sum(axis=1) / nv
+        cc = np.where(valid, wv - cm[:, None], 0.0)
+        den = (cc * cc).sum(axis=1)
+        hk = (cc * seg).sum(axis=1) / np.where(den > 0, den, 1.0)
+        hk = np.where(den > 0, hk, 0.0)
+        dk = sm - hk * cm
+        res = np.where(valid, seg - (dk[:, None] + hk[:, None] * wv), 0.0)
+        rv1 = (res.real ** 2 + res.imag ** 2).sum(axis=1) / np.maximum(nv - 2, 1)
+        # short-FIR residual (channel_fit.fir_fit_residual_var), Toeplitz Gram per frame
+        xc = np.where(valid, seg - sm[:, None], 0.0)
+        P = 2 * L + 1
+        rk = np.stack([(cc[:, k:] * cc[:, :N - k]).sum(axis=1) for k in range(P)], axis=1)       # (R, P)
+        G = rk[:, np.abs(np.arange(P)[:, None] - np.arange(P)[None, :])]                        # (R, P, P)
+        bk = np.stack([(xc[:, k:] * cc[:, :N - k]).sum(axis=1) if k >= 0 else
+                       (xc[:, :N + k] * cc[:, -k:]).sum(axis=1) for k in range(-L, L + 1)], axis=1)
+        G = G + (1e-12 * np.maximum(G[:, 0, 0], 1e-300))[:, None, None] * np.eye(P)[None]
+        fir_ok = nv > P + 1 + 4
+        try:
+            coef = np.linalg.solve(G, bk[:, :, None])[:, :, 0]
+            rss = (xc.real ** 2 + xc.imag ** 2).sum(axis=1) - np.real((np.conj(bk) * coef).sum(axis=1))
+            rvf = np.maximum(rss, 0.0) / np.maximum(nv - (2 * L + 2), 1)
+        except np.linalg.LinAlgError:
+            fir_ok = np.zeros(len(sel), dtype=bool)
+            rvf = rv1
+        h[sel] = hk
+        d[sel] = dk
+        rv_out[sel] = np.where(fir_ok, rvf, rv1) * Dk
+        okv[sel] = True
+    return h, d, rv_out, okv
+
+
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words):
     """Final fine fit, validity and payload per window; keeps only confident valid frames."""
     eye = g.eye()
@@ -436,6 +546,7 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     n_half = len(g.tmpl_levels) + g.levels.shape[1]
     eye_thr = float(_eye_threshold(n_half))
     n_chips = g.kt + g.levels.shape[1] * g.m
+    f_h, f_d, f_rv, f_ok = batch_fine_fit(xs, rate, g)
     for j, w in enumerate(g.rows):
         if not eye[j] > 2.0 * eye_thr and kind == "rn16":
             continue
@@ -447,19 +558,18 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
                 continue
         elif kind == "rn16crc" and not crc16_gen2_ok(bits):
             continue
-        fine = _sample_level_fit(xs[w], rate, _FrameView(g, j))
-        if fine is None:
+        if not f_ok[j]:
             continue
-        ratio = fine.residual_var / s2[w]
+        ratio = f_rv[j] / s2[w]
         n_samples = float(ell[j] * n_chips)
-        if _collided(ratio, fine.h, float(s2[w]), n_samples, int(n_noise[w])):
+        if _collided(ratio, complex(f_h[j]), float(s2[w]), n_samples, int(n_noise[w])):
             continue
         start = float(g.start[j])
         r = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
                         detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
                         start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
-                        end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(fine.h),
-                        d=complex(fine.d), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
+                        end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(f_h[j]),
+                        d=complex(f_d[j]), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
                         residual_ratio=float(ratio), collided=False, bits=bits, n_samples=n_samples)
         if kind == "rn16":
             r.rn16 = _hex(bits)

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2.batch import decode_replies
+from dsp.gen2.batch import decode_replies, noise_stats_batch
 from dsp.gen2.reply import (LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats, pool_noise_stats,
                             t1_search_range_s)
 from ..records import WarningRecord
@@ -226,15 +226,23 @@ class Gen2ReplyBlock(Block):
             if (v.end > buf_end and not final) or v.result is not None or v.mask_from is not None:
                 break
             ready.append(v)
-        groups: Dict[tuple, list] = {}
-        for v in ready:
-            cut = v.end > buf_end
-            prep = self._prepare(v, min(v.end, buf_end))
+        # carrier removal per window, then the gap statistics of all windows in one batch,
+        # pooled in window order (each window's reference: its own gap + the previous ones)
+        pre = [(v, v.end > buf_end, self._carrier_removed(v, min(v.end, buf_end))) for v in ready]
+        todo = [(k, p[2]) for k, p in enumerate(pre) if p[2] is not None]
+        stats = noise_stats_batch([p[4] for _, p in todo], [p[5] for _, p in todo]) if todo else []
+        st_of = {k: st for (k, _), st in zip(todo, stats)}
+        groups: Dict[str, list] = {}
+        for k, (v, cut, prep) in enumerate(pre):
             v.result = (None, 0j, cut)
-            if prep is not None:
-                xd, dc, noise_ref, t_lo, t_hi = prep
-                v.result = (None, dc, cut)
-                groups.setdefault(v.kind, []).append((v, xd, noise_ref, (t_lo, t_hi)))
+            if prep is None:
+                continue
+            xd, dc, t_lo, t_hi, gap, ell0 = prep
+            self.n_windows += 1
+            self._gaps.append((gap, st_of[k]))
+            del self._gaps[:-NOISE_GAPS]
+            v.result = (None, dc, cut)
+            groups.setdefault(v.kind, []).append((v, xd, self._noise_ref(ell0), (t_lo, t_hi)))
         for kind, items in groups.items():
             res = decode_replies([it[1] for it in items], self.rate, [it[0].link for it in items], kind,
                                  [it[2] for it in items], search_s=[it[3] for it in items], pfa=self.pfa,
@@ -249,9 +257,10 @@ class Gen2ReplyBlock(Block):
                         r = f"after {v.cmd.name}: {e}"
                 v.result = (r, v.result[1], v.result[2])
 
-    def _prepare(self, w: _Window, end: int):
-        """Carrier removal and noise reference of a window: (xd, dc, noise_ref, t_lo, t_hi),
-        or None (after a warning) when the window cannot be decoded."""
+    def _carrier_removed(self, w: _Window, end: int):
+        """(xd, dc, t_lo, t_hi, gap, ell0) of a window: IQ minus the carrier leakage measured in
+        the gap before the earliest reply start, or None (after a warning) when the window
+        cannot be decoded."""
         rate = self.rate
         link = w.link
         i0 = w.start - self._buf_start
@@ -268,12 +277,19 @@ class Gen2ReplyBlock(Block):
             return None
         dc = complex(np.mean(x[g0:g1]))
         xd = x - np.complex64(dc)
+        return xd, dc, t_lo, t_hi, xd[g0:g1].copy(), rate / (2.0 * link.blf_hz)
+
+    def _prepare(self, w: _Window, end: int):
+        """Carrier removal and noise reference of a window: (xd, dc, noise_ref, t_lo, t_hi),
+        or None (after a warning) when the window cannot be decoded."""
+        prep = self._carrier_removed(w, end)
+        if prep is None:
+            return None
+        xd, dc, t_lo, t_hi, gap, ell0 = prep
         self.n_windows += 1
         # noise reference: this gap pooled with the last NOISE_GAPS gaps (each around its own
         # DC), so the collision test compares the residual with a precise noise level
-        ell0 = rate / (2.0 * link.blf_hz)
         if w.mask_from is None:
-            gap = xd[g0:g1].copy()
             self._gaps.append((gap, noise_stats(gap, ell0)))
             del self._gaps[:-NOISE_GAPS]
         return xd, dc, self._noise_ref(ell0), t_lo, t_hi
