@@ -43,6 +43,10 @@ def add_arguments(group) -> None:
                             "decoded only after a Query")
     group.add_argument("--gen2-bits", action="store_true",
                        help="records carry the decoded payload bits as 0/1 text (bits field)")
+    group.add_argument("--gen2-no-batch", action="store_true",
+                       help="decode every reply window on its own (dsp.gen2.reply.decode_reply) instead of "
+                            "the batched fast path that decodes the windows of a chunk together (same reads; "
+                            "for comparison and debugging)")
     group.add_argument("--gen2-carrier-min", type=float, default=None, metavar="AMP",
                        help="median carrier amplitude per chunk (full scale = 1) below which the capture "
                             "counts as having no carrier (no_carrier warning; default 1e-3). Drop-outs are "
@@ -172,7 +176,8 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     rep = Gen2ReplyBlock(default_link=_parse_link(getattr(args, "gen2_link", None)),
                          gain_db=getattr(args, "gen2_gain_db", None), freq_hz=freq,
                          pfa=getattr(args, "gen2_pfa", 1e-3), blf_range=getattr(args, "gen2_blf_range", 0.22),
-                         keep_bits=bool(getattr(args, "gen2_bits", False)))
+                         keep_bits=bool(getattr(args, "gen2_bits", False)),
+                         batch=not getattr(args, "gen2_no_batch", False))
     mon = CarrierMonitor(carrier_min=getattr(args, "gen2_carrier_min", None))
     fg = Flowgraph(source)
     fg.connect(Flowgraph.SOURCE, cmd)

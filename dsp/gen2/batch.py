@@ -17,7 +17,9 @@ per window. The work is done with the window axis vectorized:
 3. Detected windows are decoded on that peak's hypothesis by a fixed schedule: channel fit
    on the template; for an EPC, Viterbi over the 16 PC bits (frame length), then a batched
    early/late timing + BLF update (``reply._Frame.refine_timing``'s formula) and channel
-   refit; Viterbi over the whole frame, timing + channel refit, Viterbi again, channel refit.
+   refit; Viterbi over the whole frame, then three rounds of timing + channel refit and Viterbi,
+   and a final channel refit; a frame whose last round still moved its timing by more than
+   ``CONVERGED_CHIPS`` goes to ``decode_reply``.
    (A frame whose timing this short schedule gets wrong fails its CRC or eye test and goes
    to ``decode_reply``, which tracks timing on doubling segments.) The Viterbi pass is
    :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
@@ -52,6 +54,11 @@ from .viterbi import viterbi_decode_batch
 
 #: points per search pass (several windows at once; small enough for the temporaries to stay in cache)
 SEARCH_POINTS_MAX = 100000
+#: whole-frame timing + channel refit and Viterbi rounds after the first full decode
+FINAL_ROUNDS = 3
+#: a frame whose last refit still moved its timing by more than this (chips, over the frame)
+#: has not converged: it goes to decode_reply
+CONVERGED_CHIPS = 0.02
 
 
 class BatchPrimitive:
@@ -455,10 +462,17 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             g.refine_timing()
             g.refit_channel()
         g.decode(n_total + 1, final=True)
-        g.refine_timing()
+        for _ in range(FINAL_ROUNDS):
+            start0, blf0 = g.start.copy(), g.blf.copy()
+            g.refine_timing()
+            g.refit_channel()
+            g.decode(n_total + 1, final=True)
         g.refit_channel()
-        g.decode(n_total + 1, final=True)
-        g.refit_channel()
+        n_chips = g.kt + g.levels.shape[1] * g.m
+        moved = np.abs(g.start - start0) / g.ell() + np.abs(g.blf / blf0 - 1.0) * n_chips
+        g = g.subset(moved < CONVERGED_CHIPS)
+        if len(g.rows) == 0:
+            continue
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)
     return res
 

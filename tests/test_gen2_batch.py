@@ -1,0 +1,185 @@
+"""Batched reply decoding (dsp/gen2/batch.py) against the per-window decoder it must agree with:
+Viterbi paths, noise statistics and the final channel fit bit-identical; decoded payloads,
+status and phase the same as ``decode_reply`` on the same windows at several Eb/N0; the fast
+path actually taking the confident windows; the reply block giving the same reads both ways."""
+
+import argparse
+
+import numpy as np
+import pytest
+
+from dsp.gen2 import batch
+from dsp.gen2.reply import LinkParams, _sample_level_fit, decode_reply, noise_stats, t1_search_range_s
+from dsp.gen2.viterbi import viterbi_decode, viterbi_decode_batch
+from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, reply_window, simulate_inventory
+from flowgraphs import gen2_reader
+from sdr_reader.runtime import Chunk, Source
+from sdr_reader.timebase import TimeAnchor
+
+RATE = 2e6
+
+
+@pytest.mark.parametrize("enc", ["FM0", "M2", "M4"])
+@pytest.mark.parametrize("rows", [2, 37])
+def test_batch_viterbi_is_the_scalar_viterbi_on_every_row(enc, rows):
+    rng = np.random.default_rng(rows)
+    for last in (True, False):
+        a, b = rng.normal(size=(rows, 60)), rng.normal(size=(rows, 60))
+        bits, levels = viterbi_decode_batch(a, b, enc, last_bit_one=last)
+        for w in range(rows):
+            b1, l1, _ = viterbi_decode(a[w], b[w], enc, last_bit_one=last)
+            assert np.array_equal(bits[w], b1) and np.array_equal(levels[w], l1)
+
+
+def test_batch_noise_stats_are_identical():
+    rng = np.random.default_rng(0)
+    gaps = [(rng.normal(size=n) + 1j * rng.normal(size=n)).astype(np.complex64) for n in (331, 331, 330, 400, 10)]
+    ells = [25.0, 25.3, 24.9, 26.1, 25.0]
+    for g, e, st in zip(gaps, ells, batch.noise_stats_batch(gaps, ells)):
+        ref = noise_stats(g, e)
+        if np.isnan(ref.var):
+            assert np.isnan(st.var)
+        else:
+            assert (st.var, st.block_var, st.block_len, st.n) == (ref.var, ref.block_var, ref.block_len, ref.n)
+
+
+def _windows(enc, kind, ebn0, n, seed, trext=False, noise_every=5):
+    """n reply windows (every ``noise_every``-th noise only), random EPC/RN16, phase, BLF error
+    up to +-4 % and T1; returns (windows, noise refs, truth payload hex or None)."""
+    rng = np.random.default_rng(seed)
+    link = LinkParams(enc, trext, 40e3)
+    t_lo, _ = t1_search_range_s(link)
+    xs, refs, want = [], [], []
+    for i in range(n):
+        if kind == "epc":
+            epc = "%024X" % int(rng.integers(0, 2 ** 62))
+            bits = TagModel(epc=epc).epc_reply_bits()
+        else:
+            bits = rng.integers(0, 2, 16)
+            epc = format(int("".join(map(str, bits)), 2), "04X")
+        noise_only = i % noise_every == noise_every - 1
+        x, _ = reply_window(RATE, enc, bits, 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi)), ebn0,
+                            40e3 * (1 + rng.uniform(-0.04, 0.04)), rng.uniform(240e-6, 280e-6), rng,
+                            trext=trext, dc=0.002 + 0.001j, noise_only=noise_only)
+        xs.append(x)
+        refs.append(noise_stats(x[:int(t_lo * RATE) - 1], RATE / (2 * 40e3)))
+        want.append(None if noise_only else epc)
+    return link, xs, refs, want
+
+
+@pytest.mark.parametrize("enc,kind,ebn0,n", [("FM0", "epc", 7.0, 30), ("FM0", "epc", 10.0, 30),
+                                             ("FM0", "epc", 14.0, 20), ("FM0", "rn16", 12.0, 30),
+                                             ("M4", "epc", 12.0, 6)])
+def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
+    link, xs, refs, want = _windows(enc, kind, ebn0, n, seed=int(ebn0 * 10) + n)
+    t_lo, t_hi = t1_search_range_s(link)
+    ref = [decode_reply(x, RATE, link, kind=kind, search_s=(t_lo, t_hi), noise_ref=nr) for x, nr in zip(xs, refs)]
+    fast = batch.decode_replies(xs, RATE, link, kind, refs, search_s=(t_lo, t_hi), fallback=False)
+    full = batch.decode_replies(xs, RATE, [link] * n, kind, refs, search_s=[(t_lo, t_hi)] * n)
+    n_fast = 0
+    ell = RATE / (2 * 40e3)
+    for r, f, g, w in zip(ref, fast, full, want):
+        assert (g.status, g.valid, g.epc, g.rn16, g.crc_ok, g.collided) == \
+            (r.status, r.valid, r.epc, r.rn16, r.crc_ok, r.collided)
+        if f is None:
+            continue
+        if f.status == "no_reply":
+            # same grid, statistic and threshold as decode_reply's search
+            assert r.status == "no_reply" and f.detect_stat == pytest.approx(r.detect_stat, rel=1e-9)
+            assert f.detect_threshold == pytest.approx(r.detect_threshold, rel=1e-12)
+            continue
+        n_fast += 1
+        assert f.valid and (f.epc or f.rn16) == w       # only confident, correct frames are kept
+        assert abs(np.angle(f.h * np.conj(r.h))) < 0.05
+        assert abs(20 * np.log10(abs(f.h) / abs(r.h))) < 0.1
+        assert abs(f.blf_hz / r.blf_hz - 1) < 2e-3 and abs(f.start - r.start) < 0.1 * ell
+        assert f.eye == pytest.approx(r.eye, rel=0.05)
+    n_reply = sum(w is not None for w in want)
+    n_valid = sum(r.valid for r in ref)
+    if ebn0 >= 14:       # at high SNR the fast path takes (nearly) every reply
+        assert n_fast >= n_valid - 1 and n_valid >= n_reply - 1
+    else:
+        assert n_fast >= (0.75 if ebn0 >= 10 else 0.5) * n_valid
+
+
+def test_batch_fine_fit_is_the_per_window_fit():
+    link, xs, refs, _ = _windows("FM0", "epc", 12.0, 12, seed=9, noise_every=100)
+    cap = {}
+    orig = batch._finish
+
+    def spy(res, g, xs_, *a):
+        cap["g"] = g
+        return orig(res, g, xs_, *a)
+
+    batch._finish = spy
+    try:
+        batch.decode_replies(xs, RATE, link, "epc", refs, fallback=False)
+    finally:
+        batch._finish = orig
+    g = cap["g"]
+    h, d, rv, ok = batch.batch_fine_fit(xs, RATE, g)
+    chips = g.chips_all()
+
+    class View:
+        def __init__(self, j):
+            self.start, self.blf, self.c = g.start[j], g.blf[j], chips[j]
+
+        def ell(self):
+            return RATE / (2 * self.blf)
+
+        def chips_all(self):
+            return self.c
+
+        def end_pos(self, n):
+            return self.start + self.ell() * n
+
+    assert len(g.rows) >= 10
+    for j, w in enumerate(g.rows):
+        f = _sample_level_fit(xs[w], RATE, View(j))
+        assert ok[j]
+        assert abs(f.h - h[j]) <= 1e-9 * abs(f.h) and abs(f.d - d[j]) <= 1e-7 * abs(f.h)
+        assert rv[j] == pytest.approx(f.residual_var, rel=1e-7)
+
+
+class _ArraySource(Source):
+    def __init__(self, x, rate, chunk=65536):
+        self.x, self.rate, self.chunk = x, rate, chunk
+        self.center_freq = None
+
+    def chunks(self):
+        anchor = TimeAnchor(0, self.rate)
+        for i in range(0, len(self.x), self.chunk):
+            yield Chunk(self.x[i:i + self.chunk], i, anchor)
+
+
+def _reads(x, no_batch):
+    p = argparse.ArgumentParser()
+    gen2_reader.add_arguments(p)
+    args = p.parse_args(["--gen2-no-batch"] if no_batch else [])
+    out = []
+    gen2_reader.build(_ArraySource(x, RATE), args, out.append).run()
+    return [r for r in out if r.TYPE == "gen2"]
+
+
+def test_reply_block_batched_and_per_window_give_the_same_reads():
+    """Same valid reads (sample, payload, phase, RSSI, T1) both ways. The batched block decodes
+    on chunk arrival, when the next command has closed the window; the per-window block can
+    decode a window before the command decoder reports that next command (so the window runs
+    into it) and then reports "collided" reads where no tag replied: every batched read
+    has a true reply at its sample."""
+    cfg = Gen2SimConfig(q=1, ebn0_db=12)
+    tags = [TagModel(epc="E2801160600002040A1B2C3D", h=0.01 * np.exp(1j), blf_error=0.03),
+            TagModel(epc="300833B2DDD9014000000000", h=0.008 * np.exp(2j), blf_error=-0.02)]
+    x, truth = simulate_inventory(cfg, tags, 3, np.random.default_rng(8))
+    a, b = _reads(x, False), _reads(x, True)
+    va = [r for r in a if r.status == "ok"]
+    vb = [r for r in b if r.status == "ok"]
+    assert [(r.sample, r.kind, r.epc, r.rn16) for r in va] == [(r.sample, r.kind, r.epc, r.rn16) for r in vb]
+    for ra, rb in zip(va, vb):
+        assert abs(np.angle(np.exp(1j * (ra.phase_rad - rb.phase_rad)))) < 0.05
+        assert abs(ra.rssi_dbfs - rb.rssi_dbfs) < 0.2 and abs(ra.t1_s - rb.t1_s) < 0.5e-6
+    assert sum(1 for r in va if r.epc) == sum(1 for w in truth["replies"] if w["kind"] == "epc") == 2
+    true_samples = [w["sample"] for w in truth["replies"]]
+    assert all(min(abs(r.sample - s) for s in true_samples) <= 3 for r in a)
+    assert {(r.sample, r.status) for r in a} <= {(r.sample, r.status) for r in b}
+    assert any(r.status == "collided" for r in a)
