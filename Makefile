@@ -12,7 +12,11 @@ EXTRAS ?= test,sigmf,mavlink,plot
 
 # The oldest supported stack (Ubuntu 22.04 / the Odroid's distro packages): Python 3.9,
 # numpy 1.21, scipy 1.8. `make test-min` runs the suite on it when python3.9 exists.
-PYTHON_MIN ?= python3.9
+# First interpreter that really is 3.9 (a pyenv shim without that version selected is not).
+ifndef PYTHON_MIN
+PYTHON_MIN := $(shell for p in python3.9 /usr/bin/python3.9 $$HOME/.pyenv/versions/3.9*/bin/python3.9; do \
+                $$p -c 'import sys; assert sys.version_info[:2] == (3, 9)' >/dev/null 2>&1 && { echo $$p; break; }; done)
+endif
 VENV_MIN   ?= .venv-min
 
 .PHONY: demo test test-min bench setup clean
@@ -49,10 +53,10 @@ $(VENV_MIN)/.installed: pyproject.toml
 	touch $@
 
 test-min:
-	@if command -v $(PYTHON_MIN) >/dev/null 2>&1; then \
+	@if [ -n "$(PYTHON_MIN)" ]; then \
 	  $(MAKE) --no-print-directory $(VENV_MIN)/.installed && \
 	  $(VENV_MIN)/bin/python -m pytest -q -p no:cacheprovider tests; \
-	else echo "test-min: $(PYTHON_MIN) not found, skipped"; fi
+	else echo "test-min: no Python 3.9 interpreter found, skipped"; fi
 
 bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b --quick"; $(PY) $$b --quick || exit $$?; done
