@@ -61,6 +61,7 @@ class Estimate:
     n_candidates: int = 1
     runtime_s: float = 0.0
     notes: str = ""
+    gamma: Optional[complex] = None   # fitted floor reflection coefficient (ground methods)
 
 
 class Geometry:
@@ -412,3 +413,150 @@ def doa_pair(phases: np.ndarray, delta_x: float, wavelength: float, method: str 
         amp = (None, None) if amplitudes is None else (amplitudes[:, 0], amplitudes[:, 1])
         return doa.music_doa(doa.snapshots_from_phases(ph[:, 0], ph[:, 1], *amp), delta_x, wavelength)
     raise ValueError(f"unknown DoA method {method!r} (use elldoa, elldoa_ellipses, music)")
+
+
+# ------------------------------------------------------------------ ground-aware ML (ground.py)
+GROUND_METHODS = ("ground", "ground_shared")
+
+
+def _ground_param_map(geom: Geometry):
+    """(to_xyz, lower, upper) helpers for the ground fit: 2D (s, q), 3D (s, q, psi)."""
+    if geom.is_3d:
+        return (lambda v: geom.to_global(v[0], v[1], v[2])), 3
+    return (lambda v: geom.to_global(v[0], v[1], 0.0)), 2
+
+
+def _ground_bounds(geom: Geometry, q_window) -> Tuple[np.ndarray, np.ndarray]:
+    s_lo, s_hi = float(np.min(geom.s_rx)) - 3.0, float(np.max(geom.s_rx)) + 3.0
+    if geom.is_3d:
+        return (np.array([s_lo, q_window[0], -0.5 * math.pi]),
+                np.array([s_hi, q_window[1], 0.5 * math.pi]))
+    return np.array([s_lo, q_window[0]]), np.array([s_hi, q_window[1]])
+
+
+def _closed_form_starts(geom: Geometry, ph: np.ndarray, q_window, z_window) -> List[np.ndarray]:
+    """Position parameters of the three closed-form estimates (those with a solution)."""
+    starts = []
+    for m in METHODS_2D:
+        if m == "conic" and geom.tx_off_axis > 5e-3:
+            continue
+        e = locate(ph, geom, m, q_window=q_window, z_window=z_window, with_cov=False)
+        if np.all(np.isfinite(e.xyz)):
+            starts.append(np.array([e.s, e.q, e.psi]) if geom.is_3d else np.array([e.s, e.q]))
+    return starts
+
+
+def _ground_estimate(geom: Geometry, problem, starts, q_window, z_window, method: str, t0: float,
+                     gamma_note: str = "") -> Estimate:
+    from . import ground as gr
+    lo, hi = _ground_bounds(geom, q_window)
+    f = gr.fit(problem, starts, lo, hi)
+    if f is None or (z_window is not None and not (z_window[0] <= f.xyz[2] <= z_window[1])):
+        nan = np.full(3, np.nan)
+        return Estimate(nan, method, float("nan"), float("nan"), reliable=False, n_candidates=0,
+                        runtime_s=time.perf_counter() - t0, notes="ground fit: no solution inside the window")
+    pos, g = problem.split(f.params)
+    npos = len(pos)
+    cov = None
+    try:
+        cp = np.linalg.pinv(f.jac.T @ f.jac)[:npos, :npos]
+        to_xyz = problem.to_xyz
+        Jx = np.zeros((3, npos))
+        for j in range(npos):
+            d = np.zeros(npos)
+            d[j] = 1e-6
+            Jx[:, j] = (to_xyz(pos + d) - to_xyz(pos - d)) / 2e-6
+        cov = Jx @ cp @ Jx.T
+    except np.linalg.LinAlgError:
+        cov = None
+    chi2 = 2.0 * f.cost
+    note = f"Gamma {g.real:+.2f}{g.imag:+.2f}j{gamma_note}; chi2 {chi2:.1f} ({f.n_dof} dof)"
+    if f.n_distinct > 1:
+        note += f"; {f.n_distinct} distinct minima"
+    unphysical = abs(g) > problem.model.gamma_max * 1.0001
+    if unphysical:
+        note += "; |Gamma| beyond the bound (unphysical fit)"
+    reliable = bool(f.n_distinct == 1 and not unphysical and cov is not None and np.all(np.isfinite(cov)))
+    return Estimate(f.xyz, method, float(pos[0]), float(pos[1]), float(pos[2]) if geom.is_3d else 0.0,
+                    cov, ambiguous=f.n_distinct > 1, reliable=reliable, n_candidates=f.n_distinct,
+                    runtime_s=time.perf_counter() - t0, notes=note, gamma=g)
+
+
+def locate_ground(phases: np.ndarray, geom: Geometry, amplitudes: Optional[np.ndarray] = None,
+                  tone_xyz=None, model=None, gamma: Optional[complex] = None,
+                  q_window: Tuple[float, float] = (0.3, 3.0), z_window=None,
+                  extra_starts: Sequence[np.ndarray] = ()) -> Estimate:
+    """Ground-aware ML position of one tag (see :mod:`ground`): the floor plane is known,
+    its reflection coefficient Gamma is fitted (or given as ``gamma``, e.g. the shared value
+    from :func:`locate_ground_shared`) together with the position, on the calibrated "+"
+    phases (N, M) and, if given, the amplitudes (N, M, linear; they carry most of the
+    information about Gamma: with phases only and a free Gamma the 2D problem is
+    underdetermined). ``tone_xyz``: the calibration tone's position (its floor bounce is
+    then modelled instead of biasing the offsets). Starts: the three closed-form estimates
+    plus ``extra_starts`` (position parameters: 2D (s, q), 3D (s, q, psi))."""
+    from . import ground as gr
+    t0 = time.perf_counter()
+    ph = np.atleast_2d(np.asarray(phases, dtype=float))
+    if ph.shape[1] != geom.rx.shape[0]:
+        raise ValueError(f"locate_ground: phases have {ph.shape[1]} receivers, geometry {geom.rx.shape[0]}")
+    if not np.all(np.isfinite(ph)):
+        raise ValueError("locate_ground: phases contain NaN/Inf")
+    model = gr.GroundModel() if model is None else model
+    obs = gr.observations(ph, amplitudes)
+    to_xyz, _ = _ground_param_map(geom)
+    problem = gr.GroundProblem(geom.rx, geom.wavelength, obs, model, to_xyz, tone_xyz, gamma)
+    starts = _closed_form_starts(geom, ph, q_window, z_window) + [np.asarray(s, float) for s in extra_starts]
+    method = "ground" if gamma is None else "ground_shared"
+    return _ground_estimate(geom, problem, starts, q_window, z_window, method, t0)
+
+
+def locate_ground_shared(phases: Sequence[np.ndarray], geom: Geometry,
+                         amplitudes: Optional[Sequence[np.ndarray]] = None, tone_xyz=None, model=None,
+                         q_window: Tuple[float, float] = (0.3, 3.0), z_window=None,
+                         n_rounds: int = 2) -> Tuple[List[Estimate], complex]:
+    """Several tag positions seen over one floor: fit each with a free Gamma
+    (:func:`locate_ground`), take the robust common Gamma (:func:`ground.shared_gamma`, the
+    geometric median over positions), refit every position with that Gamma fixed
+    (starting from its free fit and the closed forms) and repeat ``n_rounds`` times with the
+    Gamma re-estimated from free fits started at the refined positions. Uses only the
+    measurements of these positions. Returns (estimates, Gamma). Runtime per estimate
+    includes its share of the shared stage."""
+    from . import ground as gr
+    t0 = time.perf_counter()
+    P = len(phases)
+    amps = [None] * P if amplitudes is None else list(amplitudes)
+    free = [locate_ground(phases[p], geom, amps[p], tone_xyz, model, None, q_window, z_window)
+            for p in range(P)]
+    G = gr.shared_gamma([e.gamma for e in free if e.gamma is not None])
+    est = free
+    for r in range(max(1, n_rounds)):
+        new = []
+        for p in range(P):
+            prev = est[p]
+            extra = []
+            if np.all(np.isfinite(prev.xyz)):
+                extra.append(np.array([prev.s, prev.q, prev.psi]) if geom.is_3d else np.array([prev.s, prev.q]))
+            new.append(locate_ground(phases[p], geom, amps[p], tone_xyz, model, G, q_window, z_window,
+                                     extra_starts=extra))
+        est = new
+        if r + 1 < n_rounds:
+            gam = []
+            for p in range(P):
+                e = est[p]
+                if not np.all(np.isfinite(e.xyz)):
+                    continue
+                obs = gr.observations(np.atleast_2d(phases[p]), amps[p])
+                to_xyz, _ = _ground_param_map(geom)
+                prob = gr.GroundProblem(geom.rx, geom.wavelength, obs,
+                                        gr.GroundModel() if model is None else model, to_xyz, tone_xyz)
+                lo, hi = _ground_bounds(geom, q_window)
+                st = np.array([e.s, e.q, e.psi]) if geom.is_3d else np.array([e.s, e.q])
+                f = gr.fit(prob, [st], lo, hi, extra_gamma_starts=(G,))
+                if f is not None:
+                    gam.append(f.gamma)
+            G = gr.shared_gamma(gam)
+    share = (time.perf_counter() - t0) / max(P, 1)
+    for e in est:
+        e.runtime_s = share
+        e.notes += f"; shared over {P} positions"
+    return est, G
