@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from dsp.gen2.reply import LinkParams, decode_reply  # noqa: E402
+from dsp.gen2.batch import decode_replies  # noqa: E402
+from dsp.gen2.reply import LinkParams, decode_reply, noise_stats, t1_search_range_s  # noqa: E402
 from drivers.simulator import channel as ch  # noqa: E402
 from drivers.simulator.gen2_capture import TagModel, reply_window  # noqa: E402
 
@@ -35,6 +36,22 @@ RATE = 2e6
 BLF = 40e3
 LINK = LinkParams("FM0", False, BLF)
 WIN = int(4.2e-3 * RATE)    # T1 + a 96-bit EPC reply + margin
+
+
+#: windows decoded together per batch
+BATCH = 25
+
+
+def decode_all(xs, link, kind, decoder="batch"):
+    """``decode_reply`` on every window (``decoder="single"``), or all windows together through
+    the batched fast path ``dsp.gen2.batch.decode_replies`` (default; the reply block's path),
+    each with ``decode_reply``'s default noise reference (the samples before the search range)."""
+    if decoder == "single":
+        return [decode_reply(x, RATE, link, kind=kind) for x in xs]
+    lo = t1_search_range_s(link)[0] * RATE
+    ell0 = RATE / (2.0 * link.blf_hz)
+    refs = [noise_stats(x[:max(int(lo) - 1, 0)], ell0) for x in xs]
+    return decode_replies(xs, RATE, link, kind, refs)
 
 
 def rand_epc(rng):
@@ -47,6 +64,9 @@ def main(argv=None):
     p.add_argument("--windows", type=int, default=None)
     p.add_argument("--collided-fraction", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=2)
+    p.add_argument("--decoder", choices=("batch", "single"), default="batch",
+                   help="batch: windows decoded together (dsp.gen2.batch, the reply block's path); "
+                        "single: decode_reply per window")
     a = p.parse_args(argv)
     n = a.windows or (10_000 if a.quick else 100_000)
     rng = np.random.default_rng(a.seed)
@@ -56,17 +76,37 @@ def main(argv=None):
                             "coll_crc", "coll_wrong_epc")}
     sigma = ch.noise_sigma(1e-4, RATE / BLF, 10.0)
     t0 = time.perf_counter()
+    batch = {"rn16": [], "epc": [], "coll": []}
+
+    def flush(key):
+        items = batch[key]
+        if not items:
+            return
+        rs = decode_all([it[0] for it in items], LINK, "epc" if key == "coll" else key, a.decoder)
+        for r, it in zip(rs, items):
+            if key != "coll":
+                stats["noise_detect"] += r.status != "no_reply"
+                stats["noise_stage2"] += r.status == "ok"
+                stats["noise_crc"] += bool(r.crc_ok)
+                stats["noise_wrong_epc"] += r.epc is not None
+                stats["noise_rn16_reported"] += r.rn16 is not None
+            else:
+                ea, eb = it[1]
+                stats["coll_detect"] += r.status != "no_reply"
+                stats["coll_valid"] += r.valid
+                stats["coll_flagged"] += r.collided
+                stats["coll_crc"] += bool(r.crc_ok)
+                stats["coll_wrong_epc"] += bool(r.epc is not None and r.epc not in (ea, eb))
+        items.clear()
+
     for i in range(n):
         if i < n - n_coll:
             stats["noise"] += 1
             x = ch.awgn(WIN, sigma, rng)
             kind = "rn16" if i % 2 else "epc"
-            r = decode_reply(x, RATE, LINK, kind=kind)
-            stats["noise_detect"] += r.status != "no_reply"
-            stats["noise_stage2"] += r.status == "ok"
-            stats["noise_crc"] += bool(r.crc_ok)
-            stats["noise_wrong_epc"] += r.epc is not None
-            stats["noise_rn16_reported"] += r.rn16 is not None
+            batch[kind].append((x, None))
+            if len(batch[kind]) >= BATCH:
+                flush(kind)
         else:
             stats["coll"] += 1
             ea, eb = rand_epc(rng), rand_epc(rng)
@@ -79,16 +119,15 @@ def main(argv=None):
                                  BLF * (1 + rng.uniform(-0.04, 0.04)), t1, rng, n_samples=WIN)
             xb, _ = reply_window(RATE, "FM0", TagModel(epc=eb).epc_reply_bits(), hb, 200.0,
                                  BLF * (1 + rng.uniform(-0.04, 0.04)), t1 + dt, rng, n_samples=WIN)
-            r = decode_reply(xa + xb, RATE, LINK, kind="epc")
-            stats["coll_detect"] += r.status != "no_reply"
-            stats["coll_valid"] += r.valid
-            stats["coll_flagged"] += r.collided
-            stats["coll_crc"] += bool(r.crc_ok)
-            stats["coll_wrong_epc"] += bool(r.epc is not None and r.epc not in (ea, eb))
+            batch["coll"].append((xa + xb, (ea, eb)))
+            if len(batch["coll"]) >= BATCH:
+                flush("coll")
         if (i + 1) % max(n // 10, 1) == 0:
             print(f"  {i + 1}/{n} windows, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    for key in batch:
+        flush(key)
     s = stats
-    print(f"\nGen2 false reads: {n} windows, FM0, 2 MS/s, BLF 40 kHz, search +-22 % BLF, pfa 1e-3")
+    print(f"\nGen2 false reads: {n} windows, FM0, 2 MS/s, BLF 40 kHz, search +-22 % BLF, pfa 1e-3, decoder {a.decoder}")
     print(f"{'windows':<34}{'count':>10}{'detected':>10}{'stage 2':>9}{'CRC ok':>8}{'valid':>7}{'flagged':>8}{'WRONG EPC':>10}")
     print(f"{'noise only (RN16/EPC asked)':<34}{s['noise']:>10}{s['noise_detect']:>10}{s['noise_stage2']:>9}"
           f"{s['noise_crc']:>8}{s['noise_rn16_reported'] + s['noise_wrong_epc']:>7}{'-':>8}{s['noise_wrong_epc']:>10}")

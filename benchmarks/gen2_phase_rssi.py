@@ -22,11 +22,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from dsp.gen2 import tag_encoding as te  # noqa: E402
-from dsp.gen2.reply import LinkParams, decode_reply  # noqa: E402
+from dsp.gen2.batch import decode_replies  # noqa: E402
+from dsp.gen2.reply import LinkParams, decode_reply, noise_stats, t1_search_range_s  # noqa: E402
 from drivers.simulator.gen2_capture import TagModel, reply_window  # noqa: E402
 
 RATE = 2e6
 BLF = 40e3
+
+
+def decode_all(xs, link, kind, decoder="batch"):
+    """``decode_reply`` on every window (``decoder="single"``), or all windows together through
+    the batched fast path ``dsp.gen2.batch.decode_replies`` (default; the reply block's path),
+    each with ``decode_reply``'s default noise reference (the samples before the search range)."""
+    if decoder == "single":
+        return [decode_reply(x, RATE, link, kind=kind) for x in xs]
+    lo = t1_search_range_s(link)[0] * RATE
+    ell0 = RATE / (2.0 * link.blf_hz)
+    refs = [noise_stats(x[:max(int(lo) - 1, 0)], ell0) for x in xs]
+    return decode_replies(xs, RATE, link, kind, refs)
 
 
 def main(argv=None):
@@ -36,16 +49,20 @@ def main(argv=None):
     p.add_argument("--ebn0", default="8,10,14,20")
     p.add_argument("--encodings", default="FM0,M4")
     p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--decoder", choices=("batch", "single"), default="batch",
+                   help="batch: windows decoded together (dsp.gen2.batch, the reply block's path); "
+                        "single: decode_reply per window")
     a = p.parse_args(argv)
     n = a.trials or (50 if a.quick else 200)
     rng = np.random.default_rng(a.seed)
-    print(f"Gen2 phase / RSSI accuracy, {n} trials per point, 2 MS/s, BLF 40 kHz +-4 %")
+    print(f"Gen2 phase / RSSI accuracy, {n} trials per point, 2 MS/s, BLF 40 kHz +-4 %, decoder {a.decoder}")
     print(f"{'enc':<4}{'frame':>6}{'Eb/N0':>6}{'reads':>6}{'phase std':>10}{'CRB std':>9}{'ratio':>7}"
           f"{'RSSI bias dB':>13}{'RSSI std dB':>12}{'SNR est err dB':>15}")
     for enc in a.encodings.split(","):
         for kind in ("rn16", "epc"):
             for e in [float(v) for v in a.ebn0.split(",")]:
                 errs, drs, dsnr, crbs = [], [], [], []
+                xs, cases = [], []
                 for _ in range(n):
                     if kind == "epc":
                         epc = "".join(format(int(v), "04X") for v in rng.integers(0, 1 << 16, 6))
@@ -56,7 +73,12 @@ def main(argv=None):
                     h = 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi))
                     x, truth = reply_window(RATE, enc, bits, h, e, blf, 250e-6 * (1 + rng.uniform(-0.1, 0.1)),
                                             rng, dc=0.5 * h)
-                    r = decode_reply(x, RATE, LinkParams(enc, False, BLF), kind=kind)
+                    xs.append(x)
+                    cases.append((h, truth))
+                rs = []
+                for k in range(0, n, 25):
+                    rs += decode_all(xs[k:k + 25], LinkParams(enc, False, BLF), kind, a.decoder)
+                for r, (h, truth) in zip(rs, cases):
                     if not r.valid:
                         continue
                     errs.append(np.angle(r.h / h))

@@ -24,12 +24,29 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dsp.gen2 import tag_encoding as te                      # noqa: E402
-from dsp.gen2.reply import LinkParams, Primitive, decode_reply  # noqa: E402
+from dsp.gen2.batch import decode_replies  # noqa: E402
+from dsp.gen2.reply import LinkParams, Primitive, decode_reply, noise_stats, t1_search_range_s  # noqa: E402
 from dsp.gen2.viterbi import sbs_decode, viterbi_decode       # noqa: E402
 from drivers.simulator.gen2_capture import TagModel, reply_window  # noqa: E402
 
 RATE = 2e6
 BLF = 40e3
+
+
+def decode_all(xs, link, kind, decoder="batch"):
+    """``decode_reply`` on every window (``decoder="single"``), or all windows together through
+    the batched fast path ``dsp.gen2.batch.decode_replies`` (default; the reply block's path),
+    each with ``decode_reply``'s default noise reference (the samples before the search range)."""
+    if decoder == "single":
+        return [decode_reply(x, RATE, link, kind=kind) for x in xs]
+    lo = t1_search_range_s(link)[0] * RATE
+    ell0 = RATE / (2.0 * link.blf_hz)
+    refs = [noise_stats(x[:max(int(lo) - 1, 0)], ell0) for x in xs]
+    return decode_replies(xs, RATE, link, kind, refs)
+
+
+#: windows decoded together per batch (about one 65536-sample chunk of replies)
+BATCH = 25
 
 
 def genie(x, enc, bits, start, blf, h, dc):
@@ -45,9 +62,10 @@ def genie(x, enc, bits, start, blf, h, dc):
     return bool(np.array_equal(b[:-1], bits)), bool(np.array_equal(s[:-1], bits))
 
 
-def run_point(enc, ebn0, n, rng):
+def run_point(enc, ebn0, n, rng, decoder="batch"):
     ok = gv = gs = det = 0
     link = LinkParams(enc, False, BLF)
+    xs, cases = [], []
     for _ in range(n):
         epc = "".join(format(int(v), "04X") for v in rng.integers(0, 1 << 16, 6))
         bits = TagModel(epc=epc).epc_reply_bits()
@@ -55,12 +73,16 @@ def run_point(enc, ebn0, n, rng):
         t1 = 250e-6 * (1 + rng.uniform(-0.1, 0.1))
         h = 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi))
         x, truth = reply_window(RATE, enc, bits, h, ebn0, blf, t1, rng, dc=0.5 * h)
-        r = decode_reply(x, RATE, link, kind="epc")
-        det += r.status in ("ok", "truncated", "rejected")
-        ok += bool(r.valid and r.epc == epc)
-        a, b = genie(x, enc, bits, truth["reply_start"], blf, h, 0.5 * h)
-        gv += a
-        gs += b
+        xs.append(x)
+        cases.append((epc, bits, truth, blf, h))
+    for k in range(0, n, BATCH):
+        for r, x, (epc, bits, truth, blf, h) in zip(decode_all(xs[k:k + BATCH], link, "epc", decoder),
+                                                    xs[k:k + BATCH], cases[k:k + BATCH]):
+            det += r.status in ("ok", "truncated", "rejected")
+            ok += bool(r.valid and r.epc == epc)
+            a, b = genie(x, enc, bits, truth["reply_start"], blf, h, 0.5 * h)
+            gv += a
+            gs += b
     return ok / n, gv / n, gs / n, det / n
 
 
@@ -71,15 +93,18 @@ def main(argv=None):
     p.add_argument("--encodings", default="FM0,M4")
     p.add_argument("--ebn0", default="4,6,8,10,12,14")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--decoder", choices=("batch", "single"), default="batch",
+                   help="batch: windows decoded together (dsp.gen2.batch, the reply block's path); "
+                        "single: decode_reply per window")
     a = p.parse_args(argv)
     n = a.trials or (40 if a.quick else 200)
     rng = np.random.default_rng(a.seed)
     for enc in a.encodings.split(","):
-        print(f"\n{enc}, 2 MS/s, BLF 40 kHz +-4 %, PC+EPC96+CRC16, {n} trials per point")
+        print(f"\n{enc}, 2 MS/s, BLF 40 kHz +-4 %, PC+EPC96+CRC16, {n} trials per point, decoder {a.decoder}")
         print(f"{'Eb/N0 dB':>9} {'ours':>7} {'genie Viterbi':>14} {'genie symbol':>13} {'detected':>9} {'s/trial':>8}")
         for e in [float(v) for v in a.ebn0.split(",")]:
             t = time.perf_counter()
-            ok, gv, gs, det = run_point(enc, e, n, rng)
+            ok, gv, gs, det = run_point(enc, e, n, rng, a.decoder)
             dt = (time.perf_counter() - t) / n
             print(f"{e:>9.1f} {100 * ok:>6.1f}% {100 * gv:>13.1f}% {100 * gs:>12.1f}% {100 * det:>8.1f}% {dt:>8.3f}")
             sys.stdout.flush()

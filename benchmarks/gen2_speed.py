@@ -20,6 +20,9 @@ speed figures are noisy.
 
     python benchmarks/gen2_speed.py            # 1.0 s captures
     python benchmarks/gen2_speed.py --quick    # 0.25 s
+    python benchmarks/gen2_speed.py --compare  # also the per-window decoder ("1by1" rows)
+
+The reply decoder is the batched path (``dsp.gen2.batch``) unless the row says "1by1".
 """
 
 import argparse
@@ -73,6 +76,7 @@ class _Args:
     gen2_link = None
     gen2_bits = False
     gen2_carrier_min = None
+    gen2_no_batch = False
 
 
 class _StageTimer:
@@ -104,11 +108,14 @@ class _StageTimer:
         return g
 
 
-def run_full(meta, timer=None):
-    """CPU seconds of the whole run and its records; ``timer`` gets the per-stage split."""
+def run_full(meta, timer=None, no_batch=False):
+    """CPU seconds of the whole run and its records; ``timer`` gets the per-stage split;
+    ``no_batch``: every reply window through ``decode_reply`` (``--gen2-no-batch``)."""
     recs = []
     src = open_capture(meta)
-    fg = gen2_reader.build(src, _Args(), recs.append)
+    args = _Args()
+    args.gen2_no_batch = no_batch
+    fg = gen2_reader.build(src, args, recs.append)
     if timer is not None:
         names = {"Gen2CommandBlock": "commands", "Gen2ReplyBlock": "replies", "CarrierMonitor": "monitor"}
         for b in fg.blocks:
@@ -137,6 +144,8 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true")
     p.add_argument("--seconds", type=float, default=None)
     p.add_argument("--cases", default="1tag,4tags")
+    p.add_argument("--compare", action="store_true",
+                   help="also run each capture with the per-window reply decoder (--gen2-no-batch)")
     p.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child_rss:
@@ -151,18 +160,20 @@ def main(argv=None):
         for case in cases:
             base = os.path.join(d, case)
             dur, truth = make(base, secs, case)
-            timer = _StageTimer()
-            cpu, recs = run_full(base + ".sigmf-meta", timer)
-            tt = timer.totals
-            read = max(cpu - sum(tt.values()), 0.0)
-            n_win = sum(1 for c in truth["commands"] if c["name"] in ("Query", "QueryRep", "ACK"))
-            n_epc_truth = sum(1 for r in truth["replies"] if r["kind"] == "epc")
-            n_epc = sum(1 for r in recs if getattr(r, "TYPE", "") == "gen2" and r.epc)
-            per = 1e3 * tt.get("replies", 0.0) / max(n_win, 1)
-            print(f"{CASES[case]:<16}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
-                  f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt.get('replies', 0):>7.3f}"
-                  f"{tt.get('monitor', 0):>8.3f}{per:>10.2f}")
-            sys.stdout.flush()
+            for no_batch in ((False, True) if a.compare else (False,)):
+                timer = _StageTimer()
+                cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch)
+                tt = timer.totals
+                read = max(cpu - sum(tt.values()), 0.0)
+                n_win = sum(1 for c in truth["commands"] if c["name"] in ("Query", "QueryRep", "ACK"))
+                n_epc_truth = sum(1 for r in truth["replies"] if r["kind"] == "epc")
+                n_epc = sum(1 for r in recs if getattr(r, "TYPE", "") == "gen2" and r.epc)
+                per = 1e3 * tt.get("replies", 0.0) / max(n_win, 1)
+                name = CASES[case] + (" 1by1" if no_batch else "")
+                print(f"{name:<16}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
+                      f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt.get('replies', 0):>7.3f}"
+                      f"{tt.get('monitor', 0):>8.3f}{per:>10.2f}")
+                sys.stdout.flush()
         print("\npeak RSS of a fresh process (1 tag capture):")
         for s in (secs / 2, secs * 2):
             base = os.path.join(d, f"mem{s}")
