@@ -836,27 +836,26 @@ class PieDecoder:
         """
         tf, tr, lo_v, hi_v = P[:, _TF], P[:, _TR], P[:, _LOW], P[:, _HIGH]
         nf = ci.size
-        nsym = np.diff(offs)
+        nsym = offs[1:] - offs[:-1]
         seg = offs[:-1]
+        fid = np.repeat(np.arange(nf), nsym)          # frame of each symbol
         rtcal = 0.5 * ((tf[ci + 2] - tf[ci + 1]) + (tr[ci + 2] - tr[ci + 1]))
         tari_head = tr[ci + 1] - tr[ci]
         sym = 0.5 * ((tf[kk] - tf[pp]) + (tr[kk] - tr[pp]))
-        pivot = np.repeat(0.5 * rtcal, nsym)
+        pivot = (0.5 * rtcal)[fid]
         one = sym > pivot
-        zero = ~one
-        nz = np.add.reduceat(zero.astype(np.int64), seg)
-        n1 = nsym - nz
-        sz = np.add.reduceat(np.where(zero, sym, 0.0), seg)
+        n1 = np.add.reduceat(one.astype(np.int64), seg)
+        nz = nsym - n1
         s1 = np.add.reduceat(np.where(one, sym, 0.0), seg)
+        sz = np.add.reduceat(np.where(one, 0.0, sym), seg)
         tari = np.where(nz > 0, sz / np.maximum(nz, 1), tari_head)
-        zmin = np.minimum.reduceat(np.where(zero, sym, np.inf), seg)
-        zmax = np.maximum.reduceat(np.where(zero, sym, -np.inf), seg)
-        omin = np.minimum.reduceat(np.where(one, sym, np.inf), seg)
-        omax = np.maximum.reduceat(np.where(one, sym, -np.inf), seg)
         valid = (2.2 * tari <= rtcal) & (rtcal <= 3.3 * tari)
         if self.check_absolute:
             valid &= (self.tari_lo <= tari) & (tari <= self.tari_hi)
-        valid &= (zmin >= 0.7 * tari) & (zmax <= 1.35 * tari) & (omin >= 1.2 * tari) & (omax <= 2.5 * tari)
+        # data-0 symbols within 0.7-1.35 Tari, data-1 within 1.2-2.5 Tari
+        tr_s = tari[fid]
+        bad = (sym < np.where(one, 1.2, 0.7) * tr_s) | (sym > np.where(one, 2.5, 1.35) * tr_s)
+        valid &= ~np.logical_or.reduceat(bad, seg)
         mean1 = s1 / np.maximum(n1, 1)
         valid &= (n1 == 0) | (np.abs(mean1 - (rtcal - tari)) <= self.DATA1_TOL * tari)
         # pulse widths, low and high levels over each frame's rows: data-0, RTcal, [TRcal], symbols
@@ -890,30 +889,29 @@ class PieDecoder:
 
         high = level(hi_v)
         low = level(lo_v)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.where(high > 0, np.clip(1.0 - low / high, 0.0, 1.0), np.nan)
+        ratio = np.full(nf, np.nan)
+        np.divide(low, high, out=ratio, where=high > 0)
+        depth = np.clip(1.0 - ratio, 0.0, 1.0)                      # NaN stays NaN
         trcal = np.where(has_tr, 0.5 * ((tf[trs] - tf[ci + 2]) + (tr[trs] - tr[ci + 2])), np.nan)
-        spread = rtcal - 2.0 * tari
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dist = np.abs(sym - pivot) / np.repeat(np.where(spread > 0, spread, np.nan), nsym)
-        margin = np.minimum.reduceat(np.where(dist == dist, dist, 0.0), seg)
+        spread = (rtcal - 2.0 * tari)[fid]
+        dist = np.zeros(sym.size)
+        np.divide(np.abs(sym - pivot), spread, out=dist, where=spread > 0)
+        margin = np.minimum.reduceat(dist, seg)
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
-        return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "start": tf[ci].tolist(),
-                "end": tr[last].tolist(), "bits": chars, "offs": offs.tolist(), "sym": sym.tolist(),
-                "has_tr": has_tr.tolist(), "delimiter": delim.tolist(), "tari": tari.tolist(),
-                "rtcal": rtcal.tolist(), "trcal": trcal.tolist(), "pw": pw.tolist(), "high": high.tolist(),
-                "low": low.tolist(), "depth": depth.tolist(), "margin": margin.tolist()}
+        vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin]).tolist()
+        return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
+                "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals}
 
     @staticmethod
     def _command(m, r) -> "PieCommand":
         o0, o1 = m["offs"][r], m["offs"][r + 1]
+        v = m["vals"]
         c = object.__new__(PieCommand)
-        c.__dict__.update(start=m["start"][r], end=m["end"][r], bits=m["bits"][o0:o1], preamble=m["has_tr"][r],
-                          delimiter=m["delimiter"][r], tari=m["tari"][r], rtcal=m["rtcal"][r],
-                          trcal=m["trcal"][r] if m["has_tr"][r] else None, pw=m["pw"][r], high=m["high"][r],
-                          low=m["low"][r], depth=m["depth"][r], symbols=tuple(m["sym"][o0:o1]),
-                          margin=m["margin"][r])
+        c.__dict__.update(start=v[0][r], end=v[1][r], bits=m["bits"][o0:o1], preamble=m["has_tr"][r],
+                          delimiter=v[2][r], tari=v[3][r], rtcal=v[4][r], trcal=v[5][r] if m["has_tr"][r] else None,
+                          pw=v[6][r], high=v[7][r], low=v[8][r], depth=v[9][r], symbols=tuple(m["sym"][o0:o1]),
+                          margin=v[10][r])
         return c
 
 
