@@ -26,6 +26,8 @@ from sdr_reader.records import StreamHealth, WarningRecord
 from sdr_reader.runtime import Block, Chunk, Flowgraph, FunctionSink, Messages, Stream
 
 ENCODINGS = ("FM0", "M2", "M4", "M8")
+#: CarrierMonitor estimates each chunk's median carrier amplitude from every 8th sample
+MEDIAN_STRIDE = 8
 
 
 def add_arguments(group) -> None:
@@ -84,7 +86,8 @@ class CarrierMonitor(Block):
     * ``StreamHealth(event="clipping")`` for every chunk with samples whose I or Q reaches
       ``clip_level`` (full scale 1), with the count in ``detail``;
     * ``WarningRecord(code="no_carrier")`` once when the first ``settle_s`` of stream has no
-      carrier (median |x| below ``carrier_min``, default 1e-3 full scale), and
+      carrier (median |x| below ``carrier_min``, default 1e-3 full scale; the median of every
+      ``MEDIAN_STRIDE``-th sample for chunks of >= 32768 samples), and
       ``code="carrier_back"`` when it appears;
     * ``WarningRecord(code="carrier_dropout")`` for each run of the envelope below
       ``dropout_frac`` x the running carrier level that lasts longer than ``dropout_s``
@@ -122,7 +125,9 @@ class CarrierMonitor(Block):
             self.emit("out", StreamHealth(sample=chunk.start, time_s=chunk.time_s(), utc=chunk.anchor.utc_at(chunk.start),
                                           event="clipping", detail=f"{n_clip} I/Q values at full scale"))
         a = np.abs(x)
-        med = float(np.median(a))
+        # carrier level: median of every MEDIAN_STRIDE-th |x| (>= 4096 of a 65536-sample chunk;
+        # the full median's partition cost 0.7 ms per chunk, 3/4 of this block)
+        med = float(np.median(a[::MEDIAN_STRIDE] if len(a) >= 4096 * MEDIAN_STRIDE else a))
         on = med >= self.carrier_min
         if on != self._carrier:
             if not on:

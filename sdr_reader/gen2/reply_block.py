@@ -14,9 +14,15 @@ after the command's end) and subtracted; that gap, pooled with the gaps of the p
 windows, is the decoder's noise reference (thresholds, SNR, collision test): each gap's
 statistics (``dsp.gen2.reply.noise_stats``) are computed once and pooled by sample count.
 Every ``Gen2Read`` carries ``status`` ("ok", "partial", "collided", "crc_fail", "undecoded").
-The window is handed once to :func:`dsp.gen2.reply.decode_reply` (which integrates chips at
-the input rate through one cumulative sum, decimating by boxcar when more than 24 samples
-per chip are available), so only reply windows are touched, never the whole stream.
+Decoding is batched (``batch=True``, the default): windows are decoded when a chunk arrives,
+all those complete by then together, through :func:`dsp.gen2.batch.decode_replies` (stacked
+windows, one search / Viterbi / fit for all; windows it is not confident about go to
+:func:`dsp.gen2.reply.decode_reply`). Waiting for the chunk also means the next command
+has been reported, so a window always ends at the next command's start (decoding at each
+command message, ``batch=False``, can decode a window before a late-reported command closes it).
+The gap statistics of the batch are computed together and pooled in window order, so every
+window gets the noise reference it would get alone. Only reply windows are touched, never
+the whole stream.
 
 Held memory is one window plus 50 ms of history (bounded: about 14 ms at BLF 40 kHz FM0 for a 496-bit EPC).
 A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
@@ -28,8 +34,6 @@ and T1 measured on the part received; ``bits`` the whole data bits before the cu
 ``WarningRecord`` ``reply_cut_by_command``.
 """
 
-from dataclasses import replace
-from fractions import Fraction
 from typing import Dict, List, Optional
 
 import numpy as np
