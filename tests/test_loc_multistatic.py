@@ -74,6 +74,13 @@ def test_bench_rows_quick():
     doa_m = by[("multistatic_doa_h1.2_noise10deg_20reads", "music")]["mae_deg"]
     assert doa_e <= 4.0 and doa_e <= doa_m + 0.05
     assert by[("multistatic_3d_h1.2_noise1deg_20reads_noground", "equating")]["mae_m"] < 0.05
+    # ground-aware rows on the same ground-bounce scenes: targets met, closed forms not
+    for dim, target in (("2d", 0.09), ("3d", 0.069)):
+        sc = f"multistatic_{dim}_h1.2_noise1deg_20reads"
+        shared = by[(sc, "ground_shared")]["mae_m"]
+        assert shared <= target and shared < 0.5 * by[(sc, "equating")]["mae_m"]
+        assert by[(sc, "ground_shared")]["runtime_s"] < 1.0
+    assert (("multistatic_2d_h1.2_noise10deg_20reads", "ground") not in by)  # quick: 1-degree scenes only
 
 
 class _UI:

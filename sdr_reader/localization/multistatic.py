@@ -476,7 +476,10 @@ def _ground_estimate(geom: Geometry, problem, starts, q_window, z_window, method
     unphysical = abs(g) > problem.model.gamma_max * 1.0001
     if unphysical:
         note += "; |Gamma| beyond the bound (unphysical fit)"
-    reliable = bool(f.n_distinct == 1 and not unphysical and cov is not None and np.all(np.isfinite(cov)))
+    if f.n_dof <= 0:
+        note += "; exactly determined (free Gamma with 3 receivers): not checkable, prefer ground_shared"
+    reliable = bool(f.n_distinct == 1 and not unphysical and f.n_dof > 0
+                    and cov is not None and np.all(np.isfinite(cov)))
     return Estimate(f.xyz, method, float(pos[0]), float(pos[1]), float(pos[2]) if geom.is_3d else 0.0,
                     cov, ambiguous=f.n_distinct > 1, reliable=reliable, n_candidates=f.n_distinct,
                     runtime_s=time.perf_counter() - t0, notes=note, gamma=g)
@@ -513,20 +516,23 @@ def locate_ground(phases: np.ndarray, geom: Geometry, amplitudes: Optional[np.nd
 def locate_ground_shared(phases: Sequence[np.ndarray], geom: Geometry,
                          amplitudes: Optional[Sequence[np.ndarray]] = None, tone_xyz=None, model=None,
                          q_window: Tuple[float, float] = (0.3, 3.0), z_window=None,
-                         n_rounds: int = 2) -> Tuple[List[Estimate], complex]:
+                         n_rounds: int = 2, free: Optional[Sequence[Estimate]] = None
+                         ) -> Tuple[List[Estimate], complex]:
     """Several tag positions seen over one floor: fit each with a free Gamma
     (:func:`locate_ground`), take the robust common Gamma (:func:`ground.shared_gamma`, the
     geometric median over positions), refit every position with that Gamma fixed
     (starting from its free fit and the closed forms) and repeat ``n_rounds`` times with the
     Gamma re-estimated from free fits started at the refined positions. Uses only the
-    measurements of these positions. Returns (estimates, Gamma). Runtime per estimate
-    includes its share of the shared stage."""
+    measurements of these positions. ``free``: the free-Gamma estimates if already computed
+    (their runtime is then not counted). Returns (estimates, Gamma). Runtime per estimate
+    is the shared stage's time divided by the number of positions."""
     from . import ground as gr
     t0 = time.perf_counter()
     P = len(phases)
     amps = [None] * P if amplitudes is None else list(amplitudes)
-    free = [locate_ground(phases[p], geom, amps[p], tone_xyz, model, None, q_window, z_window)
-            for p in range(P)]
+    if free is None:
+        free = [locate_ground(phases[p], geom, amps[p], tone_xyz, model, None, q_window, z_window)
+                for p in range(P)]
     G = gr.shared_gamma([e.gamma for e in free if e.gamma is not None])
     est = free
     for r in range(max(1, n_rounds)):
