@@ -24,7 +24,7 @@ def collect(src, delay=0.0):
 
 
 def test_all_samples_in_order():
-    src = BufferedDeviceSource(SimulatedDevice(1e6, ramp(10_000), realtime=True), chunk_samples=1000, n_buffers=4)
+    src = BufferedDeviceSource(SimulatedDevice(1e6, ramp(10_000), realtime=True), chunk_samples=1000, n_buffers=16)
     chunks = collect(src)
     x = np.concatenate([c.data for c in chunks])
     assert np.array_equal(x.real, np.arange(10_000))
@@ -34,7 +34,7 @@ def test_all_samples_in_order():
 
 def test_hardware_overflow_counted_from_timestamps():
     dev = SimulatedDevice(1e6, ramp(10_000), overflow_at={3: 250}, realtime=True)
-    src = BufferedDeviceSource(dev, chunk_samples=1000, n_buffers=4)
+    src = BufferedDeviceSource(dev, chunk_samples=1000, n_buffers=16)  # a pool the reads cannot exhaust
     chunks = collect(src)
     c = chunks[3]
     assert c.lost_before == 250 and c.start == 3250
@@ -82,6 +82,6 @@ def test_device_timeouts_give_a_clear_error():
 
 def test_stop_ends_an_endless_device():
     dev = SimulatedDevice(1e6, gen=lambda s, n: np.zeros(n, np.complex64), realtime=True)
-    src = BufferedDeviceSource(dev, chunk_samples=1000, max_samples=25_500)
+    src = BufferedDeviceSource(dev, chunk_samples=1000, n_buffers=32, max_samples=25_500)
     chunks = collect(src)
     assert chunks[-1].end == 25_500
