@@ -27,6 +27,7 @@ from sdr_reader.runtime import Flowgraph
 from sdr_reader.sensors.analog_block import GEOMETRIES, NYQUIST_USE, AnalogSensorBlock
 from sdr_reader.sensors.analog_profile import check_rate, load_analog_profile
 from sdr_reader.sensors.deployment import load_deployment
+from sdr_reader.sensors.summary import SensorSummary
 
 
 def add_arguments(group) -> None:
@@ -87,21 +88,17 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     return Flowgraph.records_from(source, make_block(float(source.rate), args), on_record)
 
 
-class Summary:
+class Summary(SensorSummary):
     """Per-tag summary of a run: windows, detections, robust aggregates, warnings."""
 
+    PROTOCOL = "analog"
+
     def __init__(self):
+        super().__init__()
         self._tags: Dict[str, Dict[str, List[float]]] = {}
         self._units: Dict[str, str] = {}
-        self._warnings: Dict[str, int] = {}
 
-    def add(self, record) -> None:
-        t = getattr(record, "TYPE", "")
-        if t == "warning":
-            self._warnings[record.code] = self._warnings.get(record.code, 0) + 1
-            return
-        if t != "sensor" or getattr(record, "protocol", "") != "analog":
-            return
+    def add_read(self, record) -> None:
         d = self._tags.setdefault(record.tag_id, {"n": [], "f": [], "c": [], "v": [], "snr": [], "cfo": []})
         d["n"].append(1)
         if record.field("detected"):
@@ -133,6 +130,5 @@ class Summary:
                 lines.append(f"{tag:<14}{n:>8}{0:>7}{'-':>14}{'':>8}{'-':>10}{'-':>12} {self._units.get(tag, ''):<8}")
         if not self._tags:
             lines.append("(no analog sensor windows)")
-        for code, n in self._warnings.items():
-            lines.append(f"warning {code}: {n}")
+        lines.extend(self.warning_lines())
         return "\n".join(lines)

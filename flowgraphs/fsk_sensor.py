@@ -20,6 +20,7 @@ import numpy as np
 from sdr_reader.errors import InputError
 from sdr_reader.runtime import Flowgraph
 from sdr_reader.sensors.deployment import load_deployment
+from sdr_reader.sensors.summary import SensorSummary
 
 GEOMETRIES = ("auto", "monostatic", "bistatic")  # as sdr_reader.sensors.fsk_block.GEOMETRIES
 
@@ -60,22 +61,18 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     return Flowgraph.records_from(source, make_block(args), on_record)
 
 
-class Summary:
+class Summary(SensorSummary):
     """Per-tag summary: packets, CRC-good reads, last value, median SNR/RSSI, clock, CFO."""
 
+    PROTOCOL = "fsk"
+
     def __init__(self):
+        super().__init__()
         self._tags: Dict[str, Dict[str, list]] = {}
         self._bad = 0
         self._collided = 0
-        self._warnings: Dict[str, int] = {}
 
-    def add(self, record) -> None:
-        t = getattr(record, "TYPE", "")
-        if t == "warning":
-            self._warnings[record.code] = self._warnings.get(record.code, 0) + 1
-            return
-        if t != "sensor" or getattr(record, "protocol", "") != "fsk":
-            return
+    def add_read(self, record) -> None:
         if record.collided:
             self._collided += 1
             return
@@ -112,6 +109,5 @@ class Summary:
         if not self._tags:
             lines.append("(no CRC-good FSK reads)")
         lines.append(f"packets with a bad CRC: {self._bad}; collided: {self._collided}")
-        for code, n in self._warnings.items():
-            lines.append(f"warning {code}: {n}")
+        lines.extend(self.warning_lines())
         return "\n".join(lines)

@@ -123,7 +123,6 @@ def run(args, ui) -> int:
         summary.add(rec)
         counts[rec.TYPE] = counts.get(rec.TYPE, 0) + 1
 
-    t0 = time.monotonic()
     processed = [0]
     bar = ui.progress(getattr(source, "n_samples", None), "S")
 
@@ -133,6 +132,7 @@ def run(args, ui) -> int:
 
     try:
         fg = proto.build(source, args, on_record)
+        t0 = time.monotonic()  # speed counts processing, not the receiver's start-up imports
         with _Stop() as stop:
             fg.run(progress=progress, should_stop=stop, on_health=on_record)
     except InputError:
