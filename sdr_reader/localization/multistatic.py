@@ -30,6 +30,14 @@ The three 2D methods of seed section 4.4.2:
 * ``equating`` — equating the phase equations pairwise (eq. 4.9 for i = 1, 2, 3) removes
   d_CT; with the foci collinear the two resulting hyperbolas intersect in closed form
   (a 2 x 2 linear system in (s, d_1)).
+
+Ground-aware refinement (:mod:`ground`): the floor (z = 0) is a known plane, so its image
+paths are known functions of the tag position; :func:`locate_ground` fits position + the
+floor's complex Gamma on the phase differences and RSSI amplitude ratios from the
+closed-form starts (with a free Gamma and three receivers the problem is exactly
+determined and flagged unreliable); :func:`locate_ground_shared` estimates one Gamma for
+the floor from all positions of a session and refits each with it (the method that meets
+the 2D/3D targets on ground-bounce scenes; it needs amplitudes).
 """
 
 import math
