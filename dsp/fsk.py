@@ -679,6 +679,7 @@ class FskReceiver:
     collision_peak = 0.6        # a second header this strong (relative) inside a packet marks a collision
     relative_peak = 0.0         # candidates below this fraction of a stronger peak within a packet are dropped
     self_margin = 0.15          # a peak inside a packet is its own bits' partial match unless it exceeds that by this
+    self_sqrt = 2.2             # ... or by this times sqrt(its detection sigma) (see _self_limit)
 
     carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
     detect_block_bits = 384     # detection runs on batches of at least this many bit periods
@@ -745,6 +746,7 @@ class FskReceiver:
         for t in self.tags:
             t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
         self.n_out = 0  # channel samples produced so far
+        self._ramps: Dict[tuple, np.ndarray] = {}
 
     # -- helpers
     def sample_of(self, chan_index: float) -> int:
@@ -815,6 +817,34 @@ class FskReceiver:
         nhyp = max(1, int(math.ceil(2 * tol * nh / 0.3)) + 1)
         return np.linspace(-tol, tol, nhyp) if nhyp > 1 else np.array([0.0])
 
+    detect_subhyps = 2          # detector eps grid: this many sub-hypotheses per :meth:`_hyps` step
+
+    @classmethod
+    def _det_hyps(cls, cfg: FskConfig, nh: int) -> np.ndarray:
+        """The detector's clock-error grid: :meth:`_hyps` refined ``detect_subhyps`` times,
+        so the largest line's residual offset over one bit is <= F_max step / (2 n) / bit_rate
+        cycles (~0.16 cycle for fsk-v1)."""
+        h = cls._hyps(cfg, nh)
+        n = cls.detect_subhyps
+        if len(h) < 2 or n <= 1:
+            return h
+        st = float(h[1] - h[0]) / n
+        return np.arange(-(len(h) - 1) * n // 2, (len(h) - 1) * n // 2 + 1) * st
+
+    def _det_ramp(self, off: np.ndarray, r: int, g: int) -> np.ndarray:
+        """exp(-j 2 pi off r m / fc) for block m < g (rows) and each offset (columns),
+        complex64, cached (the offsets are fixed per line: the bank moves all channels and
+        the carrier together)."""
+        key = (r, tuple(np.round(off, 6)))
+        c = self._ramps.get(key)
+        if c is None or len(c) < g:
+            n = max(g, 4096)
+            c = np.exp(-2j * np.pi * np.outer(np.arange(n) * r, off) / self.fc).astype(np.complex64)
+            if len(self._ramps) > 32:
+                self._ramps.clear()
+            self._ramps[key] = c
+        return c[:g]
+
     def _hyp_step(self, t: _TagState) -> float:
         h = self._hyps(t.cfg, len(t.fmt.header))
         return 1.5 * float(h[1] - h[0]) if len(h) > 1 else t.cfg.clock_tolerance   # a neighbour's lobe too
@@ -844,7 +874,7 @@ class FskReceiver:
         tk = res.chan_start + (np.arange(-1, len(s) + 1) + 0.5) * T
         sk = np.concatenate([[0.0], s, [0.0]])
         nb = self.fc / cfg.bit_rate
-        hyps = self._hyps(cfg, nh)
+        hyps = self._det_hyps(cfg, nh)
         off = (np.arange(nh)[None, :] + 0.5) * nb / (1 + hyps[:, None])      # (n_hyp, nh) channel samples
 
         def corr(q: np.ndarray) -> np.ndarray:
@@ -857,7 +887,12 @@ class FskReceiver:
         return np.maximum(corr(np.asarray(pos, dtype=np.float64)), 0.0) * (cand[1] / max(own, 1e-9))
 
     def _self_limit(self, t: _TagState, cand) -> float:
-        return max(t.cfg.threshold, self.self_margin * cand[1])
+        """Excess (noise sigmas) over the own-bits model that marks a second header inside a
+        packet detected at ``cand[1]`` sigmas: at least the threshold, ``self_margin`` of the
+        peak, and ``self_sqrt sqrt(peak)`` -- the packet's signal x noise cross terms make the
+        statistic inside a packet fluctuate by ~ sqrt(peak) / 2.4 sigmas (per-bit coherent
+        energies), and a packet holds hundreds of positions."""
+        return max(t.cfg.threshold, self.self_margin * cand[1], self.self_sqrt * math.sqrt(max(cand[1], 0.0)))
 
     def _self_explained(self, t: _TagState, res: PacketResult, cand, other) -> bool:
         """Is the detector peak ``other`` (start, sigma, eps, inverted) inside the decoded
@@ -1007,21 +1042,19 @@ class FskReceiver:
         cfg, fmt = t.cfg, t.fmt
         header = np.asarray(fmt.header, dtype=np.float64) * 2 - 1
         nh = len(header)
-        hyps = self._hyps(cfg, nh)
-        step = float(hyps[1] - hyps[0]) if len(hyps) > 1 else 2 * cfg.clock_tolerance
-        # per hypothesis: each line moved to ~DC (residual <= F step / 2), then a complex
-        # boxcar of r samples (bandwidth ~ fc / r passes the residual and the keying)
-        need = 3.3 * (max(cfg.tones) * step / 2 + cfg.bit_rate)
-        r = max(1, min(int(self.fc // need), int(nb // 4)))
+        hyps = self._det_hyps(cfg, nh)
+        # r-sample blocks: each block's DFT at every hypothesis' line offset (one matrix
+        # product), then the blocks of one bit added *coherently* (phase ramp of the offset
+        # across blocks): a bit-long matched filter per hypothesis, whose energy is the
+        # per-bit noncoherent tone energy (no sub-bit energy combining loss); the fine eps
+        # grid keeps the residual offset over one bit <= ~0.16 cycle
+        r = max(1, int(nb // 6))
         g = (b - a) // r
         cc = float(self.chan.centres[self.carrier_chan]) if self.carrier_chan is not None else 0.0
         L = max(1, int(round(nb / r)))
         j = np.arange(g)
         grid = j * r
-        # per line: the r-sample blocks times the (r, n_hyp) matrix of derotators, i.e. each
-        # block's DFT at every hypothesis' offset in one product (the block's own phase
-        # drops out of the energy)
-        diff = np.zeros((g, len(hyps)))
+        diff = np.zeros((g + 1, len(hyps)), dtype=np.float32)
         n_r = np.arange(r, dtype=np.float64)
         for l in t.lines:
             if abs(l[1]) != 1:
@@ -1029,13 +1062,17 @@ class FskReceiver:
             off = cc + l[1] * cfg.tones[l[0]] * (1 + hyps) - float(self.chan.centres[t.chan_idx[l]])
             E = np.exp(-2j * np.pi * np.outer(n_r, off) / self.fc).astype(np.complex64)
             V = t.buf[l][a - t.buf0:a - t.buf0 + g * r].reshape(g, r) @ E           # (g, n_hyp)
-            p = V.real.astype(np.float64) ** 2 + V.imag.astype(np.float64) ** 2
+            V *= self._det_ramp(off, r, g)
+            cs = np.zeros((g + 1, len(hyps)), dtype=np.complex64)
+            np.cumsum(V, axis=0, out=cs[1:])
+            S = cs[L:] - cs[:g + 1 - L]            # window [i, i + L) blocks -> centred on i + L // 2
+            p = S.real ** 2
+            p += S.imag ** 2
             if l[0] == 1:
-                diff += p
+                diff[L // 2:L // 2 + len(p)] += p
             else:
-                diff -= p
-        cs = np.concatenate([np.zeros((1, len(hyps))), np.cumsum(diff, axis=0)])
-        Dh = ((cs[np.clip(j - L // 2 + L, 0, g)] - cs[np.clip(j - L // 2, 0, g)]) / L).T
+                diff[L // 2:L // 2 + len(p)] -= p
+        Dh = diff[:g].T.astype(np.float64) / L
         d = Dh[len(hyps) // 2]
 
         best = np.full(g, -np.inf)
