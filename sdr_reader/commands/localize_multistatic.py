@@ -12,6 +12,13 @@ Output (JSON Lines): per EPC/position ``epc``, ``position``, ``method``, ``x``/`
 the receivers' frame) or ``doa_deg`` (DoA methods: signed from broadside, positive towards
 Rx2), ``cov`` (3x3 m^2) and ``sigma_m``, ``reliable``, ``ambiguous``, ``n_reads``,
 ``runtime_s``.
+
+``--method ground_shared`` models the floor bounce: the floor is the plane z = ``--ground-z``,
+the receive antennas have an amplitude pattern cos^``--pattern-exp`` about ``--boresight``, and
+one complex reflection coefficient is fitted for all positions of the run (written as
+``gamma``), then every position is refitted with it. It needs amplitudes: ``rssi_dbm`` (or
+``rssi_dbfs``) on every read; ``--tone-xyz`` (the calibration tone's position) lets it model the
+tone's own bounce. With a wrong antenna pattern it is worse than ``equating``.
 """
 
 import json
@@ -27,7 +34,8 @@ from ..localization import multistatic as mst
 from ..localization.tone_calibration import C_LIGHT, Calibration
 
 HELP = "multistatic EllDoA/MUSIC DoA and 2D/3D localization (carrier emitter + 3-4 receivers)"
-METHODS = mst.METHODS_2D + ("elldoa", "elldoa_ellipses", "music")
+GROUND = "ground_shared"
+METHODS = mst.METHODS_2D + (GROUND, "elldoa", "elldoa_ellipses", "music")
 
 
 def parse_floats(text: str, n: int, opt: str) -> List[float]:
@@ -53,6 +61,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--range-window", default="0.3,3.0", metavar="QMIN,QMAX",
                         help="allowed distance from the receiver line (m), resolves ambiguities")
     parser.add_argument("--z-window", metavar="ZMIN,ZMAX", help="allowed tag height for 3D (m)")
+    g = parser.add_argument_group("ground_shared (floor-bounce model)")
+    g.add_argument("--ground-z", type=float, default=0.0, help="floor height (m, default 0)")
+    g.add_argument("--pattern-exp", type=float, default=1.74,
+                   help="receive antenna amplitude pattern cos^E (0 isotropic; default 1.74, a 70-degree patch)")
+    g.add_argument("--boresight", default="0,1,0", metavar="X,Y,Z", help="direction the antennas face")
+    g.add_argument("--tone-xyz", metavar="X,Y,Z", help="position of the calibration tone (models its bounce)")
     parser.add_argument("--out", required=True, help="output estimates, JSON Lines")
 
 
@@ -120,6 +134,7 @@ def run(args, ui) -> int:
             ui.warn(f"{args.calibration}: antennas {', '.join(extra)} are not in --rx-xyz (ignored)")
 
     groups: Dict[Tuple[str, str], Dict[str, Dict[str, float]]] = defaultdict(lambda: defaultdict(dict))
+    amps: Dict[Tuple[str, str], Dict[str, Dict[str, float]]] = defaultdict(lambda: defaultdict(dict))
     freqs: Dict[Tuple[str, str], float] = {}
     unknown = set()
     rows = load_jsonl(args.reads)
@@ -143,6 +158,9 @@ def run(args, ui) -> int:
             raise InputError(f"{args.reads}:{i}: EPC {epc} mixes carrier frequencies (one per position)")
         freqs[key] = f
         groups[key][str(snap)][ant] = ph
+        rssi = d.get("rssi_dbm", d.get("rssi_dbfs"))
+        if rssi is not None:
+            amps[key][str(snap)][ant] = 10.0 ** (float(rssi) / 20.0)
     if unknown:
         ui.warn(f"{args.reads}: reads from receivers {', '.join(sorted(unknown))} not in --rx-xyz were ignored")
     if not groups:
@@ -150,6 +168,11 @@ def run(args, ui) -> int:
 
     tx = parse_floats(args.tx_xyz, 3, "--tx-xyz") if args.tx_xyz else None
     use = rx_ids[:2] if doa_method else rx_ids
+    if args.method == GROUND:
+        out = _ground_shared(args, groups, amps, freqs, rx_xyz, use, tx, cal, tuple(qwin), zwin)
+        write_jsonl(args.out, out)
+        ui.info(f"{len(out)} estimate(s) -> {args.out}")
+        return 0
     out = []
     for key in sorted(groups):
         epc, pos = key
@@ -185,16 +208,65 @@ def run(args, ui) -> int:
                 e = mst.locate(ph, geom, args.method, q_window=tuple(qwin), z_window=zwin)
             except ValueError as err:
                 raise InputError(f"{args.reads}: EPC {epc}: {err}")
-            cov = None if e.cov is None else e.cov.tolist()
-            rec.update(x=float(e.xyz[0]), y=float(e.xyz[1]), z=float(e.xyz[2]), cov=cov,
-                       sigma_m=None if e.cov is None else float(math.sqrt(max(np.trace(e.cov), 0.0))),
-                       reliable=bool(e.reliable and len(snaps) >= 2), ambiguous=e.ambiguous,
-                       notes=e.notes or (None if len(snaps) >= 2 else "a single read"))
+            rec.update(_estimate_fields(e, len(snaps)))
         rec["runtime_s"] = time.perf_counter() - t0
         out.append(rec)
     write_jsonl(args.out, out)
     ui.info(f"{len(out)} estimate(s) -> {args.out}")
     return 0
+
+
+def _estimate_fields(e, n_snaps: int) -> dict:
+    """Output fields of one position estimate."""
+    return dict(x=float(e.xyz[0]), y=float(e.xyz[1]), z=float(e.xyz[2]),
+                cov=None if e.cov is None else e.cov.tolist(),
+                sigma_m=None if e.cov is None else float(math.sqrt(max(np.trace(e.cov), 0.0))),
+                reliable=bool(e.reliable and n_snaps >= 2), ambiguous=e.ambiguous,
+                notes=e.notes or (None if n_snaps >= 2 else "a single read"))
+
+
+def _ground_shared(args, groups, amps, freqs, rx_xyz, use, tx, cal, qwin, zwin) -> List[dict]:
+    """Every position of one carrier frequency fitted with one shared floor Gamma."""
+    from ..localization.ground import GroundModel
+
+    model = GroundModel(ground_z=args.ground_z, pattern_exp=args.pattern_exp,
+                        boresight=tuple(parse_floats(args.boresight, 3, "--boresight")))
+    tone = parse_floats(args.tone_xyz, 3, "--tone-xyz") if args.tone_xyz else None
+    by_freq: Dict[float, List[Tuple[str, str]]] = defaultdict(list)
+    for key in sorted(groups):
+        by_freq[round(freqs[key])].append(key)
+    out = []
+    for f_key, keys in by_freq.items():
+        f = freqs[keys[0]]
+        geom = mst.Geometry(tx if tx is not None else rx_xyz[0], rx_xyz, C_LIGHT / f)
+        phases, amplitudes, counts = [], [], []
+        for key in keys:
+            snaps = [k for k, s in groups[key].items() if all(a in s for a in use)]
+            if any(not all(a in amps[key].get(k, {}) for a in use) for k in snaps):
+                raise InputError(f"{args.reads}: --method {GROUND} needs rssi_dbm (or rssi_dbfs) on every read"
+                                 f" (EPC {key[0]} has reads without it)")
+            if not snaps:
+                raise InputError(f"{args.reads}: EPC {key[0]}: no read seen on every receiver")
+            ph = np.array([[groups[key][k][a] for a in use] for k in snaps])
+            if cal is not None:
+                ph = np.mod(ph + cal.offsets_for(use, f)[None, :], 2 * math.pi)
+            phases.append(ph)
+            amplitudes.append(np.array([[amps[key][k][a] for a in use] for k in snaps]))
+            counts.append(len(snaps))
+        t0 = time.perf_counter()
+        try:
+            est, gamma = mst.locate_ground_shared(phases, geom, amplitudes, tone_xyz=tone, model=model,
+                                                  q_window=qwin, z_window=zwin)
+        except ValueError as err:
+            raise InputError(f"{args.reads}: {err}")
+        per = (time.perf_counter() - t0) / max(len(keys), 1)
+        for key, e, n in zip(keys, est, counts):
+            rec = {"epc": key[0], "position": key[1] or None, "method": GROUND, "n_reads": n, "freq_hz": f,
+                   "gamma": [float(np.real(gamma)), float(np.imag(gamma))]}
+            rec.update(_estimate_fields(e, n))
+            rec["runtime_s"] = per
+            out.append(rec)
+    return out
 
 
 def _clean(v):
