@@ -5,8 +5,10 @@ no overlap), CFO uniform in +-200 kHz drifting 30 Hz/s, tag clock errors uniform
 +-2 %, Eb/N0 from the tag's total modulation power. The receiver is the product path:
 carrier acquisition (dsp.carrier.acquire_carrier) then dsp.fsk.FskReceiver with the carrier
 channel as phase reference, fed in 65536-sample chunks. Prints per Eb/N0: packets decoded
-with a good CRC and the right values, BER over the 64 bits after the sync of every packet
-(an undetected packet counts 32 errors), noncoherent BFSK theory 0.5 exp(-Eb/2N0), and a
+with a good CRC and the right values, packets detected (a record within 0.5 ms of the true
+start), the demodulator's BER over the 64 bits after the sync of the *detected* packets
+(``BER det``), the end-to-end BER over every packet (``BER e2e``: an undetected packet
+counts 32 errors, i.e. coin flips), noncoherent BFSK theory 0.5 exp(-Eb/2N0), and a
 genie-aided per-bit detector (true timing, clock and CFO; energies of the two fundamental
 sidebands added) computed here on the same captures; then the false packets seen.
 
@@ -59,10 +61,10 @@ def main():
     false = decoded = 0
     print(f"fsk-v1 at {a.rate:g} S/s, CFO uniform +-200 kHz, drift 30 Hz/s, clock error uniform +-2 %, "
           f"{npk} packets/point")
-    print(f"{'Eb/N0':>6} {'pkts ok':>8} {'BER':>10} {'theory':>10} {'genie pkts':>10} {'genie BER':>10} "
-          f"{'bits':>7} {'x RT':>6}")
+    print(f"{'Eb/N0':>6} {'pkts ok':>8} {'detected':>8} {'BER det':>10} {'BER e2e':>10} {'theory':>10} "
+          f"{'genie pkts':>10} {'genie BER':>10} {'bits':>7} {'x RT':>6}")
     for eb in ebn0s:
-        ok = errs = tot = gok = gerr = 0
+        ok = errs = tot = gok = gerr = det = derr = 0
         t_proc = t_cap = 0.0
         for k in range(0, npk, 4):
             cfo = float(rng.uniform(-200e3, 200e3))
@@ -91,7 +93,10 @@ def main():
                 hit = [r for r in res if abs(r.sample - p["sample"]) < 500]
                 tot += 64
                 if hit:
-                    errs += int(np.sum(hit[0].bits[32:] != want[32:]))
+                    e = int(np.sum(hit[0].bits[32:] != want[32:]))
+                    errs += e
+                    derr += e
+                    det += 1
                     ok += bool(hit[0].crc_ok and hit[0].values == vals and not hit[0].collided)
                 else:
                     errs += 32
@@ -104,10 +109,11 @@ def main():
                     false += r.values not in wants
         n = len(range(0, npk, 4)) * 4
         th = 0.5 * np.exp(-10 ** (eb / 10) / 2)
-        print(f"{eb:>6} {ok / n:>8.1%} {errs / tot:>10.2e} {th:>10.2e} {gok / n:>10.1%} {gerr / tot:>10.2e} "
-              f"{tot:>7} {t_cap / t_proc:>6.1f}")
+        print(f"{eb:>6} {ok / n:>8.1%} {det / n:>8.1%} {derr / max(64 * det, 1):>10.2e} {errs / tot:>10.2e} "
+              f"{th:>10.2e} {gok / n:>10.1%} {gerr / tot:>10.2e} {tot:>7} {t_cap / t_proc:>6.1f}")
     print(f"false packets (CRC good, not flagged, values not transmitted): {false} of {decoded} reads")
-    print("BER 0 means no error in the 'bits' counted; x RT = capture s / receiver CPU s (acquisition included), "
+    print("BER det: bit errors / bits of the detected packets; BER e2e: undetected packets count 32 errors each; "
+          "BER 0 means no error in the bits counted; x RT = capture s / receiver CPU s (acquisition included), "
           "measured on a shared, loaded 2-core machine: indicative only")
 
 

@@ -831,11 +831,10 @@ class FskReceiver:
         st = float(h[1] - h[0]) / n
         return np.arange(-(len(h) - 1) * n // 2, (len(h) - 1) * n // 2 + 1) * st
 
-    def _det_ramp(self, off: np.ndarray, r: int, g: int) -> np.ndarray:
+    def _det_ramp(self, key: tuple, off: np.ndarray, r: int, g: int) -> np.ndarray:
         """exp(-j 2 pi off r m / fc) for block m < g (rows) and each offset (columns),
-        complex64, cached (the offsets are fixed per line: the bank moves all channels and
-        the carrier together)."""
-        key = (r, tuple(np.round(off, 6)))
+        complex64, cached under ``key`` (tag, line, r): a line's offsets are fixed, since the
+        bank moves all channels and the carrier together."""
         c = self._ramps.get(key)
         if c is None or len(c) < g:
             n = max(g, 4096)
@@ -919,8 +918,12 @@ class FskReceiver:
         if not ps:
             return False
         pos, z = np.concatenate(ps), np.concatenate(zs)
-        pred = self._own_pred(t, res, cand, pos)
-        return bool(np.max(z - pred) >= self._self_limit(t, cand))
+        lim = self._self_limit(t, cand)
+        m = z >= lim          # the model is >= 0: only these positions can exceed it by lim
+        if not m.any():
+            return False
+        pred = self._own_pred(t, res, cand, pos[m])
+        return bool(np.max(z[m] - pred) >= lim)
 
     def process(self, x: np.ndarray) -> List[PacketResult]:
         y = self.chan.process(x)
@@ -1062,7 +1065,7 @@ class FskReceiver:
             off = cc + l[1] * cfg.tones[l[0]] * (1 + hyps) - float(self.chan.centres[t.chan_idx[l]])
             E = np.exp(-2j * np.pi * np.outer(n_r, off) / self.fc).astype(np.complex64)
             V = t.buf[l][a - t.buf0:a - t.buf0 + g * r].reshape(g, r) @ E           # (g, n_hyp)
-            V *= self._det_ramp(off, r, g)
+            V *= self._det_ramp((t.key, l, r), off, r, g)
             cs = np.zeros((g + 1, len(hyps)), dtype=np.complex64)
             np.cumsum(V, axis=0, out=cs[1:])
             S = cs[L:] - cs[:g + 1 - L]            # window [i, i + L) blocks -> centred on i + L // 2
