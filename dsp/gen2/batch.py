@@ -17,9 +17,10 @@ per window. The work is done with the window axis vectorized:
 3. Detected windows are decoded on that peak's hypothesis by a fixed schedule: channel fit
    on the template; for an EPC, Viterbi over the 16 PC bits (frame length), then a batched
    early/late timing + BLF update (``reply._Frame.refine_timing``'s formula) and channel
-   refit; Viterbi over the whole frame, then three rounds of timing + channel refit and Viterbi,
-   and a final channel refit; a frame whose last round still moved its timing by more than
-   ``CONVERGED_CHIPS`` goes to ``decode_reply``.
+   refit; Viterbi over the whole frame, then up to three rounds of timing + channel refit and
+   Viterbi (from the second round on, the rounds stop once no frame's timing moved by more
+   than ``CONVERGED_CHIPS`` over the frame); a frame whose last refit still moved its timing
+   by more than that goes to ``decode_reply``.
    (A frame whose timing this short schedule gets wrong fails its CRC or eye test and goes
    to ``decode_reply``, which tracks timing on doubling segments.) The Viterbi pass is
    :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
@@ -462,14 +463,15 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             g.refine_timing()
             g.refit_channel()
         g.decode(n_total + 1, final=True)
-        for _ in range(FINAL_ROUNDS):
+        n_chips = g.kt + 2 * g.m * (n_total + 1)
+        for k in range(FINAL_ROUNDS):
             start0, blf0 = g.start.copy(), g.blf.copy()
             g.refine_timing()
             g.refit_channel()
+            moved = np.abs(g.start - start0) / g.ell() + np.abs(g.blf / blf0 - 1.0) * n_chips
+            if k > 0 and np.all(moved < CONVERGED_CHIPS):
+                break           # the last decode's timing is within CONVERGED_CHIPS of this one
             g.decode(n_total + 1, final=True)
-        g.refit_channel()
-        n_chips = g.kt + g.levels.shape[1] * g.m
-        moved = np.abs(g.start - start0) / g.ell() + np.abs(g.blf / blf0 - 1.0) * n_chips
         g = g.subset(moved < CONVERGED_CHIPS)
         if len(g.rows) == 0:
             continue
