@@ -10,7 +10,7 @@ import pytest
 
 from dsp.gen2 import batch
 from dsp.gen2.reply import LinkParams, _sample_level_fit, decode_reply, noise_stats, t1_search_range_s
-from dsp.gen2.viterbi import viterbi_decode, viterbi_decode_batch
+from dsp.gen2.viterbi import _acs_fm0, viterbi_decode, viterbi_decode_batch
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, reply_window, simulate_inventory
 from flowgraphs import gen2_reader
 from sdr_reader.runtime import Chunk, Source
@@ -29,6 +29,17 @@ def test_batch_viterbi_is_the_scalar_viterbi_on_every_row(enc, rows):
         for w in range(rows):
             b1, l1, _ = viterbi_decode(a[w], b[w], enc, last_bit_one=last)
             assert np.array_equal(bits[w], b1) and np.array_equal(levels[w], l1)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 129])
+def test_fm0_closed_form_path_is_the_acs_recursion(n):
+    rng = np.random.default_rng(n)
+    for last in (True, False):
+        for _ in range(100):
+            a, b = rng.normal(size=n), rng.normal(size=n)
+            bits, _, best = viterbi_decode(a, b, "FM0", last_bit_one=last)
+            _, bits_acs, best_acs = _acs_fm0(a, b, last)
+            assert np.array_equal(bits, bits_acs) and best == pytest.approx(best_acs, rel=1e-9, abs=1e-9)
 
 
 def test_batch_noise_stats_are_identical():

@@ -64,9 +64,10 @@ def viterbi_decode(a: np.ndarray, b: np.ndarray, encoding: str,
     ``last_bit_one`` the final bit is forced to 1 (the dummy data-1 that ends every reply).
     Returns ``(bits uint8, half-symbol levels int8, path metric)``.
 
-    Cost: the branch metrics ``+-a +- b`` are formed once with numpy; the add-compare-select
-    recursion is a hand-unrolled loop over bits on Python floats (about 0.3 us per bit for
-    FM0, 0.8 us for Miller) and the traceback and level expansion are vectorized lookups.
+    Cost: FM0's survivor path has a closed form (:func:`fm0_ml_states`, a few numpy calls,
+    no loop); for Miller the branch metrics ``+-a +- b`` are formed once with numpy, the
+    add-compare-select recursion is a hand-unrolled loop over bits on Python floats (about
+    0.8 us per bit) and the traceback and level expansion are vectorized lookups.
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -74,8 +75,13 @@ def viterbi_decode(a: np.ndarray, b: np.ndarray, encoding: str,
     if n == 0:
         return np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int8), 0.0
     if encoding == "FM0":
-        states, bits_path, best = _acs_fm0(a, b, last_bit_one)
+        # closed-form survivor path (fm0_ml_states; the same decisions as _acs_fm0's recursion)
+        states = fm0_ml_states(a[None, :], b[None, :], last_bit_one)[0]
+        bits_path = (states[1:] != states[:-1]).astype(np.int64)
         tab = _TAB_ARR["fm0"]
+        la = tab[states[:-1], bits_path, 1]
+        lb = tab[states[:-1], bits_path, 2]
+        best = float((la * a).sum() + (lb * b).sum())
     else:
         states, bits_path, best = _acs_miller(a, b, last_bit_one)
         tab = _TAB_ARR["miller"]
@@ -233,11 +239,11 @@ def viterbi_decode_batch(a: np.ndarray, b: np.ndarray, encoding: str,
     W, n = a.shape
     if n == 0:
         return np.zeros((W, 0), dtype=np.uint8), np.zeros((W, 0), dtype=np.int8)
+    if encoding == "FM0":
+        return _batch_fm0(a, b, last_bit_one)
     if W <= SCALAR_ROWS_MAX:       # a few frames: the scalar ACS is cheaper than array ops
         out = [viterbi_decode(a[w], b[w], encoding, last_bit_one)[:2] for w in range(W)]
         return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
-    if encoding == "FM0":
-        return _batch_fm0(a, b, last_bit_one)
     fm0 = encoding == "FM0"
     tab = _TAB_ARR["fm0" if fm0 else "miller"]
     ns = tab.shape[0]
@@ -292,36 +298,9 @@ def viterbi_decode_batch(a: np.ndarray, b: np.ndarray, encoding: str,
 
 
 def _batch_fm0(a: np.ndarray, b: np.ndarray, last_bit_one: bool) -> Tuple[np.ndarray, np.ndarray]:
-    """Two-state FM0 ACS of :func:`_acs_fm0` with the window axis vectorized."""
+    """FM0 ML paths of W frames at once through :func:`fm0_ml_states` (no loop over bits)."""
     W, n = a.shape
-    u = np.ascontiguousarray((a + b).T)          # (n, W)
-    v = np.ascontiguousarray((a - b).T)
-    m0 = np.zeros(W)
-    m1 = np.full(W, -1e300)
-    p0 = np.zeros((n, W), dtype=bool)
-    p1 = np.zeros((n, W), dtype=bool)
-    last = n - 1 if last_bit_one else n
-    for j in range(last):
-        x0 = m0 - v[j]
-        y0 = m1 + u[j]
-        x1 = m0 - u[j]
-        y1 = m1 + v[j]
-        np.greater(y0, x0, out=p0[j])
-        np.greater(y1, x1, out=p1[j])
-        m0 = np.maximum(x0, y0)
-        m1 = np.maximum(x1, y1)
-    if last_bit_one:
-        j = n - 1
-        m0, m1 = m1 + u[j], m0 - u[j]
-        p0[j] = True
-        p1[j] = False
-    state = np.where(m0 >= m1, 0, 1)
-    states = np.empty((n + 1, W), dtype=np.int64)
-    states[n] = state
-    for j in range(n - 1, -1, -1):
-        state = np.where(state == 0, p0[j], p1[j]).astype(np.int64)
-        states[j] = state
-    st = states.T
+    st = fm0_ml_states(a, b, last_bit_one)
     bits = (st[:, 1:] != st[:, :-1]).astype(np.int64)
     tab = _TAB_ARR["fm0"]
     prev = st[:, :-1]
@@ -333,3 +312,34 @@ def _batch_fm0(a: np.ndarray, b: np.ndarray, last_bit_one: bool) -> Tuple[np.nda
 
 #: up to this many frames :func:`viterbi_decode_batch` runs the scalar ACS per frame
 SCALAR_ROWS_MAX = 3
+
+
+def fm0_ml_states(a: np.ndarray, b: np.ndarray, last_bit_one: bool) -> np.ndarray:
+    """Survivor state path of the FM0 Viterbi decoder in closed form, for (W, n) statistics.
+
+    With ``D = m0 - m1`` (metric of state 0 minus state 1) the ACS of :func:`_acs_fm0` gives
+    ``D = 2 b_j`` after every unforced bit j whichever branch wins, and both states pick
+    predecessor 1 at bit j exactly when ``D < u_j + v_j = 2 a_j``. So the survivor through
+    each bit boundary does not depend on the state after it: the level at the end of bit
+    j-1 is +1 (state 0) unless ``b_{j-1} < a_j`` (the FM0 boundary inverts the level, so the
+    pair (b_{j-1}, a_j) carries levels (s, -s)), and the traceback is that comparison for
+    every boundary. The final state follows from the last metrics (forced dummy data-1:
+    state 0 iff ``a + b >= b_prev`` of the last two bits). Returns states (W, n+1) int64.
+    Same decisions as the ACS recursion (which accumulates the metrics and so can differ
+    only on rounding-level ties).
+    """
+    W, n = a.shape
+    st = np.zeros((W, n + 1), dtype=np.int64)
+    if n == 0:
+        return st
+    st[:, 1:n] = b[:, :-1] < a[:, 1:]
+    if last_bit_one:
+        if n >= 2:
+            final = np.where(a[:, n - 1] + b[:, n - 1] >= b[:, n - 2], 0, 1)
+        else:
+            final = np.ones(W, dtype=np.int64)
+        st[:, n] = final
+        st[:, n - 1] = 1 - final
+    else:
+        st[:, n] = np.where(b[:, n - 1] >= 0, 0, 1)
+    return st
