@@ -746,6 +746,9 @@ class FskReceiver:
         for t in self.tags:
             t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
         self.n_out = 0  # channel samples produced so far
+        self._bin_hist: List[Tuple[int, int]] = []   # (first channel index, carrier bin) after each move
+        if self.carrier_chan is not None:
+            self._bin_hist.append((0, int(self.chan.bins[self.carrier_chan])))
         self._ramps: Dict[tuple, np.ndarray] = {}
 
     # -- helpers
@@ -761,10 +764,27 @@ class FskReceiver:
         i = np.arange(a, b) - lo
         s = cs[np.clip(i + w + 1, 0, len(c))] - cs[np.clip(i - w, 0, len(c))]
         u = s / np.maximum(np.abs(s), 1e-30)
-        N = self.chan.N
-        bc = int(self.chan.bins[self.carrier_chan])
         res = float(np.angle(np.sum(c[1:] * np.conj(c[:-1])))) * self.fc / (2 * np.pi) if len(c) > 1 else 0.0
-        return u.astype(np.complex64), ((bc + N // 2) % N - N // 2) * self.rate / N + res
+        return u.astype(np.complex64), self._mean_bin_hz(lo, hi) + res
+
+    def _mean_bin_hz(self, lo: int, hi: int) -> float:
+        """Mean (over channel indices [lo, hi)) of the carrier channel's centre, Hz: the bank
+        may have moved by whole bins inside the span (the residual phase rotation of the
+        carrier channel is measured relative to the centre in effect at each sample)."""
+        N = self.chan.N
+        hz = lambda b: ((b + N // 2) % N - N // 2) * self.rate / N   # noqa: E731
+        if hi <= lo:
+            return hz(self._bin_hist[-1][1])
+        tot = 0.0
+        for i, (s0, b) in enumerate(self._bin_hist):
+            s1 = self._bin_hist[i + 1][0] if i + 1 < len(self._bin_hist) else hi
+            n = min(s1, hi) - max(s0, lo)
+            if n > 0:
+                tot += n * hz(b)
+        first = self._bin_hist[0]
+        if lo < first[0]:      # before the recorded history (pruned): the oldest bin kept
+            tot += (min(first[0], hi) - lo) * hz(first[1])
+        return tot / (hi - lo)
 
     def _lineset(self, t: _TagState, a: int, b: int) -> LineSet:
         """Channel data [a, b) (absolute channel indices) re-referenced to start a; with a
@@ -936,6 +956,7 @@ class FskReceiver:
     def reset(self) -> None:
         self.chan.reset()
         self.n_out = 0
+        self._bin_hist = [(0, int(self.chan.bins[self.carrier_chan]))] if self.carrier_chan is not None else []
         for t in self.tags:
             t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
             t.buf0 = t.det_next = 0
@@ -965,6 +986,11 @@ class FskReceiver:
         bin_hz = self.rate / self.chan.N
         if abs(res) > 0.6 * bin_hz:
             self.chan.shift(int(round(res / bin_hz)))
+            # from the next block on, i.e. channel index n_out (the outputs so far are consumed)
+            self._bin_hist.append((self.n_out, int(self.chan.bins[self.carrier_chan])))
+            keep = max(0, min(t.buf0 for t in self.tags) - 1) if self.tags else self.n_out
+            while len(self._bin_hist) > 1 and self._bin_hist[1][0] <= keep:
+                self._bin_hist.pop(0)
 
     def _tag_step(self, t: _TagState, final: bool) -> List[PacketResult]:
         cfg, fmt = t.cfg, t.fmt
@@ -979,10 +1005,12 @@ class FskReceiver:
         results = []
         # ---- detection over [det_next, lim)
         lim = end - H - W if not final else end - H
-        if lim > t.det_next and (final or lim - t.det_next >= self.detect_block_bits * nb):
+        cap = self._detect_span(t, nb, H, W)
+        while lim > t.det_next and (final or lim - t.det_next >= cap):
+            hi = min(lim, t.det_next + cap)
             a = max(t.buf0, t.det_next - W)
-            self._detect(t, a, end, t.det_next, lim, nb, H)
-            t.det_next = lim
+            self._detect(t, a, min(end, hi + H + W + int(nb)), t.det_next, hi, nb, H)
+            t.det_next = hi
         # ---- decode ready candidates (all candidates overlapping one are detected by then)
         keep = []
         for cand in sorted(t.pending):
@@ -1034,6 +1062,21 @@ class FskReceiver:
             t.buf0 = lo
         return results
 
+    @staticmethod
+    def _det_r(nb: float) -> int:
+        """Detector grid step (channel samples): ~1/6 bit."""
+        return max(1, int(nb // 6))
+
+    def _detect_span(self, t: _TagState, nb: float, H: int, W: int) -> int:
+        """Header starts (channel samples) per detection call: at least ``detect_block_bits``
+        bit periods, grown to fill the correlation FFT's power-of-two length exactly (so
+        every call has the same FFT size and cached templates)."""
+        r = self._det_r(nb)
+        pmax = int(math.ceil(len(t.fmt.header) * nb * (1 + t.cfg.clock_tolerance) / r)) + 2
+        extra = 2 * W + H + int(nb) + 2 * r
+        nfft = 1 << int(math.ceil(math.log2((self.detect_block_bits * nb + extra) / r + pmax)))
+        return max(int(self.detect_block_bits * nb), (nfft - pmax) * r - extra)
+
     def _detect(self, t: _TagState, a: int, b: int, lo: int, hi: int, nb: float, H: int) -> None:
         """Find header-correlation peaks with start in [lo, hi) using data [a, b).
 
@@ -1051,7 +1094,7 @@ class FskReceiver:
         # across blocks): a bit-long matched filter per hypothesis, whose energy is the
         # per-bit noncoherent tone energy (no sub-bit energy combining loss); the fine eps
         # grid keeps the residual offset over one bit <= ~0.16 cycle
-        r = max(1, int(nb // 6))
+        r = self._det_r(nb)
         g = (b - a) // r
         cc = float(self.chan.centres[self.carrier_chan]) if self.carrier_chan is not None else 0.0
         L = max(1, int(round(nb / r)))
@@ -1066,16 +1109,16 @@ class FskReceiver:
             E = np.exp(-2j * np.pi * np.outer(n_r, off) / self.fc).astype(np.complex64)
             V = t.buf[l][a - t.buf0:a - t.buf0 + g * r].reshape(g, r) @ E           # (g, n_hyp)
             V *= self._det_ramp((t.key, l, r), off, r, g)
-            cs = np.zeros((g + 1, len(hyps)), dtype=np.complex64)
-            np.cumsum(V, axis=0, out=cs[1:])
-            S = cs[L:] - cs[:g + 1 - L]            # window [i, i + L) blocks -> centred on i + L // 2
+            S = V[:g + 1 - L].copy()               # window [i, i + L) blocks -> centred on i + L // 2
+            for i in range(1, L):
+                S += V[i:g + 1 - L + i]
             p = S.real ** 2
             p += S.imag ** 2
             if l[0] == 1:
                 diff[L // 2:L // 2 + len(p)] += p
             else:
                 diff[L // 2:L // 2 + len(p)] -= p
-        Dh = diff[:g].T.astype(np.float64) / L
+        Dh = np.ascontiguousarray(diff[:g].T) / np.float32(L)
         d = Dh[len(hyps) // 2]
 
         best = np.full(g, -np.inf)
@@ -1091,7 +1134,7 @@ class FskReceiver:
                 tmpl = np.zeros((len(hyps), nfft))
                 for h in range(len(hyps)):
                     np.add.at(tmpl[h], pos[h], header)
-                TF = t.tmpl_fft[nfft] = np.conj(sfft.rfft(tmpl, axis=1))
+                TF = t.tmpl_fft[nfft] = np.conj(sfft.rfft(tmpl, axis=1)).astype(np.complex64)
             c = sfft.irfft(sfft.rfft(Dh, nfft, axis=1) * TF, nfft, axis=1)[:, :m]
             if self.try_inverted:  # inverted polarity: the pattern appears with the opposite sign
                 c = np.concatenate([c, -c])
@@ -1100,6 +1143,7 @@ class FskReceiver:
             best_h[:m] = hyps[k % len(hyps)]
             best_inv[:m] = k >= len(hyps)
         # robust noise sigma of the correlation from d's spread (median over recent calls)
+        d = d.astype(np.float64)
         mad = float(np.median(np.abs(d - np.median(d)))) / 0.6745
         t.noise_hist.append(mad * math.sqrt(nh))
         t.noise_hist = t.noise_hist[-16:]
@@ -1111,6 +1155,10 @@ class FskReceiver:
         if i1 > i0:   # kept for the collision check of the packets decoded later
             t.zs.append((int(a + i0 * r), r, zsc[i0:i1].copy()))
         cand = np.flatnonzero(zsc[i0:max(i1, i0)] > cfg.threshold) + i0
+        if len(cand):   # local maxima over +-W only (vectorized; the loop below sees few)
+            zp = np.concatenate([np.full(W, -np.inf), zsc, np.full(W, -np.inf)])
+            win = np.lib.stride_tricks.sliding_window_view(zp, 2 * W + 1)
+            cand = cand[zsc[cand] >= win[cand].max(axis=1)]
         taken = []
         Pg = int(math.ceil(fmt.n_bits * nb / r))
         for i in cand[np.argsort(-zsc[cand])]:
@@ -1122,7 +1170,7 @@ class FskReceiver:
             # partial matches of a strong packet's own bits sit well below its header peak;
             # a colliding packet's header is comparable (or caught by the interference metric)
             s0, e2 = max(0, i - Pg), min(g, i + Pg + 1)
-            if zsc[i] < self.relative_peak * np.max(zsc[s0:e2]):
+            if self.relative_peak > 0 and zsc[i] < self.relative_peak * np.max(zsc[s0:e2]):
                 continue
             taken.append(i)
             t.pending.append((int(a + grid[i]), float(zsc[i]), float(best_h[i]), bool(best_inv[i])))

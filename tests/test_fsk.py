@@ -280,3 +280,25 @@ def test_payload_repeating_the_header_is_not_a_collision():
             assert res[0].values == sent[0] and abs(res[0].sample - p["sample"]) <= 20
         else:
             assert res and all(r.collided or not r.crc_ok for r in res)
+
+
+def test_cfo_exact_when_the_bank_moves_inside_packets():
+    """A carrier drifting 3 kHz/s makes the filter bank move by a bin (244 Hz) every ~80 ms,
+    i.e. inside every 96 ms packet: the reported carrier offset must be the packet's mean
+    carrier frequency (a few Hz), not the bin in effect at decode time (which was up to
+    ~1.1 kHz off)."""
+    from dsp.carrier import acquire_carrier
+
+    rng = np.random.default_rng(4)
+    drift, cfo0 = 3000.0, 87e3
+    tags = [FskTagSim(30 + i, amplitude=0.01, phase=0.7 * i, clock_error=0.01 * (i - 2)) for i in range(5)]
+    scene = _scene(tags=tags, schedule=[(i, 0.05 + 0.2 * i) for i in range(5)], cfo_hz=cfo0,
+                   drift_hz_per_s=drift, duration_s=1.2)
+    x, truth = synthesize(scene, rng)
+    rx = FskReceiver(1e6, [(FskConfig(), fsk_v1_format())], carrier_hz=acquire_carrier(x[:65536], 1e6).freq_hz)
+    res = sorted(_chunked(rx, x, rng), key=lambda r: r.sample)
+    assert len(rx._bin_hist) >= 2          # the bank did move
+    assert [r.crc_ok for r in res] == [True] * 5
+    for r, p in zip(res, truth["packets"]):
+        mid = cfo0 + drift * (p["sample"] / 1e6 + 0.048)
+        assert abs(r.carrier_hz - mid) < 25.0
