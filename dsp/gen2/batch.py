@@ -55,6 +55,10 @@ from .viterbi import viterbi_decode_batch
 
 #: points per search pass (several windows at once; small enough for the temporaries to stay in cache)
 SEARCH_POINTS_MAX = 100000
+#: search a quarter of the grid first; strong replies then search only around its peak
+SUBGRID_FIRST = True
+#: sub-grid peak / threshold above which a window counts as a strong reply
+STRONG_REPLY = 2.0
 #: whole-frame timing + channel refit and Viterbi rounds after the first full decode
 FINAL_ROUNDS = 3
 #: a frame whose last refit still moved its timing by more than this (chips, over the frame)
@@ -205,19 +209,57 @@ def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, blf_nom: n
     if T == 0 or not n_valid.any():
         return threshold, best, start, blf, status
     F = blfs.shape[1]
-    pts = F * T * len(idx)
-    step_w = max(1, SEARCH_POINTS_MAX // max(pts, 1))
     wc = w.astype(np.complex128)
     top = np.full(W, -np.inf)
     arg = np.zeros(W, dtype=np.int64)
-    for w0 in range(0, W, step_w):
-        rows = np.arange(w0, min(W, w0 + step_w))
-        u = taus[rows, None, :, None] + ells[rows, :, None, None] * idx[None, None, None, :]   # (R, F, T, E)
+
+    def grid(rows, fsel, tsel):
+        """Statistic (R, F', T') at BLF indices ``fsel`` and start indices ``tsel`` (each
+        (R, k) per row, or 1-D shared), -inf at starts that do not fit the window."""
+        fs = np.broadcast_to(fsel, (len(rows), np.shape(fsel)[-1]))
+        ts = np.broadcast_to(tsel, (len(rows), np.shape(tsel)[-1]))
+        rr = rows[:, None]
+        el = ells[rr, fs]                                                          # (R, F')
+        u = taus[rr, ts][:, None, :, None] + el[:, :, None, None] * idx[None, None, None, :]
         corr = prim.value(u, rows) @ wc
-        st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * ells[rows, :, None])
-        st = np.where(valid[rows, None, :], st, -np.inf).reshape(len(rows), -1)
-        arg[rows] = np.argmax(st, axis=1)
-        top[rows] = st[np.arange(len(rows)), arg[rows]]
+        st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * el[:, :, None])
+        return np.where(valid[rr, ts][:, None, :], st, -np.inf)
+
+    def scan(rows, fsel, tsel):
+        """Argmax of ``grid`` per row in batches of about SEARCH_POINTS_MAX points, as full-grid
+        (f, t) indices, and its value."""
+        nfs, nts = np.shape(fsel)[-1], np.shape(tsel)[-1]
+        step_w = max(1, SEARCH_POINTS_MAX // max(nfs * nts * len(idx), 1))
+        for w0 in range(0, len(rows), step_w):
+            r = rows[w0:w0 + step_w]
+            fs = fsel if np.ndim(fsel) == 1 else fsel[w0:w0 + step_w]
+            ts = tsel if np.ndim(tsel) == 1 else tsel[w0:w0 + step_w]
+            st = grid(r, fs, ts).reshape(len(r), -1)
+            k = np.argmax(st, axis=1)
+            a, b = np.unravel_index(k, (nfs, nts))
+            fa = fs[a] if np.ndim(fs) == 1 else fs[np.arange(len(r)), a]
+            tb = ts[b] if np.ndim(ts) == 1 else ts[np.arange(len(r)), b]
+            arg[r] = fa * T + tb
+            top[r] = st[np.arange(len(r)), k]
+
+    all_rows = np.arange(W)
+    if SUBGRID_FIRST and F >= 9 and T >= 9:
+        # every other BLF and start first (exact values of a quarter of the grid); a window
+        # whose sub-grid peak is already STRONG_REPLY x its threshold is a strong reply: its
+        # full-grid peak is searched only around that point (+-2 steps each way), so the
+        # decoded hypothesis is the strong peak's; every other window scans the full grid
+        scan(all_rows, np.arange(0, F, 2), np.arange(0, T, 2))
+        strong = top >= STRONG_REPLY * threshold
+        rest = np.nonzero(~strong)[0]
+        srows = np.nonzero(strong)[0]
+        if srows.size:
+            fi0, ti0 = np.divmod(arg[srows], T)
+            off = np.arange(-2, 3)
+            scan(srows, np.clip(fi0[:, None] + off, 0, F - 1), np.clip(ti0[:, None] + off, 0, T - 1))
+    else:
+        rest = all_rows
+    if rest.size:
+        scan(rest, np.arange(F), np.arange(T))
     best = np.where(n_valid > 0, top, np.nan)
     has = (n_valid > 0) & (top >= 0.7 * threshold)
     if not has.any():
