@@ -2,7 +2,10 @@
 
     python benchmarks/localization.py [--quick] [--seed N] [--scenes los2d,library3d,...]
 
-Methods: ``ml``, ``ml-wall`` (known wall planes), ``rdpf1``/``rdpf2`` (particle filter +
+Methods: ``ml``, ``ml-wall`` (known wall planes), ``ml-wall-est`` (the wall unknown: one shared
+wall estimated from all tags' reads, then per-tag known-wall ML with it; runtime per tag
+includes the LoS pass and the wall search divided over the tags; notes give the wall's
+position and angle errors), ``rdpf1``/``rdpf2`` (particle filter +
 ML refinement; ``+wall``: then the known-wall refinement), ``rdpf1-raw`` (the seed's particle
 mean alone), ``rdpf2-seed`` (the seed's plain mean over theta, no refinement), ``relock``,
 ``backpos``, ``hologram``. Prints one table row per (scene, method): n tags, n_ok (finite estimates), MAE, RMSE,
@@ -44,7 +47,7 @@ METHODS = {
     "los2d-hop": ["ml", "rdpf2", "relock", "backpos", "hologram"],
     "los2d-robust": ["ml", "rdpf1-raw", "rdpf1", "relock", "backpos", "hologram"],
     "bookshelf": ["ml", "ml-wall", "rdpf1-raw", "rdpf1", "rdpf2", "relock", "backpos", "hologram"],
-    "library3d": ["ml", "ml-wall", "rdpf1", "rdpf1+wall", "hologram", "relock", "backpos"],
+    "library3d": ["ml", "ml-wall", "ml-wall-est", "rdpf1", "rdpf1+wall", "hologram", "relock", "backpos"],
 }
 QUICK_SKIP = {"rdpf2-seed"}
 
@@ -65,6 +68,9 @@ def run_scene(name: str, seed: int, quick: bool) -> List[Dict]:
     errs_by: Dict[str, List[float]] = {}
     for method in METHODS[name]:
         if quick and method in QUICK_SKIP:
+            continue
+        if method == "ml-wall-est":
+            rows.append(wall_estimated_row(sc, seed, groups_note))
             continue
         errs, times, axis, unrel = [], [], [], 0
         for epc in sc.reads.epcs():
@@ -92,6 +98,39 @@ def run_scene(name: str, seed: int, quick: bool) -> List[Dict]:
                          median=s["median"], p90=s["p90"], runtime_s=s["runtime_s"], notes=note))
         errs_by[method] = errs
     return rows
+
+
+def wall_estimated_row(sc: scene.Scene, seed: int, groups_note: str) -> Dict:
+    """The scene with its wall unknown: estimate_shared_wall over all tags, then ml-wall per tag."""
+    from sdr_reader.commands.localize import estimate_shared_wall, wall_record
+    epcs = sc.reads.epcs()
+    t0 = time.process_time()
+    est, los = estimate_shared_wall(sc.reads, sc.boxes, seed=seed)
+    shared = time.process_time() - t0
+    rec = wall_record(est)
+    errs, times, axis, unrel = [], [], [], 0
+    for epc in epcs:
+        t1 = time.process_time()
+        row = estimate_reads(sc.reads.for_epc(epc), sc.boxes[epc], "ml-wall",
+                             walls=[est.wall] if rec["supported"] else (), seed=seed, los=los.get(epc))
+        times.append(time.process_time() - t1 + shared / len(epcs))
+        x = np.array([np.nan if row[k] is None else row[k] for k in ("x", "y", "z")])
+        errs.append(float(np.linalg.norm(x - sc.truth[epc])))
+        axis.append(np.abs(x - sc.truth[epc]))
+        unrel += 0 if row["reliable"] else 1
+    s = metrics.summarize(errs, times)
+    ax = np.nanmean(np.array(axis), axis=0)
+    tw = sc.walls[0]
+    centre = np.mean([sc.truth[e] for e in epcs], axis=0)
+    note = ("%s; wall estimated from %d tags in %.1f s: position error %.3f m, angle error %.2f deg, Gamma %.2f "
+            "(true %.2f)%s; axis MAE x/y/z %.3f/%.3f/%.3f" % (
+                groups_note, len(est.tags), est.runtime_s, est.distance_error(tw, centre), est.angle_error_deg(tw),
+                est.wall.gamma, float(np.real(tw.gamma)), "" if rec["supported"] else " NOT SUPPORTED (LoS kept)",
+                ax[0], ax[1], ax[2]))
+    if unrel:
+        note += "; %d flagged unreliable" % unrel
+    return dict(scene=sc.name, method="ml-wall (wall estimated)", n=s["n"], n_ok=s["n_ok"], mae_m=s["mae"],
+                rmse=s["rmse"], median=s["median"], p90=s["p90"], runtime_s=s["runtime_s"], notes=note)
 
 
 def runtime_rdpf1(seed: int, repeats: int = 3) -> Dict:

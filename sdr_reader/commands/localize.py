@@ -15,6 +15,14 @@ Impinj/LLRP CSV (``--format llrp --hop-table ...``). Output: one JSON object per
 ``error_m`` when ``--truth`` is given. The default method ``ml`` (global profile-likelihood
 search + local ML with per-antenna offsets; ``ml-wall`` when known reflecting planes are given
 with ``--wall``) is the most accurate on the common bench (benchmarks/localization.py).
+
+``--method ml-wall`` without ``--wall`` estimates ONE unknown reflecting plane shared by all
+tags (:mod:`sdr_reader.localization.wall_estimate`): per-tag LoS ML first, then a coarse
+search over the wall's distance (and azimuth) scored by the tags' wall-model likelihoods, a
+joint least-squares fit of the wall with the search tags, then per-tag known-wall ML with the
+estimated wall. The wall is logged and recorded in every row (``wall``: point, normal,
+``estimated``); when it does not explain the reads clearly better than line of sight the
+LoS estimates are kept (note "wall not supported"). Needs several tags (>= 3 advisable).
 """
 
 import argparse
@@ -134,21 +142,43 @@ def run(args, ui) -> int:
     walls = _parse_walls(args.wall)
     if args.method is None:
         args.method = "ml-wall" if walls else "ml"
-    if args.method == "ml-wall" and not walls:
-        raise InputError("localize: --method ml-wall needs at least one --wall X,Y,Z,NX,NY,NZ")
     from ..localization.reads import check_box_reachable
     check_box_reachable(reads, box)
     truth = load_truth(args.truth) if args.truth else {}
     out_rows: List[Dict] = []
     epcs = reads.epcs()
     ui.info("localize: %d reads, %d tags, method %s" % (len(reads), len(epcs), args.method))
+    los_pre: Dict[str, object] = {}
+    wall_info = None
+    if args.method == "ml-wall" and not walls:
+        ui.info("localize: no --wall given: estimating one reflecting wall shared by all tags")
+        est, los_pre = estimate_shared_wall(reads, {e: box for e in epcs}, calibrated=calibrated,
+                                            known_offsets=known_offsets, offsets=args.offsets,
+                                            min_reads=args.min_reads, phase_sigma=args.phase_sigma, seed=args.seed)
+        wall_info = wall_record(est)
+        if est is None:
+            ui.warn("localize: no tag has enough reads to estimate a wall")
+        elif wall_info["supported"]:
+            walls = [est.wall]
+            ui.info("localize: wall estimate: point (%.3f, %.3f, %.3f) m, normal (%.3f, %.3f, %.3f), Gamma %.2f, "
+                    "fit %.4f vs LoS %.4f, %d tags, %.1f s" % (tuple(est.wall.point) + tuple(est.wall.unit_normal())
+                                                              + (est.wall.gamma, est.score, est.los_score,
+                                                                 len(est.tags), est.runtime_s)))
+        else:
+            ui.warn("localize: the estimated wall does not explain the reads better than line of sight "
+                    "(fit %.4f vs %.4f): keeping the LoS estimates" % (est.score, est.los_score))
     bar = ui.progress(len(epcs), unit="tag")
     for epc in epcs:
         tr = reads.for_epc(epc)
         row = estimate_reads(tr, box, args.method, calibrated=calibrated, tag_offset_known=epc in known_offsets,
                              offsets=args.offsets, min_reads=args.min_reads, particles=args.particles,
                              sigma_m=args.sigma_m, phase_sigma=args.phase_sigma, refine=not args.no_refine,
-                             walls=walls, seed=args.seed)
+                             walls=walls, seed=args.seed, los=los_pre.get(epc))
+        if wall_info is not None:
+            row["wall"] = wall_info
+            if not walls:
+                row["method"] = "ml"
+                row["notes"].append("wall not supported: line-of-sight estimate")
         if epc in truth and row["x"] is not None:
             row["error_m"] = float(np.linalg.norm(np.array([row["x"], row["y"], row["z"]]) - truth[epc]))
         out_rows.append(row)
@@ -325,27 +355,15 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
-def estimate_reads(tag_reads, box, method: str = "ml", calibrated: bool = False, tag_offset_known: bool = False,
-                   offsets: str = "auto", min_reads: int = 5, particles: Optional[int] = None,
-                   sigma_m: Optional[float] = None, phase_sigma: float = 0.1, refine: bool = True, walls=(),
-                   seed: int = 0, max_sigma_m: float = 0.15) -> Dict:
-    """Estimate one tag from its reads; returns the output row (see module doc).
-
-    Too few reads, or reads from a single antenna position, give a row with x = y = z = None
-    and ``reliable`` False (with the reason in ``notes``); a fit whose quality is below 0.5,
-    whose 1-sigma exceeds ``max_sigma_m`` on a free axis, or that sits on the box boundary is
-    reported but flagged unreliable.
-    """
+def _problem_for(tag_reads, box, row: Dict, calibrated: bool = False, tag_offset_known: bool = False,
+                 offsets: str = "auto", min_reads: int = 5):
+    """The tag's :class:`TagProblem`, or None with the reason appended to ``row["notes"]``
+    (too few reads, or every read from one antenna position)."""
     from ..localization.reads import make_problem
-    t0 = time.perf_counter()
-    epc = str(tag_reads.epc[0]) if len(tag_reads) else ""
     n = len(tag_reads)
-    row = {"type": "tag_estimate", "epc": epc, "x": None, "y": None, "z": None, "method": method, "n_reads": n,
-           "sigma_x": None, "sigma_y": None, "sigma_z": None, "cov": None, "quality": 0.0, "reliable": False,
-           "residual_rms_rad": None, "runtime_s": 0.0, "n_offset_groups": 0, "notes": []}
     if n < max(2, min_reads):
         row["notes"].append("too few reads (%d < %d)" % (n, max(2, min_reads)))
-        return row
+        return None
     lam = float(np.median(tag_reads.wavelength_m))
     if calibrated:
         groups = "single"
@@ -359,8 +377,79 @@ def estimate_reads(tag_reads, box, method: str = "ml", calibrated: bool = False,
     if span < lam / 8:
         row["notes"].append("all reads come from one antenna position (spread %.3f m < lambda/8): position "
                             "is unobservable" % span)
+        return None
+    return prob
+
+
+def _empty_row(tag_reads, method: str) -> Dict:
+    epc = str(tag_reads.epc[0]) if len(tag_reads) else ""
+    return {"type": "tag_estimate", "epc": epc, "x": None, "y": None, "z": None, "method": method,
+            "n_reads": len(tag_reads), "sigma_x": None, "sigma_y": None, "sigma_z": None, "cov": None,
+            "quality": 0.0, "reliable": False, "residual_rms_rad": None, "runtime_s": 0.0, "n_offset_groups": 0,
+            "notes": []}
+
+
+def estimate_shared_wall(reads, boxes: Dict[str, tuple], calibrated: bool = False, known_offsets=(),
+                         offsets: str = "auto", min_reads: int = 5, phase_sigma: float = 0.1, seed: int = 0,
+                         **wall_kw):
+    """Estimate one unknown wall shared by all tags of ``reads`` (search box per EPC in
+    ``boxes``): per-tag LoS ML (:func:`~sdr_reader.localization.refine.search_and_refine`),
+    then :func:`~sdr_reader.localization.wall_estimate.estimate_wall`. Returns
+    (WallEstimate or None when no tag is usable, {epc: LoS RefineResult}); the LoS results
+    are reused by :func:`estimate_reads` (``los=``) so they are computed once."""
+    from ..localization import refine as rf
+    from ..localization.wall_estimate import estimate_wall
+    probs, los = [], {}
+    for epc in reads.epcs():
+        tr = reads.for_epc(epc)
+        prob = _problem_for(tr, boxes[epc], _empty_row(tr, "ml-wall"), calibrated, epc in known_offsets, offsets,
+                            min_reads)
+        if prob is None:
+            continue
+        los[epc] = rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=np.random.default_rng(seed))
+        probs.append(prob)
+    if not probs:
+        return None, los
+    try:
+        est = estimate_wall(probs, [los[p.epc] for p in probs], sigma_rad=phase_sigma, seed=seed, **wall_kw)
+    except ValueError:
+        return None, los
+    return est, los
+
+
+#: minimum gain of the joint wall fit over line of sight (mean cos r of the search tags' reads)
+WALL_MIN_GAIN = 0.002
+
+
+def wall_record(est) -> Optional[Dict]:
+    """JSON-able description of a wall estimate (None -> {"supported": False})."""
+    if est is None:
+        return {"estimated": True, "supported": False}
+    return {"estimated": True, "supported": bool(est.score - est.los_score > WALL_MIN_GAIN),
+            "point": [round(float(v), 4) for v in est.wall.point],
+            "normal": [round(float(v), 5) for v in est.wall.unit_normal()],
+            "gamma": round(float(est.wall.gamma), 3), "fit": round(est.score, 5), "los_fit": round(est.los_score, 5),
+            "n_tags": len(est.tags), "runtime_s": round(est.runtime_s, 3)}
+
+
+def estimate_reads(tag_reads, box, method: str = "ml", calibrated: bool = False, tag_offset_known: bool = False,
+                   offsets: str = "auto", min_reads: int = 5, particles: Optional[int] = None,
+                   sigma_m: Optional[float] = None, phase_sigma: float = 0.1, refine: bool = True, walls=(),
+                   seed: int = 0, max_sigma_m: float = 0.15, los=None) -> Dict:
+    """Estimate one tag from its reads; returns the output row (see module doc).
+
+    Too few reads, or reads from a single antenna position, give a row with x = y = z = None
+    and ``reliable`` False (with the reason in ``notes``); a fit whose quality is below 0.5,
+    whose 1-sigma exceeds ``max_sigma_m`` on a free axis, or that sits on the box boundary is
+    reported but flagged unreliable. ``los``: a precomputed line-of-sight ML result for this
+    tag (ml / ml-wall reuse it instead of searching again).
+    """
+    t0 = time.perf_counter()
+    row = _empty_row(tag_reads, method)
+    prob = _problem_for(tag_reads, box, row, calibrated, tag_offset_known, offsets, min_reads)
+    if prob is None:
         return row
-    res = _run_method(prob, method, particles, sigma_m, phase_sigma, refine, walls, seed)
+    res = _run_method(prob, method, particles, sigma_m, phase_sigma, refine, walls, seed, los)
     x = res.x
     row.update(x=_num(x[0]), y=_num(x[1]), z=_num(x[2]), quality=round(float(res.quality), 4),
                residual_rms_rad=_num(res.residual_rms))
@@ -389,15 +478,17 @@ def estimate_reads(tag_reads, box, method: str = "ml", calibrated: bool = False,
     return row
 
 
-def _run_method(prob, method, particles, sigma_m, phase_sigma, refine, walls, seed):
+def _run_method(prob, method, particles, sigma_m, phase_sigma, refine, walls, seed, los=None):
     from ..localization import baselines, rdpf
     from ..localization import refine as rf
     rng = np.random.default_rng(seed)
-    if method == "ml":
-        return rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=rng)
+    if method == "ml" or (method == "ml-wall" and not walls):
+        return los if los is not None else rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=rng)
     if method == "ml-wall":
-        los = rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=rng)
-        return rf.wall_search_and_refine(prob, los.x, walls, sigma_rad=phase_sigma, rng=rng)
+        from ..localization.wall_estimate import locate_with_wall
+        if los is None:
+            los = rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=rng)
+        return locate_with_wall(prob, walls, los, sigma_rad=phase_sigma, rng=rng)
     if method in ("rdpf1", "rdpf2"):
         if method == "rdpf1":
             pf = rdpf.rdpf1(prob, particles or 100000, sigma_m=sigma_m, rng=rng)

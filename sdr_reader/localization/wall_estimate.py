@@ -29,7 +29,13 @@ Algorithm (:func:`estimate_wall`):
    wall costs one image-distance evaluation per tag);
 3. refinement: from the ``n_starts`` best coarse walls, a joint robust least-squares fit of
    the wall (az, el, s) with every search tag's position, offsets and Gamma (sparse
-   finite-difference Jacobian); the highest joint log-likelihood sum cos(r) wins.
+   finite-difference Jacobian); the highest joint log-likelihood sum cos(r) wins;
+4. up to ``n_alternations`` rounds: every search tag re-located over its whole box with the
+   current wall (:func:`locate_with_wall`: tags the wall had pulled into another phase lobe
+   come back), then the joint fit again, kept while the joint likelihood rises;
+5. the joint likelihood has local optima about lambda/8 apart in the wall distance: the
+   neighbouring lobes are tried (wall moved by ``lobe_steps`` x lambda/8, tags re-located
+   over their boxes, joint refit) and the best joint likelihood kept.
 
 Per-tag known-wall ML with the estimated wall then runs as usual
 (:func:`sdr_reader.localization.refine.wall_search_and_refine`).
@@ -202,7 +208,7 @@ def _pick_tags(probs: Sequence[TagProblem], los: Sequence[RefineResult], max_tag
 
 
 def joint_refine(probs: Sequence[TagProblem], x0s: Sequence[np.ndarray], frame: WallFrame, az: float, el: float,
-                 s: float, gamma0: float = -0.5, sigma_rad: float = 0.1, max_nfev: int = 40,
+                 s: float, gamma0: float = -0.5, sigma_rad: float = 0.1, max_nfev: int = 100,
                  angle_bounds_rad: float = math.radians(60), gamma_bounds=(-1.0, 0.0)):
     """Joint robust LS of the wall (az, el, s) and every tag's (free) position, offsets and
     Gamma. Returns (az, el, s, positions (m, 3), gammas (m,), mean cos r)."""
@@ -271,11 +277,13 @@ def joint_refine(probs: Sequence[TagProblem], x0s: Sequence[np.ndarray], frame: 
     return float(v[0]), float(v[1]), float(v[2]), pos, gam, float(np.mean(np.cos(r)))
 
 
-def estimate_wall(probs: Sequence[TagProblem], los: Sequence[RefineResult], max_tags: int = 10,
-                  azimuths_deg: Sequence[float] = (-30.0, -15.0, 0.0, 15.0, 30.0),
+def estimate_wall(probs: Sequence[TagProblem], los: Sequence[RefineResult], max_tags: int = 8,
+                  azimuths_deg: Sequence[float] = (-20.0, 0.0, 20.0),
                   elevations_deg: Sequence[float] = (0.0,), s_step_m: float = 0.03, s_extent_m: float = 1.0,
-                  radius_m: float = 0.3, n_points: int = 400, gammas: Sequence[float] = (-0.3, -0.6),
-                  n_starts: int = 3, sigma_rad: float = 0.1, seed: int = 0) -> WallEstimate:
+                  radius_m: float = 0.3, n_points: int = 300, gammas: Sequence[float] = (-0.3, -0.6),
+                  n_starts: int = 3, n_alternations: int = 2, lobe_steps: Sequence[int] = (-2, -1, 1, 2),
+                  sigma_rad: float = 0.1,
+                  seed: int = 0) -> WallEstimate:
     """Estimate the shared wall from every tag's reads (see the module doc).
 
     ``probs``/``los``: each tag's problem and line-of-sight ML estimate (same order).
@@ -323,6 +331,31 @@ def estimate_wall(probs: Sequence[TagProblem], los: Sequence[RefineResult], max_
         res = joint_refine(sp, x0s, frame, c[1], c[2], c[3], sigma_rad=sigma_rad)
         if best is None or res[5] > best[5]:
             best = res
+    lam = float(np.median(np.concatenate([probs[i].lam for i in sel])))
+
+    def alternate(best, rounds):
+        # re-locate every search tag over its whole box with the current wall (tags the wall
+        # pulled into another phase lobe come back), then refit the wall jointly
+        for _ in range(rounds):
+            az, el, s, pos, gam, score = best
+            w = frame.wall(az, el, s, float(np.median(gam)))
+            x0s = [locate_with_wall(probs[i], [w], los[i], n_particles=4000, sigma_rad=sigma_rad,
+                                    rng=rng).x for i in sel]
+            res = joint_refine(sp, x0s, frame, az, el, s, gamma0=float(np.median(gam)), sigma_rad=sigma_rad)
+            if res[5] <= score + 1e-5:
+                break
+            best = res
+        return best
+
+    best = alternate(best, n_alternations)
+    # the joint likelihood has local optima about lambda/8 apart in the wall distance: try the
+    # neighbouring lobes (wall moved by k lambda/8, tags re-located, joint refit), keep the best
+    base = best
+    for k in lobe_steps:
+        az, el, s, pos, gam, score = base
+        trial = alternate((az, el, s + k * lam / 8.0, pos, gam, -np.inf), 1)
+        if trial[5] > best[5] + 1e-5:
+            best = trial
     az, el, s, pos, gam, score = best
     los_score = float(np.sum([los[i].loglik for i in sel]) / np.sum([probs[i].n for i in sel]))
     wall = frame.wall(az, el, s, float(np.median(gam)))
