@@ -393,11 +393,15 @@ class _Demod:
         taus = np.atleast_1d(np.asarray(taus, dtype=np.float64))
         T = self.nb / (1 + eps)
         e = taus[:, None] + np.arange(nbits * sub + 1)[None, :] * (T / sub)
-        tb = taus[:, None] + (np.arange(nbits * sub) // sub)[None, :] * T    # bit start of each sub-interval
+        kb = (np.arange(nbits * sub) // sub) * T     # bit start of each sub-interval, minus tau
         out = {}
         for l in (self.lines if lines is None else lines):
             s = _bit_sums(self._cumsum(eps, l), e)
-            out[l] = s * np.exp(2j * np.pi * (self.nu(l, eps) / self.fc) * tb)
+            w = 2j * np.pi * (self.nu(l, eps) / self.fc)
+            # exp(w (tau + kb)) factored: n_tau + n exponentials instead of n_tau n
+            s *= np.exp(w * taus)[:, None]
+            s *= np.exp(w * kb)[None, :]
+            out[l] = s
         return out
 
 
