@@ -7,9 +7,11 @@ per window. The work is done with the window axis vectorized:
 
 1. The windows are zero-padded to a common length and boxcar-decimated by the same ``D`` as
    ``decode_reply`` (only when more than 24 samples per chip remain); one cumulative sum per
-   window gives a 2-D integrate-and-dump primitive (:class:`BatchPrimitive`, values identical
-   to ``reply.Primitive`` of each window: the zero padding keeps the cumulative sum constant
-   past a window's end, which is what the per-window primitive's clipping does).
+   window gives a 2-D integrate-and-dump primitive (:class:`BatchPrimitive`, the values of
+   ``reply.Primitive`` of each window up to rounding: the zero padding keeps the cumulative
+   sum constant past a window's end, which is what the per-window primitive's clipping does;
+   the row offset is added to the position before the floor, which rounds the fractional
+   position to about 1e-10 sample).
 2. The presence search evaluates the same (BLF, start) grid, statistic and threshold
    ``ln(N_candidates / pfa)`` as ``reply._search`` for every window at once (starts beyond a
    window's own end are excluded per window, so each window's threshold is its own), then the
@@ -100,9 +102,9 @@ class BatchPrimitive:
         r = self.rows if rows is None else self.rows[rows]
         v = np.array(u, dtype=np.float64) if self.decim == 1 else np.asarray(u, dtype=np.float64) / self.decim
         np.clip(v, 0.0, float(self.n), out=v)
+        v += r.reshape((-1,) + (1,) * (v.ndim - 1))      # row offsets (exact: integers < 2^52)
         i = v.astype(np.int64)
         v -= i
-        i += r.reshape((-1,) + (1,) * (v.ndim - 1))
         g = self.cy[i]
         return g[..., 0] + v * g[..., 1]
 
