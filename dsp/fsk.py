@@ -16,10 +16,14 @@ Receiver (:class:`FskReceiver`):
    used line (tone x k) and one at the carrier, decimating by ``D`` in the same step
    (zero-phase: channel sample ``m`` is input sample ``m D``); cost ~ one FFT per hop at the
    input rate. The carrier channel's smoothed phasor is the phase reference of the lines.
-2. Detection (per tag) -- bit-smoothed tone-energy difference of the fundamental lines of
-   both sidebands, correlated with the preamble+sync pattern at a few clock-error
-   hypotheses, scaled by a robust noise estimate; peaks above ``threshold`` (sigmas) with
-   non-maximum suppression over a header length are candidates (start, eps hypothesis).
+2. Detection (per tag) -- per-bit tone-energy difference of the fundamental lines of both
+   sidebands, each energy that of a bit-long matched filter (r-sample block DFTs at the
+   hypothesis' line offset added coherently over the bit, on a 1/6-bit grid), correlated
+   with the preamble+sync pattern at every clock-error hypothesis of a grid fine enough
+   that the residual offset over one bit stays <= ~0.16 cycle, scaled by a robust noise
+   estimate; peaks above ``threshold`` (sigmas) with non-maximum suppression over a header
+   length are candidates (start, eps hypothesis). (Adding sub-bit block energies instead,
+   as before, cost ~3-4 dB of detection statistic at 10 dB.)
 3. Decoding (:func:`decode_packet`) -- the clock error from the header's lines gated by the
    known header tones, the two tones of each line order added coherently (phase-continuous
    keying), on a fine eps grid around the hypothesis (:func:`estimate_clock_offset`; no
