@@ -84,13 +84,17 @@ def refine_line(X: np.ndarray, k: int) -> Tuple[float, float]:
     ``k`` is first moved to the larger neighbour if that neighbour is larger (local max). The
     power is the line's ``|A N|^2`` estimate: the peak bin corrected for the rectangular
     window's scalloping at the interpolated offset, ``|X[k]|^2 (pi d / sin(pi d))^2``.
+    ``X`` is a spectrum array or a :class:`PrunedSpectrum` (one read of five bins).
     """
     n = len(X)
-    a = np.abs(X[[(k - 1) % n, k % n, (k + 1) % n]]) ** 2
+    v = np.asarray(X[np.arange(k - 2, k + 3) % n], dtype=np.complex128)
+    a = np.abs(v[1:4]) ** 2
+    j = 2
     if a[0] > a[1] or a[2] > a[1]:
-        k = k - 1 if a[0] > a[2] else k + 1
-    xm1, x0, xp1 = X[(k - 1) % n], X[k % n], X[(k + 1) % n]
-    d = candan_delta(complex(xm1), complex(x0), complex(xp1), n)
+        j = 1 if a[0] > a[2] else 3
+    k = k + (j - 2)
+    xm1, x0, xp1 = complex(v[j - 1]), complex(v[j]), complex(v[j + 1])
+    d = candan_delta(xm1, x0, xp1, n)
     scallop = (np.pi * d / np.sin(np.pi * d)) ** 2 if d != 0 else 1.0
     return k + d, float(abs(x0) ** 2 * scallop)
 
@@ -141,6 +145,289 @@ def refine_tone_ml(x: np.ndarray, rate: float, f0: float, iterations: int = 6) -
         if abs(step) < 1e-7 * bin_hz:
             break
     return f
+
+
+# --------------------------------------------------------------------------- pruned spectrum
+
+#: polyphase branch counts tried, in order of preference (first-stage FFTs of length N / L)
+PRUNED_BRANCHES = (8, 10, 16, 5, 4, 20, 2)
+
+
+def pruned_branches(n: int, min_len: int = 1024) -> int:
+    """Branch count L for :class:`PrunedSpectrum` of length ``n``: the first of
+    :data:`PRUNED_BRANCHES` dividing ``n`` with ``n / L >= min_len``, else 1 (a plain FFT)."""
+    for b in PRUNED_BRANCHES:
+        if n % b == 0 and n // b >= min_len:
+            return b
+    return 1
+
+
+class PrunedSpectrum:
+    """The length-N DFT of ``x`` (no window, no padding), computed only at the bins read.
+
+    Four-step (Cooley-Tukey) split ``N = M L`` with ``n = s + L r``: the first stage is the
+    ``L`` M-point FFTs of the polyphase branches ``x[s::L]`` (one strided 2-D FFT, cheaper than
+    one N-point FFT); bin ``k = k1 + M k2`` is then ``G[k] = sum_s w_L^(s k2) w_N^(s k1)
+    Z_s[k1]`` (``w_N = exp(-2 pi j / N)``), evaluated for the requested bins only (``2 L``
+    complex multiply-adds per bin, tables cached per size). Exact: the same DFT as
+    ``spectrum(x)`` to float32 rounding.
+
+    ``shift`` (integer bins): the object is the spectrum of ``x[n] exp(-2 pi j shift n / N)``,
+    i.e. ``self[k] = G[k + shift]`` -- a frequency shift by a whole number of bins done by
+    indexing instead of a full-rate NCO pass. Indexing takes an int (-> complex) or an integer
+    array / list / slice (-> complex64 array); indices are taken modulo N. ``len()`` is N, so the
+    kernels of this module accept it wherever they take a spectrum array. :meth:`full` builds
+    the whole (shifted) spectrum when needed (second stage for all bins: one twiddle multiply
+    and M L-point FFTs).
+    """
+
+    def __init__(self, x: np.ndarray, shift: int = 0, branches: Optional[int] = None, overwrite: bool = False):
+        x = np.asarray(x)
+        n = len(x)
+        self.n = n
+        self.shift = int(shift)
+        self.branches = pruned_branches(n) if branches is None else int(branches)
+        if self.branches < 1 or n % self.branches:
+            raise ValueError(f"branches must divide the length {n} (got {self.branches})")
+        self.m = n // self.branches
+        if self.branches == 1:
+            self._z = _fft.fft(x, overwrite_x=overwrite)
+        else:
+            self._z = _fft.fft(x.reshape(self.m, self.branches), axis=0, overwrite_x=overwrite)
+        self._full: Optional[np.ndarray] = None
+        self._dense: Optional[np.ndarray] = None
+
+    def __len__(self) -> int:
+        return self.n
+
+    def bins(self, k) -> np.ndarray:
+        """DFT values at integer bins ``k`` (array-like, any sign; modulo N): complex64 from
+        the four-step tables (complex128 sums), complex128 for a plain FFT."""
+        k = (np.asarray(k, dtype=np.int64) + self.shift) % self.n
+        if self._full is not None:
+            return self._full[(k - self.shift) % self.n]
+        if self.branches == 1:
+            return self._z[k]
+        if k.ndim != 1:
+            return self.bins(k.ravel() - self.shift).reshape(k.shape)
+        tw, fl = _four_step_tables(self.m, self.branches)
+        m = self.m
+        if len(k) > 2:
+            d = int(k[1] - k[0])
+            lo = int(k[0])
+            hi = lo + d * (len(k) - 1)
+            if d > 0 and lo // m == hi // m and k[-1] == hi and np.array_equal(k, np.arange(lo, hi + 1, d)):
+                return self._block_run(lo, hi + 1, d)
+        k1 = k % m
+        rows = np.take(self._z, k1, axis=0)
+        rows *= np.take(tw, k1, axis=0)
+        return np.einsum("ij,ij->i", rows, np.take(fl, k // m, axis=0))
+
+    def _block_run(self, lo: int, hi: int, step: int = 1) -> np.ndarray:
+        """Unshifted bins ``lo, lo + step, ... < hi`` with ``0 <= lo < hi <= N`` inside one
+        block of M bins (``lo // M == (hi - 1) // M``): slices instead of gathers."""
+        tw, fl = _four_step_tables(self.m, self.branches)
+        a, b = lo % self.m, (hi - 1) % self.m + 1
+        rows = self._z[a:b:step] * tw[a:b:step]
+        f = fl[lo // self.m]
+        acc = rows[:, 0].copy()                    # (f[0] = 1; no BLAS: its threads cost more here)
+        for s in range(1, self.branches):
+            acc += rows[:, s] * f[s]
+        return acc
+
+    def run(self, lo: int, hi: int) -> np.ndarray:
+        """Bins ``lo .. hi`` inclusive (``hi - lo < N``; any sign, modulo N) as one array."""
+        lo, hi = int(lo), int(hi)
+        if hi < lo:
+            return np.zeros(0, np.complex64)
+        if self._full is not None or self.branches == 1:
+            return self.bins(np.arange(lo, hi + 1))
+        a = (lo + self.shift) % self.n
+        e = a + (hi - lo) + 1                      # exclusive end, may pass N
+        parts = []
+        while a < e:
+            stop = min(e, (a // self.m + 1) * self.m)   # end of this block of M bins (or of the run)
+            if a >= self.n:
+                parts.append(self._block_run(a - self.n, stop - self.n))
+            else:
+                parts.append(self._block_run(a, min(stop, self.n)))
+                if stop > self.n:                        # (cannot happen: N is a multiple of M)
+                    stop = self.n
+            a = stop
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            k = np.arange(self.n)[k]
+        if np.ndim(k) == 0:
+            return complex(self.bins(np.asarray([k]))[0])
+        return self.bins(k)
+
+    def dense(self, runs: Sequence[Tuple[int, int]]) -> np.ndarray:
+        """A length-N complex64 array holding this spectrum's bins over the given inclusive runs
+        ``(lo, hi)`` (shifted index, any sign, modulo N) and NaN elsewhere (or bins filled by
+        earlier calls): a plain array for kernels that index a spectrum many times."""
+        if self._full is not None or self.branches == 1:
+            return self.full()
+        if self._dense is None:
+            self._dense = np.full(self.n, np.nan, dtype=np.complex64)
+        for lo, hi in runs:
+            v = self.run(lo, hi)
+            i = int(lo) % self.n
+            j = min(self.n, i + len(v))
+            self._dense[i:j] = v[:j - i]
+            if j - i < len(v):
+                self._dense[:len(v) - (j - i)] = v[j - i:]
+        return self._dense
+
+    def quiet_outside(self, ex: int, limit: float, max_exact_rows: Optional[int] = None) -> bool:
+        """Whether every bin ``k`` with ``ex <= k <= N - ex`` (shifted index: all but the
+        ``|k| < ex`` zone around DC) has ``|X[k]|^2 <= limit``.
+
+        Screens the polyphase rows first: ``|X[k1 + M k2]| <= sum_s |Z_s[k1]|`` for every k2,
+        so rows whose bound is at most ``sqrt(limit)`` need no second stage; the few rows that
+        fail it (a strong line's own row, e.g. the carrier's) get their ``L`` bins exactly.
+        More than ``max_exact_rows`` (default M / 16) failing rows: the whole spectrum is made.
+        """
+        n = self.n
+        ex = int(ex)
+        if self.branches == 1 or self._full is not None:
+            p = np.abs(self.full()[ex:n - ex + 1])
+            return not len(p) or float(np.max(p)) ** 2 <= limit
+        bound = np.abs(self._z).sum(axis=1)
+        rows = np.flatnonzero(bound.astype(np.float64) ** 2 > limit)
+        if max_exact_rows is None:
+            max_exact_rows = max(16, self.m // 16)
+        if len(rows) > max_exact_rows:
+            p = np.abs(self.full()[ex:n - ex + 1])
+            return not len(p) or float(np.max(p)) ** 2 <= limit
+        if not len(rows):
+            return True
+        tw, _ = _four_step_tables(self.m, self.branches)
+        g = _fft.fft(self._z[rows] * tw[rows], axis=1)             # bins rows + M k2 (unshifted)
+        k = (rows[:, None] + self.m * np.arange(self.branches)[None, :] - self.shift) % n
+        outside = (k >= ex) & (k <= n - ex)
+        pw = g.real.astype(np.float64) ** 2 + g.imag.astype(np.float64) ** 2
+        return bool(np.all(pw[outside] <= limit))
+
+    def full(self) -> np.ndarray:
+        """The whole shifted spectrum as a complex64 array of length N (cached)."""
+        if self._full is None:
+            if self.branches == 1:
+                g = self._z
+            else:
+                tw, _ = _four_step_tables(self.m, self.branches)
+                g = _fft.fft(self._z * tw, axis=1, overwrite_x=True).T.ravel()   # [k1, k2] is bin k1 + M k2
+            self._full = np.roll(g, -self.shift) if self.shift else g
+        return self._full
+
+
+_TABLES: dict = {}
+
+
+def _four_step_tables(m: int, branches: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Twiddles ``exp(-2 pi j s k1 / (M L))`` (M x L) and the L-point DFT matrix (complex64),
+    cached for the last two sizes."""
+    key = (m, branches)
+    t = _TABLES.get(key)
+    if t is None:
+        n = m * branches
+        s = np.arange(branches, dtype=np.int64)
+        ph = (np.arange(m, dtype=np.int64)[:, None] * s[None, :]) % n     # exact integer phase
+        tw = np.exp(-2j * np.pi * (ph / n)).astype(np.complex64)
+        fl = np.exp(-2j * np.pi * ((s[:, None] * s[None, :]) % branches) / branches).astype(np.complex64)
+        if len(_TABLES) >= 2:
+            _TABLES.pop(next(iter(_TABLES)))
+        t = _TABLES[key] = (tw, fl)
+    return t
+
+
+# --------------------------------------------------------------------------- carrier derotation
+
+
+@dataclass(frozen=True)
+class Derotation:
+    """Result of :func:`derotate_carrier`: ``applied`` (the per-block carrier phase was
+    removed), ``step_rad`` (the carrier's mean phase advance per block after the NCO shift,
+    before derotation; 0.0 when not applied), ``shift_bins`` (integer part of the NCO shift,
+    in bins of the window: pass it to :class:`PrunedSpectrum`)."""
+
+    applied: bool
+    step_rad: float
+    shift_bins: int
+
+
+def derotate_carrier(x: np.ndarray, rate: float, block: int, freq_hz: float = 0.0,
+                     min_block_snr_db: float = 20.0) -> Derotation:
+    """Shift a carrier at ``freq_hz`` to DC and strip its phase noise, in place, in one pass.
+
+    Equivalent (see below for the phase error) to ``x *= exp(-j 2 pi f n /
+    rate)`` (``n`` = 0 .. N-1 from the window start) followed by
+    :func:`remove_carrier_phase`, but with a single full-rate multiply: the block means of the
+    shifted signal come from one matrix-vector product with the block's phasor (the shifted
+    signal is never formed), the shift is split into a whole number of bins ``k_int =
+    round(f N / rate)`` -- returned, for the spectrum to apply by indexing -- and a fraction of
+    a bin (|.| <= 1/2 bin) applied as a constant phase per sub-block of ``sub`` samples (the
+    largest of 16, 8, 4, 2, 1 dividing ``block``; its phase at the sub-block centre) together
+    with the block's derotation phasor. The phase error is at most ``pi sub / (2 N)`` rad
+    (5e-5 rad for N = 5e5, sub = 16): spurs of the carrier at multiples of ``rate / sub``
+    about 90 dB below it. Afterwards the DFT of ``x`` at bin ``k + k_int`` is the
+    DFT of the shifted, derotated window at bin ``k``.
+
+    The derotation rule, its detection threshold and the last partial block are those of
+    :func:`remove_carrier_phase`. When it is not applied (weak carrier, or fewer than two
+    blocks), only the NCO shift is applied. Phase sign: a carrier at
+    ``+freq_hz`` (``exp(+j 2 pi f n / rate)``) ends at DC.
+    """
+    n = len(x)
+    block = int(block)
+    nb = n // block
+    omega = 2 * np.pi * float(freq_hz) / float(rate)
+    k_int = int(round(float(freq_hz) * n / float(rate)))
+    omega_r = omega - 2 * np.pi * k_int / n
+    if nb < 2:   # too short for block phases: the fractional shift alone, sample by sample
+        x *= np.exp(-1j * omega_r * np.arange(n, dtype=np.float64)).astype(np.complex64)
+        return Derotation(False, 0.0, k_int)
+    body = x[:nb * block].reshape(nb, block)
+    if omega == 0.0:
+        sums = body.sum(axis=1)
+    else:
+        # sum_j x[b, j] exp(-j omega j) as two real dot products over the float32 view
+        # (x_re cos + x_im sin, x_im cos - x_re sin): einsum's float32 kernel, no BLAS threads
+        ph = omega * np.arange(block, dtype=np.float64)
+        c, sn = np.cos(ph).astype(np.float32), np.sin(ph).astype(np.float32)
+        w_re = np.empty(2 * block, np.float32)
+        w_im = np.empty(2 * block, np.float32)
+        w_re[0::2], w_re[1::2] = c, sn
+        w_im[0::2], w_im[1::2] = -sn, c
+        bf = body.view(np.float32)
+        sums = np.einsum("ij,j->i", bf, w_re).astype(np.float64) + 1j * np.einsum("ij,j->i", bf, w_im)
+        sums = sums * np.exp(-1j * omega * block * np.arange(nb, dtype=np.float64))
+    means = sums / block                                    # complex128 when shifted
+    pc = float(np.mean(means.real ** 2 + means.imag ** 2))
+    xf = x.view(np.float32)
+    ptot = float(np.einsum("i,i->", xf, xf)) / n
+    rest = max(ptot - pc, 1e-30) / block
+    applied = pc >= rest * 10 ** (min_block_snr_db / 10)
+    # fractional shift: constant over sub-blocks of `sub` samples (phase error <= |omega_r| sub / 2)
+    sub = next(d for d in (16, 8, 4, 2, 1) if block % d == 0)
+    per = block // sub
+    # v[b, i]: phase of sub-block i of block b (centre b block + i sub + (sub - 1) / 2)
+    vb = np.exp(-1j * omega_r * (block * np.arange(nb, dtype=np.float64) + (sub - 1) / 2.0))
+    vi = np.exp(-1j * omega_r * sub * np.arange(per, dtype=np.float64))
+    step = 0.0
+    if applied:
+        step = float(np.angle(np.sum(means[1:] * np.conj(means[:-1]))))
+        mag = np.abs(means)
+        mag[mag == 0] = 1.0
+        vb = vb * np.conj(means / mag)
+    v = (vb.astype(np.complex64)[:, None] * vi.astype(np.complex64)[None, :]).reshape(nb * per, 1)
+    x[:nb * block].reshape(nb * per, sub)[...] *= v
+    if nb * block < n:
+        tail = np.arange(nb * block, n, dtype=np.float64)
+        u_last = np.conj(means[-1] / abs(means[-1])) if applied and means[-1] != 0 else 1.0
+        x[nb * block:] *= (np.exp(-1j * omega_r * tail) * u_last).astype(np.complex64)
+    return Derotation(bool(applied), step, k_int)
 
 
 # --------------------------------------------------------------------------- noise floor
@@ -255,12 +542,19 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     if 1 not in usable:
         usable = [1] + list(usable)
     c0 = int(round(c_bin))
+    gap = max(64, (m_hi - m_lo) // 2)
+    span = max(256, m_hi - m_lo)
+    if isinstance(X, PrunedSpectrum):
+        # read every bin this estimate can touch in a few contiguous runs
+        reach = [(1, gap + span + 3)] + [(k, 3) for k in usable if k != 1]
+        runs = []
+        for k, r in reach:
+            runs += [(c0 + k * m_lo - r, c0 + k * m_hi + r), (c0 - k * m_hi - r, c0 - k * m_lo + r)]
+        X = X.dense(runs)
     m = _joint_coarse(X, c0, m_lo, m_hi, usable)
     if noise is None:
         # reference bins beside the fundamental lines, more than `gap` bins from them (the
         # rectangular window's sidelobes of a strong line would raise a median taken close by)
-        gap = max(64, (m_hi - m_lo) // 2)
-        span = max(256, m_hi - m_lo)
         ref = np.concatenate([np.arange(m + gap, m + gap + span), np.arange(max(m - gap - span, 1), max(m - gap, 2))])
         noise = float(np.median(np.concatenate([_pw(X, c0 + ref), _pw(X, c0 - ref)])) / np.log(2.0))
     noise = max(noise, 1e-30)

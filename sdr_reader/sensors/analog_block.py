@@ -35,8 +35,8 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from dsp.carrier import STATUS_NO_CARRIER, STATUS_OK, STATUS_OUT_OF_RANGE, CarrierEstimate, Nco, acquire_carrier
-from dsp.tone import band_noise, estimate_subcarrier, refine_line, remove_carrier_phase, spectrum
+from dsp.carrier import STATUS_NO_CARRIER, STATUS_OK, STATUS_OUT_OF_RANGE, CarrierEstimate, acquire_carrier
+from dsp.tone import PrunedSpectrum, band_noise, derotate_carrier, estimate_subcarrier, refine_line
 
 from ..records import Record, WarningRecord
 from ..runtime import Block, Chunk, Messages, Stream
@@ -123,7 +123,9 @@ class AnalogSensorBlock(Block):
         self._carrier_zone_hz = 0.5 * lowest
         # phase stripping blocks: short enough to follow the phase noise, long enough that the
         # lowest tag band sits beyond the boxcar's 10th null
-        self.phase_block = int(self.rate * 10.0 / lowest) if self.strip_phase else 0
+        # (a multiple of 16 samples, so that the fractional NCO shift is applied on 16-sample
+        # sub-blocks in the same pass: dsp.tone.derotate_carrier)
+        self.phase_block = max(16, int(round(self.rate * 10.0 / lowest / 16.0)) * 16)
         self.reset()
         return {}
 
@@ -138,7 +140,6 @@ class AnalogSensorBlock(Block):
         self._warned: Optional[str] = None
         self._anchor = None
         self._checked = 0
-        self.nco = Nco(self.rate)
         self.status = STATUS_OK if self.geometry == "monostatic" else STATUS_NO_CARRIER
         self.acquired = self.geometry == "monostatic"
         self.estimate: Optional[CarrierEstimate] = None
@@ -186,7 +187,6 @@ class AnalogSensorBlock(Block):
             self.cfo_hz = float(est.freq_hz)
             self.drift_hz_per_s = 0.0
             self._last_center = None
-            self.nco.reset()
 
     def _track(self, t_center: float, carrier_hz: float) -> None:
         """Window-rate frequency lock: carrier at the window centre -> NCO for the next one."""
@@ -235,25 +235,28 @@ class AnalogSensorBlock(Block):
                     self._warn(start)
                 return
             f_nco = self.cfo_hz
-            x = self.nco.mix(buf, f_nco)      # phase-continuous across windows
         else:
             f_nco = 0.0
-            x = buf
-        applied, step = remove_carrier_phase(x, self.phase_block) if self.phase_block else (False, 0.0)
-        X = spectrum(x, overwrite=True)       # carrier at DC (bin 0); x is not used afterwards
+        # one pass over the window (in place in buf, which is refilled afterwards): NCO shift by
+        # the fraction of a bin, and the carrier's block phase when strip_phase; the whole-bin
+        # part of the shift is applied by the spectrum's indexing
+        d = derotate_carrier(buf, self.rate, self.phase_block, f_nco,
+                             min_block_snr_db=20.0 if self.strip_phase else float("inf"))
+        applied, step = d.applied, d.step_rad
+        X = PrunedSpectrum(buf, shift=d.shift_bins, overwrite=True)   # carrier at DC (bin 0)
         # the carrier must be there (strong enough, and clearly the strongest line: a "carrier"
         # no stronger than other lines is a tag sideband picked up by the acquisition)
-        floor = band_noise(X, n // 8, n // 8 + min(4096, n // 8)) + 1e-30
-        near = X[np.arange(-2, 3) % n]
+        lo8 = n // 8
+        D = X.dense([(lo8, lo8 + min(4096, n // 8)), (-2, 2)])
+        floor = band_noise(D, lo8, lo8 + min(4096, n // 8)) + 1e-30
+        near = D[np.arange(-2, 3) % n]
         carrier_p = float(np.max(near.real.astype(np.float64) ** 2 + near.imag.astype(np.float64) ** 2))
         carrier_ok = carrier_p / floor >= 10 ** (self.profile.carrier_min_snr_db / 10)
         if carrier_ok and (self._checked % PLAUSIBILITY_EVERY == 0 or self._warned is not None):
             # an O(N) look at the whole spectrum outside the carrier's own neighbourhood (its
             # phase-noise skirt is no other line): on the first window and every few after
             ex = max(3, int(self._carrier_zone_hz / df))
-            p = np.abs(X[ex:n - ex + 1])
-            strongest_other = float(np.max(p)) ** 2 if len(p) else 0.0
-            carrier_ok = strongest_other * 10 ** (CARRIER_MARGIN_DB / 10) <= carrier_p
+            carrier_ok = X.quiet_outside(ex, carrier_p / 10 ** (CARRIER_MARGIN_DB / 10))
         self._checked += 1
         if not carrier_ok:
             if self._warned is None:
