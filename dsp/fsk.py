@@ -44,7 +44,6 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import scipy.fft as sfft
-from scipy.signal import firwin
 
 from .carrier import phasor
 from .crc import bits_to_int, crc16_ccitt_false, int_to_bits
@@ -170,6 +169,15 @@ def line_half_width(cfg: FskConfig, k: int, f: float, cfo_margin_hz: float = 300
 
 
 # --------------------------------------------------------------------------- channelizer
+def kaiser_lowpass(K: int, cutoff: float, beta: float) -> np.ndarray:
+    """Zero-phase windowed-sinc low-pass of ``2 K + 1`` taps (index ``n = -K..K``): cutoff
+    ``cutoff`` as a fraction of Nyquist (0..1), Kaiser window ``beta``, unit gain at DC.
+    (The window method of scipy.signal.firwin, without importing scipy.signal.)"""
+    n = np.arange(-K, K + 1, dtype=np.float64)
+    h = cutoff * np.sinc(cutoff * n) * np.kaiser(2 * K + 1, beta)
+    return h / np.sum(h)
+
+
 class Channelizer:
     """Overlap-save FFT filter bank: narrow channels at arbitrary centres, decimated by ``D``.
 
@@ -207,7 +215,7 @@ class Channelizer:
         self.N, self.K = N, K
         self.L = (N - 2 * K) // D * D
         beta = 0.1102 * (atten_db - 8.7)
-        h = firwin(2 * K + 1, (hw + trans / 2.0) / (self.rate / 2.0), window=("kaiser", beta))
+        h = kaiser_lowpass(K, (hw + trans / 2.0) / (self.rate / 2.0), beta)
         hc = np.zeros(N)
         hc[:K + 1] = h[K:]
         hc[-K:] = h[:K]
