@@ -302,3 +302,35 @@ def test_cfo_exact_when_the_bank_moves_inside_packets():
     for r, p in zip(res, truth["packets"]):
         mid = cfo0 + drift * (p["sample"] / 1e6 + 0.048)
         assert abs(r.carrier_hz - mid) < 25.0
+
+
+def test_kaiser_lowpass_equals_the_window_method():
+    from scipy.signal import firwin
+
+    from dsp.fsk import kaiser_lowpass
+
+    for K, c, b in [(256, 0.0195, 6.76), (40, 0.3, 5.0)]:
+        assert np.allclose(kaiser_lowpass(K, c, b), firwin(2 * K + 1, c, window=("kaiser", b)), rtol=0, atol=1e-15)
+
+
+def test_detection_at_low_ebn0_finds_every_packet():
+    """At Eb/N0 = 9 dB (CFO unknown, clock errors up to 2 %) every packet must be detected
+    (a record at its start), whatever its CRC: the per-bit matched-filter detector sits
+    ~3 dB above the threshold there, while the former sub-bit energy detector missed
+    ~1 packet in 4 at 10 dB."""
+    from dsp.carrier import acquire_carrier
+
+    rng = np.random.default_rng(11)
+    found = total = 0
+    for _ in range(2):
+        tags = [FskTagSim(10 + j, amplitude=0.01, phase=float(rng.uniform(0, 6.28)),
+                          clock_error=float(rng.uniform(-0.02, 0.02))) for j in range(4)]
+        scene = _scene(tags=tags, schedule=[(j, 0.05 + 0.2 * j) for j in range(4)], duration_s=0.9,
+                       cfo_hz=float(rng.uniform(-200e3, 200e3)), drift_hz_per_s=30.0, ebn0_db=9.0)
+        x, truth = synthesize(scene, rng)
+        rx = FskReceiver(1e6, [(FskConfig(), fsk_v1_format())], carrier_hz=acquire_carrier(x[:65536], 1e6).freq_hz)
+        res = _chunked(rx, x, rng)
+        for p in truth["packets"]:
+            total += 1
+            found += any(abs(r.sample - p["sample"]) < 100 for r in res)
+    assert total == 8 and found == 8
