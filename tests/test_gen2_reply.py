@@ -161,3 +161,38 @@ def test_req_rn_reply_with_crc_and_xpc_w2():
     x, _ = reply_window(2e6, "FM0", frame, 0.01, 18.0, 40e3, 250e-6, rng)
     r = decode_reply(x, 2e6, LinkParams("FM0", False, 40e3), kind="epc")
     assert r.valid and r.xpc == "800100FF" and r.epc == "BEEFCAFE" and r.pc == "1200"
+
+
+def test_miller_chip_slip_is_detected_from_the_decided_chips():
+    """A Miller frame one chip off decodes the same bits with h off by pi; chip_slip finds
+    the alignment whose decided chips correlate best (0 at the right start, -+1 when off)."""
+    from dsp.gen2.reply import Primitive, _Frame
+    rng = np.random.default_rng(21)
+    bits = np.concatenate((rng.integers(0, 2, 16), [1]))
+    blf = 40e3 * 1.01
+    x, truth = reply_window(2e6, "M4", bits[:-1], 0.01, 14.0, blf, 250e-6, rng)
+    fr = _Frame(Primitive(x, 1), LinkParams("M4", False, 40e3), 2e6, truth["reply_start"], blf, 1e-4)
+    fr.levels = te.data_levels("M4", bits)
+    ell = fr.ell()
+    assert fr.chip_slip() == 0
+    fr.start = truth["reply_start"] + ell
+    assert fr.chip_slip() == -1
+    fr.start = truth["reply_start"] - ell
+    assert fr.chip_slip() == 1
+
+
+def test_miller_epc_locked_one_chip_off_gets_the_right_phase():
+    """Regression: the 128th trial of this sequence (M4, 10 dB) used to decode its EPC with
+    the start one chip late and the phase off by pi."""
+    rng = np.random.default_rng(3)
+    for i in range(128):
+        epc = "".join(format(int(v), "04X") for v in rng.integers(0, 1 << 16, 6))
+        bits = TagModel(epc=epc).epc_reply_bits()
+        blf = 40e3 * (1 + rng.uniform(-0.04, 0.04))
+        h = 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi))
+        t1 = 250e-6 * (1 + rng.uniform(-0.1, 0.1))
+        x, truth = reply_window(2e6, "M4", bits, h, 10.0, blf, t1, rng, dc=0.5 * h)
+    r = decode_reply(x, 2e6, LinkParams("M4", False, 40e3), kind="epc")
+    assert r.valid and r.epc == epc
+    assert abs(np.angle(r.h / h)) < 0.3
+    assert abs(r.start - truth["start"]) < 0.2 * 2e6 / (2 * blf)

@@ -22,7 +22,8 @@ per window. The work is done with the window axis vectorized:
    refit; Viterbi over the whole frame, then up to three rounds of timing + channel refit and
    Viterbi (from the second round on, the rounds stop once no frame's timing moved by more
    than ``CONVERGED_CHIPS`` over the frame); a frame whose last refit still moved its timing
-   by more than that goes to ``decode_reply``.
+   by more than that goes to ``decode_reply``, and so does a Miller frame locked one chip
+   off (``reply._Frame.chip_slip``: same bits, h rotated by pi).
    (A frame whose timing this short schedule gets wrong fails its CRC or eye test and goes
    to ``decode_reply``, which tracks timing on doubling segments.) The Viterbi pass is
    :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
@@ -380,6 +381,22 @@ class _Frames:
         self.blf = self.rate / (2.0 * ell)
         self.start = centre - ell * k / 2.0
 
+    def chip_slip(self) -> np.ndarray:
+        """``reply._Frame.chip_slip`` for every frame: -1/0/+1 whole-chip shift of the start
+        with the largest decision-directed correlation (always 0 for FM0)."""
+        W = len(self.rows)
+        if self.m == 1:
+            return np.zeros(W, dtype=np.int64)
+        c = self.chips_all()
+        cc = c - c.mean(axis=1, keepdims=True)
+        wt = np.concatenate((-cc[:, :1], cc[:, :-1] - cc[:, 1:], cc[:, -1:]), axis=1)    # (W, K+1)
+        ell = self.ell()
+        u = self.start[:, None, None] + ell[:, None, None] * (np.arange(-1, 2)[None, :, None]
+                                                              + np.arange(c.shape[1] + 1)[None, None, :])
+        corr = np.abs(np.einsum("wse,we->ws", self.prim.value(u, self.rows), wt.astype(np.complex128)))
+        k = np.argmax(corr, axis=1)
+        return np.where(corr[np.arange(W), k] > corr[:, 1], k - 1, 0)
+
     def half_stats(self, n_bits: int) -> Tuple[np.ndarray, np.ndarray]:
         ell = self.ell()
         m = self.m
@@ -516,7 +533,8 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             if k > 0 and np.all(moved < CONVERGED_CHIPS):
                 break           # the last decode's timing is within CONVERGED_CHIPS of this one
             g.decode(n_total + 1, final=True)
-        g = g.subset(moved < CONVERGED_CHIPS)
+        # not converged, or (Miller) locked one chip off: left to decode_reply
+        g = g.subset((moved < CONVERGED_CHIPS) & (g.chip_slip() == 0))
         if len(g.rows) == 0:
             continue
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)

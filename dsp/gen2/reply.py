@@ -309,6 +309,27 @@ class _Frame:
         self.blf = self.rate / (2.0 * ell)
         self.start = centre - ell * k / 2.0
 
+    def chip_slip(self) -> int:
+        """-1, 0 or +1: the whole-chip shift of the frame's start whose decision-directed
+        correlation ``|sum (c_k - mean c) z_k|`` over the decided chips is largest.
+
+        Miller's subcarrier makes a frame shifted by one chip look like the same frame with
+        inverted chips except at the data transitions, so the search can lock one chip off
+        and the (polarity-free) Miller code still decodes the same bits, with h rotated by
+        pi and the start 1/(2 BLF) off. The correct alignment matches the transitions too and
+        has the larger correlation. Always 0 for FM0 (a one-chip shift breaks FM0 frames).
+        """
+        if self.m == 1:
+            return 0
+        c = self.chips_all()
+        cc = c - c.mean()
+        idx, w = _edge_weights(cc)
+        ell = self.ell()
+        u = self.start + ell * (np.arange(-1, 2)[:, None] + idx[None, :])
+        corr = np.abs(_wsum(self.prim.value(u), w))
+        k = int(np.argmax(corr))
+        return k - 1 if corr[k] > corr[1] else 0
+
     # -- detection
     def half_stats(self, n_bits: int) -> Tuple[np.ndarray, np.ndarray]:
         """Viterbi inputs (a, b) for the first ``n_bits`` data bits."""
@@ -686,6 +707,20 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
                 continue
         if np.array_equal(prev, fr.bits):
             break
+    slip = fr.chip_slip()
+    if slip != 0:
+        # locked one chip off (Miller: the polarity-free code then decodes the same bits
+        # with inverted levels, h off by pi): move to the right alignment and decode again;
+        # if only the first decision passed its CRC, keep those (verified) bits with the
+        # levels they have at the right alignment
+        old_bits = fr.bits.copy()
+        fr.start += slip * fr.ell()
+        fr.refit_channel()
+        fr.decode(n_total + 1, final=True)
+        if kind != "rn16" and not crc16_gen2_ok(fr.bits[:n_total]) and crc16_gen2_ok(old_bits[:n_total]):
+            fr.bits = old_bits
+            fr.levels = te.data_levels(fr.enc, old_bits).astype(np.int8)
+        fr.refine_timing()
     fr.refit_channel()
     fine = _sample_level_fit(x, rate, fr, mask)
 
