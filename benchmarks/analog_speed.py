@@ -9,6 +9,10 @@ seconds, wall time, real-time factor (target >= 50x), and the peak of Python-tra
 (tracemalloc) during the run for two capture lengths: flat memory means equal peaks.
 The real-time factor is given on wall time and on this process's CPU time (one thread, so
 CPU time is the one-core cost; on a shared, loaded machine the wall figure is lower).
+"steady x RT" is the marginal CPU real-time factor between the two lengths,
+(s2 - s1) / (cpu2 - cpu1): the per-window cost without the one-off carrier acquisition at
+the start of each run (about 50 ms of CPU for the 2^18-point search), which the short run
+carries over fewer windows. CPU figures on a shared machine vary by +-20 % run to run.
 """
 
 import argparse
@@ -75,7 +79,7 @@ def main():
     rate = a.rate
     print(f"{a.tags} analog tags at {rate:g} S/s, 0.5 s windows, chunks of 65536; one thread")
     print(f"{'geometry':<11}{'seconds':>8}{'wall s':>8}{'CPU s':>8}{'x RT wall':>10}{'x RT CPU':>10}"
-          f"{'records':>8}{'peak MB (traced)':>18}")
+          f"{'records':>8}{'peak MB (traced)':>18}{'steady x RT':>13}")
     for geometry in ("monostatic", "bistatic"):
         sims, tags = [], []
         for i in range(a.tags):
@@ -87,11 +91,16 @@ def main():
         x = np.concatenate(list(generate(sc)))
         geo = "monostatic" if geometry == "monostatic" else "auto"
         run(x, rate, tags, geo, 1.0)  # warm-up (FFT plans)
+        prev = None
         for secs in a.seconds:
             dt, cpu, _, n = run(x, rate, tags, geo, secs)
             _, _, peak, _ = run(x, rate, tags, geo, secs, trace=True)
+            steady = ""
+            if prev is not None and secs > prev[0] and cpu > prev[1]:
+                steady = f"{(secs - prev[0]) / (cpu - prev[1]):.1f}"
+            prev = (secs, cpu)
             print(f"{geometry:<11}{secs:>8.0f}{dt:>8.2f}{cpu:>8.2f}{secs / dt:>10.1f}{secs / cpu:>10.1f}"
-                  f"{n:>8}{peak / 1e6:>18.1f}")
+                  f"{n:>8}{peak / 1e6:>18.1f}{steady:>13}")
 
 
 if __name__ == "__main__":

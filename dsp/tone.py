@@ -99,6 +99,67 @@ def refine_line(X: np.ndarray, k: int) -> Tuple[float, float]:
     return k + d, float(abs(x0) ** 2 * scallop)
 
 
+def _dirichlet(u: np.ndarray, n: int) -> np.ndarray:
+    """``sum_{t<n} exp(-2 pi j u t / n)`` at real bin offsets ``u`` (the DFT of a unit tone
+    ``exp(+2 pi j f t / n)`` at bin ``k`` is ``D(k - f)``... with ``u = k - f``)."""
+    u = np.asarray(u, dtype=np.float64)
+    out = np.empty(u.shape, dtype=np.complex128)
+    small = np.abs(np.sin(np.pi * u / n)) < 1e-12
+    uu = u[~small]
+    out[~small] = np.exp(-1j * np.pi * uu * (n - 1) / n) * np.sin(np.pi * uu) / np.sin(np.pi * uu / n)
+    out[small] = n
+    return out
+
+
+def refine_line_ml(X: np.ndarray, k: int, half_width: int = 4, iterations: int = 4) -> Tuple[float, float]:
+    """Maximum-likelihood line position (bins, like :func:`refine_line`) and power from the
+    ``2 half_width + 1`` bins around the peak near integer bin ``k``.
+
+    Model: ``X[j] = a D(j - f) + noise`` with ``D`` the rectangular window's exact (Dirichlet)
+    response and the noise white across bins (as for white noise in time), so least squares is
+    ML on these bins: ``a`` is solved in closed form and the concentrated metric
+    ``J(f) = |sum conj(D(j - f)) X[j]|^2 / sum |D(j - f)|^2`` is maximized by Newton steps
+    (numerical derivatives, steps clipped to 0.25 bin, kept only when J does not decrease)
+    from the Candan estimate. Bins far from the line carry little information, so 9 bins give
+    nearly the full-record ML accuracy at the cost of a few dozen complex operations. Power:
+    ``|a|^2 N^2``, the same ``|A N|^2`` scale as :func:`refine_line`.
+    """
+    n = len(X)
+    pos, pw = refine_line(X, k)
+    k0 = int(round(pos))
+    j = np.arange(k0 - half_width, k0 + half_width + 1)
+    v = np.asarray(X[j % n], dtype=np.complex128)
+    if not np.all(np.isfinite(v)):
+        return pos, pw
+
+    def metric(f):
+        d = _dirichlet(j - f, n)
+        c = np.vdot(d, v)
+        e = float(np.real(np.vdot(d, d)))
+        return float(abs(c) ** 2 / e), c / e
+
+    f = pos
+    jf, a = metric(f)
+    h = 1e-3
+    for _ in range(iterations):
+        jp, _ = metric(f + h)
+        jm, _ = metric(f - h)
+        g = (jp - jm) / (2 * h)
+        c2 = (jp - 2 * jf + jm) / (h * h)
+        if not c2 < 0:
+            break
+        step = float(np.clip(-g / c2, -0.25, 0.25))
+        jn, an = metric(f + step)
+        if jn < jf:
+            break
+        f, jf, a = f + step, jn, an
+        if abs(step) < 1e-6:
+            break
+    if abs(f - pos) > 0.75:          # wandered off (interference): keep the interpolated value
+        return pos, pw
+    return float(f), float(abs(a) ** 2 * float(n) ** 2)
+
+
 def estimate_tone(x: np.ndarray, rate: float, f_lo: float, f_hi: float, X: Optional[np.ndarray] = None) -> float:
     """Frequency (Hz) of the strongest tone in [f_lo, f_hi] Hz (interpolated FFT, Candan)."""
     n = len(x) if X is None else len(X)
@@ -263,29 +324,38 @@ class PrunedSpectrum:
             return complex(self.bins(np.asarray([k]))[0])
         return self.bins(k)
 
-    def dense(self, runs: Sequence[Tuple[int, int]]) -> np.ndarray:
-        """A length-N complex64 array holding this spectrum's bins over the given inclusive runs
-        ``(lo, hi)`` (shifted index, any sign, modulo N) and NaN elsewhere (or bins filled by
-        earlier calls): a plain array for kernels that index a spectrum many times."""
+    def dense(self, runs: Sequence[Tuple[int, ...]]) -> np.ndarray:
+        """A length-N complex64 array holding this spectrum's bins over the given runs and NaN
+        elsewhere (or bins filled by earlier calls on this object): a plain array for kernels
+        that index a spectrum many times. A run is ``(lo, hi)`` (inclusive, shifted index, any
+        sign, modulo N) or ``(lo, hi, step)`` (every ``step``-th bin from ``lo``)."""
         if self._full is not None or self.branches == 1:
             return self.full()
         if self._dense is None:
             self._dense = np.full(self.n, np.nan, dtype=np.complex64)
-        for lo, hi in runs:
-            v = self.run(lo, hi)
-            i = int(lo) % self.n
-            j = min(self.n, i + len(v))
-            self._dense[i:j] = v[:j - i]
-            if j - i < len(v):
-                self._dense[:len(v) - (j - i)] = v[j - i:]
+        for r in runs:
+            lo, hi = int(r[0]), int(r[1])
+            step = int(r[2]) if len(r) > 2 else 1
+            if hi < lo:
+                continue
+            if step == 1:
+                v = self.run(lo, hi)
+                i = lo % self.n
+                j = min(self.n, i + len(v))
+                self._dense[i:j] = v[:j - i]
+                if j - i < len(v):
+                    self._dense[:len(v) - (j - i)] = v[j - i:]
+            else:
+                k = np.arange(lo, hi + 1, step)
+                self._dense[k % self.n] = self.bins(k)
         return self._dense
 
     def quiet_outside(self, ex: int, limit: float, max_exact_rows: Optional[int] = None) -> bool:
         """Whether every bin ``k`` with ``ex <= k <= N - ex`` (shifted index: all but the
         ``|k| < ex`` zone around DC) has ``|X[k]|^2 <= limit``.
 
-        Screens the polyphase rows first: ``|X[k1 + M k2]| <= sum_s |Z_s[k1]|`` for every k2,
-        so rows whose bound is at most ``sqrt(limit)`` need no second stage; the few rows that
+        Screens the polyphase rows first: ``|X[k1 + M k2]|^2 <= L sum_s |Z_s[k1]|^2`` for every
+        k2 (tight for a single line), so rows whose bound is at most ``limit`` need no second stage; the few rows that
         fail it (a strong line's own row, e.g. the carrier's) get their ``L`` bins exactly.
         More than ``max_exact_rows`` (default M / 16) failing rows: the whole spectrum is made.
         """
@@ -294,8 +364,9 @@ class PrunedSpectrum:
         if self.branches == 1 or self._full is not None:
             p = np.abs(self.full()[ex:n - ex + 1])
             return not len(p) or float(np.max(p)) ** 2 <= limit
-        bound = np.abs(self._z).sum(axis=1)
-        rows = np.flatnonzero(bound.astype(np.float64) ** 2 > limit)
+        zf = self._z.view(np.float32)
+        bound = self.branches * np.einsum("ij,ij->i", zf, zf)      # L sum_s |Z_s|^2 (Cauchy-Schwarz)
+        rows = np.flatnonzero(bound > limit)
         if max_exact_rows is None:
             max_exact_rows = max(16, self.m // 16)
         if len(rows) > max_exact_rows:
@@ -522,7 +593,8 @@ def _joint_coarse(X: np.ndarray, c0: int, m_lo: int, m_hi: int, harmonics: Seque
 
 def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, f_hi: float,
                         harmonics: Sequence[int] = (1, 3), min_snr_db: float = 12.0,
-                        harmonic_min_snr_db: float = 10.0, noise: Optional[float] = None) -> SubcarrierEstimate:
+                        harmonic_min_snr_db: float = 10.0, noise: Optional[float] = None,
+                        ml: bool = False) -> SubcarrierEstimate:
     """Estimate F in [f_lo, f_hi] Hz from the spectrum ``X`` of a window with carrier at ``cfo_hz``.
 
     The coarse search sums the powers of every line ``cfo +- k F`` (``k`` in ``harmonics``,
@@ -531,8 +603,11 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     robust floor over the fundamental search intervals). ``min_snr_db`` applies to the
     fundamental pair's mean line SNR; a harmonic pair enters only when both its lines pass
     ``harmonic_min_snr_db``. Only the bins in the search intervals are read (cost independent
-    of N apart from the FFT the caller made).
+    of N apart from the FFT the caller made). ``ml``: refine each line with
+    :func:`refine_line_ml` (ML on the 9 bins around it) instead of Candan's interpolation.
+    ``X`` may be a :class:`PrunedSpectrum`: then only the bins read are computed.
     """
+    refine = refine_line_ml if ml else refine_line
     n = len(X)
     df = rate / n
     c_bin = cfo_hz / df
@@ -544,14 +619,22 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     c0 = int(round(c_bin))
     gap = max(64, (m_hi - m_lo) // 2)
     span = max(256, m_hi - m_lo)
-    if isinstance(X, PrunedSpectrum):
-        # read every bin this estimate can touch in a few contiguous runs
-        reach = [(1, gap + span + 3)] + [(k, 3) for k in usable if k != 1]
-        runs = []
-        for k, r in reach:
-            runs += [(c0 + k * m_lo - r, c0 + k * m_hi + r), (c0 - k * m_hi - r, c0 - k * m_lo + r)]
-        X = X.dense(runs)
+    pruned = X if isinstance(X, PrunedSpectrum) else None
+    if pruned is not None:
+        # the bins the coarse search reads (every k-th bin of the k-th harmonic's interval)
+        X = pruned.dense([r for k in usable for r in ((c0 + k * m_lo, c0 + k * m_hi, k),
+                                                      (c0 - k * m_hi, c0 - k * m_lo, k))])
     m = _joint_coarse(X, c0, m_lo, m_hi, usable)
+    if pruned is not None:
+        # then the lines' neighbourhoods (refine_line reads +-3 at most, refine_line_ml +-5)
+        # and the noise references
+        w = 6 if ml else 3
+        runs = [r for k in usable for r in ((c0 + k * m - w, c0 + k * m + w), (c0 - k * m - w, c0 - k * m + w))]
+        if noise is None:
+            a0, a1 = m + gap, m + gap + span - 1
+            b0, b1 = max(m - gap - span, 1), max(m - gap, 2) - 1
+            runs += [(c0 + a0, c0 + a1), (c0 + b0, c0 + b1), (c0 - a1, c0 - a0), (c0 - b1, c0 - b0)]
+        X = pruned.dense(runs)
     if noise is None:
         # reference bins beside the fundamental lines, more than `gap` bins from them (the
         # rectangular window's sidelobes of a strong line would raise a median taken close by)
@@ -561,8 +644,8 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     used, fks, wts = [], [], []
     fund = None
     for k in usable:
-        up, pu = refine_line(X, c0 + k * m)
-        lo, pl = refine_line(X, c0 - k * m)
+        up, pu = refine(X, c0 + k * m)
+        lo, pl = refine(X, c0 - k * m)
         snr_u, snr_l = pu / noise, pl / noise
         if k == 1:
             fund = (up, lo, pu, pl, snr_u, snr_l)

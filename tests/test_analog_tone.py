@@ -120,3 +120,113 @@ def test_robust_mean_beats_histogram_method_on_clean_and_contaminated_data():
         err_r.append(robust_mean(v).value)
         err_h.append(densest_histogram_sg(v).value)
     assert np.sqrt(np.mean(np.square(err_r))) < 0.8 * np.sqrt(np.mean(np.square(err_h)))
+
+
+# --------------------------------------------------------------------------- pruned spectrum, derotation, ML
+
+from dsp.carrier import shift_frequency  # noqa: E402
+from dsp.tone import (PrunedSpectrum, derotate_carrier, pruned_branches, refine_line, refine_line_ml,  # noqa: E402
+                      remove_carrier_phase)
+
+
+def noisy(rng, n, sigma):
+    return sigma * (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)
+
+
+@pytest.mark.parametrize("n,shift", [(500000, 0), (500000, -30617), (1 << 16, 123), (12347, 5)])
+def test_pruned_spectrum_equals_the_fft_at_any_bins(n, shift):
+    rng = np.random.default_rng(7)
+    x = (noisy(rng, n, 1.0) + 0.5).astype(np.complex64)
+    X = spectrum(x)
+    P = PrunedSpectrum(x.copy(), shift=shift)
+    assert P.branches == pruned_branches(n) and len(P) == n
+    scale = float(np.max(np.abs(X)))
+    k = rng.integers(-2 * n, 2 * n, 3000)
+    assert np.max(np.abs(P[k] - X[(k + shift) % n])) < 1e-6 * scale
+    for lo, hi in [(30000 % n, 30000 % n + 1250), (-4000, 4000), (n - 300, n + 300)]:
+        kk = np.arange(lo, hi + 1)
+        assert np.max(np.abs(P.run(lo, hi) - X[(kk + shift) % n])) < 1e-6 * scale
+    assert np.max(np.abs(P[np.arange(-90, 90, 3)] - X[(np.arange(-90, 90, 3) + shift) % n])) < 1e-6 * scale
+    assert P[7] == pytest.approx(complex(X[(7 + shift) % n]), abs=1e-6 * scale)
+    d = P.dense([(100, 200), (-50, 50, 5)])
+    assert np.isnan(d[(300 + shift) % n]) or P.branches == 1
+    assert np.max(np.abs(d[np.arange(100, 201) % n] - X[(np.arange(100, 201) + shift) % n])) < 1e-6 * scale
+    assert np.max(np.abs(P.full() - np.roll(X, -shift))) < 1e-6 * scale
+
+
+def test_quiet_outside_agrees_with_the_whole_spectrum():
+    n, rate = 500000, 1e6
+    t = np.arange(n)
+    rng = np.random.default_rng(2)
+    sh = int(round(-61234.3 * n / rate))
+    for f2, a2, quiet in [(123456.7, 0.2, False), (125000.3, 0.2, False), (-187495.0, 0.15, True),
+                          (40000.0, 0.01, True), (3000.0, 0.3, False)]:
+        x = (0.5 * np.exp(2j * np.pi * -61234.3 * t / rate) + a2 * np.exp(2j * np.pi * f2 * t / rate)
+             + noisy(rng, n, 1e-3)).astype(np.complex64)
+        Y = np.roll(spectrum(x), -sh)
+        lim = float(np.max(np.abs(Y[:3])) ** 2) / 10
+        assert (float(np.max(np.abs(Y[13750:n - 13750 + 1])) ** 2) <= lim) == quiet
+        P = PrunedSpectrum(x, shift=sh)
+        assert P.quiet_outside(13750, lim) == quiet
+
+
+@pytest.mark.parametrize("f_hz", [-61234.3, 0.0, -61233.0, 123456.78])
+def test_one_pass_derotation_equals_nco_then_phase_strip(f_hz):
+    n, rate, block = 500000, 1e6, 176
+    t = np.arange(n)
+    rng = np.random.default_rng(4)
+    pn = np.cumsum(rng.standard_normal(n)) * 1e-4          # carrier phase noise (random walk)
+    x = (0.5 * np.exp(1j * (2 * np.pi * f_hz * t / rate + pn))
+         + 1e-3 * np.exp(1j * (2 * np.pi * (f_hz + 60000.2) * t / rate + pn)) + noisy(rng, n, 1e-4)).astype(np.complex64)
+    y = shift_frequency(x, rate, f_hz)
+    applied, step = remove_carrier_phase(y, block)
+    Y = spectrum(y)
+    z = x.copy()
+    d = derotate_carrier(z, rate, block, f_hz)
+    assert d.applied == applied and d.step_rad == pytest.approx(step, abs=1e-6)
+    assert d.shift_bins == int(round(f_hz * n / rate))
+    Q = PrunedSpectrum(z, shift=d.shift_bins)
+    kk = np.arange(29000, 31000)
+    # the carrier phase noise is gone from the sideband in both; they agree to ~1e-5 of the line
+    assert np.max(np.abs(Q[kk] - Y[kk])) < 2e-5 * np.max(np.abs(Y[kk]))
+    assert int(np.argmax(np.abs(Q[kk]))) == int(np.argmax(np.abs(Y[kk])))
+
+
+def test_derotation_without_a_carrier_is_only_the_shift():
+    rng = np.random.default_rng(5)
+    n, rate = 100000, 1e6
+    x = noisy(rng, n, 1.0).astype(np.complex64)
+    z = x.copy()
+    d = derotate_carrier(z, rate, 176, 12345.6)
+    assert not d.applied and d.step_rad == 0.0
+    ref = shift_frequency(x, rate, 12345.6)
+    Q = PrunedSpectrum(z, shift=d.shift_bins)
+    R = spectrum(ref)
+    k = np.arange(-500, 500)
+    # equal up to a constant phase (the NCO's) and the sub-block phase steps (< 1e-4 rad)
+    c = np.vdot(Q[k], R[k % n]) / abs(np.vdot(Q[k], R[k % n]))
+    assert np.max(np.abs(Q[k] * c - R[k % n])) < 2e-4 * np.max(np.abs(R))
+
+
+def test_ml_line_refinement_reaches_the_crb():
+    rng = np.random.default_rng(11)
+    n, rate, snr_db = 8192, 1e5, -10.0
+    t = np.arange(n)
+    # noiseless: exact, at any offset
+    for dlt in (0.0, 0.21, 0.5, -0.37):
+        X = spectrum(np.exp(1j * (2 * np.pi * (500 + dlt) * t / n + 0.3)))
+        pos, pw = refine_line_ml(X, 500)
+        assert pos == pytest.approx(500 + dlt, abs=1e-6) and pw == pytest.approx(n * n, rel=1e-6)
+    sig = 10 ** (-snr_db / 20)
+    ec, em = [], []
+    for _ in range(300):
+        f = 20000 + rng.uniform(0, 20)
+        x = np.exp(1j * (2 * np.pi * f * t / rate + rng.uniform(0, 6))) + noisy(rng, n, sig)
+        X = spectrum(x)
+        k = int(round(f * n / rate))
+        ec.append(refine_line(X, k)[0] * rate / n - f)
+        em.append(refine_line_ml(X, k)[0] * rate / n - f)
+    crb = crb_tone_hz(10 ** (snr_db / 10), n, rate)
+    rc, rm = np.sqrt(np.mean(np.square(ec))) / crb, np.sqrt(np.mean(np.square(em))) / crb
+    assert 1.3 < rc < 1.8          # Candan: ~1.5x the CRB
+    assert 0.85 < rm < 1.2         # ML on 9 bins: ~1.05x

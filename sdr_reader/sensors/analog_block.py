@@ -91,14 +91,16 @@ class AnalogSensorBlock(Block):
     "bistatic" (like auto). ``temperature_c``: optional temperature for calibrations that
     have a temperature term. ``strip_phase``: derotate each window by a strong carrier's own
     phase (:func:`dsp.tone.remove_carrier_phase`, blocks of ``10 rate / f_low`` samples with
-    ``f_low`` the lowest tag band edge).
+    ``f_low`` the lowest tag band edge, rounded to a multiple of 16). ``ml_refine``: each line's
+    position by ML on the 9 bins around it (:func:`dsp.tone.refine_line_ml`, ~1.05x the CRB)
+    instead of Candan's interpolation (~1.5x).
     """
 
     inputs = {"in": Stream(np.complex64)}
     outputs = {"out": Messages(Record)}
 
     def __init__(self, tags: Sequence[TagSpec], profile: AnalogProfile = ANALOG_555, geometry: str = "auto",
-                 temperature_c: Optional[float] = None, strip_phase: bool = True):
+                 temperature_c: Optional[float] = None, strip_phase: bool = True, ml_refine: bool = True):
         super().__init__()
         if geometry not in GEOMETRIES:
             raise ValueError(f"geometry must be one of {GEOMETRIES} (got {geometry!r})")
@@ -109,6 +111,7 @@ class AnalogSensorBlock(Block):
         self.geometry = geometry
         self.temperature_c = temperature_c
         self.strip_phase = bool(strip_phase)
+        self.ml_refine = bool(ml_refine)
         self.rate: Optional[float] = None
         self.windows_done = 0
         self.warnings = 0
@@ -278,7 +281,7 @@ class AnalogSensorBlock(Block):
         for tag in self.tags:
             lo, hi = tag.occupied
             est = estimate_subcarrier(X, self.rate, 0.0, max(lo, 1.0), hi, harmonics=self.harmonics[tag.id],
-                                      min_snr_db=self.profile.min_snr_db)
+                                      min_snr_db=self.profile.min_snr_db, ml=self.ml_refine)
             if est.detected:
                 av = decode_analog(est.frequency_hz, tag, self.temperature_c)
                 fields = (("frequency_hz", est.frequency_hz), ("capacitance_pf", av.capacitance_pf),
