@@ -104,7 +104,6 @@ def test_bad_inputs_exit_2_with_one_line(sim, tmp_path, capsys):
         (["localize", p, "--search", "2,1,0,1,0,0", "--out", out], "xmin"),
         (["localize", p, "--out", out], "--search"),
         (["localize", str(tmp_path / "nope.jsonl"), "--search", BOX, "--out", out], "no such file"),
-        (["localize", p, "--search", BOX, "--out", out, "--method", "ml-wall"], "--wall"),
     ]
     cal = tmp_path / "cal.json"
     cal.write_text(json.dumps({"antennas": {"1": 0.2}, "tags": {"DEADBEEF": 0.1}}))
@@ -203,3 +202,26 @@ def test_poses_file_and_llrp_import_via_cli(sim, tmp_path):
     (r,) = _rows(out)
     assert r["error_m"] < 0.03
     assert cli.main(["localize", str(llrp), "--format", "llrp", "--search", BOX, "--out", out]) == 2
+
+
+def test_ml_wall_without_wall_estimates_it(tmp_path, capsys):
+    """--method ml-wall with no --wall: one shared wall estimated from every tag's reads; each
+    row carries it, and the wall-aware estimates are far better than LoS-only ml (which is
+    ~15-20 cm off on this scene)."""
+    sc = scene.library_3d(seed=2, n_tags=5, n_reads=220)
+    p = str(tmp_path / "lib.jsonl")
+    R.write_reads_jsonl(p, sc.reads)
+    truth = tmp_path / "truth.json"
+    truth.write_text(json.dumps({k: list(map(float, v)) for k, v in sc.truth.items()}))
+    out = str(tmp_path / "e.jsonl")
+    assert cli.main(["localize", p, "--search", "0.2,3.8,0.3,1.3,0,2.5", "--out", out, "--method", "ml-wall",
+                     "--truth", str(truth)]) == 0
+    rows = _rows(out)
+    w = rows[0]["wall"]
+    assert w["estimated"] and w["supported"] and all(r["wall"] == w for r in rows)
+    assert all(r["method"] == "ml-wall" for r in rows)
+    # true wall: the plane y = 1.2 m
+    assert abs(w["normal"][1]) > 0.995 and abs(w["point"][1] - 1.2) < 0.05, w
+    errs = [r["error_m"] for r in rows]
+    assert np.median(errs) < 0.04 and np.mean(errs) < 0.08, errs
+    assert "wall estimate" in capsys.readouterr().err
