@@ -44,7 +44,16 @@ def test_along_rail_error_with_documented_range(reads):
 def test_along_rail_error_with_free_range(reads):
     """Range free in [0.3, 1.5] m: a 1 m aperture barely constrains it; tags 2 and 3 stay within
     5 cm along the rail, tag 1 (near the rail's start) lands 6-7 cm off, as the dataset README's
-    hologram check also found (0.235 m)."""
+    hologram check also found (0.235 m).
+
+    Not fixed (investigated): at tag 1's true position the residuals form a smooth ripple of
+    about +-0.6 rad along the rail (tags 2/3: +-0.3), and the free fit beats the truth by 23 in
+    sum cos r (its range goes to 1.22 m); restricting the aperture to +-0.25/0.35 m around the
+    tag (symmetric) still gives -8/-7 cm, so it is not the aperture asymmetry; per-channel
+    offsets shared by the three tags are degenerate (the fitted channel offsets take a common
+    linear slope of 0.21 rad per 0.5 MHz, a cable delay, which also absorbs range). A
+    reflection/phase-centre effect specific to tag 1 is the remaining explanation; the 8 cm
+    bound stays."""
     _, ag, _ = reads
     dx = {}
     for epc, xt in TRUTH_X.items():

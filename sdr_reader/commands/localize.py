@@ -49,7 +49,8 @@ def _add_options(p: argparse.ArgumentParser) -> None:
                    help="search box in metres (required); ZMIN == ZMAX fixes z (2D)")
     p.add_argument("--out", metavar="FILE", help="estimates, .jsonl or .csv (required)")
     p.add_argument("--method", choices=METHODS, default=None,
-                   help="estimator (default: ml, or ml-wall when --wall is given: the most accurate on the bench)")
+                   help="estimator (default: ml, or ml-wall when --wall is given: the most accurate on the bench); "
+                        "ml-wall without --wall estimates one reflecting wall shared by all tags first")
     p.add_argument("--format", choices=("auto", "jsonl", "adarf", "llrp"), default=None,
                    help="input format (default: by content)")
     p.add_argument("--calibration", metavar="FILE", help="per-antenna/channel/tag phase offsets (JSON)")
@@ -74,7 +75,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-refine", action="store_true", default=None, help="RDPF: skip the ML refinement")
     p.add_argument("--wall", metavar="X,Y,Z,NX,NY,NZ", action="append", default=None,
                    help="known reflecting plane (point and normal, m; repeatable): used by ml-wall and by the "
-                        "RDPF refinement")
+                        "RDPF refinement (ml-wall without it estimates the wall)")
     p.add_argument("--truth", metavar="FILE", help="true positions (JSON {epc: [x,y,z]} or CSV epc,x,y,z)")
     p.add_argument("--plot", metavar="FILE.png", help="draw antennas, estimates with 2-sigma ellipses, truth")
     p.add_argument("--seed", type=int, default=None, help="random seed of the particle searches (default 0)")
@@ -485,10 +486,11 @@ def _run_method(prob, method, particles, sigma_m, phase_sigma, refine, walls, se
     if method == "ml" or (method == "ml-wall" and not walls):
         return los if los is not None else rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=rng)
     if method == "ml-wall":
-        from ..localization.wall_estimate import locate_with_wall
+        # ball search around the LoS estimate: on library3d as accurate as the global
+        # wall_estimate.locate_with_wall and ~1.5x faster
         if los is None:
             los = rf.search_and_refine(prob, sigma_rad=phase_sigma, rng=rng)
-        return locate_with_wall(prob, walls, los, sigma_rad=phase_sigma, rng=rng)
+        return rf.wall_search_and_refine(prob, los.x, walls, sigma_rad=phase_sigma, rng=rng)
     if method in ("rdpf1", "rdpf2"):
         if method == "rdpf1":
             pf = rdpf.rdpf1(prob, particles or 100000, sigma_m=sigma_m, rng=rng)
