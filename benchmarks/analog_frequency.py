@@ -7,7 +7,9 @@ single-tone CRB. Table 2 (the receiver's estimator, ``dsp.tone.estimate_subcarri
 square-wave 555 tag (lines at +-F, +-3F, +-5F ...) on a carrier, monostatic (carrier at DC)
 and bistatic (carrier at an offset found by ``find_carrier`` and shifted to DC with the
 ``dsp.carrier`` NCO, as the receiver does); the CRB is for F from the pairs each trial used
-(``crb_subcarrier_hz``), RMS over the trials; "used" lists the pairs used in any trial. SNR is given per sample for one fundamental line
+(``crb_subcarrier_hz``), RMS over the trials; "used" lists the pairs used in any trial.
+Both line refinements of the receiver are shown on the same trials: Candan's interpolation
+and the ML fit on the 9 bins around each line (``ml=True``, the block's default). SNR is given per sample for one fundamental line
 and as the line's SNR in one FFT bin of the window (per-sample + 10 log10 N).
 Target (issue 5): RMSE within 2x the CRB.
 """
@@ -53,13 +55,14 @@ def square_tag(args, rng):
     t = np.arange(n) / args.rate
     print()
     print(f"Square-wave tag on a carrier (carrier -6 dBFS), estimate_subcarrier, harmonics (1, 3), N = {n}")
-    print(f"{'geometry':>10}{'SNR/sample dB':>14}{'bin SNR dB':>11}{'used':>7}{'CRB Hz':>11}{'RMSE Hz':>11}{'x CRB':>7}{'miss %':>8}")
+    print(f"{'geometry':>10}{'SNR/sample dB':>14}{'bin SNR dB':>11}{'used':>7}{'CRB Hz':>11}{'Candan Hz':>11}{'x CRB':>7}"
+          f"{'ML Hz':>11}{'x CRB':>7}{'miss %':>8}")
     for geometry, cfo in (("mono", 0.0), ("bi", -11234.5)):
         for snr_db in (-35, -30, -25, -20, -15, -10):
             b = 0.01                       # modulation: fundamental line amplitude 2b/pi
             line = 2 * b / np.pi
             sig = line * 10 ** (-snr_db / 20)
-            errs, used, miss, crb2 = [], None, 0, []
+            errs, errs_ml, used, miss, crb2 = [], [], None, 0, []
             for _ in range(args.trials):
                 F = 30e3 + rng.uniform(0, 500)
                 ph = 2 * np.pi * F * t + rng.uniform(0, 6.3)
@@ -70,18 +73,22 @@ def square_tag(args, rng):
                     c = find_carrier(spectrum(x), args.rate, 100e3).offset_hz
                     x = shift_frequency(x, args.rate, c)
                 X = spectrum(x)
-                e = estimate_subcarrier(X, args.rate, 0.0, F - 750 - rng.uniform(0, 500), F + 1250, harmonics=(1, 3))
+                lo_edge = F - 750 - rng.uniform(0, 500)
+                e = estimate_subcarrier(X, args.rate, 0.0, lo_edge, F + 1250, harmonics=(1, 3))
+                e_ml = estimate_subcarrier(X, args.rate, 0.0, lo_edge, F + 1250, harmonics=(1, 3), ml=True)
                 if not e.detected:
                     miss += 1
                     continue
                 errs.append(e.frequency_hz - F)
+                errs_ml.append(e_ml.frequency_hz - F)
                 used = tuple(sorted(set(used or ()) | set(e.harmonics_used)))
                 crb2.append(crb_subcarrier_hz(10 ** (snr_db / 10), n, args.rate, e.harmonics_used) ** 2)
             # CRB for the pairs each trial used, as an RMS over the trials
             crb = float(np.sqrt(np.mean(crb2))) if crb2 else crb_subcarrier_hz(10 ** (snr_db / 10), n, args.rate)
             r = np.sqrt(np.mean(np.square(errs))) if errs else float("nan")
+            rm = np.sqrt(np.mean(np.square(errs_ml))) if errs_ml else float("nan")
             print(f"{geometry:>10}{snr_db:>14.0f}{snr_db + 10 * np.log10(n):>11.1f}{str(used):>7}{crb:>11.4f}"
-                  f"{r:>11.4f}{r / crb:>7.2f}{100.0 * miss / args.trials:>8.1f}")
+                  f"{r:>11.4f}{r / crb:>7.2f}{rm:>11.4f}{rm / crb:>7.2f}{100.0 * miss / args.trials:>8.1f}")
 
 
 def main():

@@ -1,6 +1,6 @@
 """Analog receiver speed and memory: real-time factor at 1 MS/s on one core, memory vs length.
 
-    python benchmarks/analog_speed.py [--rate 1e6] [--tags 3] [--seconds 10 40]
+    python benchmarks/analog_speed.py [--rate 1e6] [--tags 3] [--seconds 10 40] [--ml]
 
 A few seconds of a simulated capture (3 analog tags, monostatic and bistatic) are generated
 once and replayed in 65536-sample chunks with advancing absolute indices (so the timing is
@@ -51,9 +51,9 @@ class Replay(Source):
             i += m
 
 
-def run(x, rate, tags, geometry, seconds, trace=False):
+def run(x, rate, tags, geometry, seconds, trace=False, ml=False):
     dep = parse_deployment({"tag": tags})
-    blk = AnalogSensorBlock(dep.tags, geometry=geometry)
+    blk = AnalogSensorBlock(dep.tags, geometry=geometry, ml_refine=ml)
     count = [0]
     fg = Flowgraph(Replay(x, rate, seconds))
     fg.connect(fg.SOURCE, blk)
@@ -75,9 +75,11 @@ def main():
     ap.add_argument("--rate", type=float, default=1e6)
     ap.add_argument("--tags", type=int, default=3)
     ap.add_argument("--seconds", type=float, nargs=2, default=(10.0, 40.0))
+    ap.add_argument("--ml", action="store_true", help="the ML line fit (ml_refine=True) instead of Candan's interpolation")
     a = ap.parse_args()
     rate = a.rate
-    print(f"{a.tags} analog tags at {rate:g} S/s, 0.5 s windows, chunks of 65536; one thread")
+    print(f"{a.tags} analog tags at {rate:g} S/s, 0.5 s windows, chunks of 65536; one thread; "
+          f"line refinement: {'ML (9 bins)' if a.ml else 'Candan'}")
     print(f"{'geometry':<11}{'seconds':>8}{'wall s':>8}{'CPU s':>8}{'x RT wall':>10}{'x RT CPU':>10}"
           f"{'records':>8}{'peak MB (traced)':>18}{'steady x RT':>13}")
     for geometry in ("monostatic", "bistatic"):
@@ -90,11 +92,12 @@ def main():
         sc = AnalogScene(sims, rate=rate, duration_s=4.0, geometry=geometry, cfo_hz=-61234.0, drift_hz_per_s=15.0)
         x = np.concatenate(list(generate(sc)))
         geo = "monostatic" if geometry == "monostatic" else "auto"
-        run(x, rate, tags, geo, 1.0)  # warm-up (FFT plans)
+        ml = a.ml
+        run(x, rate, tags, geo, 1.0, ml=ml)  # warm-up (FFT plans)
         prev = None
         for secs in a.seconds:
-            dt, cpu, _, n = run(x, rate, tags, geo, secs)
-            _, _, peak, _ = run(x, rate, tags, geo, secs, trace=True)
+            dt, cpu, _, n = run(x, rate, tags, geo, secs, ml=ml)
+            _, _, peak, _ = run(x, rate, tags, geo, secs, trace=True, ml=ml)
             steady = ""
             if prev is not None and secs > prev[0] and cpu > prev[1]:
                 steady = f"{(secs - prev[0]) / (cpu - prev[1]):.1f}"

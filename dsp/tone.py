@@ -100,64 +100,78 @@ def refine_line(X: np.ndarray, k: int) -> Tuple[float, float]:
 
 
 def _dirichlet(u: np.ndarray, n: int) -> np.ndarray:
-    """``sum_{t<n} exp(-2 pi j u t / n)`` at real bin offsets ``u`` (the DFT of a unit tone
-    ``exp(+2 pi j f t / n)`` at bin ``k`` is ``D(k - f)``... with ``u = k - f``)."""
+    """``sum_{t<n} exp(-2 pi j u t / n)`` at real bin offsets ``u``: the DFT of a unit tone
+    ``exp(+2 pi j f t / n)`` at bin ``k`` is ``D(k - f)`` (value ``n`` at ``u = 0``)."""
     u = np.asarray(u, dtype=np.float64)
-    out = np.empty(u.shape, dtype=np.complex128)
-    small = np.abs(np.sin(np.pi * u / n)) < 1e-12
-    uu = u[~small]
-    out[~small] = np.exp(-1j * np.pi * uu * (n - 1) / n) * np.sin(np.pi * uu) / np.sin(np.pi * uu / n)
-    out[small] = n
-    return out
+    den = np.sin(np.pi * u / n)
+    tiny = np.abs(den) < 1e-12
+    ratio = np.where(tiny, float(n), np.sin(np.pi * u) / np.where(tiny, 1.0, den))
+    return np.exp(-1j * np.pi * u * (n - 1) / n) * ratio
 
 
-def refine_line_ml(X: np.ndarray, k: int, half_width: int = 4, iterations: int = 4) -> Tuple[float, float]:
-    """Maximum-likelihood line position (bins, like :func:`refine_line`) and power from the
-    ``2 half_width + 1`` bins around the peak near integer bin ``k``.
+def _ml_metric(j: np.ndarray, v: np.ndarray, n: int, f: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Concentrated LS metric ``J`` and amplitude ``a`` of the line model, for lines ``i`` with
+    bins ``j[i]`` (float), values ``v[i]`` and candidate positions ``f[i, c]`` (bins)."""
+    d = _dirichlet(j[:, None, :] - f[:, :, None], n)                 # (lines, candidates, bins)
+    c = np.einsum("icj,ij->ic", d.conj(), v)
+    e = np.einsum("icj,icj->ic", d.real, d.real) + np.einsum("icj,icj->ic", d.imag, d.imag)
+    return np.abs(c) ** 2 / e, c / e
 
-    Model: ``X[j] = a D(j - f) + noise`` with ``D`` the rectangular window's exact (Dirichlet)
-    response and the noise white across bins (as for white noise in time), so least squares is
-    ML on these bins: ``a`` is solved in closed form and the concentrated metric
-    ``J(f) = |sum conj(D(j - f)) X[j]|^2 / sum |D(j - f)|^2`` is maximized by Newton steps
-    (numerical derivatives, steps clipped to 0.25 bin, kept only when J does not decrease)
-    from the Candan estimate. Bins far from the line carry little information, so 9 bins give
-    nearly the full-record ML accuracy at the cost of a few dozen complex operations. Power:
-    ``|a|^2 N^2``, the same ``|A N|^2`` scale as :func:`refine_line`.
+
+def refine_lines_ml(X: np.ndarray, ks: Sequence[int], half_width: int = 4,
+                    iterations: int = 3) -> Tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood positions (bins, like :func:`refine_line`) and powers of the lines
+    near the integer bins ``ks``, all lines fitted together (vectorized).
+
+    Model per line: ``X[j] = a D(j - f) + noise`` on the ``2 half_width + 1`` bins around it,
+    ``D`` the rectangular window's exact (Dirichlet) response and the noise white across bins
+    (as for white noise in time), so least squares is ML on these bins: ``a`` is solved in
+    closed form and the concentrated metric ``J(f) = |sum conj(D(j - f)) X[j]|^2 / sum |D(j -
+    f)|^2`` is maximized by Newton steps (central differences, the three points in one
+    evaluation; steps clipped to 0.25 bin, kept only when J does not decrease) from the Candan
+    estimate, which is already close. Bins far from a line carry little information, so 9
+    bins give nearly the full-record ML accuracy (~1.05x the CRB against Candan's ~1.5x).
+    Power: ``|a|^2 N^2``, the scale of :func:`refine_line`. A line keeps its Candan values when
+    one of its bins is not finite or the fit wanders more than 0.75 bin (interference).
     """
     n = len(X)
-    pos, pw = refine_line(X, k)
-    k0 = int(round(pos))
-    j = np.arange(k0 - half_width, k0 + half_width + 1)
-    v = np.asarray(X[j % n], dtype=np.complex128)
-    if not np.all(np.isfinite(v)):
+    cand = [refine_line(X, int(k)) for k in ks]
+    pos = np.array([c[0] for c in cand], dtype=np.float64)
+    pw = np.array([c[1] for c in cand], dtype=np.float64)
+    if not len(pos):
         return pos, pw
-
-    def metric(f):
-        d = _dirichlet(j - f, n)
-        c = np.vdot(d, v)
-        e = float(np.real(np.vdot(d, d)))
-        return float(abs(c) ** 2 / e), c / e
-
-    f = pos
-    jf, a = metric(f)
+    off = np.arange(-half_width, half_width + 1)
+    k0 = np.round(pos).astype(np.int64)
+    jj = k0[:, None] + off[None, :]
+    v = np.asarray(X[(jj % n).ravel()], dtype=np.complex128).reshape(jj.shape)
+    ok = np.all(np.isfinite(v), axis=1)
+    v[~ok] = 0.0
+    j = jj.astype(np.float64)
     h = 1e-3
+    cols = np.array([-h, 0.0, h])
+    f = pos.copy()
+    jv, av = _ml_metric(j, v, n, f[:, None] + cols[None, :])
+    active = ok.copy()
     for _ in range(iterations):
-        jp, _ = metric(f + h)
-        jm, _ = metric(f - h)
-        g = (jp - jm) / (2 * h)
-        c2 = (jp - 2 * jf + jm) / (h * h)
-        if not c2 < 0:
+        c2 = (jv[:, 2] - 2 * jv[:, 1] + jv[:, 0]) / (h * h)
+        active &= c2 < 0
+        if not active.any():
             break
-        step = float(np.clip(-g / c2, -0.25, 0.25))
-        jn, an = metric(f + step)
-        if jn < jf:
-            break
-        f, jf, a = f + step, jn, an
-        if abs(step) < 1e-6:
-            break
-    if abs(f - pos) > 0.75:          # wandered off (interference): keep the interpolated value
-        return pos, pw
-    return float(f), float(abs(a) ** 2 * float(n) ** 2)
+        step = np.where(active, np.clip(-(jv[:, 2] - jv[:, 0]) / (2 * h) / np.where(c2 < 0, c2, -1.0), -0.25, 0.25), 0.0)
+        jn, an = _ml_metric(j, v, n, (f + step)[:, None] + cols[None, :])
+        take = active & (jn[:, 1] >= jv[:, 1])
+        f = np.where(take, f + step, f)
+        jv = np.where(take[:, None], jn, jv)
+        av = np.where(take[:, None], an, av)
+        active = take & (np.abs(step) >= 1e-5)
+    good = ok & (np.abs(f - pos) <= 0.75)
+    return np.where(good, f, pos), np.where(good, np.abs(av[:, 1]) ** 2 * float(n) ** 2, pw)
+
+
+def refine_line_ml(X: np.ndarray, k: int, half_width: int = 4, iterations: int = 3) -> Tuple[float, float]:
+    """One line of :func:`refine_lines_ml`: (position in bins, power)."""
+    p, w = refine_lines_ml(X, [k], half_width, iterations)
+    return float(p[0]), float(w[0])
 
 
 def estimate_tone(x: np.ndarray, rate: float, f_lo: float, f_hi: float, X: Optional[np.ndarray] = None) -> float:
@@ -604,10 +618,11 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
     fundamental pair's mean line SNR; a harmonic pair enters only when both its lines pass
     ``harmonic_min_snr_db``. Only the bins in the search intervals are read (cost independent
     of N apart from the FFT the caller made). ``ml``: refine each line with
-    :func:`refine_line_ml` (ML on the 9 bins around it) instead of Candan's interpolation.
+    :func:`refine_lines_ml` (ML on the 9 bins around it) instead of Candan's interpolation.
     ``X`` may be a :class:`PrunedSpectrum`: then only the bins read are computed.
     """
-    refine = refine_line_ml if ml else refine_line
+    def refine(spec, kk):
+        return ml_lines[kk] if ml else refine_line(spec, kk)
     n = len(X)
     df = rate / n
     c_bin = cfo_hz / df
@@ -641,6 +656,10 @@ def estimate_subcarrier(X: np.ndarray, rate: float, cfo_hz: float, f_lo: float, 
         ref = np.concatenate([np.arange(m + gap, m + gap + span), np.arange(max(m - gap - span, 1), max(m - gap, 2))])
         noise = float(np.median(np.concatenate([_pw(X, c0 + ref), _pw(X, c0 - ref)])) / np.log(2.0))
     noise = max(noise, 1e-30)
+    if ml:   # every line of the tag in one vectorized fit
+        kl = [c0 + s_ * k * m for k in usable for s_ in (1, -1)]
+        pl_, wl_ = refine_lines_ml(X, kl)
+        ml_lines = {kk: (float(a_), float(b_)) for kk, a_, b_ in zip(kl, pl_, wl_)}
     used, fks, wts = [], [], []
     fund = None
     for k in usable:

@@ -92,15 +92,16 @@ class AnalogSensorBlock(Block):
     have a temperature term. ``strip_phase``: derotate each window by a strong carrier's own
     phase (:func:`dsp.tone.remove_carrier_phase`, blocks of ``10 rate / f_low`` samples with
     ``f_low`` the lowest tag band edge, rounded to a multiple of 16). ``ml_refine``: each line's
-    position by ML on the 9 bins around it (:func:`dsp.tone.refine_line_ml`, ~1.05x the CRB)
-    instead of Candan's interpolation (~1.5x).
+    position by ML on the 9 bins around it (:func:`dsp.tone.refine_lines_ml`, ~1.05x the CRB)
+    instead of Candan's interpolation (~1.5x); off by default: it costs ~0.3 ms of CPU per tag
+    and window (~12 % of the 3-tag, 1 MS/s budget).
     """
 
     inputs = {"in": Stream(np.complex64)}
     outputs = {"out": Messages(Record)}
 
     def __init__(self, tags: Sequence[TagSpec], profile: AnalogProfile = ANALOG_555, geometry: str = "auto",
-                 temperature_c: Optional[float] = None, strip_phase: bool = True, ml_refine: bool = True):
+                 temperature_c: Optional[float] = None, strip_phase: bool = True, ml_refine: bool = False):
         super().__init__()
         if geometry not in GEOMETRIES:
             raise ValueError(f"geometry must be one of {GEOMETRIES} (got {geometry!r})")
