@@ -247,29 +247,47 @@ class Channelizer:
         return len(self.bins)
 
     def reset(self) -> None:
-        self._buf = np.zeros(self.K, dtype=np.complex64)  # K zeros before input index 0
+        # pending input in self._store[:self._n] (K zeros before input index 0); the store and
+        # the FFT work rows persist across calls (fresh ~0.5 MB arrays per chunk cost page faults)
+        if not hasattr(self, "_store"):
+            self._store = np.zeros(self.N + (1 << 17), dtype=np.complex64)
+            self._work = np.zeros((0, self.N), dtype=np.complex64)
+        self._store[:self.K] = 0
+        self._n = self.K
         self._block = 0          # next block index m: covers input [m L - K, m L - K + N)
         self.n_in = 0
 
     def process(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.complex64)
         self.n_in += len(x)
-        self._buf = np.concatenate([self._buf, x]) if len(self._buf) else x.copy()
-        nb = (len(self._buf) - self.N) // self.L + 1 if len(self._buf) >= self.N else 0
+        n = self._n + len(x)
+        if n > len(self._store):
+            st = np.zeros(max(n, 2 * len(self._store)), dtype=np.complex64)
+            st[:self._n] = self._store[:self._n]
+            self._store = st
+        self._store[self._n:n] = x
+        self._n = n
+        nb = (n - self.N) // self.L + 1 if n >= self.N else 0
         if nb <= 0:
             return np.zeros((self.n_channels, 0), dtype=np.complex64)
         N, L, D = self.N, self.L, self.D
-        view = np.lib.stride_tricks.as_strided(self._buf, shape=(nb, N),
-                                               strides=(L * self._buf.itemsize, self._buf.itemsize))
-        X = sfft.fft(view, axis=1)
+        buf = self._store
+        view = np.lib.stride_tricks.as_strided(buf, shape=(nb, N), strides=(L * buf.itemsize, buf.itemsize))
+        if len(self._work) < nb:
+            self._work = np.zeros((nb, N), dtype=np.complex64)
+        X = self._work[:nb]
+        np.copyto(X, view)
+        X = sfft.fft(X, axis=1, overwrite_x=True)      # in place (contiguous complex64)
         starts = (self._block + np.arange(nb, dtype=np.int64)) * L - self.K   # absolute start s_m
         Y = X[:, self._idx] * self._H[None, None, :]                       # (nb, C, M)
-        z = sfft.ifft(Y, axis=2)[:, :, self._valid]                         # (nb, C, L/D)
+        z = sfft.ifft(Y, axis=2, overwrite_x=True)[:, :, self._valid]       # (nb, C, L/D)
         ph = np.exp(-2j * np.pi * ((self.bins[None, :] * starts[:, None]) % N) / N).astype(np.complex64)
         z *= ph[:, :, None]
         out = np.ascontiguousarray(z.transpose(1, 0, 2)).reshape(self.n_channels, -1)
         self._block += nb
-        self._buf = self._buf[nb * L:].copy()
+        rem = n - nb * L
+        self._store[:rem] = self._store[nb * L:n].copy()
+        self._n = rem
         return out
 
     def flush(self) -> np.ndarray:
