@@ -8,16 +8,20 @@ Pipeline per stream (single block, no threads), window by window:
 2. **Carrier** (``dsp.carrier``): monostatic -- at DC by construction. Otherwise
    (``"auto"``/``"bistatic"``) :func:`dsp.carrier.acquire_carrier` finds it within
    ``+-cfo_search_hz`` (retried on every window until found; ``no_carrier`` /
-   ``out_of_range`` otherwise) and a phase-continuous :class:`dsp.carrier.Nco` shifts each
-   window by the predicted carrier offset. After each window the measured residual updates
-   the offset and a drift estimate (frequency-locked at the window rate).
-3. **Carrier phase** (:func:`dsp.tone.remove_carrier_phase`): a strong carrier is its own
-   reference: each short block is derotated by the phase of its mean, which removes the
-   emitter's phase noise, residual CFO and drift inside the window from the sidebands.
-4. **Per tag** (:func:`dsp.tone.estimate_subcarrier`) on one FFT of the window: the line pairs
-   ``+-k F`` (odd k from the profile's ``harmonics``, minus those whose interval would overlap
-   another tag's lines or Nyquist) give F with any residual CFO cancelled; the decoder turns
-   F into Ceff, Csens (pF) and the calibrated value.
+   ``out_of_range`` otherwise); each window is then shifted by the predicted carrier offset.
+   After each window the measured residual updates the offset and a drift estimate
+   (frequency-locked at the window rate).
+3. **Shift + carrier phase in one pass** (:func:`dsp.tone.derotate_carrier`, in place): the
+   whole-bin part of the shift is left to the spectrum's indexing, the fraction of a bin is
+   applied per 16-sample sub-block, and a strong carrier is its own reference: each short
+   block is derotated by the phase of its mean, which removes the emitter's phase noise,
+   residual CFO and drift inside the window from the sidebands (the rule of
+   :func:`dsp.tone.remove_carrier_phase`).
+4. **Per tag** (:func:`dsp.tone.estimate_subcarrier`) on one spectrum of the window
+   (:class:`dsp.tone.PrunedSpectrum`: a four-step FFT whose second stage is evaluated only at
+   the bins read): the line pairs ``+-k F`` (odd k from the profile's ``harmonics``, minus
+   those whose interval would overlap another tag's lines or Nyquist) give F with any
+   residual CFO cancelled; the decoder turns F into Ceff, Csens (pF) and the calibrated value.
 
 Output (``"out"`` port, messages): :class:`~sdr_reader.sensors.records.SensorRead` with
 ``protocol="analog"``, ``sample`` = first sample of the window (input-rate index),
@@ -90,7 +94,7 @@ class AnalogSensorBlock(Block):
     right for both geometries), "monostatic" (carrier taken at DC, no acquisition) or
     "bistatic" (like auto). ``temperature_c``: optional temperature for calibrations that
     have a temperature term. ``strip_phase``: derotate each window by a strong carrier's own
-    phase (:func:`dsp.tone.remove_carrier_phase`, blocks of ``10 rate / f_low`` samples with
+    phase (:func:`dsp.tone.derotate_carrier`, blocks of ``10 rate / f_low`` samples with
     ``f_low`` the lowest tag band edge, rounded to a multiple of 16). ``ml_refine``: each line's
     position by ML on the 9 bins around it (:func:`dsp.tone.refine_lines_ml`, ~1.05x the CRB)
     instead of Candan's interpolation (~1.5x); off by default: it costs ~0.3 ms of CPU per tag
