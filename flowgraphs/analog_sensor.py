@@ -38,6 +38,9 @@ def add_arguments(group) -> None:
                        help="estimate window, seconds (default: the profile's, 0.5)")
     group.add_argument("--analog-cfo-search", type=float, default=None,
                        help="carrier search range +-Hz (default: the profile's, 250000)")
+    group.add_argument("--analog-ml", action="store_true",
+                       help="maximum-likelihood refinement of each line (about 1.0x the Cramer-Rao bound instead of"
+                            " 1.3-1.7x, ~12 %% slower)")
     group.add_argument("--analog-temperature", type=float, default=None,
                        help="temperature (deg C) for calibrations with a temperature term")
 
@@ -67,7 +70,8 @@ def make_block(source_rate: float, args) -> AnalogSensorBlock:
     if profile.window_s * float(source_rate) < 64:
         raise InputError(f"--analog-window {profile.window_s:g} s is under 64 samples at this rate")
     return AnalogSensorBlock(tags, profile, getattr(args, "analog_geometry", "auto") or "auto",
-                             getattr(args, "analog_temperature", None))
+                             getattr(args, "analog_temperature", None),
+                             ml_refine=bool(getattr(args, "analog_ml", False)))
 
 
 def _default_tag(profile, rate: float):

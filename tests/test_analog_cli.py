@@ -44,6 +44,23 @@ def test_bundled_demo_decodes_to_truth(tmp_path, capsys):
     assert "soil-1" in text and "soil-3" in text and "%VWC" in text
 
 
+def test_ml_option_reaches_the_block(tmp_path):
+    """--analog-ml switches the receiver to the ML line fit; the demo still decodes to truth."""
+    from argparse import Namespace
+
+    from flowgraphs import analog_sensor
+
+    base = dict(profile=None, deployment=str(DEMO) + ".truth.json", analog_window=None, analog_cfo_search=None,
+                analog_geometry="auto", analog_temperature=None, capture="demo")
+    assert analog_sensor.make_block(250e3, Namespace(**base, analog_ml=True)).ml_refine is True
+    assert analog_sensor.make_block(250e3, Namespace(**base, analog_ml=False)).ml_refine is False
+    out = tmp_path / "ml.jsonl"
+    assert main(["process", str(DEMO) + ".sigmf-meta", "--protocol", "analog", "--analog-ml",
+                 "--deployment", str(DEMO) + ".truth.json", "--out", str(out), "--quiet"]) == 0
+    n, _ = compare(str(DEMO) + ".truth.json", read_records(out))
+    assert n == 3 * 3
+
+
 @pytest.mark.parametrize("geometry", ["monostatic", "bistatic"])
 def test_simulate_then_process_csv(tmp_path, geometry):
     base = tmp_path / "sim"
