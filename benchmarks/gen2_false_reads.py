@@ -27,31 +27,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from dsp.gen2.batch import decode_replies  # noqa: E402
-from dsp.gen2.reply import LinkParams, decode_reply, noise_stats, t1_search_range_s  # noqa: E402
+from dsp.gen2.reply import LinkParams  # noqa: E402
 from drivers.simulator import channel as ch  # noqa: E402
 from drivers.simulator.gen2_capture import TagModel, reply_window  # noqa: E402
 
-RATE = 2e6
-BLF = 40e3
+from benchmarks.gen2_windows import BLF, RATE, decode_all  # noqa: E402
 LINK = LinkParams("FM0", False, BLF)
 WIN = int(4.2e-3 * RATE)    # T1 + a 96-bit EPC reply + margin
 
 
 #: windows decoded together per batch
 BATCH = 25
-
-
-def decode_all(xs, link, kind, decoder="batch"):
-    """``decode_reply`` on every window (``decoder="single"``), or all windows together through
-    the batched fast path ``dsp.gen2.batch.decode_replies`` (default; the reply block's path),
-    each with ``decode_reply``'s default noise reference (the samples before the search range)."""
-    if decoder == "single":
-        return [decode_reply(x, RATE, link, kind=kind) for x in xs]
-    lo = t1_search_range_s(link)[0] * RATE
-    ell0 = RATE / (2.0 * link.blf_hz)
-    refs = [noise_stats(x[:max(int(lo) - 1, 0)], ell0) for x in xs]
-    return decode_replies(xs, RATE, link, kind, refs)
 
 
 def rand_epc(rng):

@@ -14,6 +14,7 @@ from drivers.simulator.channel import write_truth
 from drivers.simulator.fsk_capture import FskScene, FskTagSim, synthesize
 
 from ..errors import InputError
+from .simulate import add_output_arguments
 
 HELP = "FSK sensor tags (fsk-v1): random transmit times, clock error, CFO/drift, several tags"
 
@@ -30,10 +31,8 @@ def _pairs(text: str):
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output base path (BASE.sigmf-meta/-data, BASE.truth.json)")
-    p.add_argument("--rate", type=float, default=1e6, help="sample rate, samples/s (default 1e6)")
-    p.add_argument("--freq", type=float, default=868e6, help="RF centre frequency, Hz (default 868e6)")
-    p.add_argument("--duration", type=float, default=2.0, help="seconds (default 2)")
+    add_output_arguments(p, rate=1e6, freq=868e6, duration=2.0, datatypes=("ci16_le", "cf32_le", "cu8", "ci8"),
+                         extra_outputs=", BASE.deployment.toml with --fdma")
     p.add_argument("--tags", type=int, default=2, help="number of tags (default 2)")
     p.add_argument("--fdma", action="store_true", help="give each tag its own subcarrier pair from --pairs")
     p.add_argument("--pairs", default="100000:150000,45000:65000",
@@ -45,8 +44,6 @@ def add_arguments(p) -> None:
     p.add_argument("--amplitude", type=float, default=0.01, help="tag modulation amplitude, full scale 1")
     p.add_argument("--carrier", type=float, default=0.3, help="carrier amplitude at the receiver")
     p.add_argument("--ebn0", type=float, default=20.0, help="Eb/N0 of the weakest tag, dB (Eb from its total modulation power)")
-    p.add_argument("--datatype", choices=("ci16_le", "cf32_le", "cu8", "ci8"), default="ci16_le")
-    p.add_argument("--seed", type=int, default=0)
 
 
 def scene_from_args(a, rng: np.random.Generator) -> FskScene:

@@ -10,16 +10,15 @@ BASE.truth.json (every command and reply, with the preamble's sample index).
 import numpy as np
 
 from drivers.simulator import channel as ch
-from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, default_tags, simulate_inventory
+from drivers.simulator.gen2_capture import Gen2SimConfig, default_tags, simulate_inventory
 from ..errors import InputError
+from .simulate import add_output_arguments
 
 HELP = "Gen2 inventory capture: reader commands, leakage, tags with FM0/Miller replies, truth"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output base path (BASE.sigmf-meta/-data, BASE.truth.json)")
-    p.add_argument("--rate", type=float, default=2e6, help="sample rate, samples/s (default 2e6)")
-    p.add_argument("--freq", type=float, default=866.9e6, help="RF centre frequency, Hz")
+    add_output_arguments(p, rate=2e6, freq=866.9e6)
     p.add_argument("--tags", type=int, default=3, help="number of tags (default 3)")
     p.add_argument("--epc", action="append", default=None,
                    help="EPC of a tag in hex (repeat for several; overrides --tags); words of 4 hex digits")
@@ -38,8 +37,6 @@ def add_arguments(p) -> None:
     p.add_argument("--ebn0", type=float, default=20.0, help="Eb/N0 of the first tag's backscatter, dB")
     p.add_argument("--cfo", type=float, default=0.0, help="residual carrier frequency offset, Hz")
     p.add_argument("--linewidth", type=float, default=0.0, help="oscillator linewidth (Wiener phase noise), Hz")
-    p.add_argument("--datatype", choices=("ci16_le", "cf32_le"), default="ci16_le")
-    p.add_argument("--seed", type=int, default=0)
 
 
 def _config(a) -> Gen2SimConfig:
