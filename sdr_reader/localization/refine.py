@@ -28,6 +28,24 @@ from scipy.optimize import least_squares
 from .reads import TWO_PI, TagProblem
 
 
+
+def _position_cov(J: np.ndarray, r: np.ndarray, n_obs: int, n_params: int, free) -> np.ndarray:
+    """3x3 position covariance (m^2) from a least-squares fit: s^2 (J^T J)^-1 restricted to the
+    free position axes (the first ``sum(free)`` parameters), s^2 = RSS / (n_obs - n_params).
+    NaN when J^T J is singular or ill-conditioned (cond >= 1e12)."""
+    cov = np.full((3, 3), np.nan)
+    s2 = float(np.sum(r * r)) / max(1, n_obs - n_params)
+    try:
+        jtj = J.T @ J
+        if np.linalg.cond(jtj) < 1e12:
+            idx = np.nonzero(free)[0]
+            cfull = s2 * np.linalg.inv(jtj)
+            cov = np.zeros((3, 3))
+            cov[np.ix_(idx, idx)] = cfull[:len(idx), :len(idx)]
+    except np.linalg.LinAlgError:
+        pass
+    return cov
+
 def wrap(x: np.ndarray) -> np.ndarray:
     """Wrap angles to (-pi, pi]."""
     return np.pi - np.mod(np.pi - x, TWO_PI)
@@ -152,18 +170,7 @@ def refine_ml(prob: TagProblem, x0: np.ndarray, sigma_rad: float = 0.1, f_scale:
     r = fun(v)
     J = jac(v)
     n_params = nfree + G
-    dof = max(1, prob.n - n_params)
-    s2 = float(np.sum(r * r)) / dof
-    cov = np.full((3, 3), np.nan)
-    try:
-        jtj = J.T @ J
-        if np.linalg.cond(jtj) < 1e12:
-            cfull = s2 * np.linalg.inv(jtj)
-            cov = np.zeros((3, 3))
-            idx = np.nonzero(free)[0]
-            cov[np.ix_(idx, idx)] = cfull[:nfree, :nfree]
-    except np.linalg.LinAlgError:
-        pass
+    cov = _position_cov(J, r, prob.n, n_params, free)
     q = float(np.abs(np.mean(np.exp(1j * r)))) if len(r) else 0.0
     return RefineResult(x, th, cov, float(np.sqrt(np.mean(r * r))) if len(r) else float("nan"), q,
                         float(np.sum(np.cos(r))), ok, n_params)
@@ -328,18 +335,7 @@ def refine_ml_walls(prob: TagProblem, x0: np.ndarray, walls, gamma0: float = -0.
         v, ok, J = v0, False, None
     x, th, gam = unpack(v)
     r = fun(v)
-    cov = np.full((3, 3), np.nan)
-    if J is not None:
-        s2 = float(np.sum(r * r)) / max(1, prob.n - len(v))
-        try:
-            jtj = J.T @ J
-            if np.linalg.cond(jtj) < 1e12:
-                cf = s2 * np.linalg.inv(jtj)
-                cov = np.zeros((3, 3))
-                idx = np.nonzero(free)[0]
-                cov[np.ix_(idx, idx)] = cf[:nf, :nf]
-        except np.linalg.LinAlgError:
-            pass
+    cov = np.full((3, 3), np.nan) if J is None else _position_cov(J, r, prob.n, len(v), free)
     res = RefineResult(x, np.mod(th, TWO_PI), cov, float(np.sqrt(np.mean(r * r))),
                        float(np.abs(np.mean(np.exp(1j * r)))), float(np.sum(np.cos(r))), ok, len(v))
     res.notes.append("wall gamma " + ",".join("%.2f" % g for g in gam))
