@@ -355,6 +355,16 @@ def _position(geom, dphi, method, q_window, z_window):
     return geom.to_global(s, q, psi), s, q, psi, nc
 
 
+
+def _checked_phases(phases, geom: "Geometry", who: str) -> np.ndarray:
+    """``phases`` as a finite (N, M) float array with one column per receiver of ``geom``."""
+    ph = np.atleast_2d(np.asarray(phases, dtype=float))
+    if ph.shape[1] != geom.rx.shape[0]:
+        raise ValueError(f"{who}: phases have {ph.shape[1]} receivers, geometry {geom.rx.shape[0]}")
+    if not np.all(np.isfinite(ph)):
+        raise ValueError(f"{who}: phases contain NaN/Inf")
+    return ph
+
 def locate(phases: np.ndarray, geom: Geometry, method: str = "equating",
            q_window: Tuple[float, float] = (0.3, 3.0), z_window=None,
            with_cov: bool = True) -> Estimate:
@@ -366,11 +376,7 @@ def locate(phases: np.ndarray, geom: Geometry, method: str = "equating",
     :class:`Estimate` (``reliable`` False and NaN position when no candidate is valid).
     """
     t0 = time.perf_counter()
-    ph = np.atleast_2d(np.asarray(phases, dtype=float))
-    if ph.shape[1] != geom.rx.shape[0]:
-        raise ValueError(f"locate: phases have {ph.shape[1]} receivers, geometry {geom.rx.shape[0]}")
-    if not np.all(np.isfinite(ph)):
-        raise ValueError("locate: phases contain NaN/Inf")
+    ph = _checked_phases(phases, geom, "locate")
     dphi, se = phase_differences(ph)
     sol = _position(geom, dphi, method, q_window, z_window)
     if sol is None:
@@ -507,11 +513,7 @@ def locate_ground(phases: np.ndarray, geom: Geometry, amplitudes: Optional[np.nd
     plus ``extra_starts`` (position parameters: 2D (s, q), 3D (s, q, psi))."""
     from . import ground as gr
     t0 = time.perf_counter()
-    ph = np.atleast_2d(np.asarray(phases, dtype=float))
-    if ph.shape[1] != geom.rx.shape[0]:
-        raise ValueError(f"locate_ground: phases have {ph.shape[1]} receivers, geometry {geom.rx.shape[0]}")
-    if not np.all(np.isfinite(ph)):
-        raise ValueError("locate_ground: phases contain NaN/Inf")
+    ph = _checked_phases(phases, geom, "locate_ground")
     model = gr.GroundModel() if model is None else model
     obs = gr.observations(ph, amplitudes)
     to_xyz, _ = _ground_param_map(geom)

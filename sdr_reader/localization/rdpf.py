@@ -184,6 +184,16 @@ def default_sigma_m(prob: TagProblem, multipath: str = "light") -> float:
     return (0.1 if multipath == "light" else 1.0) * lam
 
 
+
+def _filter_setup(prob, rng, seed, sigma_m):
+    """What RDPF1 and RDPF2 both start from: the generator, sigma (m; the environment default
+    when None), the reads' geometry in processing order and the per-read metric weight
+    c = lambda^2 / (8 sigma^2) of eq. 2.33."""
+    rng = rng if rng is not None else np.random.default_rng(seed)
+    sigma_m = sigma_m or default_sigma_m(prob)
+    rows = prob.order()
+    return rng, sigma_m, _Geometry(prob, rows), prob.lam[rows] ** 2 / (8.0 * sigma_m ** 2)
+
 def rdpf1(prob: TagProblem, n_particles: int = 100000, sigma_m: Optional[float] = None, n_epochs: int = 1,
           resample: bool = False, batch_reads: int = 50, roughen: float = 0.0, rng=None,
           seed: int = 0) -> PFResult:
@@ -196,12 +206,8 @@ def rdpf1(prob: TagProblem, n_particles: int = 100000, sigma_m: Optional[float] 
     Axes whose box min == max stay fixed. Offsets known (``prob.fixed_offsets``): theta = 0.
     """
     t0 = time.perf_counter()
-    rng = rng if rng is not None else np.random.default_rng(seed)
-    sigma_m = sigma_m or default_sigma_m(prob)
+    rng, sigma_m, geo, c = _filter_setup(prob, rng, seed, sigma_m)
     m = int(n_particles)
-    rows = prob.order()
-    geo = _Geometry(prob, rows)
-    c = (prob.lam[rows] ** 2 / (8.0 * sigma_m ** 2))
     G = prob.n_groups
     ests, thetas, covs, ess_l, bests = [], [], [], [], []
     for _ in range(int(n_epochs)):
@@ -251,12 +257,8 @@ def rdpf2(prob: TagProblem, n_particles: int = 10000, sigma_m: Optional[float] =
     estimate per theta (the multipath score's input, see :func:`multipath_score`).
     """
     t0 = time.perf_counter()
-    rng = rng if rng is not None else np.random.default_rng(seed)
-    sigma_m = sigma_m or default_sigma_m(prob)
+    rng, sigma_m, geo, c = _filter_setup(prob, rng, seed, sigma_m)
     m = int(n_particles)
-    rows = prob.order()
-    geo = _Geometry(prob, rows)
-    c = prob.lam[rows] ** 2 / (8.0 * sigma_m ** 2)
     G = prob.n_groups
     if prob.fixed_offsets:
         n_theta, thetas = 1, np.array([0.0])

@@ -22,6 +22,7 @@ import csv
 import json
 import math
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -317,17 +318,25 @@ class Poses:
         return reads
 
 
-def load_poses_csv(path: str) -> Poses:
-    """Load a pose CSV with header ``time`` (or ``time_s``, or ``utc``), ``x``, ``y``, ``z`` (metres)
-    and optionally ``antenna``; rows are interpolated linearly in time per antenna."""
+
+@contextmanager
+def _open_csv(path: str, what: str):
+    """A CSV reader over ``path`` (UTF-8, BOM tolerated) whose field names are stripped and
+    lower-cased; yields (reader, header). InputError naming ``what`` if it cannot be opened."""
     try:
         fh = open(path, "r", encoding="utf-8-sig", newline="")
     except OSError as e:
-        raise InputError("%s: cannot open pose file (%s)" % (path, e.strerror or e))
+        raise InputError("%s: cannot open %s (%s)" % (path, what, e.strerror or e))
     with fh:
         rd = csv.DictReader(fh)
         hdr = [h.strip().lower() for h in (rd.fieldnames or [])]
         rd.fieldnames = hdr
+        yield rd, hdr
+
+def load_poses_csv(path: str) -> Poses:
+    """Load a pose CSV with header ``time`` (or ``time_s``, or ``utc``), ``x``, ``y``, ``z`` (metres)
+    and optionally ``antenna``; rows are interpolated linearly in time per antenna."""
+    with _open_csv(path, "pose file") as (rd, hdr):
         tkey = next((k for k in ("time", "time_s", "utc") if k in hdr), None)
         for k in ("x", "y", "z"):
             if k not in hdr:
@@ -405,14 +414,7 @@ def import_llrp_csv(path: str, hop_table: Sequence[float], antenna_xyz: Optional
     ``poses`` (joined on the report time in seconds).
     """
     report = report if report is not None else LoadReport()
-    try:
-        fh = open(path, "r", encoding="utf-8-sig", newline="")
-    except OSError as e:
-        raise InputError("%s: cannot open LLRP CSV (%s)" % (path, e.strerror or e))
-    with fh:
-        rd = csv.DictReader(fh)
-        hdr = [h.strip().lower() for h in (rd.fieldnames or [])]
-        rd.fieldnames = hdr
+    with _open_csv(path, "LLRP CSV") as (rd, hdr):
 
         def col(*names):
             return next((n for n in names if n in hdr), None)
