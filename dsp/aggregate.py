@@ -86,6 +86,15 @@ def shorth(values, coverage: float = 0.4):
     return centre, sigma
 
 
+def _hampel_keep(v: np.ndarray, center: float, limit: float, h: int) -> np.ndarray:
+    """Values within ``limit`` of ``center``, widened to the ``h`` nearest ones when fewer
+    pass: a few windows of trending data (or a pair of equal values) otherwise shrink the
+    scale onto a 2-value cluster and report a tiny, wrong standard error."""
+    d = np.abs(v - center)
+    d_h = float(np.partition(d, h - 1)[h - 1])
+    return d <= max(limit, d_h)
+
+
 def robust_mean(values, weights=None, k: float = 3.5, min_scale: float = 0.0, coverage: float = 0.4) -> Aggregate:
     """Outlier rejection around the densest part of the data, then the (weighted) mean.
 
@@ -95,6 +104,8 @@ def robust_mean(values, weights=None, k: float = 3.5, min_scale: float = 0.0, co
     values, scale = 1.4826 MAD of the kept values. ``min_scale``: lower bound on the scale
     (same unit as ``values``), so quantized or constant data keep their equal values.
     ``weights``: e.g. inverse variances (larger = better), used in the mean.
+    Each pass keeps at least the shorth's count ``max(2, ceil(coverage n))`` of values (the
+    nearest ones), so the inliers never shrink below the densest interval that seeded them.
     """
     v, w = _finite(values, weights)
     n = v.size
@@ -103,11 +114,10 @@ def robust_mean(values, weights=None, k: float = 3.5, min_scale: float = 0.0, co
     ww = np.ones(n) if w is None else w
     center, scale = shorth(v, coverage)
     scale = max(scale, min_scale)
+    h = min(n, max(2, int(np.ceil(coverage * n))))
     keep = np.ones(n, bool)
     for _ in range(2):
-        keep = np.abs(v - center) <= k * scale if scale > 0 else v == center
-        if not keep.any():
-            keep = np.abs(v - center) == np.min(np.abs(v - center))
+        keep = _hampel_keep(v, center, k * scale, h)
         center = float(np.sum(ww[keep] * v[keep]) / np.sum(ww[keep]))
         scale = max(MAD_TO_SIGMA * float(np.median(np.abs(v[keep] - center))), min_scale)
     vk, wk = v[keep], ww[keep]

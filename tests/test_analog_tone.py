@@ -230,3 +230,15 @@ def test_ml_line_refinement_reaches_the_crb():
     rc, rm = np.sqrt(np.mean(np.square(ec))) / crb, np.sqrt(np.mean(np.square(em))) / crb
     assert 1.3 < rc < 1.8          # Candan: ~1.5x the CRB
     assert 0.85 < rm < 1.2         # ML on 9 bins: ~1.05x
+
+
+def test_robust_mean_does_not_collapse_onto_a_pair_of_equal_values():
+    # a few windows of a drifting value, two of which coincide: the Hampel passes used to
+    # shrink the scale to 0 and keep only the pair (value 1.0, std_err 0.0)
+    r = robust_mean([1.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    assert r.n_used >= 3
+    assert r.std_err > 0.2
+    assert 1.2 < r.value < 4.0
+    # near-equal pair: same guard
+    r = robust_mean([1.0, 1.01, 2.0, 3.0, 4.0, 5.0])
+    assert r.n_used >= 3 and r.std_err > 0.2
