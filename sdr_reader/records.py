@@ -19,7 +19,15 @@ from typing import Any, ClassVar, Dict, Optional
 import numpy as np
 
 
+_SCALARS = (str, int, bool, type(None))
+
+
 def _plain(v: Any) -> Any:
+    t = type(v)
+    if t in _SCALARS:                  # the common case first: no conversion
+        return v
+    if t is float:
+        return v if math.isfinite(v) else None
     if isinstance(v, (np.generic,)):
         v = v.item()
     if isinstance(v, float) and not math.isfinite(v):
@@ -69,13 +77,25 @@ class Record:
         A dataclass field named ``fields`` holding (name, value) pairs becomes a JSON object.
         """
         d: Dict[str, Any] = {"type": self.TYPE}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if f.name == "fields":  # raw decoded fields: a tuple of (name, value) pairs
+        for name in _field_names(type(self)):
+            v = getattr(self, name)
+            if name == "fields":  # raw decoded fields: a tuple of (name, value) pairs
                 v = dict(v)
-            d[f.name] = _plain(v)
+            d[name] = _plain(v)
         d["utc"] = utc_iso(self.utc)
         return d
+
+
+_FIELD_NAMES: Dict[type, tuple] = {}
+
+
+def _field_names(cls: type) -> tuple:
+    """Dataclass field names of ``cls`` in declaration order (cached: ``dataclasses.fields``
+    costs several microseconds per call, and sinks call this once per record)."""
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
 
 
 @dataclass(frozen=True)
