@@ -13,6 +13,10 @@ The model (see README "Architecture" and ``../shared/docs/architecture.md``):
   block in one thread, in topological order, one source chunk at a time: deterministic,
   low-latency, and the same for files and live devices.
 * Bursts leave the stream domain as messages that carry their own absolute index and time.
+* A block that emits messages late (it batches its input) declares ``latency_s`` on that
+  output port; a block that acts on such messages against samples it holds declares
+  ``history_s`` on the input port. ``Flowgraph.start`` refuses a graph where a producer's
+  latency is not below its consumer's history (messages would point at dropped samples).
 
 Blocks never share mutable state; everything flows through ports.
 """
@@ -94,6 +98,13 @@ class Block:
     inputs: Dict[str, Port] = {}
     outputs: Dict[str, Port] = {}
     name: str = ""
+    #: per message output port: the most stream time (s) by which a message may trail the
+    #: samples it describes, i.e. how far behind the block's input position the described
+    #: samples can be when the message leaves (e.g. a decoder that batches its input)
+    latency_s: Dict[str, float] = {}
+    #: per message input port: how far back (s) behind its own stream position a message
+    #: arriving there may point and still be handled (e.g. a block holding history)
+    history_s: Dict[str, float] = {}
 
     def __init__(self):
         self._emit: Callable[[str, Any], None] = self._unconnected_emit
@@ -346,7 +357,24 @@ class Flowgraph:
             for p, r in out_rates.items():
                 rates[(b, p)] = r
             b._emit = self._make_emitter(b)
+        self._check_latencies()
         self._started = True
+
+    def _check_latencies(self) -> None:
+        """Every message edge whose producer declares a latency and whose consumer declares a
+        history must have latency < history (checked after ``start``, when blocks know their
+        rates and batch sizes): otherwise messages would point at samples already dropped."""
+        for (src, sport), edges in self._edges.items():
+            if src is self.SOURCE:
+                continue
+            lat = src.latency_s.get(sport)
+            if lat is None:
+                continue
+            for e in edges:
+                hist = e.dst.history_s.get(e.dst_port)
+                if hist is not None and not lat < hist:
+                    raise ValueError(f"{src.name}.{sport} may trail its samples by {lat:g} s but "
+                                     f"{e.dst.name}.{e.dst_port} holds only {hist:g} s of history")
 
     def push(self, item: Any, port: str = "out") -> None:
         """Deliver one source item (Chunk or message) to everything connected to the source."""

@@ -136,3 +136,49 @@ def test_should_stop_and_health_callback():
     fg.run(should_stop=lambda: len(out.items) >= 3, on_health=seen.append)
     assert len(out.items) == 3
     assert len(seen) == 4  # one drain per chunk and a final one after the stop
+
+
+class _Late(Block):
+    """Emits one message per chunk, declaring that messages may trail their samples."""
+
+    inputs = {"in": Stream(np.complex64)}
+    outputs = {"out": Messages(object)}
+
+    def __init__(self, lag_s):
+        super().__init__()
+        self.latency_s = {"out": lag_s}
+
+    def process(self, port, chunk):
+        self.emit("out", chunk.start)
+
+
+class _Holder(Block):
+    """Accepts messages pointing back at most ``hist_s`` of stream."""
+
+    inputs = {"in": Stream(np.complex64), "events": Messages(object)}
+    outputs = {}
+
+    def __init__(self, hist_s):
+        super().__init__()
+        self.history_s = {"events": hist_s}
+        self.got = []
+
+    def process(self, port, item):
+        if port == "events":
+            self.got.append(item)
+
+
+@pytest.mark.parametrize("lag,hist,ok", [(0.03, 0.05, True), (0.05, 0.05, False), (0.1, 0.05, False)])
+def test_message_latency_must_fit_the_consumers_history(lag, hist, ok):
+    src = ListSource([np.zeros(10, np.complex64)] * 3, 100)
+    fg = Flowgraph(src)
+    late, hold = _Late(lag), _Holder(hist)
+    fg.connect(fg.SOURCE, late)
+    fg.connect(fg.SOURCE, hold)
+    fg.connect(late, hold, "out", "events")
+    if ok:
+        fg.run()
+        assert hold.got == [0, 10, 20]
+    else:
+        with pytest.raises(ValueError, match="trail its samples"):
+            fg.run()
