@@ -45,7 +45,6 @@ from dataclasses import dataclass, field
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.ndimage import maximum_filter1d
 
 from .commands import BitsLike, as_bits, bits_str
 
@@ -237,11 +236,36 @@ class PieCommand:
     margin: float = 0.5
 
 
+def _sliding_max(a: np.ndarray, before: int, after: int, c0: int, c1: int) -> np.ndarray:
+    """out[k] = max a[c - before .. c + after] (window clipped to ``a``) for c = c0 .. c1 - 1.
+
+    Exact (van Herk / Gil-Werman: running maxima forward and backward inside blocks of the
+    window length, a few array operations whatever the window)."""
+    w = before + after + 1
+    n_out = c1 - c0
+    lo = c0 - before                        # window of output k: padded[lo + k .. lo + k + w - 1]
+    hi = c1 - 1 + after + 1                 # one past the last element any window reads
+    nb = -(-(hi - lo) // w)
+    s = np.full(nb * w, -np.inf)
+    a0, a1 = max(lo, 0), min(hi, a.size)
+    if a1 > a0:
+        s[a0 - lo:a1 - lo] = a[a0:a1]
+    S = s.reshape(nb, w)
+    g = np.maximum.accumulate(S, axis=1).ravel()
+    h = np.maximum.accumulate(S[:, ::-1], axis=1)[:, ::-1].ravel()
+    return np.maximum(h[:n_out], g[w - 1:w - 1 + n_out])
+
+
 def _mean(a: np.ndarray) -> float:
     """Correctly rounded mean (math.fsum): independent of memory layout and SIMD summation order,
     so results are bit-identical for any chunking."""
     return math.fsum(a.tolist()) / a.size
 
+
+# PieCommand fields in the order of the rows of _measure's "vals"
+_VAL_KEYS = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin")
+_new = object.__new__
+_setattr = object.__setattr__
 
 # pulse tuple fields
 _TF, _TR, _LOW, _HIGH = 0, 1, 2, 3
@@ -315,7 +339,8 @@ class PieDecoder:
     # ------------------------------------------------------------------ public
     def push(self, env: np.ndarray) -> List[PieCommand]:
         env = np.asarray(env, dtype=np.float32).ravel()
-        if env.size and not np.isfinite(env.sum(dtype=np.float64)):
+        # float32 sum: an overflow to inf only sends a finite envelope through the (exact) slow path
+        if env.size and not np.isfinite(env.sum()):
             # non-finite samples carry no envelope: NaN is ignored by the level statistics and
             # never crosses a threshold (a low pulse holding NaN samples stays low)
             env = np.where(np.isfinite(env), env, np.float32(np.nan))
@@ -383,10 +408,8 @@ class PieDecoder:
         H = self.HISTORY_BLOCKS
         f0 = max(0, i0 - H)
         seg = bmax[f0:min(n, i1 + 1)]
-        run = maximum_filter1d(seg, size=H + 2, origin=(H + 2) // 2 - 2, mode="nearest")
-        # run[c] = max seg[c - H .. c + 1] (clipped to the segment; -inf/+inf padding does not matter)
-        idx = np.arange(i0, i1) - f0
-        floor = self.floor_frac * run[np.minimum(idx, seg.size - 1)]
+        # floor of block b = floor_frac x max bmax[b - H .. b + 1] (clipped to the known blocks)
+        floor = self.floor_frac * _sliding_max(seg, H, 1, i0 - f0, i1 - f0)
         return hi, lo, floor
 
     # ------------------------------------------------------------------ trigger
@@ -681,10 +704,8 @@ class PieDecoder:
         order = np.argsort(lim, kind="stable")
         ls = lim[order]
         gstart = [0]
-        for q in range(1, ls.size):
-            if ls[q] > 1.25 * ls[gstart[-1]]:
-                gstart.append(q)
-        gstart.append(ls.size)
+        while gstart[-1] < ls.size:     # a group ends before the first limit > 1.25x its first
+            gstart.append(int(np.searchsorted(ls, 1.25 * ls[gstart[-1]], side="right")))
         for ga, gb in zip(gstart[:-1], gstart[1:]):
             grp = order[ga:gb]
             hits = np.flatnonzero(g >= ls[ga])
@@ -899,19 +920,21 @@ class PieDecoder:
         margin = np.minimum.reduceat(dist, seg)
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
-        vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin]).tolist()
+        vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin], axis=1).tolist()
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
                 "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals}
 
     @staticmethod
     def _command(m, r) -> "PieCommand":
         o0, o1 = m["offs"][r], m["offs"][r + 1]
-        v = m["vals"]
-        c = object.__new__(PieCommand)
-        c.__dict__.update(start=v[0][r], end=v[1][r], bits=m["bits"][o0:o1], preamble=m["has_tr"][r],
-                          delimiter=v[2][r], tari=v[3][r], rtcal=v[4][r], trcal=v[5][r] if m["has_tr"][r] else None,
-                          pw=v[6][r], high=v[7][r], low=v[8][r], depth=v[9][r], symbols=tuple(m["sym"][o0:o1]),
-                          margin=v[10][r])
+        d = dict(zip(_VAL_KEYS, m["vals"][r]))        # one frame's row of measurements
+        d["bits"] = m["bits"][o0:o1]
+        d["preamble"] = has_tr = m["has_tr"][r]
+        if not has_tr:
+            d["trcal"] = None
+        d["symbols"] = tuple(m["sym"][o0:o1])
+        c = _new(PieCommand)
+        _setattr(c, "__dict__", d)                   # frozen dataclass filled without __init__
         return c
 
 
