@@ -77,6 +77,15 @@ def test_records_at_any_rate(rate):
     for r in recs:
         twin = Gen2Command(**{f.name: getattr(r, f.name) for f in dc_fields(Gen2Command)})
         assert r == twin and hash(r) == hash(twin) and r.to_dict() == twin.to_dict()
+    from sdr_reader.gen2 import command_block
+    assert command_block._FAST_RECORDS            # the fast path is the one taken
+    # the Query's link-timing fields are exactly dsp.gen2.timing's
+    from dsp.gen2 import timing as T
+    t = T.link_timing(8.0, q.rtcal_s, q.trcal_s)
+    w0, w1 = T.reply_window(t, 20e-6)
+    assert (q.field("BLF_hz"), q.field("FT"), q.field("T1_nom_s"), q.field("T1_min_s"), q.field("T1_max_s"),
+            q.field("T2_max_s"), q.field("window_start_s"), q.field("window_end_s"), q.field("blf_in_spec")) == \
+        (t.blf_hz, t.ft, t.t1_nom_s, t.t1_min_s, t.t1_max_s, t.t2_max_s, w0, w1, t.in_spec)
 
 
 def test_chunk_invariance_including_empty_and_single_sample_chunks():
@@ -149,7 +158,9 @@ def test_chunk_invariance_at_10_msps_with_batching():
 
 def test_records_leave_within_the_batch_latency():
     """A record is emitted at most batch_s (plus one chunk and the decoder's look-ahead) after
-    its command's last sample arrived: the reply block keeps 50 ms of history for this."""
+    its command's last sample arrived; the default batch stays 15 ms inside the reply block's
+    history (which must still hold the command's reply window)."""
+    from sdr_reader.gen2.reply_block import HISTORY_S
     rate = 2e6
     x, truth, _ = make_iq(rate)
     x = np.concatenate([x] * 6)
@@ -167,7 +178,8 @@ def test_records_leave_within_the_batch_latency():
     blk.finish()
     assert len(emitted) == 6 * len(CMDS)
     lag = max((arrived - r.end_sample) / rate for r, arrived in emitted[:-len(CMDS)])
-    assert 0 < lag <= blk.batch_s + n / rate + 1e-3 < 0.05
+    assert 0 < lag <= blk.batch_s + n / rate + 1e-3 < HISTORY_S
+    assert blk.batch_s <= HISTORY_S - 0.015 + 1e-12
 
 
 def _frame_iq(bits, rate=2e6, tari=12.5e-6):

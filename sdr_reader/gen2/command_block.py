@@ -47,15 +47,16 @@ symbol lies near the data-0/data-1 pivot (``PieCommand.margin`` < 0.2) and a Que
 an undefined UpDn code is dropped; commands with a CRC that fails are emitted with
 ``crc_ok`` False (flagged). ``Gen2CommandBlock.rejected`` counts the drops by reason.
 
-Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (35 ms;
-the decoder's cost is mostly per call), so a record leaves at most ``batch_s`` plus one
-chunk and a few 100 us blocks after its command's last sample arrived. Consumers that hold
-history for late commands (the reply block holds 50 ms) must cover that.
+Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (default
+100 ms, kept 15 ms inside the reply block's history; the decoder's fixed cost is per call), so
+a record leaves at most ``batch_s`` plus one chunk and a few 100 us blocks after its command's
+last sample arrived. Consumers that hold history for late commands must cover that.
 
 On a chunk with ``lost_before`` > 0 the commands complete before the gap are emitted and
 the decoder restarts at the new chunk (a command cut by the gap is dropped).
 """
 
+import dataclasses
 import math
 from fractions import Fraction
 from typing import Dict, List, Optional, Tuple
@@ -75,13 +76,22 @@ from .records import Gen2Command
 _NO_CRC = frozenset(("ACK", "QueryRep", "QueryAdjust", "NAK"))
 # smallest accepted distance of any symbol from the pivot, as a fraction of (data-1 - data-0)
 MIN_NO_CRC_MARGIN = 0.2
-# envelope held before each decoder call (s): the decoder's cost is mostly per call, so small
-# chunks (high sample rates) are gathered; a record leaves at most this long (plus the decoder's
-# look-ahead of a few blocks) after its command's samples arrived. Kept below the 50 ms of
-# history the reply block holds (sdr_reader.gen2.reply_block.HISTORY_S).
-BATCH_S = 0.035
+# envelope held before each decoder call (s): the decoder's fixed cost is per call, so chunks
+# are gathered; a record leaves at most this long (plus the decoder's look-ahead of a few
+# blocks) after its command's samples arrived. The default is BATCH_S, or less so that it stays
+# BATCH_MARGIN_S inside the history the reply block holds (sdr_reader.gen2.reply_block.HISTORY_S).
+BATCH_S = 0.1
+BATCH_MARGIN_S = 0.015
 
-_RECORD_FIELDS = tuple(f for f in Gen2Command.__dataclass_fields__)
+
+def default_batch_s() -> float:
+    """BATCH_S, reduced to ``HISTORY_S - BATCH_MARGIN_S`` of the reply block when that is
+    shorter (never below 10 ms)."""
+    from .reply_block import HISTORY_S
+    return max(0.01, min(BATCH_S, float(HISTORY_S) - BATCH_MARGIN_S))
+
+
+_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(Gen2Command))   # ClassVars excluded
 # records are built by filling __dict__ (5x cheaper than the frozen dataclass __init__); only
 # when the record class has no __post_init__/__slots__ that this would skip
 _FAST_RECORDS = (not hasattr(Gen2Command, "__post_init__") and "__slots__" not in Gen2Command.__dict__
@@ -91,6 +101,7 @@ _FAST_RECORDS = (not hasattr(Gen2Command, "__post_init__") and "__slots__" not i
 
 
 _new = object.__new__
+_setattr = object.__setattr__
 
 
 class _Parser:
@@ -145,6 +156,7 @@ class Gen2CommandBlock(Block):
     """Reader-command decoder block (see module docstring for the record contents).
 
     ``env_rate_hz``: target envelope rate (default 1 MS/s: ``D = floor(rate / 1e6)``);
+    ``batch_s``: envelope gathered before each decoder call (None: :func:`default_batch_s`);
     ``freq_hz``/``channel``: copied into every record; ``reply_margin_s``: margin of the
     reply window given in Query fields; ``decoder_options``: passed to ``PieDecoder``
     (``min_depth``, ``block_s``, ``tari_range_s``, ``floor_frac``).
@@ -159,10 +171,10 @@ class Gen2CommandBlock(Block):
     outputs = {"out": Messages(Gen2Command)}
 
     def __init__(self, env_rate_hz: float = 1e6, freq_hz: Optional[float] = None,
-                 channel: Optional[int] = None, reply_margin_s: float = 20e-6, batch_s: float = BATCH_S,
+                 channel: Optional[int] = None, reply_margin_s: float = 20e-6, batch_s: Optional[float] = None,
                  **decoder_options):
         super().__init__()
-        self.batch_s = float(batch_s)
+        self.batch_s = default_batch_s() if batch_s is None else float(batch_s)
         self._held: List[np.ndarray] = []      # envelope not yet pushed to the decoder
         self._held_n = 0
         self.env_rate_hz = float(env_rate_hz)
@@ -185,6 +197,7 @@ class Gen2CommandBlock(Block):
         self.rate = Fraction(rates["in"])
         self.D = max(1, int(float(self.rate) // self.env_rate_hz))
         self._s_dur = self.D / float(self.rate)
+        self._half = (self.D - 1) / 2.0
         return {}
 
     def reset(self) -> None:
@@ -293,41 +306,57 @@ class Gen2CommandBlock(Block):
         """Turn a decoded PIE frame (envelope positions) into a record (input-rate indices);
         None for a frame that is not a valid command (counted in ``rejected``)."""
         name, pfields, crc_ok = self._parse(c.bits)
-        if name == "unknown" and not crc_ok:
+        if crc_ok is None:
+            if name in _NO_CRC:
+                if c.margin < MIN_NO_CRC_MARGIN:
+                    self.rejected["margin"] += 1
+                    return None
+                if name == "QueryAdjust" and pfields[1][1] is None:
+                    self.rejected["updn"] += 1
+                    return None
+        elif not crc_ok and name == "unknown":
             self.rejected["unknown"] += 1
             return None
-        if crc_ok is None and name in _NO_CRC:
-            if c.margin < MIN_NO_CRC_MARGIN:
-                self.rejected["margin"] += 1
-                return None
-            if name == "QueryAdjust" and pfields[1][1] is None:
-                self.rejected["updn"] += 1
-                return None
         D = self.D
         s_dur = self._s_dur                                # seconds per envelope sample
-        half = (D - 1) / 2.0
+        half = self._half
         start_pos, end_pos = c.start * D + half, c.end * D + half
         sample = math.ceil(start_pos - 1e-9)
-        end_sample = math.floor(end_pos + 0.5)
-        fields = [("start_pos", start_pos), ("end_pos", end_pos), ("delimiter_s", c.delimiter * s_dur)]
-        fields += pfields
+        fields = (("start_pos", start_pos), ("end_pos", end_pos), ("delimiter_s", c.delimiter * s_dur)) + pfields
         rtcal_s = c.rtcal * s_dur
-        trcal_s = c.trcal * s_dur if c.trcal is not None else None
-        if name == "Query" and crc_ok and trcal_s:
-            t = _timing.link_timing(pfields[0][1], rtcal_s, trcal_s)
-            w0, w1 = _timing.reply_window(t, self.reply_margin_s)
-            fields += [("BLF_hz", t.blf_hz), ("FT", t.ft), ("T1_nom_s", t.t1_nom_s), ("T1_min_s", t.t1_min_s),
-                       ("T1_max_s", t.t1_max_s), ("T2_max_s", t.t2_max_s), ("window_start_s", w0),
-                       ("window_end_s", w1), ("blf_in_spec", t.in_spec)]
+        trcal = c.trcal
+        trcal_s = None
+        if trcal is not None:
+            trcal_s = trcal * s_dur
+            if name == "Query" and crc_ok and trcal_s:
+                fields += self._query_timing(pfields[0][1], rtcal_s, trcal_s)
         clk = self._clock
         off = clk.offset(sample)
+        utc = clk.utc
         values = {
-            "sample": sample, "time_s": clk.t_s + off, "utc": None if clk.utc is None else clk.utc + off,
-            "name": name, "bits": c.bits, "fields": tuple(fields), "crc_ok": crc_ok,
+            "sample": sample, "time_s": clk.t_s + off, "utc": None if utc is None else utc + off,
+            "name": name, "bits": c.bits, "fields": fields, "crc_ok": crc_ok,
             "tari_s": c.tari * s_dur, "rtcal_s": rtcal_s, "trcal_s": trcal_s, "pw_s": c.pw * s_dur,
-            "depth": c.depth, "end_sample": end_sample, "freq_hz": self.freq_hz, "channel": self.channel}
+            "depth": c.depth, "end_sample": math.floor(end_pos + 0.5), "freq_hz": self.freq_hz,
+            "channel": self.channel}
         if _FAST_RECORDS:
             r = _new(Gen2Command)
-            r.__dict__.update(values)
+            _setattr(r, "__dict__", values)               # the frozen dataclass without __init__
             return r
         return Gen2Command(**values)
+
+    def _query_timing(self, dr, rtcal_s: float, trcal_s: float) -> tuple:
+        """The link-timing fields of a Query with a valid CRC (see the module docstring): the
+        values of :func:`dsp.gen2.timing.link_timing` and :func:`dsp.gen2.timing.reply_window`,
+        composed from the same timing functions without building a ``LinkTiming``."""
+        T = _timing
+        d = T.dr_value(dr)
+        blf = T.blf_hz(d, trcal_s)
+        ft = T.frequency_tolerance(d, blf)
+        t1n, t1lo, t1hi = T.t1_bounds(rtcal_s, 1.0 / blf, ft)
+        m = self.reply_margin_s
+        w0 = max(0.0, T.t1_bounds(rtcal_s, 1.0 / (blf * (1 + ft)), ft)[1] - m)
+        w1 = T.t1_bounds(rtcal_s, 1.0 / (blf * (1 - ft)), ft)[2] + m
+        return (("BLF_hz", blf), ("FT", ft), ("T1_nom_s", t1n), ("T1_min_s", t1lo), ("T1_max_s", t1hi),
+                ("T2_max_s", T.t2_bounds(1.0 / blf)[1]), ("window_start_s", w0), ("window_end_s", w1),
+                ("blf_in_spec", T.blf_in_spec(d, blf)))
