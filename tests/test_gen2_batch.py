@@ -88,23 +88,29 @@ def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
     fast = batch.decode_replies(xs, RATE, link, kind, refs, search_s=(t_lo, t_hi), fallback=False)
     full = batch.decode_replies(xs, RATE, [link] * n, kind, refs, search_s=[(t_lo, t_hi)] * n)
     n_fast = 0
+    ratios = []
     ell = RATE / (2 * 40e3)
     for r, f, g, w in zip(ref, fast, full, want):
         assert (g.status, g.valid, g.epc, g.rn16, g.crc_ok, g.collided) == \
             (r.status, r.valid, r.epc, r.rn16, r.crc_ok, r.collided)
         if f is None:
             continue
+        # decode_reply's threshold (same candidate count)
+        assert f.detect_threshold == pytest.approx(r.detect_threshold, rel=1e-12)
         if f.status == "no_reply":
-            # same grid, statistic and threshold as decode_reply's search
-            assert r.status == "no_reply" and f.detect_stat == pytest.approx(r.detect_stat, rel=1e-9)
-            assert f.detect_threshold == pytest.approx(r.detect_threshold, rel=1e-12)
+            assert r.status == "no_reply" and f.detect_stat < f.detect_threshold
             continue
         n_fast += 1
+        # the coarse-to-fine search reaches decode_reply's peak of the same exact statistic
+        # (a noisy surface: either search may land on a point a few % higher)
+        assert f.detect_stat == pytest.approx(r.detect_stat, rel=0.07)
+        ratios.append(f.detect_stat / r.detect_stat)
         assert f.valid and (f.epc or f.rn16) == w       # only confident, correct frames are kept
         assert abs(np.angle(f.h * np.conj(r.h))) < 0.05
         assert abs(20 * np.log10(abs(f.h) / abs(r.h))) < 0.1
         assert abs(f.blf_hz / r.blf_hz - 1) < 2e-3 and abs(f.start - r.start) < 0.1 * ell
         assert f.eye == pytest.approx(r.eye, rel=0.05)
+    assert np.median(ratios) >= 0.995
     n_reply = sum(w is not None for w in want)
     n_valid = sum(r.valid for r in ref)
     if ebn0 >= 14:       # at high SNR the fast path takes (nearly) every reply

@@ -47,6 +47,7 @@ Positions are fractional input-sample indices from each window's first sample.
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from ..crc import crc16_gen2_ok
 from . import tag_encoding as te
@@ -56,12 +57,15 @@ from .reply import (SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode
                     decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 
-#: points per search pass (several windows at once; small enough for the temporaries to stay in cache)
-SEARCH_POINTS_MAX = 100000
-#: search a quarter of the grid first; strong replies then search only around its peak
-SUBGRID_FIRST = True
-#: sub-grid peak / threshold above which a window counts as a strong reply
-STRONG_REPLY = 2.0
+#: gathered points per coarse-search pass (several windows at once; temporaries stay in cache)
+COARSE_POINTS_MAX = 60000
+#: coarse search: template centres per chip (decimation of the coarse cumulative sum)
+COARSE_STEPS_PER_CHIP = 3.0
+#: windows whose coarse peak reaches this fraction of the threshold are refined to the exact peak
+REFINE_FRACTION = 0.5
+#: a coarse peak at least this fraction of the threshold whose exact peak stays below it:
+#: left to decode_reply (which searches every peak of the full grid)
+FALLBACK_FRACTION = 0.7
 #: whole-frame timing + channel refit and Viterbi rounds after the first full decode
 FINAL_ROUNDS = 3
 #: a frame whose last refit still moved its timing by more than this (chips, over the frame)
@@ -70,40 +74,45 @@ CONVERGED_CHIPS = 0.02
 
 
 class BatchPrimitive:
-    """Integrals of several zero-padded windows between fractional sample positions.
+    """Integrals of several windows between fractional sample positions.
 
     ``xs``: list of 1-D complex arrays (input rate); ``decim``: boxcar decimation.
     ``value(u)`` takes positions of shape (W, ...) (row w for window w) and returns the sum
     of window w over [0, u) samples, exact at multiples of ``decim``, linear in between,
     clipped to [0, its own length rounded down to ``decim``]. ``limit[w]`` is that length.
+    The windows are stored back to back (no padding to a common length): row w's
+    (cumulative sum, next block) pairs start at flat index ``rows[w]`` and hold ``ns[w] + 1``
+    entries.
     """
 
     def __init__(self, xs: Sequence[np.ndarray], decim: int):
         d = max(int(decim), 1)
         ns = np.array([len(x) // d for x in xs], dtype=np.int64)
-        n = int(ns.max()) if len(xs) else 0
-        buf = np.zeros((len(xs), n * d), dtype=np.complex64)
-        for w, x in enumerate(xs):
-            buf[w, :ns[w] * d] = x[:ns[w] * d]
-        y = buf.reshape(len(xs), n, d).sum(axis=2, dtype=np.complex128)
+        W = len(xs)
         self.decim = d
-        self.n = n
+        self.ns = ns
         self.limit = (ns * d).astype(np.float64)
-        # (cumulative sum, next block) pairs side by side: one gather fetches both
-        cy = np.empty((len(xs), n + 1, 2), dtype=np.complex128)
-        cy[:, 0, 0] = 0.0
-        np.cumsum(y, axis=1, out=cy[:, 1:, 0])
-        cy[:, :n, 1] = y
-        cy[:, n, 1] = 0.0
-        self.cy = cy.reshape(-1, 2)
-        self.rows = np.arange(len(xs), dtype=np.int64) * (n + 1)
+        self.rows = np.concatenate(([0], np.cumsum(ns + 1)[:-1])).astype(np.int64) if W else ns
+        # (cumulative sum, next block) pairs, complex64; each row's sum restarts at 0 (so its
+        # rounding error grows with that window's length only) and ends with a zero block
+        cy = np.zeros((int((ns + 1).sum()), 2), dtype=np.complex64)
+        for w, x in enumerate(xs):
+            n = int(ns[w])
+            r = int(self.rows[w])
+            y = x[:n] if d == 1 else np.asarray(x[:n * d], dtype=np.complex64).reshape(n, d).sum(axis=1)
+            cy[r:r + n, 1] = y
+            np.cumsum(cy[r:r + n, 1], out=cy[r + 1:r + n + 1, 0])
+        self.cy = cy
 
     def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
         """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all)."""
         r = self.rows if rows is None else self.rows[rows]
+        n = (self.ns if rows is None else self.ns[rows]).astype(np.float64)
+        shape = (-1,) + (1,) * (np.ndim(u) - 1)
         v = np.array(u, dtype=np.float64) if self.decim == 1 else np.asarray(u, dtype=np.float64) / self.decim
-        np.clip(v, 0.0, float(self.n), out=v)
-        v += r.reshape((-1,) + (1,) * (v.ndim - 1))      # row offsets (exact: integers < 2^52)
+        np.maximum(v, 0.0, out=v)
+        np.minimum(v, n.reshape(shape), out=v)
+        v += r.reshape(shape)      # row offsets (exact: integers < 2^52)
         i = v.astype(np.int64)
         v -= i
         g = self.cy[i]
@@ -170,17 +179,45 @@ def _template(link: LinkParams):
     return lv, chips, len(pil) * te.miller_m(link.encoding)
 
 
-def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, blf_nom: np.ndarray,
-                 u_lo: np.ndarray, u_hi: np.ndarray, s2c: np.ndarray, pfa: float, blf_range: float):
-    """``reply._search`` for every window: returns (threshold, best, start, blf, status) arrays.
+def _stack_segments(xs: Sequence[np.ndarray], a: np.ndarray, length: int) -> np.ndarray:
+    """(W, length) complex64: ``xs[w][a[w] : a[w] + length]``, zeros outside the window."""
+    out = np.zeros((len(xs), length), dtype=np.complex64)
+    for w, x in enumerate(xs):
+        lo = int(a[w])
+        i0, i1 = max(lo, 0), min(lo + length, len(x))
+        if i1 > i0:
+            out[w, i0 - lo:i1 - lo] = x[i0:i1]
+    return out
+
+
+def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, link: LinkParams,
+                 blf_nom: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, s2c: np.ndarray, pfa: float,
+                 blf_range: float):
+    """Presence search of every window: returns (threshold, best, start, blf, status) arrays.
 
     ``link`` gives the encoding and TRext (shared); ``blf_nom``, ``u_lo``, ``u_hi`` (per
-    window) the nominal BLF and the reply-start search range in samples, so each window's
-    grid is exactly the one ``decode_reply`` would search.
-    ``status`` per window: 0 = no candidate (``decode_reply``'s "no_reply"), 1 = detected
-    (refined peak at ``start``/``blf`` with statistic ``best`` >= ``threshold``), 2 = no start
-    fits in the window ("truncated"), 3 = the strongest coarse peak passes 0.7 x threshold but
-    its refined statistic does not (other peaks might: left to ``decode_reply``).
+    window) the nominal BLF and the reply-start search range in samples. The threshold is
+    ``decode_reply``'s, ``ln(N / pfa)`` with N the candidates of its (BLF, start) grid
+    (BLF step ``min(0.02, 0.25 / template chips)`` over +-``blf_range``, start step 1/6 chip,
+    starts whose template fits the window), and the decision compares the *exact* template
+    statistic (the one ``decode_reply`` uses: linear-interpolated integrals, complex128) at
+    the located peak with it, so the false-alarm bound is ``decode_reply``'s. The peak is
+    located coarse to fine, every stage vectorized over the windows (:func:`_locate`):
+
+    1. coarse: every other BLF of that grid, template centres every ``D`` input samples
+       (``COARSE_STEPS_PER_CHIP`` per chip) on the input-rate float32 cumulative sum, edge
+       taps rounded to the nearest sample (so each (BLF, edge) is one strided slice over the
+       centres);
+    2. local grids around the coarse peak on the input-rate float32 cumulative sum (taps
+       rounded to the nearest sample), step down to one sample and a quarter BLF step;
+    3. the exact statistic on a 3 x 3 grid (+-0.5 sample, +-1/8 BLF step) around it.
+
+    Windows whose coarse peak stays below ``REFINE_FRACTION`` x threshold are not refined
+    (``best`` is then the coarse peak). ``status`` per window: 0 = no reply (``decode_reply``'s
+    "no_reply"), 1 = detected (peak at ``start``/``blf`` with exact statistic ``best`` >=
+    ``threshold``), 2 = no start fits in the window ("truncated"), 3 = the coarse peak passes
+    ``FALLBACK_FRACTION`` x threshold but the exact one does not (other peaks might: left to
+    ``decode_reply``).
     """
     W = len(prim.limit)
     _, chips, _ = _template(link)
@@ -192,101 +229,130 @@ def batch_search(prim: BatchPrimitive, rate: float, link: LinkParams, blf_nom: n
     step_f = min(0.02, 0.25 / kt)
     nf = int(np.ceil(blf_range / step_f))
     rels = np.arange(-nf, nf + 1) * step_f
-    blfs = blf_nom[:, None] * (1.0 + rels)[None, :]                   # (W, F)
-    ells = rate / (2.0 * blfs)
+    F = len(rels)
+    # decode_reply's grid, for the candidate count (the threshold) only
     step_t = ell0 / 6.0
-    tl = [np.arange(u_lo[j], u_hi[j] + step_t[j] / 2, step_t[j]) for j in range(W)]
-    nt = np.array([len(t) for t in tl])
-    T = int(nt.max()) if W else 0
-    taus = np.zeros((W, max(T, 1)))
-    for j, t in enumerate(tl):
-        taus[j, :len(t)] = t
-    valid = ((np.arange(taus.shape[1])[None, :] < nt[:, None])
-             & (taus + kt * ells.min(axis=1)[:, None] <= prim.limit[:, None]))      # (W, T)
-    n_valid = valid.sum(axis=1)
+    nt = np.floor((u_hi - u_lo) / step_t + 0.5).astype(np.int64) + 1
+    nt = np.where(u_hi >= u_lo, np.maximum(nt, 0), 0)
+    ell_min = rate / (2.0 * blf_nom * (1.0 + rels[-1]))
+    # starts u_lo + j step_t, j < nt, fit when u + kt ell_min <= limit
+    j_fit = np.floor((prim.limit - kt * ell_min - u_lo) / step_t).astype(np.int64) + 1
+    n_valid = np.clip(np.minimum(nt, j_fit), 0, None)
     status = np.where(n_valid > 0, 0, 2)
-    threshold = np.where(n_valid > 0, np.log(np.maximum(blfs.shape[1] * n_valid, 1) / pfa), np.inf)
+    threshold = np.where(n_valid > 0, np.log(np.maximum(F * n_valid, 1) / pfa), np.inf)
     best = np.full(W, np.nan)
     start = np.full(W, np.nan)
     blf = np.full(W, np.nan)
-    if T == 0 or not n_valid.any():
+    rows = np.nonzero(n_valid > 0)[0]
+    if rows.size == 0:
         return threshold, best, start, blf, status
-    F = blfs.shape[1]
-    wc = w.astype(np.complex128)
-    top = np.full(W, -np.inf)
-    arg = np.zeros(W, dtype=np.int64)
-
-    def grid(rows, fsel, tsel):
-        """Statistic (R, F', T') at BLF indices ``fsel`` and start indices ``tsel`` (each
-        (R, k) per row, or 1-D shared), -inf at starts that do not fit the window."""
-        fs = np.broadcast_to(fsel, (len(rows), np.shape(fsel)[-1]))
-        ts = np.broadcast_to(tsel, (len(rows), np.shape(tsel)[-1]))
-        rr = rows[:, None]
-        el = ells[rr, fs]                                                          # (R, F')
-        u = taus[rr, ts][:, None, :, None] + el[:, :, None, None] * idx[None, None, None, :]
-        corr = prim.value(u, rows) @ wc
-        st = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * el[:, :, None])
-        return np.where(valid[rr, ts][:, None, :], st, -np.inf)
-
-    def scan(rows, fsel, tsel):
-        """Argmax of ``grid`` per row in batches of about SEARCH_POINTS_MAX points, as full-grid
-        (f, t) indices, and its value."""
-        nfs, nts = np.shape(fsel)[-1], np.shape(tsel)[-1]
-        step_w = max(1, SEARCH_POINTS_MAX // max(nfs * nts * len(idx), 1))
-        for w0 in range(0, len(rows), step_w):
-            r = rows[w0:w0 + step_w]
-            fs = fsel if np.ndim(fsel) == 1 else fsel[w0:w0 + step_w]
-            ts = tsel if np.ndim(tsel) == 1 else tsel[w0:w0 + step_w]
-            st = grid(r, fs, ts).reshape(len(r), -1)
-            k = np.argmax(st, axis=1)
-            a, b = np.unravel_index(k, (nfs, nts))
-            fa = fs[a] if np.ndim(fs) == 1 else fs[np.arange(len(r)), a]
-            tb = ts[b] if np.ndim(ts) == 1 else ts[np.arange(len(r)), b]
-            arg[r] = fa * T + tb
-            top[r] = st[np.arange(len(r)), k]
-
-    all_rows = np.arange(W)
-    if SUBGRID_FIRST and F >= 9 and T >= 9:
-        # every other BLF and start first (exact values of a quarter of the grid); a window
-        # whose sub-grid peak is already STRONG_REPLY x its threshold is a strong reply: its
-        # full-grid peak is searched only around that point (+-2 steps each way), so the
-        # decoded hypothesis is the strong peak's; every other window scans the full grid
-        scan(all_rows, np.arange(0, F, 2), np.arange(0, T, 2))
-        strong = top >= STRONG_REPLY * threshold
-        rest = np.nonzero(~strong)[0]
-        srows = np.nonzero(strong)[0]
-        if srows.size:
-            fi0, ti0 = np.divmod(arg[srows], T)
-            off = np.arange(-2, 3)
-            scan(srows, np.clip(fi0[:, None] + off, 0, F - 1), np.clip(ti0[:, None] + off, 0, T - 1))
-    else:
-        rest = all_rows
-    if rest.size:
-        scan(rest, np.arange(F), np.arange(T))
-    best = np.where(n_valid > 0, top, np.nan)
-    has = (n_valid > 0) & (top >= 0.7 * threshold)
-    if not has.any():
-        return threshold, best, start, blf, status
-    rows = np.nonzero(has)[0]
-    R = np.arange(len(rows))
-    fi, ti = np.unravel_index(arg[rows], (F, T))
-    dts = np.linspace(-step_t[rows], step_t[rows], 9, axis=1)                       # (R, 9)
-    dfs = np.linspace(-step_f, step_f, 9)
-    bl2 = blfs[rows, fi][:, None] * (1.0 + dfs)[None, :]                            # (R, 9)
-    el2 = rate / (2.0 * bl2)
-    t2 = taus[rows, ti][:, None] + dts                                              # (R, 9)
-    u2 = t2[:, None, :, None] + el2[:, :, None, None] * idx[None, None, None, :]    # (R, 9f, 9t, E)
-    corr = prim.value(u2, rows) @ wc
-    s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[rows, None, None] * el2[:, :, None])
-    s = s.reshape(len(rows), -1)
-    k = np.argmax(s, axis=1)
-    a, b = np.unravel_index(k, (9, 9))
-    rb = s[R, k]
-    best[rows] = rb
-    start[rows] = t2[R, b]
-    blf[rows] = bl2[R, a]
-    status[rows] = np.where(rb >= threshold[rows], 1, 3)
+    top, st, bl = _locate(prim, [xs[j] for j in rows], rate, blf_nom[rows], u_lo[rows],
+                          np.minimum(u_hi[rows], prim.limit[rows] - kt * ell_min[rows]),
+                          s2c[rows], idx, w, kt, ec, rels, step_f, rows, threshold[rows])
+    best[rows] = np.where(np.isfinite(top[:, 1]), top[:, 1], top[:, 0])
+    start[rows] = st
+    blf[rows] = bl
+    thr = threshold[rows]
+    status[rows] = np.where(top[:, 1] >= thr, 1, np.where(top[:, 0] >= FALLBACK_FRACTION * thr, 3, 0))
     return threshold, best, start, blf, status
+
+
+def _locate(prim, xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, rows, threshold):
+    """Coarse-to-fine peak of the template statistic per window (see :func:`batch_search`).
+
+    Returns (top (W, 2): coarse peak and exact peak (NaN where not refined), start, blf).
+    Positions are template *centres* during the search (a BLF change then moves the edges
+    symmetrically about the centre); starts are centres minus half the template."""
+    W = len(xs)
+    half = kt / 2.0
+    rel_e = idx - half                                               # edge offsets from the centre, chips
+    wc = w.astype(np.complex64)
+    ell_ref = float(np.mean(rate / (2.0 * blf_nom)))
+    D = max(int(ell_ref // COARSE_STEPS_PER_CHIP), 1)
+    ells_ref = rate / (2.0 * float(np.mean(blf_nom)) * (1.0 + rels))  # (F,)
+    # stacked search segments (input rate): centre j (decimated) at segment sample (H + j) D
+    H = int(np.ceil(ells_ref.max() * half / D)) + 2
+    c_lo = u_lo + half * ells_ref.min()                              # earliest centre per window
+    span = float(np.max(u_hi - u_lo)) + half * (ells_ref.max() - ells_ref.min())
+    Tc = int(np.ceil(span / D)) + 2
+    a = np.floor(c_lo).astype(np.int64) - H * D                       # segment start per window
+    L = (Tc + 2 * H + 1) * D
+    seg = _stack_segments(xs, a, L)
+    c1 = np.zeros((W, L + 1), dtype=np.complex64)
+    np.cumsum(seg, axis=1, out=c1[:, 1:])
+    # ---- 1. coarse: every other BLF, centres on the decimated grid, nearest taps
+    fsel = np.arange(0, len(rels), 2)
+    # taps at the nearest input sample, centres every D samples: (BLF, edge) -> one strided slice
+    k_fe = np.rint(ells_ref[fsel, None] * rel_e[None, :]).astype(np.int64) + H * D   # (Fc, E)
+    view = sliding_window_view(c1, (Tc - 1) * D + 1, axis=1)[:, :, ::D]           # (W, ., Tc)
+    top = np.full((W, 2), np.nan)
+    fbest = np.zeros(W, dtype=np.int64)
+    jbest = np.zeros(W, dtype=np.int64)
+    step_w = max(1, COARSE_POINTS_MAX // max(len(fsel) * len(idx) * Tc, 1))
+    ell_c = ells_ref[fsel]
+    centre = a[:, None] + (H + np.arange(Tc))[None, :] * D            # (W, Tc) segment centres, samples
+    for w0 in range(0, W, step_w):
+        sl = slice(w0, w0 + step_w)
+        g = view[sl][:, k_fe.ravel(), :].reshape(-1, len(fsel), len(idx), Tc)
+        corr = np.matmul(wc, g)                                       # (w, Fc, Tc)
+        s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[sl, None, None] * ell_c[None, :, None])
+        st0 = centre[sl, None, :] - half * ell_c[None, :, None]       # starts of those centres
+        ok = (st0 >= u_lo[sl, None, None] - D / 2.0) & (st0 <= u_hi[sl, None, None] + D / 2.0)
+        s = np.where(ok, s, -np.inf).reshape(s.shape[0], -1)
+        k = np.argmax(s, axis=1)
+        top[sl, 0] = s[np.arange(len(k)), k]
+        fbest[sl], jbest[sl] = np.divmod(k, Tc)
+    ref = np.nonzero(top[:, 0] >= REFINE_FRACTION * threshold)[0]
+    start = np.full(W, np.nan)
+    blf = np.full(W, np.nan)
+    if ref.size == 0:
+        return top, start, blf
+    # ---- 2. local grids, input-rate cumulative sum, nearest taps
+    ctr = (H + jbest[ref]) * D                                        # centre, segment samples (integer)
+    rel = rels[fsel[fbest[ref]]]
+    flat = c1.reshape(-1)
+    base = ref * (L + 1)
+    bn = blf_nom[ref]
+    stages = []
+    stp = max(1, int(np.ceil(D / 4.0)))
+    stages.append((np.arange(-D, D + 1, stp), step_f * np.arange(-2.0, 2.01, 0.5)))
+    while stp > 1:
+        nxt = max(1, int(np.ceil(stp / 4.0)))
+        stages.append((np.arange(-stp, stp + 1, nxt), step_f * np.arange(-0.5, 0.51, 0.25)))
+        stp = nxt
+    if len(stages) == 1:
+        stages.append((np.arange(-1, 2), step_f * np.arange(-0.5, 0.51, 0.25)))
+    for dts, drs in stages:
+        rr = rel[:, None] + drs[None, :]                              # (R, nf)
+        el = rate / (2.0 * bn[:, None] * (1.0 + rr))                  # (R, nf)
+        off = np.rint(el[:, :, None] * rel_e[None, None, :]).astype(np.int64)          # (R, nf, E)
+        pos = ctr[:, None, None, None] + dts[None, None, :, None] + off[:, :, None, :]  # (R, nf, nt, E)
+        np.clip(pos, 0, L, out=pos)
+        corr = np.matmul(flat[base[:, None, None, None] + pos], wc)                     # (R, nf, nt)
+        s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[ref, None, None] * el[:, :, None])
+        s = s.reshape(len(ref), -1)
+        k = np.argmax(s, axis=1)
+        fa, tb = np.divmod(k, len(dts))
+        rel = rr[np.arange(len(ref)), fa]
+        ctr = ctr + dts[tb]
+    # ---- 3. exact statistic (complex128, interpolated), +-0.5 sample, +-1/8 BLF step
+    dts = np.array([-0.5, 0.0, 0.5])
+    drs = step_f * np.array([-0.125, 0.0, 0.125])
+    rr = rel[:, None] + drs[None, :]
+    bl3 = bn[:, None] * (1.0 + rr)
+    el = rate / (2.0 * bl3)
+    cpos = (a[ref] + ctr).astype(np.float64)[:, None] + dts[None, :]                    # (R, 3) centres
+    u = cpos[:, None, :, None] + el[:, :, None, None] * rel_e[None, None, None, :]       # (R, 3f, 3t, E)
+    corr = np.einsum("...e,e->...", prim.value(u, rows[ref]), w.astype(np.complex128))
+    s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[ref, None, None] * el[:, :, None])
+    s = s.reshape(len(ref), -1)
+    k = np.argmax(s, axis=1)
+    fa, tb = np.divmod(k, 3)
+    R = np.arange(len(ref))
+    top[ref, 1] = s[R, k]
+    blf[ref] = bl3[R, fa]
+    start[ref] = cpos[R, tb] - half * el[R, fa]
+    return top, start, blf
 
 
 # --------------------------------------------------------------------------- frames
@@ -494,7 +560,7 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     W = len(xs)
     res: List[Optional[ReplyDecode]] = [None] * W
     prim = BatchPrimitive(xs, decim)
-    threshold, best, start, blf, status = batch_search(prim, rate, link, blf_nom, u_lo, u_hi, s2c, pfa, blf_range)
+    threshold, best, start, blf, status = batch_search(prim, xs, rate, link, blf_nom, u_lo, u_hi, s2c, pfa, blf_range)
     for j in np.nonzero(status == 0)[0]:
         res[j] = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                              detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
