@@ -14,17 +14,28 @@ after the command's end) and subtracted; that gap, pooled with the gaps of the p
 windows, is the decoder's noise reference (thresholds, SNR, collision test): each gap's
 statistics (``dsp.gen2.reply.noise_stats``) are computed once and pooled by sample count.
 Every ``Gen2Read`` carries ``status`` ("ok", "partial", "collided", "crc_fail", "undecoded").
-Decoding is batched (``batch=True``, the default): windows are decoded when a chunk arrives,
-all those complete by then together, through :func:`dsp.gen2.batch.decode_replies` (stacked
-windows, one search / Viterbi / fit for all; windows it is not confident about go to
-:func:`dsp.gen2.reply.decode_reply`). Waiting for the chunk also means the next command
-has been reported, so a window always ends at the next command's start (decoding at each
-command message, ``batch=False``, can decode a window before a late-reported command closes it).
-The gap statistics of the batch are computed together and pooled in window order, so every
-window gets the noise reference it would get alone. Only reply windows are touched, never
-the whole stream.
 
-Held memory is one window plus 50 ms of history (bounded: about 14 ms at BLF 40 kHz FM0 for a 496-bit EPC).
+When windows are decoded: a window is *ready* once its samples are in and the next command
+has closed it, or, when no command follows, once ``HISTORY_S`` of stream has passed its end
+(the command decoder reports a command at most its ``batch_s`` < ``HISTORY_S`` late, so no
+command can still land inside it). Ready windows are decoded at *drains*, every ``DRAIN_S``
+(0.08 s) of stream, at the end of the data, at a sample gap, or when ``MAX_PENDING`` windows
+wait: so the windows and their reads do not depend on the chunking or on when commands are
+reported (a window decoded before its closing command arrived used to run into that command).
+Decoding is batched (``batch=True``, the default): the ready windows of a drain go through
+:func:`dsp.gen2.batch.decode_replies` together (stacked windows, one search / Viterbi / fit
+for all; windows it is not confident about go to :func:`dsp.gen2.reply.decode_reply`);
+``batch=False`` decodes each through ``decode_reply`` at the same drains. Per drain the
+carrier of every window comes from one gather of all gaps, the gap statistics from one
+:func:`dsp.gen2.batch.noise_stats_batch` call, and their pooling (in window order, each
+window: its gap and the previous ones, by sample count, the same sums as
+``pool_noise_stats``) is vectorized, so every window gets the noise reference it would get
+alone. Records and warnings leave in window order. Only reply windows are touched, never the
+whole stream, and the stream is never copied: the block holds the chunks' own arrays.
+
+Latency and memory: a read leaves at most ``DRAIN_S`` + ``HISTORY_S`` (0.2 s) after its
+window's end; the block holds ``HISTORY_S`` of stream plus the pending windows (at most
+``DRAIN_S`` + ``HISTORY_S`` + one window + one chunk), the same for any capture length.
 A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
 ``reply_truncated``) and no read. A reply overlapped by the *next command* (a reader that
 does not wait for the reply's end) is decoded again over its whole length with the
@@ -34,7 +45,8 @@ and T1 measured on the part received; ``bits`` the whole data bits before the cu
 ``WarningRecord`` ``reply_cut_by_command``.
 """
 
-from typing import Dict, List, Optional
+import bisect
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
@@ -51,7 +63,11 @@ REPLY_KIND = {"Query": "rn16", "QueryRep": "rn16", "QueryAdjust": "rn16", "ACK":
               "Req_RN": "rn16crc"}
 _M_TO_ENC = {1: "FM0", 2: "M2", 4: "M4", 8: "M8", 0: "FM0", 3: "M8"}
 DC_GUARD_S = 4e-6
-HISTORY_S = 0.05
+#: stream history held for commands reported late (the command decoder batches up to its
+#: batch_s < HISTORY_S - 5 ms, checked when the gen2 flowgraph is built)
+HISTORY_S = 0.12
+#: stream seconds between drains (windows ready by then are decoded together)
+DRAIN_S = 0.08
 NOISE_GAPS = 8
 MASK_GUARD_S = 6e-6
 #: batched mode: drain on a command message too once this many windows wait
@@ -79,13 +95,133 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 
 class _Window:
-    __slots__ = ("cmd", "kind", "link", "start", "end", "closed", "mask_from", "result")
+    __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result")
 
-    def __init__(self, cmd, kind, link, start, end):
+    def __init__(self, cmd, kind, link, consts, start, end):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
+        self.consts = consts       # (t_lo, t_hi, g0, g1, ell0) of the link, see _gap_consts
         self.closed = False
         self.mask_from = None      # window offset where an overlapping command begins
-        self.result = None         # (ReplyDecode or error text or None, dc, cut) once batch-decoded
+        # once decoded: (ReplyDecode / error text / None, dc, cut, warning (code, text) or None)
+        self.result = None
+
+
+class _SampleStore:
+    """IQ history of one stream by absolute sample index, ``[start, end)``, without copying.
+
+    Holds the chunks' own arrays (sources hand every chunk out as a new array, and blocks
+    never write into chunk data), trimmed by whole chunks: memory is the history plus at most
+    one chunk. ``view(a, b)`` is a view when ``[a, b)`` lies inside one chunk, else a copy.
+    """
+
+    def __init__(self):
+        self._parts: List[np.ndarray] = []
+        self._starts: List[int] = []       # absolute index of each part's first sample
+        self.start = 0
+        self.end = 0
+
+    def restart(self, start: int) -> None:
+        """Drop everything; the next sample appended has absolute index ``start``."""
+        self._parts, self._starts = [], []
+        self.start = self.end = int(start)
+
+    def append(self, x: np.ndarray) -> None:
+        if len(x):
+            self._parts.append(x)
+            self._starts.append(self.end)
+            self.end += len(x)
+
+    def trim(self, keep_from: int) -> None:
+        """Forget the chunks that end at or before absolute index ``keep_from``."""
+        k = 0
+        while k < len(self._parts) and self._starts[k] + len(self._parts[k]) <= keep_from:
+            k += 1
+        if k:
+            del self._parts[:k], self._starts[:k]
+        self.start = self._starts[0] if self._parts else self.end
+
+    def view(self, a: int, b: int) -> np.ndarray:
+        """Samples ``[a, b)`` (absolute, inside ``[start, end]``)."""
+        k = bisect.bisect_right(self._starts, a) - 1
+        s = self._starts[k]
+        x = self._parts[k]
+        if b - s <= len(x):
+            return x[a - s:b - s]
+        pieces = [x[a - s:]]
+        while s + len(x) < b:
+            k += 1
+            s, x = self._starts[k], self._parts[k]
+            pieces.append(x[:b - s])
+        return np.concatenate(pieces)
+
+    def gather(self, starts: Sequence[int], n: int) -> np.ndarray:
+        """(len(starts), n) rows ``[s, s + n)`` (absolute starts inside the held range)."""
+        out = np.empty((len(starts), n), dtype=np.complex64)
+        ps = np.asarray(self._starts, dtype=np.int64)
+        st = np.asarray(starts, dtype=np.int64)
+        first = np.searchsorted(ps, st, side="right") - 1
+        last = np.searchsorted(ps, st + (n - 1), side="right") - 1
+        ar = np.arange(n)
+        for k in np.unique(first):
+            rows = np.nonzero((first == k) & (last == k))[0]
+            if len(rows):
+                out[rows] = self._parts[k][(st[rows] - ps[k])[:, None] + ar]
+        for r in np.nonzero(first != last)[0]:          # rows across a chunk boundary
+            out[r] = self.view(int(st[r]), int(st[r]) + n)
+        return out
+
+
+def _seconds(anchor, sample: int) -> float:
+    """``anchor.seconds(sample)`` for an integer sample, the same float without Fraction
+    arithmetic when the anchor sits on a whole sample (int / int true division is correctly
+    rounded, as is ``float(Fraction)``)."""
+    s0 = anchor.sample
+    if s0.denominator != 1:
+        return anchor.seconds(sample)
+    r = anchor.rate
+    return anchor.t_s + ((int(sample) - s0.numerator) * r.denominator) / r.numerator
+
+
+def _pool_rows(var: np.ndarray, bvar: np.ndarray, blen: np.ndarray, n: np.ndarray, first: int) -> List[NoiseStats]:
+    """``pool_noise_stats`` of the NOISE_GAPS records ending at each of ``first``, ``first+1``,
+    ... ``len(var)-1`` (fewer at the start), vectorized over those ends, with the same sums in
+    the same order (so the same floats)."""
+    m = len(var) - first
+    ok = (n >= 16) & np.isfinite(var)
+    okb = ok & np.isfinite(bvar)
+    nf = n.astype(np.float64)
+    tv = np.where(ok, var * nf, 0.0)
+    tb = np.where(okb, bvar * nf, 0.0)
+    ends = np.arange(first, len(var))
+    acc_v = np.zeros(m)
+    acc_b = np.zeros(m)
+    acc_n = np.zeros(m, dtype=np.int64)
+    acc_nb = np.zeros(m, dtype=np.int64)
+    bl = np.full(m, np.nan)
+    have = np.zeros(m, dtype=bool)
+    for lag in range(NOISE_GAPS - 1, -1, -1):        # oldest record first, as the Python sum
+        j = ends - lag
+        inside = j >= 0
+        jj = np.where(inside, j, 0)
+        o = ok[jj] & inside
+        ob = okb[jj] & inside
+        acc_v = acc_v + np.where(o, tv[jj], 0.0)
+        acc_n = acc_n + np.where(o, n[jj], 0)
+        acc_b = acc_b + np.where(ob, tb[jj], 0.0)
+        acc_nb = acc_nb + np.where(ob, n[jj], 0)
+        newly = o & ~have
+        bl = np.where(newly, blen[jj], bl)
+        have |= o
+    out = []
+    for k in range(m):
+        nk = int(acc_n[k])
+        if nk == 0:
+            out.append(NoiseStats(float("nan"), float("nan"), float("nan"), 0))
+            continue
+        nb = int(acc_nb[k])
+        bv = float(acc_b[k]) / nb if nb else float("nan")
+        out.append(NoiseStats(float(acc_v[k]) / nk, bv, float(bl[k]), nk))
+    return out
 
 
 class Gen2ReplyBlock(Block):
@@ -95,18 +231,21 @@ class Gen2ReplyBlock(Block):
     chain calibration: dBm = dBFS + gain_db; None -> no dBm), ``freq_hz``/``channel``
     (copied into records), ``pfa`` (presence-detector false-alarm bound per window),
     ``blf_range`` (BLF search half-width, default 0.22), ``keep_bits`` (records carry the bits),
-    ``batch`` (decode the windows that are complete in a chunk together through
+    ``batch`` (decode the windows ready at a drain together through
     :func:`dsp.gen2.batch.decode_replies`, which falls back to ``decode_reply`` per window
-    when not confident; False: every window through ``decode_reply``).
+    when not confident; False: every window through ``decode_reply``, at the same drains),
+    ``drain_s`` (stream seconds between drains, default ``DRAIN_S``; 0: at every chunk).
     """
 
     inputs = {"in": Stream(np.complex64), "commands": Messages(Gen2Command)}
     outputs = {"out": Messages(object)}
+    #: a command may point this far behind the stream position and still get its window
+    history_s = {"commands": HISTORY_S}
 
     def __init__(self, default_link: Optional[LinkParams] = None, gain_db: Optional[float] = None,
                  freq_hz: Optional[float] = None, channel: Optional[int] = None, pfa: float = 1e-3,
                  blf_range: float = 0.22, keep_bits: bool = False, max_epc_words: int = 31,
-                 batch: bool = True):
+                 batch: bool = True, drain_s: float = None):
         super().__init__()
         self.batch = batch
         self.default_link = default_link
@@ -117,6 +256,9 @@ class Gen2ReplyBlock(Block):
         self.blf_range = blf_range
         self.keep_bits = keep_bits
         self.max_epc_words = max_epc_words
+        self.drain_s = DRAIN_S if drain_s is None else float(drain_s)
+        if not (0.0 <= self.drain_s < HISTORY_S):
+            raise ValueError(f"drain_s must be in [0, HISTORY_S = {HISTORY_S}) s (got {drain_s})")
         self.rate: Optional[float] = None
         self.n_windows = 0
         self.n_truncated = 0
@@ -130,23 +272,24 @@ class Gen2ReplyBlock(Block):
         return {}
 
     def reset(self) -> None:
-        self._buf = np.zeros(0, dtype=np.complex64)
-        self._buf_start = 0
+        self._store = _SampleStore()
+        self._drained_at = 0
         self._anchor = None
         self._link = self.default_link
+        self._lc = None                  # (link, its _gap_consts, {kind: window span})
         self._pending: List[_Window] = []
-        self._gaps: List[tuple] = []     # (gap samples, NoiseStats)
+        self._gaps: List[tuple] = []     # (gap samples, NoiseStats), the last NOISE_GAPS
 
     def process(self, port: str, item) -> None:
         if port == "commands":
             self._on_command(item)
-            # batched: windows are decoded when a chunk arrives (all that completed in it at
-            # once); a long run of commands without a chunk still drains
-            if not self.batch or len(self._pending) > MAX_PENDING:
+            if len(self._pending) > MAX_PENDING:     # a long run of commands without a chunk
                 self._drain(final=False)
         else:
             self._on_chunk(item)
-            self._drain(final=False)
+            if (self._store.end - self._drained_at >= self.drain_s * self.rate
+                    or len(self._pending) > MAX_PENDING):
+                self._drain(final=False)
 
     def finish(self) -> None:
         self._drain(final=True)
@@ -155,20 +298,29 @@ class Gen2ReplyBlock(Block):
     def _on_chunk(self, chunk: Chunk) -> None:
         if self.rate is None:
             self.rate = float(chunk.rate)
+        st = self._store
         if chunk.lost_before and self._pending:
+            # every command before the gap has been reported (the command decoder flushes at a
+            # gap before this chunk reaches us): complete windows are decoded now, the others
+            # are lost with the gap
+            self._drain(final=False, flush=True)
             for w in self._pending:
                 self._warn(w.start, "reply_truncated", f"samples lost inside the reply window after {w.cmd.name}")
             self._pending = []
-        if chunk.lost_before or chunk.start != self._buf_start + len(self._buf):
-            self._buf = np.zeros(0, dtype=np.complex64)
-            self._buf_start = chunk.start
+        if chunk.lost_before or chunk.start != st.end:
+            st.restart(chunk.start)
+            self._drained_at = chunk.start
         self._anchor = chunk.anchor
-        self._buf = np.concatenate((self._buf, np.asarray(chunk.data, dtype=np.complex64)))
+        st.append(np.asarray(chunk.data, dtype=np.complex64))
         self._trim()
 
     def _on_command(self, cmd: Gen2Command) -> None:
-        for w in self._pending:           # the next command closes open windows
-            if not w.closed and cmd.sample > w.start:
+        # the next command closes the open windows that began before it (open windows are
+        # always the newest: a command closes every earlier open window at once)
+        for w in reversed(self._pending):
+            if w.closed:
+                break
+            if cmd.sample > w.start:
                 w.end = min(w.end, int(cmd.sample))
                 w.closed = True
         if cmd.name == "Query" and cmd.crc_ok is not False:
@@ -181,135 +333,204 @@ class Gen2ReplyBlock(Block):
         if cmd.name == "Query" and cmd.crc_ok is False:
             return
         link = self._link
-        rate = self.rate
+        lc = self._lc
+        if lc is None or lc[0] is not link:       # a new Query: its link's constants once
+            lc = self._lc = (link, self._gap_consts(link), {})
+        n = lc[2].get(kind)
+        if n is None:
+            n = lc[2][kind] = self._span(link, kind)
+        start = int(cmd.end_sample)
+        self._pending.append(_Window(cmd, kind, link, lc[1], start, start + n))
+
+    def _span(self, link: LinkParams, kind: str) -> int:
+        """Window length in samples when no command follows: T1max + the longest reply."""
         n_bits = {"rn16": 16, "rn16crc": 32}.get(kind, 16 + 32 + 16 * self.max_epc_words + 16)
         _, t_hi = t1_search_range_s(link)
         span = t_hi + te.reply_duration_s(link.encoding, n_bits, link.blf_hz * (1 - self.blf_range),
                                           link.trext) + 20e-6
-        start = int(cmd.end_sample)
-        self._pending.append(_Window(cmd, kind, link, start, start + int(np.ceil(span * rate))))
+        return int(np.ceil(span * self.rate))
+
+    def _gap_consts(self, link: LinkParams) -> tuple:
+        """(t_lo, t_hi, g0, g1, ell0) of a link: T1 search range (s), the DC/noise gap
+        [g0, g1) in window samples and the nominal chip length (samples)."""
+        rate = self.rate
+        t_lo, t_hi = t1_search_range_s(link)
+        return t_lo, t_hi, int(round(DC_GUARD_S * rate)), int(t_lo * rate) - 1, rate / (2.0 * link.blf_hz)
 
     # ---------------------------------------------------------------- work
     def _trim(self) -> None:
         # keep HISTORY_S of samples even without a pending window: the command decoder may
-        # report a command a chunk after its samples went by.
+        # report a command up to its batch_s (< HISTORY_S) after its samples went by.
+        st = self._store
         hist = int(HISTORY_S * (self.rate or 0.0))
-        keep_from = min([w.start for w in self._pending] + [self._buf_start + len(self._buf) - hist])
-        drop = keep_from - self._buf_start
-        if drop > 0:
-            drop = min(drop, len(self._buf))
-            self._buf = self._buf[drop:]
-            self._buf_start += drop
+        keep_from = st.end - hist
+        for w in self._pending:
+            if w.start < keep_from:
+                keep_from = w.start
+        st.trim(keep_from)
 
-    def _drain(self, final: bool) -> None:
-        buf_end = self._buf_start + len(self._buf)
+    def _ready(self, w: _Window, buf_end: int, flush: bool = False) -> bool:
+        """A window is decoded once its samples are in and it is closed by the next command,
+        or, without one, once HISTORY_S of stream has passed its end (no command can still
+        be reported inside it): the same windows whatever the chunking and drain times.
+        ``flush``: every command is known (a gap follows): complete windows are ready."""
+        return w.end <= buf_end and (w.closed or flush or w.end + HISTORY_S * self.rate <= buf_end)
+
+    def _drain(self, final: bool, flush: bool = False) -> None:
+        """Decode the ready windows (all when ``final``: those cut by the end of the data are
+        flagged) and hand out their records in window order."""
+        buf_end = self._store.end
         while self._pending:
             w = self._pending[0]
-            if w.end > buf_end and not final:
+            if w.result is None and not final and not self._ready(w, buf_end, flush):
                 break
             if w.result is not None:
                 self._pending.pop(0)
-                r, dc, cut = w.result
-                if isinstance(r, str):
+                r, dc, cut, warn = w.result
+                if warn is not None:
+                    self._warn(w.start, warn[0], warn[1])
+                elif isinstance(r, str):
                     self._warn(w.start, "reply_undecodable", r)
                 elif r is not None:
                     self._handle(w, r, dc, cut)
                 continue
-            if not self.batch or w.mask_from is not None:
+            if w.mask_from is not None:
                 self._pending.pop(0)
                 self._decode(w, min(w.end, buf_end), cut=w.end > buf_end)
                 continue
-            self._decode_batch(buf_end, final)
+            self._decode_batch(buf_end, final, flush)
+        self._drained_at = buf_end
         self._trim()
 
-    def _decode_batch(self, buf_end: int, final: bool) -> None:
+    def _decode_batch(self, buf_end: int, final: bool, flush: bool = False) -> None:
         """Decode the leading run of ready, unmasked windows together; results are stored on
-        the windows and handled in order by ``_drain`` (so records keep the window order)."""
+        the windows and handed out in order by ``_drain`` (records keep the window order).
+
+        Per batch: the carrier (DC) of every window from one gather of all gaps, the gaps'
+        noise statistics in one :func:`dsp.gen2.batch.noise_stats_batch` call and their
+        pooling (each window: its own gap and the NOISE_GAPS - 1 before it) vectorized; then
+        one :func:`dsp.gen2.batch.decode_replies` call per reply kind."""
         ready = []
         for v in self._pending:
-            if (v.end > buf_end and not final) or v.result is not None or v.mask_from is not None:
+            if v.result is not None or v.mask_from is not None or not (final or self._ready(v, buf_end, flush)):
                 break
             ready.append(v)
-        # carrier removal per window, then the gap statistics of all windows in one batch,
-        # pooled in window order (each window's reference: its own gap + the previous ones)
-        pre = [(v, v.end > buf_end, self._carrier_removed(v, min(v.end, buf_end))) for v in ready]
-        todo = [(k, p[2]) for k, p in enumerate(pre) if p[2] is not None]
-        stats = noise_stats_batch([p[4] for _, p in todo], [p[5] for _, p in todo]) if todo else []
-        st_of = {k: st for (k, _), st in zip(todo, stats)}
+        st = self._store
+        rate = self.rate
+        # windows that can be decoded, grouped by gap geometry (one gather per group)
+        geo: Dict[tuple, list] = {}
+        for v in ready:
+            cut = v.end > buf_end
+            end = min(v.end, buf_end)
+            t_lo, t_hi, g0, g1, ell0 = v.consts
+            v.result = (None, 0j, cut, None)
+            if v.start < st.start or end <= v.start:
+                v.result = (None, 0j, cut, ("reply_truncated", f"no samples for the reply window after {v.cmd.name}"))
+            elif g1 - g0 < 16 or end - v.start < g1:
+                v.result = (None, 0j, cut, ("reply_truncated",
+                                            f"window after {v.cmd.name} too short to measure the carrier"))
+            else:
+                geo.setdefault((g0, g1), []).append(v)
+        if not geo:
+            return
+        todo = []           # (window, dc, gap, ell0), window order kept below
+        for (g0, g1), ws in geo.items():
+            gaps = st.gather(np.array([v.start + g0 for v in ws]), g1 - g0)
+            dcs = gaps.mean(axis=1)                 # the per-window np.mean values (row reductions)
+            gaps -= dcs[:, None]
+            for v, dc, gap in zip(ws, dcs, gaps):
+                todo.append((v, dc, gap))
+        if len(geo) > 1:
+            order = {id(v): k for k, v in enumerate(ready)}
+            todo.sort(key=lambda t: order[id(t[0])])
+        ell0s = [v.consts[4] for v, _, _ in todo]
+        stats = noise_stats_batch([t[2] for t in todo], ell0s)
+        refs = self._pool(todo, stats, ell0s)
+        self.n_windows += len(todo)
         groups: Dict[str, list] = {}
-        for k, (v, cut, prep) in enumerate(pre):
-            v.result = (None, 0j, cut)
-            if prep is None:
-                continue
-            xd, dc, t_lo, t_hi, gap, ell0 = prep
-            self.n_windows += 1
-            self._gaps.append((gap, st_of[k]))
-            del self._gaps[:-NOISE_GAPS]
-            v.result = (None, dc, cut)
-            groups.setdefault(v.kind, []).append((v, xd, self._noise_ref(ell0), (t_lo, t_hi)))
+        for (v, dc, gap), ell0, ref in zip(todo, ell0s, refs):
+            dcc = complex(dc)
+            t_lo, t_hi = v.consts[:2]
+            xd = st.view(v.start, min(v.end, buf_end)) - dc
+            v.result = (None, dcc, v.result[2], None)
+            if self.batch:
+                groups.setdefault(v.kind, []).append((v, xd, ref, (t_lo, t_hi)))
+            else:
+                v.result = (self._decode_one(v, xd, ref, (t_lo, t_hi)), dcc, v.result[2], None)
         for kind, items in groups.items():
-            res = decode_replies([it[1] for it in items], self.rate, [it[0].link for it in items], kind,
+            res = decode_replies([it[1] for it in items], rate, [it[0].link for it in items], kind,
                                  [it[2] for it in items], search_s=[it[3] for it in items], pfa=self.pfa,
                                  blf_range=self.blf_range, max_epc_words=self.max_epc_words, fallback=False)
-            for (v, xd, noise_ref, (t_lo, t_hi)), r in zip(items, res):
+            for (v, xd, noise_ref, search), r in zip(items, res):
                 if r is None:
-                    try:
-                        r = decode_reply(xd, self.rate, v.link, kind=kind, search_s=(t_lo, t_hi), pfa=self.pfa,
-                                         blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                                         noise_ref=noise_ref)
-                    except ValueError as e:
-                        r = f"after {v.cmd.name}: {e}"
-                v.result = (r, v.result[1], v.result[2])
+                    r = self._decode_one(v, xd, noise_ref, search)
+                v.result = (r, v.result[1], v.result[2], None)
+
+    def _decode_one(self, v: _Window, xd: np.ndarray, noise_ref: NoiseStats, search, mask=None):
+        """``decode_reply`` of one window (its error text when it cannot be decoded)."""
+        try:
+            return decode_reply(xd, self.rate, v.link, kind=v.kind, search_s=search, pfa=self.pfa,
+                                blf_range=self.blf_range, max_epc_words=self.max_epc_words,
+                                mask=mask, noise_ref=noise_ref)
+        except ValueError as e:
+            return f"after {v.cmd.name}: {e}"
+
+    def _pool(self, todo, stats: List[NoiseStats], ell0s: List[float]) -> List[NoiseStats]:
+        """Noise reference of every window of a batch, in window order: its gap pooled with
+        the previous NOISE_GAPS - 1 gaps (``pool_noise_stats``); updates the gap history.
+        Vectorized unless a gap's chip length differs from a window's by 2 % or more (a new
+        link: then window by window, recomputing those gaps' statistics as ``_noise_ref``)."""
+        hist = self._gaps
+        allst = [s for _, s in hist] + list(stats)
+        ell = np.asarray(ell0s, dtype=np.float64)
+        blen = np.array([s.block_len for s in allst], dtype=np.float64)
+        H = len(hist)
+        # every gap a window pools must have been measured for (about) its chip length
+        lagged = H + np.arange(len(stats))[:, None] - np.arange(NOISE_GAPS)[None, :]
+        inside = lagged >= 0
+        rel = blen[np.where(inside, lagged, 0)] / ell[:, None] - 1.0
+        if np.all(~inside | (np.abs(rel) < 0.02)):
+            var = np.array([s.var for s in allst], dtype=np.float64)
+            bvar = np.array([s.block_var for s in allst], dtype=np.float64)
+            n = np.array([s.n for s in allst], dtype=np.int64)
+            refs = _pool_rows(var, bvar, blen, n, H)
+            self._gaps = (hist + [(t[2], s) for t, s in zip(todo, stats)])[-NOISE_GAPS:]
+            return refs
+        refs = []
+        for t, s, e in zip(todo, stats, ell0s):
+            self._gaps.append((t[2], s))
+            del self._gaps[:-NOISE_GAPS]
+            refs.append(self._noise_ref(e))
+        return refs
 
     def _carrier_removed(self, w: _Window, end: int):
         """(xd, dc, t_lo, t_hi, gap, ell0) of a window: IQ minus the carrier leakage measured in
         the gap before the earliest reply start, or None (after a warning) when the window
         cannot be decoded."""
-        rate = self.rate
-        link = w.link
-        i0 = w.start - self._buf_start
-        i1 = end - self._buf_start
-        if i0 < 0 or i1 <= i0:
+        t_lo, t_hi, g0, g1, ell0 = w.consts
+        if w.start < self._store.start or end <= w.start:
             self._warn(w.start, "reply_truncated", f"no samples for the reply window after {w.cmd.name}")
             return None
-        x = self._buf[i0:i1]
-        t_lo, t_hi = t1_search_range_s(link)
-        g0 = int(round(DC_GUARD_S * rate))
-        g1 = int(t_lo * rate) - 1
+        x = self._store.view(w.start, end)
         if g1 - g0 < 16 or len(x) < g1:
             self._warn(w.start, "reply_truncated", f"window after {w.cmd.name} too short to measure the carrier")
             return None
-        dc = complex(np.mean(x[g0:g1]))
-        xd = x - np.complex64(dc)
-        return xd, dc, t_lo, t_hi, xd[g0:g1].copy(), rate / (2.0 * link.blf_hz)
-
-    def _prepare(self, w: _Window, end: int):
-        """Carrier removal and noise reference of a window: (xd, dc, noise_ref, t_lo, t_hi),
-        or None (after a warning) when the window cannot be decoded."""
-        prep = self._carrier_removed(w, end)
-        if prep is None:
-            return None
-        xd, dc, t_lo, t_hi, gap, ell0 = prep
-        self.n_windows += 1
-        # noise reference: this gap pooled with the last NOISE_GAPS gaps (each around its own
-        # DC), so the collision test compares the residual with a precise noise level
-        if w.mask_from is None:
-            self._gaps.append((gap, noise_stats(gap, ell0)))
-            del self._gaps[:-NOISE_GAPS]
-        return xd, dc, self._noise_ref(ell0), t_lo, t_hi
+        dc = np.mean(x[g0:g1])
+        xd = x - dc
+        return xd, complex(dc), t_lo, t_hi, xd[g0:g1].copy(), ell0
 
     def _decode(self, w: _Window, end: int, cut: bool) -> None:
-        prep = self._prepare(w, end)
+        """A masked window (a reply decoded again through the next command): on its own
+        through ``decode_reply``; its gap does not join the noise history (already in it)."""
+        prep = self._carrier_removed(w, end)
         if prep is None:
             return
-        xd, dc, noise_ref, t_lo, t_hi = prep
-        mask = self._mask(self._buf[w.start - self._buf_start:end - self._buf_start], w.mask_from, dc) if w.mask_from is not None else None
-        try:
-            r = decode_reply(xd, self.rate, w.link, kind=w.kind, search_s=(t_lo, t_hi),
-                             pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                             mask=mask, noise_ref=noise_ref)
-        except ValueError as e:
-            self._warn(w.start, "reply_undecodable", f"after {w.cmd.name}: {e}")
+        xd, dc, t_lo, t_hi, gap, ell0 = prep
+        self.n_windows += 1
+        mask = self._mask(self._store.view(w.start, end), w.mask_from, dc)
+        r = self._decode_one(w, xd, self._noise_ref(ell0), (t_lo, t_hi), mask)
+        if isinstance(r, str):
+            self._warn(w.start, "reply_undecodable", r)
             return
         self._handle(w, r, dc, cut)
 
@@ -325,7 +546,7 @@ class Gen2ReplyBlock(Block):
                 n_bits = self._frame_bits(w.kind, r)
                 if n_bits is not None:
                     dur = te.reply_duration_s(link.encoding, n_bits, r.blf_hz, link.trext)
-                    w2 = _Window(w.cmd, w.kind, link, w.start,
+                    w2 = _Window(w.cmd, w.kind, link, w.consts, w.start,
                                  w.start + int(np.ceil(r.reply_start + (dur + 40e-6) * rate)))
                     w2.closed = True
                     w2.mask_from = w.end - w.start
@@ -390,7 +611,7 @@ class Gen2ReplyBlock(Block):
         anchor = self._anchor
         rssi = r.rssi_dbfs
         return Gen2Read(
-            sample=sample, time_s=anchor.seconds(sample), utc=anchor.utc_at(sample),
+            sample=sample, time_s=_seconds(anchor, sample), utc=anchor.utc_at(sample),
             kind="epc" if w.kind == "epc" else "rn16", epc=r.epc, rn16=r.rn16, pc=r.pc, xpc=r.xpc,
             crc_ok=r.crc_ok, collided=r.collided, status=self._status(r), phase_rad=r.phase_rad, rssi_dbfs=rssi,
             rssi_dbm=(rssi + self.gain_db) if self.gain_db is not None and np.isfinite(rssi) else None,
@@ -414,6 +635,6 @@ class Gen2ReplyBlock(Block):
 
     def _warn(self, sample: int, code: str, message: str) -> None:
         anchor = self._anchor
-        t = anchor.seconds(sample) if anchor is not None else 0.0
+        t = _seconds(anchor, sample) if anchor is not None else 0.0
         utc = anchor.utc_at(sample) if anchor is not None else None
         self.emit("out", WarningRecord(sample=int(sample), time_s=t, utc=utc, code=code, message=message))
