@@ -234,6 +234,22 @@ class Channelizer:
         self.bins = np.asarray(bins, dtype=np.int64) % N
         self.centres = np.array([((b + N // 2) % N - N // 2) * self.rate / N for b in self.bins])
         self._idx = (self.bins[:, None] + self._q[None, :]) % N     # (C, M)
+        self._hp = None
+
+    def _hp_rows(self, nb: int) -> np.ndarray:
+        """(nb, C, M) channel spectra weights for the next ``nb`` blocks: the low-pass times
+        each block's mixing phase ``exp(-j 2 pi bin s_m / N)`` (``s_m = m L - K``, the
+        block's absolute start), applied before the inverse FFT (a per-block constant
+        commutes with it). The phase repeats every ``P = N / gcd(L, N)`` blocks, so a table
+        of ``P + nb`` blocks serves any run of ``nb`` by slicing (no per-call exponentials)."""
+        N, L = self.N, self.L
+        P = N // math.gcd(L, N)
+        m0 = self._block % P
+        if self._hp is None or len(self._hp) < m0 + nb:
+            m = np.arange(P + max(nb, 32), dtype=np.int64)
+            ph = np.exp(-2j * np.pi * ((self.bins[None, :] * (m[:, None] * L - self.K)) % N) / N)
+            self._hp = (ph[:, :, None] * self._H[None, None, :]).astype(np.complex64)
+        return self._hp[m0:m0 + nb]
 
     def shift(self, delta_bins: int) -> None:
         """Move every channel by ``delta_bins`` FFT bins (``rate / N`` Hz each) from the next
@@ -247,46 +263,70 @@ class Channelizer:
         return len(self.bins)
 
     def reset(self) -> None:
-        # pending input in self._store[:self._n] (K zeros before input index 0); the store and
-        # the FFT work rows persist across calls (fresh ~0.5 MB arrays per chunk cost page faults)
+        # pending input (not yet a whole block) in self._store[:self._n], K zeros before input
+        # index 0; the FFT work rows persist across calls (fresh ~0.5 MB arrays per chunk
+        # cost page faults)
         if not hasattr(self, "_store"):
-            self._store = np.zeros(self.N + (1 << 17), dtype=np.complex64)
+            self._store = np.zeros(self.N + self.L, dtype=np.complex64)
             self._work = np.zeros((0, self.N), dtype=np.complex64)
         self._store[:self.K] = 0
         self._n = self.K
         self._block = 0          # next block index m: covers input [m L - K, m L - K + N)
         self.n_in = 0
 
-    def process(self, x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=np.complex64)
-        self.n_in += len(x)
-        n = self._n + len(x)
-        if n > len(self._store):
-            st = np.zeros(max(n, 2 * len(self._store)), dtype=np.complex64)
-            st[:self._n] = self._store[:self._n]
-            self._store = st
-        self._store[self._n:n] = x
-        self._n = n
-        nb = (n - self.N) // self.L + 1 if n >= self.N else 0
-        if nb <= 0:
-            return np.zeros((self.n_channels, 0), dtype=np.complex64)
-        N, L, D = self.N, self.L, self.D
-        buf = self._store
-        view = np.lib.stride_tricks.as_strided(buf, shape=(nb, N), strides=(L * buf.itemsize, buf.itemsize))
+    def _rows(self, x: np.ndarray, nb: int) -> np.ndarray:
+        """The next ``nb`` FFT input rows of the stream ``store[:n] + x`` (row j starts at
+        j L) copied into the work array: the rows that begin in the pending store are
+        assembled from both parts, the others are copied straight from ``x`` (no copy of
+        the whole chunk into the store first)."""
+        N, L, p = self.N, self.L, self._n
         if len(self._work) < nb:
             self._work = np.zeros((nb, N), dtype=np.complex64)
         X = self._work[:nb]
-        np.copyto(X, view)
-        X = sfft.fft(X, axis=1, overwrite_x=True)      # in place (contiguous complex64)
-        starts = (self._block + np.arange(nb, dtype=np.int64)) * L - self.K   # absolute start s_m
-        Y = X[:, self._idx] * self._H[None, None, :]                       # (nb, C, M)
+        j_in = min(nb, -(-p // L))              # rows starting inside the store (p < N + L)
+        for j in range(j_in):
+            h = p - j * L                         # store samples in row j (< N: p - jL < N)
+            X[j, :h] = self._store[j * L:p]
+            X[j, h:] = x[:N - h]
+        if nb > j_in:
+            o = j_in * L - p                      # row j_in starts at x[o]
+            view = np.ndarray((nb - j_in, N), dtype=np.complex64, buffer=x, offset=o * x.itemsize,
+                              strides=(L * x.itemsize, x.itemsize))
+            np.copyto(X[j_in:], view)
+        return X
+
+    def process(self, x: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=np.complex64)
+        self.n_in += len(x)
+        p = self._n
+        n = p + len(x)
+        N, L = self.N, self.L
+        nb = (n - N) // L + 1 if n >= N else 0
+        if nb <= 0:
+            if n > len(self._store):
+                st = np.zeros(n, dtype=np.complex64)
+                st[:p] = self._store[:p]
+                self._store = st
+            self._store[p:n] = x
+            self._n = n
+            return np.zeros((self.n_channels, 0), dtype=np.complex64)
+        X = sfft.fft(self._rows(x, nb), axis=1, overwrite_x=True)      # in place (contiguous complex64)
+        Y = X[:, self._idx]                                                # (nb, C, M)
+        Y *= self._hp_rows(nb)
         z = sfft.ifft(Y, axis=2, overwrite_x=True)[:, :, self._valid]       # (nb, C, L/D)
-        ph = np.exp(-2j * np.pi * ((self.bins[None, :] * starts[:, None]) % N) / N).astype(np.complex64)
-        z *= ph[:, :, None]
         out = np.ascontiguousarray(z.transpose(1, 0, 2)).reshape(self.n_channels, -1)
         self._block += nb
-        rem = n - nb * L
-        self._store[:rem] = self._store[nb * L:n].copy()
+        # keep the stream from nb L on: [nb L, n) (its length n - nb L < N)
+        c = nb * L
+        rem = n - c
+        if len(self._store) < rem:
+            self._store = np.zeros(rem + L, dtype=np.complex64)
+        if c >= p:
+            self._store[:rem] = x[c - p:]
+        else:
+            keep = self._store[c:p].copy()
+            self._store[:p - c] = keep
+            self._store[p - c:rem] = x
         self._n = rem
         return out
 
