@@ -1,5 +1,5 @@
 """Batched reply decoding (dsp/gen2/batch.py) against the per-window decoder it must agree with:
-Viterbi paths, noise statistics and the final channel fit bit-identical; decoded payloads,
+Viterbi paths and noise statistics bit-identical, the final channel fit to float32 rounding; decoded payloads,
 status and phase the same as ``decode_reply`` on the same windows at several Eb/N0; the fast
 path actually taking the confident windows; the reply block giving the same reads both ways."""
 
@@ -154,8 +154,9 @@ def test_batch_fine_fit_is_the_per_window_fit():
     for j, w in enumerate(g.rows):
         f = _sample_level_fit(xs[w], RATE, View(j))
         assert ok[j]
-        assert abs(f.h - h[j]) <= 1e-9 * abs(f.h) and abs(f.d - d[j]) <= 1e-7 * abs(f.h)
-        assert rv[j] == pytest.approx(f.residual_var, rel=1e-7)
+        # block sums from the complex64 cumulative sum: float32 rounding (~1e-7 of the sums)
+        assert abs(f.h - h[j]) <= 1e-5 * abs(f.h) and abs(f.d - d[j]) <= 1e-5 * abs(f.h)
+        assert rv[j] == pytest.approx(f.residual_var, rel=1e-4)
 
 
 class _ArraySource(Source):

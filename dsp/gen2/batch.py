@@ -93,30 +93,33 @@ class BatchPrimitive:
         self.ns = ns
         self.limit = (ns * d).astype(np.float64)
         self.rows = np.concatenate(([0], np.cumsum(ns + 1)[:-1])).astype(np.int64) if W else ns
-        # (cumulative sum, next block) pairs, complex64; each row's sum restarts at 0 (so its
+        # cumulative sums and blocks, complex64, flat; each row's sum restarts at 0 (so its
         # rounding error grows with that window's length only) and ends with a zero block
-        cy = np.zeros((int((ns + 1).sum()), 2), dtype=np.complex64)
+        total = int((ns + 1).sum())
+        self.c = np.zeros(total, dtype=np.complex64)
+        self.y = np.zeros(total, dtype=np.complex64)
         for w, x in enumerate(xs):
             n = int(ns[w])
             r = int(self.rows[w])
-            y = x[:n] if d == 1 else np.asarray(x[:n * d], dtype=np.complex64).reshape(n, d).sum(axis=1)
-            cy[r:r + n, 1] = y
-            np.cumsum(cy[r:r + n, 1], out=cy[r + 1:r + n + 1, 0])
-        self.cy = cy
+            yw = x[:n] if d == 1 else np.asarray(x[:n * d], dtype=np.complex64).reshape(n, d).sum(axis=1)
+            self.y[r:r + n] = yw
+            np.cumsum(self.y[r:r + n], out=self.c[r + 1:r + n + 1])
 
     def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
-        """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all)."""
+        """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all), complex64."""
         r = self.rows if rows is None else self.rows[rows]
         n = (self.ns if rows is None else self.ns[rows]).astype(np.float64)
         shape = (-1,) + (1,) * (np.ndim(u) - 1)
-        v = np.array(u, dtype=np.float64) if self.decim == 1 else np.asarray(u, dtype=np.float64) / self.decim
+        v = np.minimum(u, n.reshape(shape) * self.decim) if self.decim == 1 else \
+            np.minimum(np.asarray(u, dtype=np.float64) / self.decim, n.reshape(shape))
         np.maximum(v, 0.0, out=v)
-        np.minimum(v, n.reshape(shape), out=v)
         v += r.reshape(shape)      # row offsets (exact: integers < 2^52)
         i = v.astype(np.int64)
         v -= i
-        g = self.cy[i]
-        return g[..., 0] + v * g[..., 1]
+        out = self.y.take(i)
+        out *= v.astype(np.float32)
+        out += self.c.take(i)
+        return out
 
     def chip_integrals(self, start: np.ndarray, ell: np.ndarray, k0: int, k: int,
                        rows: Optional[np.ndarray] = None) -> np.ndarray:
@@ -607,121 +610,248 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     return res
 
 
+def _crc16_matrix(n: int) -> Tuple[np.ndarray, int]:
+    """GF(2) form of the Gen2 CRC-16 register over ``n`` bits: (A (n, 16) uint8, r0) such that
+    the register after bits b is ``(b @ A mod 2) xor r0`` (bit 15 of the register first)."""
+    got = _CRC_CACHE.get(n)
+    if got is not None:
+        return got
+    poly, mask = 0x1021, 0xFFFF
+
+    def step(reg, bit):
+        fb = ((reg >> 15) & 1) ^ bit
+        reg = (reg << 1) & mask
+        return reg ^ poly if fb else reg
+
+    cols = np.zeros(n, dtype=np.int64)
+    reg = 0
+    # bit j's contribution: a 1 entering a zero register, then n - 1 - j zeros
+    for j in range(n - 1, -1, -1):
+        reg = step(0, 1) if j == n - 1 else step(reg, 0)
+        cols[j] = reg
+    r0 = 0xFFFF
+    for _ in range(n):
+        r0 = step(r0, 0)
+    A = ((cols[:, None] >> np.arange(15, -1, -1)[None, :]) & 1).astype(np.uint8)
+    _CRC_CACHE[n] = (A, r0)
+    return A, r0
+
+
+_CRC_CACHE: dict = {}
+
+
+def crc16_ok_rows(bits: np.ndarray) -> np.ndarray:
+    """``crc.crc16_gen2_ok`` of every row of ``bits`` (W, n) at once (residue 0x1D0F)."""
+    bits = np.asarray(bits)
+    W, n = bits.shape
+    if n < 16:
+        return np.zeros(W, dtype=bool)
+    A, r0 = _crc16_matrix(n)
+    syn = (bits.astype(np.int64) @ A.astype(np.int64)) & 1
+    want = ((0x1D0F ^ r0) >> np.arange(15, -1, -1)) & 1
+    return np.all(syn == want[None, :], axis=1)
+
+
+def epc_frame_bits_rows(bits: np.ndarray, max_words: int) -> Tuple[np.ndarray, np.ndarray]:
+    """``reply._epc_frame_bits`` of every row of ``bits`` (W, >= 16): (payload bits incl. CRC, XPC words)."""
+    n_words = np.minimum(bits[:, :5].astype(np.int64) @ (1 << np.arange(4, -1, -1)), max_words)
+    n_x = np.zeros(len(bits), dtype=np.int64)
+    if bits.shape[1] > 6:
+        xeb = bits[:, 16].astype(bool) if bits.shape[1] > 16 else np.zeros(len(bits), dtype=bool)
+        n_x = np.where(bits[:, 6].astype(bool), np.where(xeb, 2, 1), 0)
+    return 16 + 16 * n_x + 16 * n_words + 16, n_x
+
+
+def _hex_fast(bits: np.ndarray) -> str:
+    """``reply._hex`` (uppercase, (n + 3) // 4 digits) through ``np.packbits`` when n % 8 == 0."""
+    if len(bits) % 8:
+        return _hex(bits)
+    return np.packbits(np.asarray(bits, dtype=np.uint8)).tobytes().hex().upper()
+
+
+class _FineFit:
+    """``reply._sample_level_fit`` for every frame of ``g`` at once, in two steps: the single-tap
+    LS fit of (h, d) on block means (closed-form sums, cheap) for all frames, and the short-FIR
+    residual of the collision test (``channel_fit.fir_fit_residual_var``) only for the frames
+    that ask for it (:meth:`fir`). Frames are handled in groups of equal block length ``D``
+    and FIR half-length; blocks past a frame's end are zero-weighted. Attributes (per frame):
+    ``h``, ``d``, ``rv1`` (single-tap residual variance per input sample), ``nv`` (blocks),
+    ``half`` (FIR half-length), ``ok`` (False where the frame spans fewer than 4 blocks)."""
+
+    def __init__(self, xs, rate: float, g: "_Frames"):
+        W = len(g.rows)
+        chips = g.chips_all()
+        K = chips.shape[1]
+        ell = g.ell()
+        self.h = np.full(W, np.nan + 0j)
+        self.d = np.full(W, np.nan + 0j)
+        self.rv1 = np.full(W, np.nan)
+        self.ok = np.zeros(W, dtype=bool)
+        i0 = np.maximum(np.floor(g.start).astype(np.int64), 0)
+        lens = np.array([len(xs[w]) for w in g.rows], dtype=np.int64)
+        i1 = np.minimum(np.ceil(g.start + ell * K).astype(np.int64), lens)
+        D = np.maximum((ell // FINE_BLOCKS_PER_CHIP).astype(np.int64), 1)
+        nb = (i1 - i0) // D
+        half = np.minimum(np.ceil(ell / D / 2.0), 16).astype(np.int64)
+        self.nv = nb.astype(np.float64)
+        self.D = D
+        self.half = half
+        cum = np.concatenate((np.zeros((W, 1)), np.cumsum(chips, axis=1)), axis=1)
+        self.groups = []
+        prim = g.prim
+        for key in sorted(set(zip(D[nb >= 4].tolist(), half[nb >= 4].tolist()))):
+            Dk, L = key
+            sel = np.nonzero((D == Dk) & (half == L) & (nb >= 4))[0]
+            nbk = nb[sel]
+            N = int(nbk.max())
+            valid = np.arange(N)[None, :] < nbk[:, None]
+            if prim.decim == 1:
+                # block sums = differences of the primitive's cumulative sum at integer positions
+                # (exact there); positions past a frame's last block repeat its end (sum 0)
+                kb = np.minimum(np.arange(N + 1)[None, :], nbk[:, None])
+                ci = prim.rows[g.rows[sel]][:, None] + i0[sel][:, None] + kb * Dk
+                seg = np.diff(prim.c.take(ci).astype(np.complex128), axis=1) / Dk
+            else:
+                buf = np.zeros((len(sel), N * Dk), dtype=np.complex64)
+                for r, j in enumerate(sel):
+                    w = g.rows[j]
+                    buf[r, :nbk[r] * Dk] = xs[w][i0[j]:i0[j] + nbk[r] * Dk]
+                seg = buf.reshape(len(sel), N, Dk).mean(axis=2, dtype=np.complex128)
+            # block-averaged model waveform (tag_encoding.chips_to_waveform, "average" mode)
+            rate_b = rate / Dk
+            tc = 1.0 / (2.0 * g.blf[sel])
+            t0 = (g.start[sel] - i0[sel]) / rate
+            pp = (np.arange(N + 1)[None, :] / rate_b - t0[:, None]) / tc[:, None]
+            np.clip(pp, 0.0, float(K), out=pp)
+            kk = np.minimum(pp.astype(np.int64), K - 1)
+            rr = (np.arange(len(sel)) * K)[:, None] + kk
+            wp = cum[sel][:, :K].ravel().take(rr) + (pp - kk) * chips[sel].ravel().take(rr)
+            wv = np.diff(wp, axis=1) * (rate_b * tc)[:, None]
+            wv[~valid] = 0.0
+            nv = nbk.astype(np.float64)
+            # single-tap LS fit (channel_fit.fit_channel with ell = 1) from five sums
+            sw = wv.sum(axis=1)
+            sww = np.einsum("rn,rn->r", wv, wv)
+            sx = seg.sum(axis=1)
+            sxw = np.einsum("rn,rn->r", seg, wv)
+            sxx = np.einsum("rn,rn->r", seg.real, seg.real) + np.einsum("rn,rn->r", seg.imag, seg.imag)
+            cm = sw / nv
+            sm = sx / nv
+            den = sww - sw * cm
+            hk = np.where(den > 0, (sxw - sx * cm) / np.where(den > 0, den, 1.0), 0.0)
+            dk = sm - hk * cm
+            # residual sum of squares of x - d - h w (expanded; the fit makes it the centred form)
+            rss = sxx - nv * np.abs(sm) ** 2 - np.abs(hk) ** 2 * den
+            self.h[sel] = hk
+            self.d[sel] = dk
+            self.rv1[sel] = np.maximum(rss, 0.0) / np.maximum(nv - 2, 1) * Dk
+            self.ok[sel] = True
+            self.groups.append((sel, L, seg, wv, valid, nv, sm, cm))
+
+    def fir(self, need: np.ndarray) -> np.ndarray:
+        """Short-FIR residual variance per input sample of the frames ``need`` (bool per frame;
+        NaN elsewhere); the single-tap one where the FIR system is too small or singular."""
+        rv = np.full(len(self.h), np.nan)
+        for sel, L, seg, wv, valid, nv, sm, cm in self.groups:
+            pick = need[sel]
+            if not pick.any():
+                continue
+            sel, seg, wv, valid, nv, sm, cm = sel[pick], seg[pick], wv[pick], valid[pick], nv[pick], sm[pick], cm[pick]
+            N = seg.shape[1]
+            cc = np.where(valid, wv - cm[:, None], 0.0)
+            xc = np.where(valid, seg - sm[:, None], 0.0)
+            P = 2 * L + 1
+            rk = np.stack([np.einsum("rn,rn->r", cc[:, k:], cc[:, :N - k]) for k in range(P)], axis=1)
+            G = rk[:, np.abs(np.arange(P)[:, None] - np.arange(P)[None, :])]                 # (R, P, P)
+            bk = np.stack([np.einsum("rn,rn->r", xc[:, k:], cc[:, :N - k]) if k >= 0 else
+                           np.einsum("rn,rn->r", xc[:, :N + k], cc[:, -k:]) for k in range(-L, L + 1)], axis=1)
+            G = G + (1e-12 * np.maximum(G[:, 0, 0], 1e-300))[:, None, None] * np.eye(P)[None]
+            fir_ok = nv > P + 1 + 4
+            D = self.D[sel]
+            try:
+                coef = np.linalg.solve(G, bk[:, :, None])[:, :, 0]
+                rss = (xc.real ** 2 + xc.imag ** 2).sum(axis=1) - np.real((np.conj(bk) * coef).sum(axis=1))
+                rvf = np.maximum(rss, 0.0) / np.maximum(nv - (2 * L + 2), 1) * D
+            except np.linalg.LinAlgError:
+                fir_ok = np.zeros(len(sel), dtype=bool)
+                rvf = self.rv1[sel]
+            rv[sel] = np.where(fir_ok, rvf, self.rv1[sel])
+        return rv
+
+    def fir_upper(self) -> np.ndarray:
+        """An upper bound of :meth:`fir`'s residual per frame without computing it: the FIR fit
+        (2 half + 1 taps, the single tap among them) leaves at most the single-tap residual sum
+        of squares, over fewer degrees of freedom (1 % slack for its Toeplitz Gram)."""
+        P2 = 2 * self.half + 2
+        return self.rv1 * np.maximum(self.nv - 2, 1) / np.maximum(self.nv - P2, 1) * 1.01
+
+
 def batch_fine_fit(xs, rate: float, g: "_Frames"):
     """``reply._sample_level_fit`` for every frame of ``g`` (unmasked windows): returns
-    (h, d, residual_var per input sample, ok) arrays, ``ok`` False where the frame spans
-    fewer than 4 blocks. Frames are handled in groups of equal block length ``D`` and FIR
-    half-length; blocks past a frame's end are zero-weighted."""
-    W = len(g.rows)
-    chips = g.chips_all()
-    K = chips.shape[1]
-    ell = g.ell()
-    h = np.full(W, np.nan + 0j)
-    d = np.full(W, np.nan + 0j)
-    rv_out = np.full(W, np.nan)
-    okv = np.zeros(W, dtype=bool)
-    i0 = np.maximum(np.floor(g.start).astype(np.int64), 0)
-    lens = np.array([len(xs[w]) for w in g.rows])
-    i1 = np.minimum(np.ceil(g.start + ell * K).astype(np.int64), lens)
-    D = np.maximum((ell // FINE_BLOCKS_PER_CHIP).astype(np.int64), 1)
-    nb = (i1 - i0) // D
-    half = np.minimum(np.ceil(ell / D / 2.0), 16).astype(np.int64)
-    cum = np.concatenate((np.zeros((W, 1)), np.cumsum(chips, axis=1)), axis=1)
-    for key in sorted(set(zip(D[nb >= 4].tolist(), half[nb >= 4].tolist()))):
-        Dk, L = key
-        sel = np.nonzero((D == Dk) & (half == L) & (nb >= 4))[0]
-        nbk = nb[sel]
-        N = int(nbk.max())
-        buf = np.zeros((len(sel), N * Dk), dtype=np.complex64)
-        for r, j in enumerate(sel):
-            w = g.rows[j]
-            buf[r, :nbk[r] * Dk] = xs[w][i0[j]:i0[j] + nbk[r] * Dk]
-        seg = buf.reshape(len(sel), N, Dk).mean(axis=2, dtype=np.complex128)
-        # block-averaged model waveform (tag_encoding.chips_to_waveform, "average" mode)
-        rate_b = rate / Dk
-        tc = 1.0 / (2.0 * g.blf[sel])
-        t0 = (g.start[sel] - i0[sel]) / rate
-        edges = (np.arange(N + 1)[None, :] / rate_b - t0[:, None]) / tc[:, None]
-        pp = np.clip(edges, 0.0, float(K))
-        kk = np.minimum(np.floor(pp).astype(np.int64), K - 1)
-        rr = np.arange(len(sel))[:, None]
-        prim = cum[sel][rr, kk] + (pp - kk) * chips[sel][rr, kk]
-        wv = np.diff(prim, axis=1) * (rate_b * tc)[:, None]
-        valid = np.arange(N)[None, :] < nbk[:, None]
-        wv = np.where(valid, wv, 0.0)
-        nv = nbk.astype(np.float64)
-        # single-tap LS fit (channel_fit.fit_channel with ell = 1)
-        cm = wv.sum(axis=1) / nv
-        sm = seg.sum(axis=1) / nv
-        cc = np.where(valid, wv - cm[:, None], 0.0)
-        den = (cc * cc).sum(axis=1)
-        hk = (cc * seg).sum(axis=1) / np.where(den > 0, den, 1.0)
-        hk = np.where(den > 0, hk, 0.0)
-        dk = sm - hk * cm
-        res = np.where(valid, seg - (dk[:, None] + hk[:, None] * wv), 0.0)
-        rv1 = (res.real ** 2 + res.imag ** 2).sum(axis=1) / np.maximum(nv - 2, 1)
-        # short-FIR residual (channel_fit.fir_fit_residual_var), Toeplitz Gram per frame
-        xc = np.where(valid, seg - sm[:, None], 0.0)
-        P = 2 * L + 1
-        rk = np.stack([(cc[:, k:] * cc[:, :N - k]).sum(axis=1) for k in range(P)], axis=1)       # (R, P)
-        G = rk[:, np.abs(np.arange(P)[:, None] - np.arange(P)[None, :])]                        # (R, P, P)
-        bk = np.stack([(xc[:, k:] * cc[:, :N - k]).sum(axis=1) if k >= 0 else
-                       (xc[:, :N + k] * cc[:, -k:]).sum(axis=1) for k in range(-L, L + 1)], axis=1)
-        G = G + (1e-12 * np.maximum(G[:, 0, 0], 1e-300))[:, None, None] * np.eye(P)[None]
-        fir_ok = nv > P + 1 + 4
-        try:
-            coef = np.linalg.solve(G, bk[:, :, None])[:, :, 0]
-            rss = (xc.real ** 2 + xc.imag ** 2).sum(axis=1) - np.real((np.conj(bk) * coef).sum(axis=1))
-            rvf = np.maximum(rss, 0.0) / np.maximum(nv - (2 * L + 2), 1)
-        except np.linalg.LinAlgError:
-            fir_ok = np.zeros(len(sel), dtype=bool)
-            rvf = rv1
-        h[sel] = hk
-        d[sel] = dk
-        rv_out[sel] = np.where(fir_ok, rvf, rv1) * Dk
-        okv[sel] = True
-    return h, d, rv_out, okv
+    (h, d, residual_var per input sample (short-FIR), ok) arrays, ``ok`` False where the frame
+    spans fewer than 4 blocks."""
+    ff = _FineFit(xs, rate, g)
+    return ff.h, ff.d, ff.fir(ff.ok), ff.ok
 
 
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words):
-    """Final fine fit, validity and payload per window; keeps only confident valid frames."""
+    """Final fine fit, validity and payload per window; keeps only confident valid frames.
+
+    The tests run on all frames at once (eye, frame length, CRC, collision); the collision test
+    first uses an upper bound of the short-FIR residual (:meth:`_FineFit.fir_upper`) and computes
+    the FIR fit only for the frames that bound does not clear. Only the kept frames are built
+    into ``ReplyDecode`` objects."""
     eye = g.eye()
     ell = g.ell()
     n_half = len(g.tmpl_levels) + g.levels.shape[1]
     eye_thr = float(_eye_threshold(n_half))
     n_chips = g.kt + g.levels.shape[1] * g.m
-    f_h, f_d, f_rv, f_ok = batch_fine_fit(xs, rate, g)
-    for j, w in enumerate(g.rows):
-        if not eye[j] > 2.0 * eye_thr and kind == "rn16":
-            continue
-        if not eye[j] >= eye_thr:
-            continue
-        bits = g.bits[j, :n_total].copy()
-        if kind == "epc":
-            if _epc_frame_bits(g.bits[j], max_epc_words)[0] != n_total or not crc16_gen2_ok(bits):
-                continue
-        elif kind == "rn16crc" and not crc16_gen2_ok(bits):
-            continue
-        if not f_ok[j]:
-            continue
-        ratio = f_rv[j] / s2[w]
-        n_samples = float(ell[j] * n_chips)
-        if _collided(ratio, complex(f_h[j]), float(s2[w]), n_samples, int(n_noise[w])):
-            continue
+    keep = eye >= eye_thr
+    if kind == "rn16":
+        keep &= eye > 2.0 * eye_thr
+    bits = g.bits[:, :n_total]
+    if kind == "epc":
+        keep &= (epc_frame_bits_rows(g.bits, max_epc_words)[0] == n_total) & crc16_ok_rows(bits)
+    elif kind == "rn16crc":
+        keep &= crc16_ok_rows(bits)
+    if not keep.any():
+        return
+    ff = _FineFit(xs, rate, g)
+    keep &= ff.ok
+    rv = ff.fir_upper()
+    n_samples = ell * n_chips
+    s2w = s2[g.rows]
+    nn = n_noise[g.rows]
+
+    def collided(rv_):
+        ratio = rv_ / s2w
+        return np.array([_collided(float(ratio[j]), complex(ff.h[j]), float(s2w[j]), float(n_samples[j]), int(nn[j]))
+                         for j in range(len(ratio))], dtype=bool), ratio
+
+    col, ratio = collided(np.where(keep, rv, np.nan))
+    if col.any():
+        rvf = ff.fir(col & keep)
+        col2, ratio2 = collided(np.where(col & keep, rvf, np.nan))
+        ratio = np.where(col, ratio2, ratio)
+        col = col2
+    keep &= ~col
+    for j in np.nonzero(keep)[0]:
+        w = g.rows[j]
         start = float(g.start[j])
+        b = bits[j].copy()
         r = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
                         detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
                         start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
-                        end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(f_h[j]),
-                        d=complex(f_d[j]), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
-                        residual_ratio=float(ratio), collided=False, bits=bits, n_samples=n_samples)
+                        end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(ff.h[j]),
+                        d=complex(ff.d[j]), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
+                        residual_ratio=float(ratio[j]), collided=False, bits=b, n_samples=float(n_samples[j]))
         if kind == "rn16":
-            r.rn16 = _hex(bits)
+            r.rn16 = _hex_fast(b)
         elif kind == "rn16crc":
             r.crc_ok = True
-            r.rn16 = _hex(bits[:16])
+            r.rn16 = _hex_fast(b[:16])
         else:
-            r.pc = _hex(bits[:16])
+            r.pc = _hex_fast(b[:16])
             r.crc_ok = True
-            r.epc = _hex(bits[16:n_total - 16])
+            r.epc = _hex_fast(b[16:n_total - 16])
         res[w] = r
