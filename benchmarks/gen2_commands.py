@@ -12,13 +12,15 @@ running level (the reference reader decodes 40 of 50 such commands at 80 % depth
 
 ``snr_db`` is the per-sample carrier SNR at the input rate: |carrier|^2 / E|noise|^2.
 
-The speed table gives x real time (signal seconds per CPU second of the block, one core) at
+The first speed table runs the block alone on the 1 tag and 4 tags captures of
+benchmarks/gen2_speed.py (the budget of issue 3: <= 1 ms CPU per 0.22 s, i.e. >= 200x real
+time). The second gives x real time (signal seconds per CPU second of the block, one core) at
 0.4, 2 and 10 MS/s for a carrier-only stream, an inventory-like stream (simulated inventory
 with FM0 tag replies, ~400 commands/s) and a dense command stream (~1100 commands/s).
 
     python benchmarks/gen2_commands.py            # full tables
     python benchmarks/gen2_commands.py --quick    # fewer configurations, shorter streams
-    python benchmarks/gen2_commands.py --speed    # speed table only
+    python benchmarks/gen2_commands.py --speed    # speed tables only
 """
 
 import argparse
@@ -73,8 +75,8 @@ def make_capture(cmds, rate, timing, snr_db, rng, gap_s=(300e-6, 600e-6)):
     return x.astype(np.complex64), truth
 
 
-def run_block(x, rate, chunk=65536):
-    blk = Gen2CommandBlock()
+def run_block(x, rate, chunk=65536, **kw):
+    blk = Gen2CommandBlock(**kw)
     out = []
     blk._emit = lambda port, item: out.append(item)
     blk.start({"in": Fraction(rate).limit_denominator(1000)})
@@ -112,11 +114,12 @@ def main(argv=None):
     ap.add_argument("--speed", action="store_true", help="only the speed table")
     a = ap.parse_args(argv)
     if a.speed:
+        speed_captures()
         speed_table(np.random.default_rng(a.seed), quick=a.quick)
         return
     depths = [0.8, 1.0]
     taris = [6.25e-6, 12.5e-6, 25e-6]
-    rates = [0.4e6, 1e6, 2e6, 10e6]
+    rates = [0.4e6, 0.5e6, 1e6, 2e6, 10e6]
     snrs = [20.0, 12.0, 8.0]
     if a.quick:
         rates, snrs = [0.4e6, 2e6], [20.0, 12.0]
@@ -145,6 +148,7 @@ def main(argv=None):
                     print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} "
                           f"{flagged:7d} {false:5d}{note}")
     print(f"all cells: {total_ok}/{total} decoded, {total_flag} flagged, {total_false} false")
+    speed_captures()
     speed_table(rng, quick=a.quick)
 
 
@@ -171,6 +175,38 @@ def dense_stream(rate, seconds, rng):
 def carrier_stream(rate, seconds, rng):
     n = int(seconds * rate)
     return (np.ones(n) + 0.03 * (rng.normal(size=n) + 1j * rng.normal(size=n))).astype(np.complex64), 0
+
+
+def speed_captures(seconds=0.22, repeats=7, cases=("1tag", "4tags")):
+    """The command block alone on the captures of benchmarks/gen2_speed.py (2 MS/s cf32 SigMF
+    written to a temp dir and read back whole; the block is fed 65536-sample chunks), at the
+    default batch (bounded by the reply block's history) and at 0.1 s. Prints CPU ms (best
+    of ``repeats``), x real time and CPU ms per 0.22 s of signal (the budget is 1 ms)."""
+    import tempfile
+
+    from benchmarks import gen2_speed
+    from drivers.capture import read_capture
+    from sdr_reader.gen2.command_block import default_batch_s
+
+    print()
+    print("Command block alone on the gen2_speed captures (2 MS/s; CPU = process_time, best of %d; "
+          "noisy on a shared machine)" % repeats)
+    print(f"{'capture':<14} {'sec':>5} {'batch s':>7} {'records':>7} {'CPU ms':>7} {'ms/0.22 s':>9} {'x real':>7}")
+    with tempfile.TemporaryDirectory() as d:
+        for case in cases:
+            base = str(Path(d) / case)
+            gen2_speed.make(base, seconds, case)
+            x, _ = read_capture(base + ".sigmf-meta")
+            dur = x.size / 2e6
+            for batch in sorted({default_batch_s(), 0.1}):
+                best = None
+                for _ in range(repeats):
+                    t0 = time.process_time()
+                    recs, _D = run_block(x, 2e6, batch_s=batch)
+                    dt = time.process_time() - t0
+                    best = dt if best is None else min(best, dt)
+                print(f"{gen2_speed.CASES[case]:<14} {dur:5.2f} {batch:7.3f} {len(recs):7d} {best * 1e3:7.2f} "
+                      f"{best * 1e3 * 0.22 / dur:9.2f} {dur / best:7.0f}")
 
 
 def speed_table(rng, quick=False, seconds=None, repeats=3):

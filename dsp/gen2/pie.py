@@ -338,6 +338,25 @@ class PieDecoder:
 
     # ------------------------------------------------------------------ public
     def push(self, env: np.ndarray) -> List[PieCommand]:
+        """Decode the next contiguous envelope samples; the commands now complete."""
+        return [self._command(m, r) for m, r in self._push(env)]
+
+    def flush(self) -> List[PieCommand]:
+        """End the stream: the remaining commands; the decoder is reset after the last sample."""
+        return [self._command(m, r) for m, r in self._flush()]
+
+    def push_frames(self, env: np.ndarray) -> List[Tuple[list, str]]:
+        """As :meth:`push`, each command given as ``(row, bits)`` without building a
+        ``PieCommand``: ``row`` lists the floats start, end, delimiter, tari, rtcal, trcal (NaN
+        without preamble), pw, high, low, depth, margin (``PieCommand`` units); ``bits`` is the
+        '0'/'1' text (the symbols are not given)."""
+        return [self._frame(m, r) for m, r in self._push(env)]
+
+    def flush_frames(self) -> List[Tuple[list, str]]:
+        """As :meth:`flush`, frames as in :meth:`push_frames`."""
+        return [self._frame(m, r) for m, r in self._flush()]
+
+    def _push(self, env: np.ndarray) -> list:
         env = np.asarray(env, dtype=np.float32).ravel()
         # float32 sum: an overflow to inf only sends a finite envelope through the (exact) slow path
         if env.size and not np.isfinite(env.sum()):
@@ -354,7 +373,7 @@ class PieDecoder:
         self._trim()
         return out
 
-    def flush(self) -> List[PieCommand]:
+    def _flush(self) -> list:
         end = self._buf0 + self._buf.size
         if end > self._next_block * self.B:
             self._update_blocks(-(-end // self.B), partial_end=end)
@@ -589,8 +608,9 @@ class PieDecoder:
             return self._open[0] >= t_fall_prev + span
         return self._scan - 2 > t_fall_prev + span
 
-    def _parse(self, final: bool) -> List[PieCommand]:
-        """Group the pending pulses into frames, measure and validate them, emit the commands.
+    def _parse(self, final: bool) -> list:
+        """Group the pending pulses into frames, measure and validate them; the accepted frames
+        as (measurement dict, row) pairs.
 
         Every pulse ``i`` is a candidate delimiter. Its *structure* (TRcal pulse, symbol pulses)
         comes from :meth:`_fast_structures` (all candidates at once) or, for the few it cannot
@@ -638,7 +658,7 @@ class PieDecoder:
             accepted.append((meas, row))
             nxt = meas["jend"][row]
         self._consume(P, stop)
-        return [self._command(m, r) for m, r in accepted]
+        return accepted
 
     def _consume(self, P, i: int) -> None:
         if i:
@@ -923,6 +943,11 @@ class PieDecoder:
         vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin], axis=1).tolist()
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
                 "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals}
+
+    @staticmethod
+    def _frame(m, r) -> Tuple[list, str]:
+        o0, o1 = m["offs"][r], m["offs"][r + 1]
+        return m["vals"][r], m["bits"][o0:o1]
 
     @staticmethod
     def _command(m, r) -> "PieCommand":

@@ -214,14 +214,14 @@ class Gen2CommandBlock(Block):
     def _end_segment(self) -> None:
         if self._dec is not None:
             self._push_held()
-            self._emit_all(self._dec.flush())
+            self._emit_all(self._dec.flush_frames())
 
     def _push_held(self) -> None:
         if self._held:
             env = self._held[0] if len(self._held) == 1 else np.concatenate(self._held)
             self._held = []
             self._held_n = 0
-            self._emit_all(self._dec.push(env))
+            self._emit_all(self._dec.push_frames(env))
 
     def process(self, port: str, chunk: Chunk) -> None:
         expected = None if self._pend_start is None else self._pend_start + self._pend.size
@@ -293,9 +293,10 @@ class Gen2CommandBlock(Block):
         return env
 
     # ------------------------------------------------------------------ records
-    def _emit_all(self, cmds: List[PieCommand]) -> None:
-        for c in cmds:
-            r = self.to_record(c)
+    def _emit_all(self, frames: List[Tuple[list, str]]) -> None:
+        rec = self._record
+        for row, bits in frames:
+            r = rec(row, bits)
             if r is not None:
                 self.emit("out", r)
 
@@ -305,10 +306,19 @@ class Gen2CommandBlock(Block):
     def to_record(self, c: PieCommand) -> Optional[Gen2Command]:
         """Turn a decoded PIE frame (envelope positions) into a record (input-rate indices);
         None for a frame that is not a valid command (counted in ``rejected``)."""
-        name, pfields, crc_ok = self._parse(c.bits)
+        row = [c.start, c.end, c.delimiter, c.tari, c.rtcal, math.nan if c.trcal is None else c.trcal, c.pw,
+               c.high, c.low, c.depth, c.margin]
+        return self._record(row, c.bits)
+
+    def _record(self, row: list, bits: str) -> Optional[Gen2Command]:
+        """:meth:`to_record` of a frame given as :meth:`dsp.gen2.pie.PieDecoder.push_frames`
+        rows it: start, end, delimiter, tari, rtcal, trcal (NaN: no preamble), pw, high, low,
+        depth, margin."""
+        start, end, delimiter, tari, rtcal, trcal, pw, _high, _low, depth, margin = row
+        name, pfields, crc_ok = self._parse(bits)
         if crc_ok is None:
             if name in _NO_CRC:
-                if c.margin < MIN_NO_CRC_MARGIN:
+                if margin < MIN_NO_CRC_MARGIN:
                     self.rejected["margin"] += 1
                     return None
                 if name == "QueryAdjust" and pfields[1][1] is None:
@@ -320,13 +330,12 @@ class Gen2CommandBlock(Block):
         D = self.D
         s_dur = self._s_dur                                # seconds per envelope sample
         half = self._half
-        start_pos, end_pos = c.start * D + half, c.end * D + half
+        start_pos, end_pos = start * D + half, end * D + half
         sample = math.ceil(start_pos - 1e-9)
-        fields = (("start_pos", start_pos), ("end_pos", end_pos), ("delimiter_s", c.delimiter * s_dur)) + pfields
-        rtcal_s = c.rtcal * s_dur
-        trcal = c.trcal
+        fields = (("start_pos", start_pos), ("end_pos", end_pos), ("delimiter_s", delimiter * s_dur)) + pfields
+        rtcal_s = rtcal * s_dur
         trcal_s = None
-        if trcal is not None:
+        if trcal == trcal:                                 # not NaN: the frame has a preamble
             trcal_s = trcal * s_dur
             if name == "Query" and crc_ok and trcal_s:
                 fields += self._query_timing(pfields[0][1], rtcal_s, trcal_s)
@@ -335,9 +344,9 @@ class Gen2CommandBlock(Block):
         utc = clk.utc
         values = {
             "sample": sample, "time_s": clk.t_s + off, "utc": None if utc is None else utc + off,
-            "name": name, "bits": c.bits, "fields": fields, "crc_ok": crc_ok,
-            "tari_s": c.tari * s_dur, "rtcal_s": rtcal_s, "trcal_s": trcal_s, "pw_s": c.pw * s_dur,
-            "depth": c.depth, "end_sample": math.floor(end_pos + 0.5), "freq_hz": self.freq_hz,
+            "name": name, "bits": bits, "fields": fields, "crc_ok": crc_ok,
+            "tari_s": tari * s_dur, "rtcal_s": rtcal_s, "trcal_s": trcal_s, "pw_s": pw * s_dur,
+            "depth": depth, "end_sample": math.floor(end_pos + 0.5), "freq_hz": self.freq_hz,
             "channel": self.channel}
         if _FAST_RECORDS:
             r = _new(Gen2Command)
