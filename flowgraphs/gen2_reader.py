@@ -55,6 +55,44 @@ def add_arguments(group) -> None:
                             "runs below 20 %% of the running carrier level for more than 50 us")
 
 
+def _runs(low: np.ndarray):
+    """(starts, ends) of the runs of True in a boolean array (end exclusive)."""
+    d = np.diff(np.concatenate(([0], low.view(np.int8), [0])))
+    return np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+
+
+def _median_f32(a: np.ndarray):
+    """``np.median(a)`` of a 1-D float32 array of >= 2 values (the same float32), from one
+    single-kth partition (numpy's two-kth partition costs 6x as much)."""
+    n = len(a)
+    k = n // 2
+    p = np.partition(a, k)
+    hi = p[k:].max()
+    if np.isnan(hi):
+        return hi                       # np.median of data holding NaN
+    if n % 2:
+        return p[k]
+    return (p[:k].max() + p[k]) / np.float32(2)
+
+
+def _has_run(low: np.ndarray, k: int) -> bool:
+    """True when ``low`` holds >= ``k`` consecutive True values (doubling ANDs of shifts)."""
+    if k <= 1:
+        return bool(low.any())
+    b, w = low, 1                       # b[i]: low[i .. i + w - 1] all True
+    while 2 * w <= k:
+        if len(b) <= w:
+            return False
+        b = b[:-w] & b[w:]
+        w *= 2
+    r = k - w                           # remaining length, < w: combine with a shift of r
+    if r:
+        if len(b) <= r:
+            return False
+        b = b[:-r] & b[r:]
+    return bool(b.any())
+
+
 def _parse_link(text: Optional[str]) -> Optional[LinkParams]:
     if not text:
         return None
@@ -92,6 +130,12 @@ class CarrierMonitor(Block):
     * ``WarningRecord(code="carrier_dropout")`` for each run of the envelope below
       ``dropout_frac`` x the running carrier level that lasts longer than ``dropout_s``
       (longer than any PIE low pulse, 12.5 us delimiter x 4).
+
+    Cost per 65536-sample chunk: two reductions for clipping, |x| of the strided samples and
+    one partition for the median; the drop-out runs are screened on those strided magnitudes
+    (a run longer than ``dropout_s`` holds that many consecutive low strided samples) and
+    measured at full rate only around candidates and the chunk's ends, with the same runs and
+    records as a full-rate scan.
     """
 
     inputs = {"in": Stream(np.complex64)}
@@ -114,20 +158,26 @@ class CarrierMonitor(Block):
 
     def process(self, port: str, chunk: Chunk) -> None:
         x = chunk.data
-        if len(x) == 0:
+        n = len(x)
+        if n == 0:
             return
         if chunk.lost_before:
             self.reset()
         rate = float(chunk.rate)
         xf = x.view(np.float32)
-        n_clip = int(np.count_nonzero(np.abs(xf) >= self.clip_level))
-        if n_clip:
-            self.emit("out", StreamHealth(sample=chunk.start, time_s=chunk.time_s(), utc=chunk.anchor.utc_at(chunk.start),
-                                          event="clipping", detail=f"{n_clip} I/Q values at full scale"))
-        a = np.abs(x)
+        # clipping: two SIMD reductions; the count only when some |I|/|Q| reaches the level
+        # (or a NaN makes the comparison fail)
+        if not (xf.max() < self.clip_level and -xf.min() < self.clip_level):
+            n_clip = int(np.count_nonzero(np.abs(xf) >= self.clip_level))
+            if n_clip:
+                self.emit("out", StreamHealth(sample=chunk.start, time_s=chunk.time_s(),
+                                              utc=chunk.anchor.utc_at(chunk.start),
+                                              event="clipping", detail=f"{n_clip} I/Q values at full scale"))
         # carrier level: median of every MEDIAN_STRIDE-th |x| (>= 4096 of a 65536-sample chunk;
-        # the full median's partition cost 0.7 ms per chunk, 3/4 of this block)
-        med = float(np.median(a[::MEDIAN_STRIDE] if len(a) >= 4096 * MEDIAN_STRIDE else a))
+        # only those magnitudes are computed), of every |x| for shorter chunks
+        strided = n >= 4096 * MEDIAN_STRIDE
+        a = np.abs(x[::MEDIAN_STRIDE]) if strided else np.abs(x)
+        med = float(_median_f32(a) if strided else np.median(a))
         on = med >= self.carrier_min
         if on != self._carrier:
             if not on:
@@ -142,17 +192,63 @@ class CarrierMonitor(Block):
         if not on:
             return
         self._level = med if self._level is None else 0.9 * self._level + 0.1 * med
-        low = a < self.dropout_frac * self._level
+        thr = self.dropout_frac * self._level
         min_len = int(self.dropout_s * rate)
-        # runs of "low" (vectorized): edges of the boolean mask, carried across chunks
-        d = np.diff(np.concatenate(([0], low.view(np.int8), [0])))
-        starts = np.nonzero(d == 1)[0]
-        ends = np.nonzero(d == -1)[0]
-        for s, e in zip(starts, ends):          # loop over runs, not samples
+        if strided and (min_len + 1) // MEDIAN_STRIDE >= 2:
+            runs = self._low_runs_screened(x, a, thr, min_len)
+        else:
+            runs = _runs(np.abs(x) < thr if strided else a < thr)
+        self._track_runs(chunk, runs, n, min_len, rate)
+
+    def _low_runs_screened(self, x: np.ndarray, a_s: np.ndarray, thr: float, min_len: int):
+        """(starts, ends) of the runs of ``|x| < thr`` that can matter, from the strided
+        magnitudes ``a_s`` = ``|x[::MEDIAN_STRIDE]|``: every run longer than ``min_len``
+        (it holds >= (min_len + 1) // stride consecutive low strided samples), the run that
+        reaches the chunk's end and, when a run is carried in, the one at its start. Each is
+        measured at full rate between non-low strided samples (so exactly); the runs left
+        out are short and inside the chunk, which change nothing."""
+        n = len(x)
+        S = MEDIAN_STRIDE
+        k_min = (min_len + 1) // S
+        low_s = a_s < thr
+        regions = []
+        if _has_run(low_s, k_min):
+            s8, e8 = _runs(low_s)
+            regions = [(max(0, S * s - (S - 1)), min(n, S * e)) for s, e in zip(s8.tolist(), e8.tolist())
+                       if e - s >= k_min]
+        if self._low_since is not None and low_s[0]:
+            high = np.flatnonzero(~low_s[:k_min + 1])     # the first run ends before k_min + 1 ...
+            e0 = int(high[0]) if len(high) else len(low_s)  # ... or it is long (a region already)
+            regions.append((0, min(n, S * e0)))
+        if abs(x[n - 1:n])[0] < thr:
+            # after the last strided sample that is not low (none: from the start)
+            high = np.flatnonzero(~low_s)
+            regions.append((S * int(high[-1]) + 1 if len(high) else 0, n))
+        if not regions:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        regions.sort()
+        merged = [list(regions[0])]
+        for r0, r1 in regions[1:]:
+            if r0 <= merged[-1][1]:
+                merged[-1][1] = max(merged[-1][1], r1)
+            else:
+                merged.append([r0, r1])
+        starts, ends = [], []
+        for r0, r1 in merged:
+            s, e = _runs(np.abs(x[r0:r1]) < thr)
+            starts.append(s + r0)
+            ends.append(e + r0)
+        return np.concatenate(starts), np.concatenate(ends)
+
+    def _track_runs(self, chunk: Chunk, runs, n: int, min_len: int, rate: float) -> None:
+        """Drop-out state machine over the low runs of a chunk (in order; chunk offsets),
+        carrying a run that reaches the chunk's end into the next chunk."""
+        starts, ends = runs
+        for s, e in zip(starts.tolist(), ends.tolist()):          # loop over runs, not samples
             s_abs = chunk.start + s
             if s == 0 and self._low_since is not None:
                 s_abs = self._low_since
-            if e == len(x):
+            if e == n:
                 self._low_since = s_abs
                 if chunk.start + e - s_abs > min_len and not self._reported_drop:
                     self._dropout(chunk, s_abs, chunk.start + e - s_abs, rate)
