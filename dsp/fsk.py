@@ -390,14 +390,24 @@ class PacketResult:
     carrier_hz: float = float("nan")
 
 
-def _bit_sums(cs: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def _interp_points(edges: np.ndarray, n1: int):
+    """(i, i + 1, 1 - f, f) of :func:`_bit_sums`' linear interpolation at ``edges`` in a
+    cumulative sum of length ``n1`` (shared by every signal cut at the same edges)."""
+    e = np.asarray(edges, dtype=np.float64) + 0.5
+    np.maximum(e, 0.0, out=e)
+    np.minimum(e, n1 - 1.000001, out=e)      # (ufuncs: np.clip's wrapper costs more here)
+    i = e.astype(np.int64)                   # e >= 0: truncation is the floor
+    f = e - i
+    return i, i + 1, 1 - f, f
+
+
+def _bit_sums(cs: np.ndarray, edges: np.ndarray, ip=None) -> np.ndarray:
     """Sums of a signal between fractional ``edges`` (sample units) from its cumulative sum
     ``cs`` (cs[i] = sum of samples < i, length n+1), by linear interpolation; edge ``e`` is a
     time in sample units (sample j sits at time j, covering [j - 1/2, j + 1/2))."""
-    e = np.clip(np.asarray(edges) + 0.5, 0, len(cs) - 1.000001)
-    i = np.floor(e).astype(np.int64)
-    f = e - i
-    v = cs[i] * (1 - f) + cs[i + 1] * f
+    i, i1, g, f = _interp_points(edges, len(cs)) if ip is None else ip
+    v = cs[i] * g
+    v += cs[i1] * f
     return v[..., 1:] - v[..., :-1]
 
 
@@ -406,7 +416,7 @@ def _sliding(v: np.ndarray, w: int, exclude_self: bool = False) -> np.ndarray:
     cs = np.concatenate([[0], np.cumsum(v)])
     n = len(v)
     i = np.arange(n)
-    lo, hi = np.clip(i - w, 0, n), np.clip(i + w + 1, 0, n)
+    lo, hi = np.maximum(i - w, 0), np.minimum(i + w + 1, n)
     s = cs[hi] - cs[lo]
     return s - v if exclude_self else s
 
@@ -417,7 +427,7 @@ def _parabola(y: np.ndarray, j: int) -> float:
         return 0.0
     y0, y1, y2 = float(y[j - 1]), float(y[j]), float(y[j + 1])
     den = y0 - 2 * y1 + y2
-    return float(np.clip(0.5 * (y0 - y2) / den, -1.0, 1.0)) if den < 0 else 0.0
+    return min(1.0, max(-1.0, 0.5 * (y0 - y2) / den)) if den < 0 else 0.0
 
 
 class _Demod:
@@ -465,8 +475,9 @@ class _Demod:
         e = taus[:, None] + np.arange(nbits * sub + 1)[None, :] * (T / sub)
         kb = (np.arange(nbits * sub) // sub) * T     # bit start of each sub-interval, minus tau
         out = {}
+        ip = _interp_points(e, self.n + 1)           # the same edges for every line
         for l in (self.lines if lines is None else lines):
-            s = _bit_sums(self._cumsum(eps, l), e)
+            s = _bit_sums(self._cumsum(eps, l), e, ip)
             w = 2j * np.pi * (self.nu(l, eps) / self.fc)
             # exp(w (tau + kb)) factored: n_tau + n exponentials instead of n_tau n
             s *= np.exp(w * taus)[:, None]
@@ -541,16 +552,21 @@ def estimate_clock_offset(dm: _Demod, eps: float, tau: float, bits: np.ndarray, 
         # sequence, its power interpolated onto the common eps grid
         nq = nbits * sub
         L = 1 << int(math.ceil(math.log2(8 * nq)))
-        ls, xs = [], []
-        for (tone, k), v in y.items():
-            ls.append((tone, k))
-            xs.append(np.where(b == tone, v[0] * np.exp(-1j * k * phi), 0))
-        P = np.abs(sfft.fft(np.array(xs), L, axis=1)) ** 2
-        for i, (tone, k) in enumerate(ls):
-            pos = (k * cfg.tones[tone] * (T / sub) / dm.fc * grid * L) % L
-            j0 = np.floor(pos).astype(np.int64)
-            f = pos - j0
-            tot += P[i, j0 % L] * (1 - f) + P[i, (j0 + 1) % L] * f
+        ls = list(y)
+        tn = np.array([tone for tone, _ in ls])
+        kk = np.array([k for _, k in ls], dtype=np.float64)
+        xs = np.stack([y[l][0] for l in ls]) * np.exp(-1j * kk[:, None] * phi[None, :])
+        xs[b[None, :] != tn[:, None]] = 0
+        P = sfft.fft(xs, L, axis=1)
+        P = P.real ** 2 + P.imag ** 2
+        kf = np.array([k * cfg.tones[tone] for tone, k in ls])
+        pos = (kf[:, None] * (T / sub) / dm.fc * grid[None, :] * L) % L
+        j0 = pos.astype(np.int64)                 # pos >= 0
+        f = pos - j0
+        rows = np.arange(len(ls))[:, None]
+        terms = P[rows, j0 % L] * (1 - f) + P[rows, (j0 + 1) % L] * f
+        for i in range(len(ls)):                  # the lines added in order (as before)
+            tot += terms[i]
     for k in (sorted({k for (_, k) in y}) if tones_coherent else ()):
         A = np.zeros(len(grid), dtype=np.complex128)
         for tone in (0, 1):
@@ -563,7 +579,8 @@ def estimate_clock_offset(dm: _Demod, eps: float, tau: float, bits: np.ndarray, 
             A += E @ vv
         tot += np.abs(A) ** 2
     j = int(np.argmax(tot))
-    return float(np.clip(eps + (grid[j] + _parabola(tot, j) * step), -cfg.clock_tolerance, cfg.clock_tolerance))
+    e = float(eps + (grid[j] + _parabola(tot, j) * step))
+    return min(cfg.clock_tolerance, max(-cfg.clock_tolerance, e))
 
 
 def estimate_timing(dm: _Demod, eps: float, tau0: float, bits: np.ndarray, span: float,
@@ -709,6 +726,43 @@ def _packet_stats(y, bits: np.ndarray, nb_bit: float) -> Tuple[float, float, flo
 
 
 # --------------------------------------------------------------------------- streaming receiver
+class _RowBuffer:
+    """Channel history of one tag: rows (one per channel) of complex64 samples with
+    amortized appends (a chunk's outputs are written after the data in a preallocated
+    array, which is compacted or grown only when full) instead of a concatenation of the
+    whole history per chunk. ``rows()`` returns the current views (row ``i`` = channel
+    ``i``'s samples since the buffer's first kept index)."""
+
+    def __init__(self, n_rows: int):
+        self._a = np.zeros((n_rows, 1 << 15), dtype=np.complex64)
+        self._s = 0          # first kept column
+        self._n = 0          # kept columns
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, y: np.ndarray) -> None:
+        m = y.shape[1]
+        if self._s + self._n + m > self._a.shape[1]:
+            cap = self._a.shape[1]
+            if self._n + m > cap // 2:           # grow (keeps compactions rare)
+                cap = max(2 * cap, 2 * (self._n + m))
+            a = np.zeros((self._a.shape[0], cap), dtype=np.complex64) if cap != self._a.shape[1] else self._a
+            a[:, :self._n] = self._a[:, self._s:self._s + self._n]
+            self._a, self._s = a, 0
+        self._a[:, self._s + self._n:self._s + self._n + m] = y
+        self._n += m
+
+    def drop(self, k: int) -> None:
+        """Forget the first ``k`` columns."""
+        k = min(int(k), self._n)
+        self._s += k
+        self._n -= k
+
+    def rows(self) -> np.ndarray:
+        return self._a[:, self._s:self._s + self._n]
+
+
 @dataclass
 class _TagState:
     key: int
@@ -716,8 +770,10 @@ class _TagState:
     fmt: PacketFormat
     lines: List[Tuple[int, int]]
     chan_idx: Dict[Tuple[int, int], int]
-    buf: Dict[Tuple[int, int], np.ndarray] = field(default_factory=dict)
+    buf: Dict[Tuple[int, int], np.ndarray] = field(default_factory=dict)   # views into hist's rows
     buf0: int = 0
+    hist: Optional[_RowBuffer] = None
+    rows: Optional[np.ndarray] = None       # channel index of each hist row
     det_next: int = 0
     pending: List[Tuple[int, float, float, bool]] = field(default_factory=list)  # (chan index, sigma, eps_h, inverted)
     done: List[Tuple[int, int]] = field(default_factory=list)             # decoded spans
@@ -818,7 +874,7 @@ class FskReceiver:
                 idx[CARRIER] = self.carrier_chan
             self.tags.append(_TagState(key, cfg, fmt, [l for l in idx if l != CARRIER], idx))
         for t in self.tags:
-            t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
+            self._reset_buf(t)
         self.n_out = 0  # channel samples produced so far
         self._bin_hist: List[Tuple[int, int]] = []   # (first channel index, carrier bin) after each move
         if self.carrier_chan is not None:
@@ -826,6 +882,18 @@ class FskReceiver:
         self._ramps: Dict[tuple, np.ndarray] = {}
 
     # -- helpers
+    @staticmethod
+    def _reset_buf(t: _TagState) -> None:
+        keys = list(t.chan_idx)
+        t.rows = np.array([t.chan_idx[l] for l in keys], dtype=np.int64)
+        t.hist = _RowBuffer(len(keys))
+        FskReceiver._views(t)
+
+    @staticmethod
+    def _views(t: _TagState) -> None:
+        r = t.hist.rows()
+        t.buf = {l: r[i] for i, l in enumerate(t.chan_idx)}
+
     def sample_of(self, chan_index: float) -> int:
         return int(round(chan_index * self.D))
 
@@ -1032,7 +1100,7 @@ class FskReceiver:
         self.n_out = 0
         self._bin_hist = [(0, int(self.chan.bins[self.carrier_chan]))] if self.carrier_chan is not None else []
         for t in self.tags:
-            t.buf = {l: np.zeros(0, dtype=np.complex64) for l in t.chan_idx}
+            self._reset_buf(t)
             t.buf0 = t.det_next = 0
             t.pending, t.done, t.noise_hist, t.verified, t.rejected, t.zs = [], [], [], set(), set(), []
 
@@ -1043,8 +1111,8 @@ class FskReceiver:
         if self.carrier_chan is not None and n > 1:
             self._follow_carrier(y[self.carrier_chan])
         for t in self.tags:
-            for l in t.chan_idx:
-                t.buf[l] = np.concatenate([t.buf[l], y[t.chan_idx[l]]])
+            t.hist.append(y[t.rows])
+            self._views(t)
             out += self._tag_step(t, final)
         out.sort(key=lambda r: r.sample)
         return out
@@ -1131,8 +1199,8 @@ class FskReceiver:
             lo = min(lo, min(p[0] for p in t.pending) - margin)
         lo = max(lo - P, t.buf0)  # keep one packet of history for collision checks
         if lo > t.buf0:
-            for l in t.chan_idx:
-                t.buf[l] = t.buf[l][lo - t.buf0:]
+            t.hist.drop(lo - t.buf0)
+            self._views(t)
             t.buf0 = lo
         return results
 
