@@ -4,8 +4,10 @@
 (averaged over groups of ``D`` input samples aligned on absolute indices, where
 ``D = max(1, floor(rate / env_rate_hz))``, so the PIE decoder runs at about 1-2 MS/s),
 runs :class:`dsp.gen2.pie.PieDecoder` (which carries its own tail, so a command spanning a
-chunk seam is decoded exactly once and the output does not depend on the chunking),
-parses the bits (:func:`dsp.gen2.commands.parse_command`) and emits records.
+chunk seam is decoded exactly once and the output does not depend on the chunking; its
+``push_frames`` rows feed the records directly, no ``PieCommand`` per frame), parses the bits
+(:func:`dsp.gen2.commands.parse_command`, cached) and emits records (filled without the
+frozen dataclass ``__init__``: they equal constructed ones).
 
 Index convention: envelope sample k covers input samples [k D, (k + 1) D) and sits at
 input position k D + (D - 1) / 2; every position below is converted back to absolute
@@ -275,8 +277,8 @@ class Gen2CommandBlock(Block):
         ng = a.size // D
         n = ng * D
         if D < 4:
-            env = a[0:n:D].copy()
-            for j in range(1, D):                       # strided adds: faster than reshape().mean(1)
+            env = np.add(a[0:n:D], a[1:n:D]) if D > 1 else a[:n].copy()
+            for j in range(2, D):                       # strided adds: faster than reshape().mean(1)
                 env += a[j:n:D]
             if head is not None:
                 h = head[0:1].copy()
