@@ -102,8 +102,9 @@ def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
             continue
         n_fast += 1
         # the coarse-to-fine search reaches decode_reply's peak of the same exact statistic
-        # (a noisy surface: either search may land on a point a few % higher)
-        assert f.detect_stat == pytest.approx(r.detect_stat, rel=0.07)
+        # (a noisy surface: either search may land on a point a few % higher; it refines
+        # several coarse peaks, so it may find a higher one)
+        assert f.detect_stat >= 0.93 * r.detect_stat
         ratios.append(f.detect_stat / r.detect_stat)
         assert f.valid and (f.epc or f.rn16) == w       # only confident, correct frames are kept
         assert abs(np.angle(f.h * np.conj(r.h))) < 0.05

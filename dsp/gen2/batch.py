@@ -63,11 +63,15 @@ COARSE_POINTS_MAX = 60000
 COARSE_STEPS_PER_CHIP = 3.0
 #: windows whose coarse peak reaches this fraction of the threshold are refined to the exact peak
 REFINE_FRACTION = 0.5
-#: a coarse peak at least this fraction of the threshold whose exact peak stays below it:
-#: left to decode_reply (which searches every peak of the full grid)
-FALLBACK_FRACTION = 0.7
-#: whole-frame timing + channel refit and Viterbi rounds after the first full decode
+#: distinct coarse peaks per window refined to their exact peak (the strongest exact one is kept)
+COARSE_PEAKS = 3
+#: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
+#: after the first whole-frame decode
 FINAL_ROUNDS = 3
+#: an EPC frame whose refit moves its timing by less than this (chips, over the bits still
+#: to decode) is decoded whole at once (``reply._Frame.grow`` uses 0.03; the final rounds
+#: refit the whole frame afterwards, so a tenth of a chip of residual drift costs nothing)
+GROW_SETTLED_CHIPS = 0.1
 #: a frame whose last refit still moved its timing by more than this (chips, over the frame)
 #: has not converged: it goes to decode_reply
 CONVERGED_CHIPS = 0.02
@@ -211,16 +215,16 @@ def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, li
        (``COARSE_STEPS_PER_CHIP`` per chip) on the input-rate float32 cumulative sum, edge
        taps rounded to the nearest sample (so each (BLF, edge) is one strided slice over the
        centres);
-    2. local grids around the coarse peak on the input-rate float32 cumulative sum (taps
-       rounded to the nearest sample), step down to one sample and a quarter BLF step;
-    3. the exact statistic on a 3 x 3 grid (+-0.5 sample, +-1/8 BLF step) around it.
+    2. local grids around each of the ``COARSE_PEAKS`` strongest distinct coarse peaks (those
+       at least half the strongest) on the same cumulative sum (taps rounded to the nearest
+       sample), stepping down to one sample and a quarter BLF step;
+    3. the exact statistic on a 3 x 3 grid (+-0.5 sample, +-1/8 BLF step) around each; the
+       window keeps its strongest exact peak.
 
     Windows whose coarse peak stays below ``REFINE_FRACTION`` x threshold are not refined
     (``best`` is then the coarse peak). ``status`` per window: 0 = no reply (``decode_reply``'s
     "no_reply"), 1 = detected (peak at ``start``/``blf`` with exact statistic ``best`` >=
-    ``threshold``), 2 = no start fits in the window ("truncated"), 3 = the coarse peak passes
-    ``FALLBACK_FRACTION`` x threshold but the exact one does not (other peaks might: left to
-    ``decode_reply``).
+    ``threshold``), 2 = no start fits in the window ("truncated").
     """
     W = len(prim.limit)
     _, chips, _ = _template(link)
@@ -256,7 +260,7 @@ def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, li
     start[rows] = st
     blf[rows] = bl
     thr = threshold[rows]
-    status[rows] = np.where(top[:, 1] >= thr, 1, np.where(top[:, 0] >= FALLBACK_FRACTION * thr, 3, 0))
+    status[rows] = np.where(top[:, 1] >= thr, 1, 0)
     return threshold, best, start, blf, status
 
 
@@ -288,12 +292,15 @@ def _locate(prim, xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step
     # taps at the nearest input sample, centres every D samples: (BLF, edge) -> one strided slice
     k_fe = np.rint(ells_ref[fsel, None] * rel_e[None, :]).astype(np.int64) + H * D   # (Fc, E)
     view = sliding_window_view(c1, (Tc - 1) * D + 1, axis=1)[:, :, ::D]           # (W, ., Tc)
-    top = np.full((W, 2), np.nan)
-    fbest = np.zeros(W, dtype=np.int64)
-    jbest = np.zeros(W, dtype=np.int64)
+    K = COARSE_PEAKS
+    ctop = np.full((W, K), -np.inf)
+    fbest = np.zeros((W, K), dtype=np.int64)
+    jbest = np.zeros((W, K), dtype=np.int64)
     step_w = max(1, COARSE_POINTS_MAX // max(len(fsel) * len(idx) * Tc, 1))
     ell_c = ells_ref[fsel]
     centre = a[:, None] + (H + np.arange(Tc))[None, :] * D            # (W, Tc) segment centres, samples
+    # distinct peaks: more than one coarse BLF step or about a chip of centres apart
+    sup_f, sup_t = 1, max(1, int(np.ceil(ell_ref / D)))
     for w0 in range(0, W, step_w):
         sl = slice(w0, w0 + step_w)
         g = view[sl][:, k_fe.ravel(), :].reshape(-1, len(fsel), len(idx), Tc)
@@ -301,18 +308,31 @@ def _locate(prim, xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step
         s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[sl, None, None] * ell_c[None, :, None])
         st0 = centre[sl, None, :] - half * ell_c[None, :, None]       # starts of those centres
         ok = (st0 >= u_lo[sl, None, None] - D / 2.0) & (st0 <= u_hi[sl, None, None] + D / 2.0)
-        s = np.where(ok, s, -np.inf).reshape(s.shape[0], -1)
-        k = np.argmax(s, axis=1)
-        top[sl, 0] = s[np.arange(len(k)), k]
-        fbest[sl], jbest[sl] = np.divmod(k, Tc)
-    ref = np.nonzero(top[:, 0] >= REFINE_FRACTION * threshold)[0]
+        s = np.where(ok, s, -np.inf)
+        nw = s.shape[0]
+        ar = np.arange(nw)
+        for q in range(K):
+            k = np.argmax(s.reshape(nw, -1), axis=1)
+            fi, ti = np.divmod(k, Tc)
+            ctop[sl, q] = s.reshape(nw, -1)[ar, k]
+            fbest[sl, q], jbest[sl, q] = fi, ti
+            if q + 1 < K:
+                fm = np.abs(np.arange(len(fsel))[None, :] - fi[:, None]) <= sup_f             # (nw, Fc)
+                tm = np.abs(np.arange(Tc)[None, :] - ti[:, None]) <= sup_t                      # (nw, Tc)
+                s[fm[:, :, None] & tm[:, None, :]] = -np.inf
+    top = np.full((W, 2), np.nan)
+    top[:, 0] = ctop[:, 0]
     start = np.full(W, np.nan)
     blf = np.full(W, np.nan)
+    # every coarse peak of a refined window that is at least half its strongest is refined
+    # (a candidate row per peak; the window keeps its best exact peak)
+    cand = (ctop >= REFINE_FRACTION * threshold[:, None]) & (ctop >= 0.5 * ctop[:, :1])
+    ref, qk = np.nonzero(cand)
     if ref.size == 0:
         return top, start, blf
     # ---- 2. local grids, input-rate cumulative sum, nearest taps
-    ctr = (H + jbest[ref]) * D                                        # centre, segment samples (integer)
-    rel = rels[fsel[fbest[ref]]]
+    ctr = (H + jbest[ref, qk]) * D                                    # centre, segment samples (integer)
+    rel = rels[fsel[fbest[ref, qk]]]
     flat = c1.reshape(-1)
     base = ref * (L + 1)
     bn = blf_nom[ref]
@@ -352,9 +372,14 @@ def _locate(prim, xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step
     k = np.argmax(s, axis=1)
     fa, tb = np.divmod(k, 3)
     R = np.arange(len(ref))
-    top[ref, 1] = s[R, k]
-    blf[ref] = bl3[R, fa]
-    start[ref] = cpos[R, tb] - half * el[R, fa]
+    sk = s[R, k]
+    # best candidate per window: sort candidate rows by (window, exact statistic)
+    order = np.lexsort((-sk, ref))
+    first = order[np.r_[True, ref[order][1:] != ref[order][:-1]]]
+    wr = ref[first]
+    top[wr, 1] = sk[first]
+    blf[wr] = bl3[first, fa[first]]
+    start[wr] = cpos[first, tb[first]] - half * el[first, fa[first]]
     return top, start, blf
 
 
@@ -388,6 +413,17 @@ class _Frames:
             setattr(f, name, getattr(self, name)[keep])
         return f
 
+    def put_timing(self, idx: np.ndarray, f: "_Frames") -> None:
+        """Copy the timing and channel of ``f`` (a subset) into frames ``idx``."""
+        for name in ("start", "blf", "h", "d"):
+            getattr(self, name)[idx] = getattr(f, name)
+
+    def put(self, idx: np.ndarray, f: "_Frames") -> None:
+        """Copy the whole state of ``f`` (a subset with bits of the same length) into ``idx``."""
+        self.put_timing(idx, f)
+        self.levels[idx] = f.levels
+        self.bits[idx] = f.bits
+
     def ell(self) -> np.ndarray:
         return self.rate / (2.0 * self.blf)
 
@@ -410,9 +446,11 @@ class _Frames:
         self.h = h
         self.d = z.mean(axis=1) / ell - h * cm
 
-    def refine_timing(self, rounds: int = 2) -> None:
+    def refine_timing(self, rounds: int = 2, delta0: float = 1.0 / 3.0) -> None:
         """``reply._Frame.refine_timing`` for every window (dense edge weights: zero weights
-        add nothing, so the estimate is the same)."""
+        add nothing, so the estimate is the same): ``rounds`` passes with offsets
+        ``delta0 x ell``, halved each pass (decode_reply: 2 passes from ell / 3; one pass from
+        ell / 6 suffices once the timing is within ell / 6, as in the final rounds)."""
         c = self.chips_all()
         W, k = c.shape
         kf = k // 2
@@ -420,21 +458,21 @@ class _Frames:
             return
         cf = c[:, :kf] - c[:, :kf].mean(axis=1, keepdims=True)
         cb = c[:, kf:] - c[:, kf:].mean(axis=1, keepdims=True)
-        wf = np.concatenate((-cf[:, :1], cf[:, :-1] - cf[:, 1:], cf[:, -1:]), axis=1)     # edges 0..kf
-        wb = np.concatenate((-cb[:, :1], cb[:, :-1] - cb[:, 1:], cb[:, -1:]), axis=1)     # edges kf..k
+        wf = np.concatenate((-cf[:, :1], cf[:, :-1] - cf[:, 1:], cf[:, -1:]), axis=1).astype(np.complex64)
+        wb = np.concatenate((-cb[:, :1], cb[:, :-1] - cb[:, 1:], cb[:, -1:]), axis=1).astype(np.complex64)
         ne = kf + 1
         r = np.concatenate((np.arange(kf + 1), kf + np.arange(k - kf + 1))) - k / 2.0
         r_f = kf / 2.0 - k / 2.0
         r_b = kf + (k - kf) / 2.0 - k / 2.0
         ell = self.ell()
         centre = self.start + ell * k / 2.0
-        delta = ell / 3.0
+        delta = ell * delta0
         offs = np.array([-1.0, 0.0, 1.0])
         for _ in range(rounds):
             u = centre[:, None, None] + ell[:, None, None] * r[None, None, :] + delta[:, None, None] * offs[None, :, None]
             v = self.prim.value(u, self.rows)                                   # (W, 3, E)
-            C = np.stack((np.einsum("wie,we->wi", v[:, :, :ne], wf.astype(np.complex128)),
-                          np.einsum("wie,we->wi", v[:, :, ne:], wb.astype(np.complex128))), axis=2)
+            C = np.stack((np.einsum("wie,we->wi", v[:, :, :ne], wf),
+                          np.einsum("wie,we->wi", v[:, :, ne:], wb)), axis=2).astype(np.complex128)
             ref = C[:, 1] / np.maximum(np.abs(C[:, 1]), 1e-300)                  # (W, 2)
             cm = (C * np.conj(ref)[:, None, :]).real                             # (W, 3, 2)
             cmin = np.minimum(cm[:, 0], cm[:, 2])
@@ -589,25 +627,73 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
         g = g.subset(ok)
         if len(g.rows) == 0:
             continue
-        if kind == "epc":       # the PC is known: refit timing on it before the rest
+        if kind == "epc":       # the PC is known: refit timing on it, then grow to the frame
             g.refine_timing()
             g.refit_channel()
+            _grow(g, n_total + 1, 32)
         g.decode(n_total + 1, final=True)
-        n_chips = g.kt + 2 * g.m * (n_total + 1)
-        for k in range(FINAL_ROUNDS):
-            start0, blf0 = g.start.copy(), g.blf.copy()
-            g.refine_timing()
-            g.refit_channel()
-            moved = np.abs(g.start - start0) / g.ell() + np.abs(g.blf / blf0 - 1.0) * n_chips
-            if k > 0 and np.all(moved < CONVERGED_CHIPS):
-                break           # the last decode's timing is within CONVERGED_CHIPS of this one
-            g.decode(n_total + 1, final=True)
+        moved = _final_rounds(g, n_total + 1)
         # not converged, or (Miller) locked one chip off: left to decode_reply
         g = g.subset((moved < CONVERGED_CHIPS) & (g.chip_slip() == 0))
         if len(g.rows) == 0:
             continue
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)
     return res
+
+
+def _moved(g: "_Frames", start0: np.ndarray, blf0: np.ndarray, n_chips) -> np.ndarray:
+    """Timing change of each frame in chips over ``n_chips``: start shift + BLF drift."""
+    return np.abs(g.start - start0) / g.ell() + np.abs(g.blf / blf0 - 1.0) * n_chips
+
+
+def _grow(g: "_Frames", n_bits: int, seg: int) -> None:
+    """``reply._Frame.grow``'s schedule for all frames: decode ``seg`` bits, refit timing and
+    channel, double ``seg``; a frame leaves the schedule once a refit moves its timing by less
+    than ``GROW_SETTLED_CHIPS`` over the bits still to decode (it is then decoded whole)."""
+    act = np.arange(len(g.rows))
+    while seg < n_bits and act.size:
+        sub = g.subset(act) if act.size < len(g.rows) else g
+        sub.decode(seg, final=False)
+        start0, blf0 = sub.start.copy(), sub.blf.copy()
+        sub.refine_timing()
+        sub.refit_channel()
+        moved = _moved(sub, start0, blf0, 2 * g.m * (n_bits - seg))
+        if sub is not g:
+            g.put_timing(act, sub)
+        act = act[moved >= GROW_SETTLED_CHIPS]
+        seg *= 2
+
+
+def _final_rounds(g: "_Frames", n_bits: int) -> np.ndarray:
+    """Whole-frame timing + channel refit and Viterbi rounds (after a whole-frame decode): a
+    frame stops once a refit moves its timing by less than ``CONVERGED_CHIPS`` over the frame
+    (its bits were decoded at a timing that close); at most ``FINAL_ROUNDS`` refits. Returns
+    the last move per frame (>= ``CONVERGED_CHIPS``: not converged)."""
+    n_chips = g.kt + 2 * g.m * n_bits
+    moved_all = np.full(len(g.rows), np.inf)
+    act = np.arange(len(g.rows))
+    for k in range(FINAL_ROUNDS):
+        sub = g.subset(act) if act.size < len(g.rows) else g
+        start0, blf0 = sub.start.copy(), sub.blf.copy()
+        # the first refit may start up to a third of a chip off; later ones start within a sixth
+        if k == 0:
+            sub.refine_timing()
+        else:
+            sub.refine_timing(rounds=1, delta0=1.0 / 6.0)
+        sub.refit_channel()
+        moved = _moved(sub, start0, blf0, n_chips)
+        moved_all[act] = moved
+        nc = moved >= CONVERGED_CHIPS
+        if nc.any() and k + 1 < FINAL_ROUNDS:
+            sub2 = sub.subset(nc)
+            sub2.decode(n_bits, final=True)
+            sub.put(np.nonzero(nc)[0], sub2)
+        if sub is not g:
+            g.put(act, sub)
+        act = act[nc]
+        if act.size == 0:
+            break
+    return moved_all
 
 
 def _crc16_matrix(n: int) -> Tuple[np.ndarray, int]:
@@ -795,7 +881,10 @@ def batch_fine_fit(xs, rate: float, g: "_Frames"):
 
 
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words):
-    """Final fine fit, validity and payload per window; keeps only confident valid frames.
+    """Final fine fit, validity and payload per window; keeps only confident frames: eye above
+    its threshold (an RN16: twice it), complete, CRC-passing (EPC, RN16+CRC). Such a frame that
+    the collision test flags is kept as a collided result (no payload, like ``decode_reply``'s);
+    every other frame is left to ``decode_reply``.
 
     The tests run on all frames at once (eye, frame length, CRC, collision); the collision test
     first uses an upper bound of the short-FIR residual (:meth:`_FineFit.fir_upper`) and computes
@@ -834,7 +923,6 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
         col2, ratio2 = collided(np.where(col & keep, rvf, np.nan))
         ratio = np.where(col, ratio2, ratio)
         col = col2
-    keep &= ~col
     for j in np.nonzero(keep)[0]:
         w = g.rows[j]
         start = float(g.start[j])
@@ -844,14 +932,15 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
                         start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
                         end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(ff.h[j]),
                         d=complex(ff.d[j]), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
-                        residual_ratio=float(ratio[j]), collided=False, bits=b, n_samples=float(n_samples[j]))
+                        residual_ratio=float(ratio[j]), collided=bool(col[j]), bits=b, n_samples=float(n_samples[j]))
+        # a collided frame carries no payload (decode_reply's rule)
         if kind == "rn16":
-            r.rn16 = _hex_fast(b)
+            r.rn16 = None if col[j] else _hex_fast(b)
         elif kind == "rn16crc":
             r.crc_ok = True
-            r.rn16 = _hex_fast(b[:16])
+            r.rn16 = None if col[j] else _hex_fast(b[:16])
         else:
             r.pc = _hex_fast(b[:16])
             r.crc_ok = True
-            r.epc = _hex_fast(b[16:n_total - 16])
+            r.epc = None if col[j] else _hex_fast(b[16:n_total - 16])
         res[w] = r
