@@ -12,6 +12,13 @@ running level (the reference reader decodes 40 of 50 such commands at 80 % depth
 
 ``snr_db`` is the per-sample carrier SNR at the input rate: |carrier|^2 / E|noise|^2.
 
+Rows marked "(PW < 2 samples)" (Tari 6.25 us at 0.4 and 0.5 MS/s: PW 1.25 and 1.56 samples)
+mostly fail, without false records: depending on where the pulse falls between samples, no
+sample of a 1.25-sample pulse may reach the trigger's fall level (low + 0.30 (high - low)),
+so about 20 % of the low pulses at 0.4 MS/s (3 % at 0.5 MS/s) are missed even without noise
+and a 20-30 pulse command rarely arrives whole; raising the levels trades this for misses at
+12 dB. At 1 MS/s (2.5 samples) every cell at 20 dB decodes.
+
 The first speed table runs the block alone on the 1 tag and 4 tags captures of
 benchmarks/gen2_speed.py (the budget of issue 3: <= 1 ms CPU per 0.22 s, i.e. >= 200x real
 time). The second gives x real time (signal seconds per CPU second of the block, one core) at
@@ -85,6 +92,26 @@ def run_block(x, rate, chunk=65536, **kw):
         blk.process("in", Chunk(x[s:s + chunk], s, anchor))
     blk.finish()
     return out, blk.D
+
+
+def timed_block(x, rate, chunk=65536, **kw):
+    """(records, CPU s of the block only): each chunk is copied (untimed) before the block
+    sees it, as a file source hands over freshly read buffers (in cache, whatever the capture
+    length), and only ``process``/``finish`` are timed."""
+    blk = Gen2CommandBlock(**kw)
+    out = []
+    blk._emit = lambda port, item: out.append(item)
+    blk.start({"in": Fraction(rate).limit_denominator(1000)})
+    anchor = TimeAnchor(0, Fraction(rate).limit_denominator(1000))
+    cpu = 0.0
+    for s in range(0, x.size, chunk):
+        c = Chunk(x[s:s + chunk].copy(), s, anchor)
+        t0 = time.process_time()
+        blk.process("in", c)
+        cpu += time.process_time() - t0
+    t0 = time.process_time()
+    blk.finish()
+    return out, cpu + time.process_time() - t0
 
 
 def score(recs, truth, D, rate=None):
@@ -177,9 +204,10 @@ def carrier_stream(rate, seconds, rng):
     return (np.ones(n) + 0.03 * (rng.normal(size=n) + 1j * rng.normal(size=n))).astype(np.complex64), 0
 
 
-def speed_captures(seconds=0.22, repeats=7, cases=("1tag", "4tags")):
+def speed_captures(seconds=1.0, repeats=5, cases=("1tag", "4tags")):
     """The command block alone on the captures of benchmarks/gen2_speed.py (2 MS/s cf32 SigMF
-    written to a temp dir and read back whole; the block is fed 65536-sample chunks), at the
+    written to a temp dir and read back; the block is fed 65536-sample chunks, see
+    :func:`timed_block`), at the
     default batch (bounded by the reply block's history) and at 0.1 s. Prints CPU ms (best
     of ``repeats``), x real time and CPU ms per 0.22 s of signal (the budget is 1 ms)."""
     import tempfile
@@ -201,9 +229,7 @@ def speed_captures(seconds=0.22, repeats=7, cases=("1tag", "4tags")):
             for batch in sorted({default_batch_s(), 0.1}):
                 best = None
                 for _ in range(repeats):
-                    t0 = time.process_time()
-                    recs, _D = run_block(x, 2e6, batch_s=batch)
-                    dt = time.process_time() - t0
+                    recs, dt = timed_block(x, 2e6, batch_s=batch)
                     best = dt if best is None else min(best, dt)
                 print(f"{gen2_speed.CASES[case]:<14} {dur:5.2f} {batch:7.3f} {len(recs):7d} {best * 1e3:7.2f} "
                       f"{best * 1e3 * 0.22 / dur:9.2f} {dur / best:7.0f}")

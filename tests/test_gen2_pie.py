@@ -107,6 +107,27 @@ def test_chunking_invariance_and_absolute_indices():
     assert abs(whole[0].start - (truth[0][0] + 1000)) < 0.5
 
 
+def test_frame_rows_equal_the_commands():
+    """push_frames/flush_frames give every command's numbers and bits as push/flush do."""
+    timing = _timing(12.5e-6)
+    env, truth = _train(ALL, 2e6, timing, noise=0.03)
+    whole = decode_pie(env, 2e6, start_index=5)
+    dec = PieDecoder(2e6, start_index=5)
+    rows = []
+    for i in range(0, env.size, 3001):
+        rows += dec.push_frames(env[i:i + 3001])
+    rows += dec.flush_frames()
+    assert len(rows) == len(whole) == len(truth)
+    keys = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin")
+    for (row, bits), c in zip(rows, whole):
+        assert bits == c.bits
+        want = [getattr(c, k) for k in keys]
+        if c.trcal is None:
+            assert np.isnan(row[5])
+            want[5] = row[5]
+        assert row == want
+
+
 def test_noise_and_carrier_off_give_no_commands():
     rng = np.random.default_rng(1)
     noise = np.abs(rng.normal(size=200000) + 1j * rng.normal(size=200000)) * 0.1

@@ -34,6 +34,9 @@ structure. Tari is the mean data-0 symbol, each bit compares its symbol length w
   absolute checks on, 7.5-20 us (Gen2: 12.5 us +-5 %) and Tari within ``tari_range_s``;
 * at least 4 bits and carrier high for >= RTcal before the delimiter.
 
+``PieDecoder.push``/``flush`` give ``PieCommand`` objects; ``push_frames``/``flush_frames``
+give the same commands as plain rows (no object per frame; what the streaming block uses).
+
 Each command carries ``margin``, the smallest distance of a symbol from the pivot in units of
 data-1 - data-0 (0.5 for ideal symbols): commands without a CRC should be trusted only when it
 is comfortable (``sdr_reader.gen2.command_block`` requires 0.2). Whether the bit count and
@@ -42,11 +45,11 @@ prefix match a command layout is for the parser (:func:`dsp.gen2.commands.parse_
 
 import math
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
-from .commands import BitsLike, as_bits, bits_str
+from .commands import BitsLike, as_bits
 
 DELIMITER_S = 12.5e-6
 # Schmitt trigger and edge levels as fractions of (high - low) above the local low level.
