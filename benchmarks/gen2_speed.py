@@ -12,14 +12,18 @@ module's flowgraph, ``drivers.capture.open_capture``):
 
 Figures: CPU seconds (``process_time``, one thread, BLAS threads pinned to 1), x real time,
 input MS/s, and the per-stage split measured *exclusively* inside the one run (time spent in
-each block's ``process``/``finish`` minus the blocks it called): source (file read),
-command decoder, reply decoder, carrier monitor. ``ms/window``: reply-decoder CPU per
-reader-command window. Memory: peak RSS (``VmHWM``, see benchmarks/memory.py) of a fresh subprocess per capture
-length (flat = the same for both). Under contention (2 cores shared by several jobs) the
-speed figures are noisy.
+each block's ``process``/``finish`` minus the blocks and kernels it called): source (file
+read and graph overhead), command decoder, reply block (``rblock``: windows, carrier removal,
+noise pooling, records; ``noise``: of which the gaps' noise statistics,
+``dsp.gen2.batch.noise_stats_batch``), reply kernels (``kernel``: ``decode_replies`` and the
+``decode_reply`` fallbacks), carrier monitor. ``ms/window``: reply block + kernels CPU per
+reader-command window. A second table gives each stage in ms per 0.22 s of stream beside the
+issue's speed budget (40x real time). Memory: peak RSS (``VmHWM``, see benchmarks/memory.py)
+of a fresh subprocess per capture length (flat = the same for both). Under contention (2 cores
+shared by several jobs) the speed figures are noisy: compare rows of one run.
 
-    python benchmarks/gen2_speed.py            # 1.0 s captures
-    python benchmarks/gen2_speed.py --quick    # 0.25 s
+    python benchmarks/gen2_speed.py            # 0.25 s and 1.0 s captures; RSS of 0.5 s vs 2 s
+    python benchmarks/gen2_speed.py --quick    # 0.25 s captures; RSS of 0.25 s vs 1 s
     python benchmarks/gen2_speed.py --compare  # also the per-window decoder ("1by1" rows)
 
 The reply decoder is the batched path (``dsp.gen2.batch``) unless the row says "1by1".
@@ -44,6 +48,7 @@ from drivers.capture import open_capture  # noqa: E402
 from drivers.sigmf import write_sigmf  # noqa: E402
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, default_tags, simulate_inventory  # noqa: E402
 from flowgraphs import gen2_reader  # noqa: E402
+from sdr_reader.gen2 import reply_block  # noqa: E402
 
 CASES = {
     "1tag": "1 tag FM0 40k",
@@ -80,18 +85,32 @@ class _Args:
 
 
 class _StageTimer:
-    """Exclusive CPU time per block: wraps ``process``/``finish`` of each block instance and
-    subtracts the time of blocks called from inside (messages are delivered synchronously)."""
+    """Exclusive CPU time per block or kernel: wraps ``process``/``finish`` of each block
+    instance (and module functions, :meth:`wrap_function`) and subtracts the time of what
+    they call (messages are delivered synchronously)."""
 
     def __init__(self):
         self.totals = {}
         self._stack = []
+        self._restore = []
 
     def wrap(self, obj, name):
         for meth in ("process", "finish"):
             f = getattr(obj, meth, None)
             if f is not None:
                 setattr(obj, meth, self._timed(f, name))
+
+    def wrap_function(self, module, attr, name):
+        """Time ``module.attr`` (as called through the module) as stage ``name`` until
+        :meth:`restore`."""
+        f = getattr(module, attr)
+        self._restore.append((module, attr, f))
+        setattr(module, attr, self._timed(f, name))
+
+    def restore(self):
+        for module, attr, f in reversed(self._restore):
+            setattr(module, attr, f)
+        self._restore = []
 
     def _timed(self, f, name):
         def g(*a, **k):
@@ -109,7 +128,8 @@ class _StageTimer:
 
 
 def run_full(meta, timer=None, no_batch=False):
-    """CPU seconds of the whole run and its records; ``timer`` gets the per-stage split;
+    """CPU seconds of the whole run and its records; ``timer`` gets the per-stage split
+    (blocks, plus the reply kernels and the noise statistics the reply block calls);
     ``no_batch``: every reply window through ``decode_reply`` (``--gen2-no-batch``)."""
     recs = []
     src = open_capture(meta)
@@ -120,9 +140,16 @@ def run_full(meta, timer=None, no_batch=False):
         names = {"Gen2CommandBlock": "commands", "Gen2ReplyBlock": "replies", "CarrierMonitor": "monitor"}
         for b in fg.blocks:
             timer.wrap(b, names.get(type(b).__name__, "sink"))
-    t = time.process_time()
-    fg.run()
-    return time.process_time() - t, recs
+        timer.wrap_function(reply_block, "decode_replies", "kernel")
+        timer.wrap_function(reply_block, "decode_reply", "kernel")
+        timer.wrap_function(reply_block, "noise_stats_batch", "noise")
+    try:
+        t = time.process_time()
+        fg.run()
+        return time.process_time() - t, recs
+    finally:
+        if timer is not None:
+            timer.restore()
 
 
 def _child_rss(meta):
@@ -139,10 +166,15 @@ def peak_rss_mb(meta):
     return json.loads(out.strip().splitlines()[-1])["rss_mb"]
 
 
+#: the issue's 40x budget per 0.22 s of stream (ms), see ../notes: command block, carrier
+#: monitor, reply block (windows, noise statistics, records), reply kernels
+BUDGET_MS = {"commands": 1.0, "monitor": 0.3, "rblock": 1.0, "kernel": 3.0}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--seconds", type=float, default=None)
+    p.add_argument("--quick", action="store_true", help="0.25 s captures only (and short RSS runs)")
+    p.add_argument("--seconds", default=None, help="comma-separated capture lengths (s)")
     p.add_argument("--cases", default="1tag,4tags")
     p.add_argument("--compare", action="store_true",
                    help="also run each capture with the per-window reply decoder (--gen2-no-batch)")
@@ -151,36 +183,53 @@ def main(argv=None):
     if a.child_rss:
         _child_rss(a.child_rss)
         return
-    secs = a.seconds or (0.25 if a.quick else 1.0)
+    if a.seconds:
+        lengths = [float(v) for v in a.seconds.split(",")]
+    else:
+        lengths = [0.25] if a.quick else [0.25, 1.0]
+    rss_lengths = (0.25, 1.0) if a.quick else (0.5, 2.0)
     cases = a.cases.split(",")
+    per_022 = []
     with tempfile.TemporaryDirectory() as d:
         print("Gen2 process speed, 2 MS/s cf32 SigMF from disk, one thread (noisy under contention)")
         print(f"{'capture':<16}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
-              f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'reply':>7}{'monitor':>8}{'ms/window':>10}")
-        for case in cases:
-            base = os.path.join(d, case)
-            dur, truth = make(base, secs, case)
-            for no_batch in ((False, True) if a.compare else (False,)):
-                timer = _StageTimer()
-                cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch)
-                tt = timer.totals
-                read = max(cpu - sum(tt.values()), 0.0)
-                n_win = sum(1 for c in truth["commands"] if c["name"] in ("Query", "QueryRep", "ACK"))
-                n_epc_truth = sum(1 for r in truth["replies"] if r["kind"] == "epc")
-                n_epc = sum(1 for r in recs if getattr(r, "TYPE", "") == "gen2" and r.epc)
-                per = 1e3 * tt.get("replies", 0.0) / max(n_win, 1)
-                name = CASES[case] + (" 1by1" if no_batch else "")
-                print(f"{name:<16}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
-                      f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt.get('replies', 0):>7.3f}"
-                      f"{tt.get('monitor', 0):>8.3f}{per:>10.2f}")
-                sys.stdout.flush()
+              f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'rblock':>7}{'noise':>7}{'kernel':>7}{'monitor':>8}"
+              f"{'ms/window':>10}")
+        for secs in lengths:
+            for case in cases:
+                base = os.path.join(d, f"{case}_{secs}")
+                dur, truth = make(base, secs, case)
+                for no_batch in ((False, True) if a.compare else (False,)):
+                    timer = _StageTimer()
+                    cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch)
+                    tt = dict(timer.totals)
+                    tt["rblock"] = tt.get("replies", 0.0) + tt.get("noise", 0.0)
+                    read = max(cpu - sum(v for k, v in timer.totals.items()), 0.0)
+                    n_win = sum(1 for c in truth["commands"] if c["name"] in ("Query", "QueryRep", "ACK"))
+                    n_epc_truth = sum(1 for r in truth["replies"] if r["kind"] == "epc")
+                    n_epc = sum(1 for r in recs if getattr(r, "TYPE", "") == "gen2" and r.epc)
+                    per = 1e3 * (tt["rblock"] + tt.get("kernel", 0.0)) / max(n_win, 1)
+                    name = CASES[case] + (" 1by1" if no_batch else "")
+                    print(f"{name:<16}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
+                          f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt['rblock']:>7.3f}"
+                          f"{tt.get('noise', 0):>7.3f}{tt.get('kernel', 0):>7.3f}{tt.get('monitor', 0):>8.3f}"
+                          f"{per:>10.2f}")
+                    sys.stdout.flush()
+                    per_022.append((name, dur, {k: 1e3 * v * 0.22 / dur for k, v in tt.items()}, cpu))
+        print("\nper stage, CPU ms per 0.22 s of stream (budget for 40x real time in brackets)")
+        cols = ["commands", "monitor", "rblock", "noise", "kernel"]
+        head = "".join(f"{c + (' [%g]' % BUDGET_MS[c] if c in BUDGET_MS else ''):>16}" for c in cols)
+        print(f"{'capture':<16}{'sec':>6}{head}{'total':>9}")
+        for name, dur, ms, cpu in per_022:
+            print(f"{name:<16}{dur:>6.2f}" + "".join(f"{ms.get(c, 0.0):>16.2f}" for c in cols)
+                  + f"{1e3 * cpu * 0.22 / dur:>9.2f}")
         print("\npeak RSS of a fresh process (1 tag capture):")
-        for s in (secs / 2, secs * 2):
-            base = os.path.join(d, f"mem{s}")
-            dur, _ = make(base, s, cases[0], seed=5)
+        for s_ in rss_lengths:
+            base = os.path.join(d, f"mem{s_}")
+            dur, _ = make(base, s_, cases[0], seed=5)
             print(f"  {dur:6.2f} s capture: {peak_rss_mb(base + '.sigmf-meta'):7.1f} MB")
-        print("(stage columns: exclusive CPU s; read = file source and graph overhead; "
-              "ms/window: reply-decoder CPU per Query/QueryRep/ACK window)")
+        print("(stage columns: exclusive CPU s; read = file source and graph overhead; rblock includes noise; "
+              "ms/window: reply block + kernels per Query/QueryRep/ACK window)")
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ and T1 measured on the part received; ``bits`` the whole data bits before the cu
 """
 
 import bisect
+import math
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
@@ -76,9 +77,12 @@ MAX_PENDING = 256
 
 def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
     """Link parameters of a decoded Query record (None when a field is missing)."""
-    m = cmd.field("M")
-    dr = cmd.field("DR")
-    trext = cmd.field("TRext")
+    f = {}
+    for k, v in cmd.fields:           # one pass; the first value of a key, as Record.field
+        f.setdefault(k, v)
+    m = f.get("M")
+    dr = f.get("DR")
+    trext = f.get("TRext")
     if m is None or dr is None or cmd.trcal_s is None or not cmd.trcal_s > 0:
         return None
     try:
@@ -160,15 +164,42 @@ class _SampleStore:
         ps = np.asarray(self._starts, dtype=np.int64)
         st = np.asarray(starts, dtype=np.int64)
         first = np.searchsorted(ps, st, side="right") - 1
-        last = np.searchsorted(ps, st + (n - 1), side="right") - 1
-        ar = np.arange(n)
-        for k in np.unique(first):
-            rows = np.nonzero((first == k) & (last == k))[0]
-            if len(rows):
-                out[rows] = self._parts[k][(st[rows] - ps[k])[:, None] + ar]
-        for r in np.nonzero(first != last)[0]:          # rows across a chunk boundary
+        inside = st + n <= ps[first] + np.array([len(x) for x in self._parts], dtype=np.int64)[first]
+        for k in np.unique(first[inside]).tolist():
+            rows = np.flatnonzero(inside & (first == k))
+            x = self._parts[k]
+            if len(x) >= n:
+                # rows of a strided view of the chunk: one row copy each
+                win = np.lib.stride_tricks.as_strided(x, shape=(len(x) - n + 1, n),
+                                                      strides=(x.strides[0], x.strides[0]), writeable=False)
+                out[rows] = win[st[rows] - ps[k]]
+        for r in np.flatnonzero(~inside).tolist():         # rows across a chunk boundary
             out[r] = self.view(int(st[r]), int(st[r]) + n)
         return out
+
+
+_NAN = float("nan")
+_TWO_PI = 2 * np.pi
+
+
+def _h_figures(h: complex, noise_var: float):
+    """(phase_rad, rssi_dbfs, snr_db) of a reply's channel ``h``: ``ReplyDecode``'s
+    ``phase_rad``/``rssi_dbfs``/``snr_db`` (``dsp.gen2.channel_fit`` conventions: arg(h) in
+    [0, 2 pi), 10 log10 |h|^2, |h|^2 / noise variance in dB), the same numpy operations on
+    the same values without the property and wrapper calls (NaN when h is not finite)."""
+    ah = abs(h)
+    if not math.isfinite(ah):
+        return _NAN, _NAN, _NAN
+    ph = float(np.arctan2(h.imag, h.real)) % _TWO_PI          # np.angle(h)'s arctan2
+    if ph >= _TWO_PI:
+        ph = 0.0
+    p = ah ** 2
+    rssi = float(10 * np.log10(p)) if p > 0 else _NAN
+    if noise_var is None or not math.isfinite(noise_var) or noise_var <= 0:
+        snr = _NAN
+    else:
+        snr = float(10 * np.log10(ah ** 2 / noise_var)) if ah > 0 else _NAN
+    return ph, rssi, snr
 
 
 def _seconds(anchor, sample: int) -> float:
@@ -184,43 +215,29 @@ def _seconds(anchor, sample: int) -> float:
 
 def _pool_rows(var: np.ndarray, bvar: np.ndarray, blen: np.ndarray, n: np.ndarray, first: int) -> List[NoiseStats]:
     """``pool_noise_stats`` of the NOISE_GAPS records ending at each of ``first``, ``first+1``,
-    ... ``len(var)-1`` (fewer at the start), vectorized over those ends, with the same sums in
-    the same order (so the same floats)."""
-    m = len(var) - first
+    ... ``len(var)-1`` (fewer at the start), vectorized over those ends: the same terms summed
+    left to right (``cumsum`` along the lags, oldest first; records left out add 0.0), so the
+    same floats as the Python sums."""
+    L = NOISE_GAPS
+    pad = np.zeros(L - 1)
     ok = (n >= 16) & np.isfinite(var)
     okb = ok & np.isfinite(bvar)
     nf = n.astype(np.float64)
-    tv = np.where(ok, var * nf, 0.0)
-    tb = np.where(okb, bvar * nf, 0.0)
-    ends = np.arange(first, len(var))
-    acc_v = np.zeros(m)
-    acc_b = np.zeros(m)
-    acc_n = np.zeros(m, dtype=np.int64)
-    acc_nb = np.zeros(m, dtype=np.int64)
-    bl = np.full(m, np.nan)
-    have = np.zeros(m, dtype=bool)
-    for lag in range(NOISE_GAPS - 1, -1, -1):        # oldest record first, as the Python sum
-        j = ends - lag
-        inside = j >= 0
-        jj = np.where(inside, j, 0)
-        o = ok[jj] & inside
-        ob = okb[jj] & inside
-        acc_v = acc_v + np.where(o, tv[jj], 0.0)
-        acc_n = acc_n + np.where(o, n[jj], 0)
-        acc_b = acc_b + np.where(ob, tb[jj], 0.0)
-        acc_nb = acc_nb + np.where(ob, n[jj], 0)
-        newly = o & ~have
-        bl = np.where(newly, blen[jj], bl)
-        have |= o
+    idx = np.arange(first, len(var))[:, None] + np.arange(L)[None, :]      # into the padded arrays
+    okp = np.concatenate((np.zeros(L - 1, dtype=bool), ok))[idx]
+    nv = np.concatenate((pad, np.where(ok, nf, 0.0)))[idx]
+    acc_n = np.cumsum(nv, axis=1)[:, -1]
+    acc_v = np.cumsum(np.concatenate((pad, np.where(ok, var * nf, 0.0)))[idx], axis=1)[:, -1]
+    acc_b = np.cumsum(np.concatenate((pad, np.where(okb, bvar * nf, 0.0)))[idx], axis=1)[:, -1]
+    acc_nb = np.cumsum(np.concatenate((pad, np.where(okb, nf, 0.0)))[idx], axis=1)[:, -1]
+    bl = np.concatenate((pad, blen))[idx][np.arange(len(idx)), np.argmax(okp, axis=1)]
     out = []
-    for k in range(m):
-        nk = int(acc_n[k])
+    nan = float("nan")
+    for v, nk, b, nb, l0 in zip(acc_v.tolist(), acc_n.tolist(), acc_b.tolist(), acc_nb.tolist(), bl.tolist()):
         if nk == 0:
-            out.append(NoiseStats(float("nan"), float("nan"), float("nan"), 0))
-            continue
-        nb = int(acc_nb[k])
-        bv = float(acc_b[k]) / nb if nb else float("nan")
-        out.append(NoiseStats(float(acc_v[k]) / nk, bv, float(bl[k]), nk))
+            out.append(NoiseStats(nan, nan, nan, 0))
+        else:
+            out.append(NoiseStats(v / int(nk), b / int(nb) if nb else nan, l0, int(nk)))
     return out
 
 
@@ -607,15 +624,15 @@ class Gen2ReplyBlock(Block):
         return mask
 
     def _record(self, w: _Window, r: ReplyDecode, dc: complex) -> Gen2Read:
-        sample = int(w.start + int(np.floor(r.start + 0.5)))
+        sample = int(w.start + math.floor(r.start + 0.5))
         anchor = self._anchor
-        rssi = r.rssi_dbfs
+        phase, rssi, snr = _h_figures(r.h, r.noise_var)
         return Gen2Read(
             sample=sample, time_s=_seconds(anchor, sample), utc=anchor.utc_at(sample),
             kind="epc" if w.kind == "epc" else "rn16", epc=r.epc, rn16=r.rn16, pc=r.pc, xpc=r.xpc,
-            crc_ok=r.crc_ok, collided=r.collided, status=self._status(r), phase_rad=r.phase_rad, rssi_dbfs=rssi,
-            rssi_dbm=(rssi + self.gain_db) if self.gain_db is not None and np.isfinite(rssi) else None,
-            snr_db=r.snr_db, blf_hz=r.blf_hz, encoding=w.link.encoding, trext=w.link.trext,
+            crc_ok=r.crc_ok, collided=r.collided, status=self._status(r), phase_rad=phase, rssi_dbfs=rssi,
+            rssi_dbm=(rssi + self.gain_db) if self.gain_db is not None and math.isfinite(rssi) else None,
+            snr_db=snr, blf_hz=r.blf_hz, encoding=w.link.encoding, trext=w.link.trext,
             freq_hz=self.freq_hz, channel=self.channel, t1_s=r.reply_start / self.rate,
             dc_i=dc.real, dc_q=dc.imag,
             bits="".join(str(int(b)) for b in r.bits) if (self.keep_bits and r.bits is not None) else None)
