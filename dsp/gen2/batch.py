@@ -63,6 +63,8 @@ COARSE_POINTS_MAX = 60000
 COARSE_STEPS_PER_CHIP = 3.0
 #: windows whose coarse peak reaches this fraction of the threshold are refined to the exact peak
 REFINE_FRACTION = 0.5
+#: chips of margin the decoding primitive covers before a detected reply (and after an RN16)
+PRIM_GUARD_CHIPS = 4.0
 #: distinct coarse peaks per window refined to their exact peak (the strongest exact one is kept)
 COARSE_PEAKS = 3
 #: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
@@ -77,52 +79,70 @@ GROW_SETTLED_CHIPS = 0.1
 CONVERGED_CHIPS = 0.02
 
 
+def window_limits(xs: Sequence[np.ndarray], decim: int) -> np.ndarray:
+    """Each window's usable length (``reply.Primitive.limit``): its length rounded down to ``decim``."""
+    d = max(int(decim), 1)
+    return np.array([(len(x) // d) * d for x in xs], dtype=np.float64)
+
+
 class BatchPrimitive:
     """Integrals of several windows between fractional sample positions.
 
-    ``xs``: list of 1-D complex arrays (input rate); ``decim``: boxcar decimation.
-    ``value(u)`` takes positions of shape (W, ...) (row w for window w) and returns the sum
-    of window w over [0, u) samples, exact at multiples of ``decim``, linear in between,
-    clipped to [0, its own length rounded down to ``decim``]. ``limit[w]`` is that length.
-    The windows are stored back to back (no padding to a common length): row w's
-    (cumulative sum, next block) pairs start at flat index ``rows[w]`` and hold ``ns[w] + 1``
-    entries.
+    ``xs``: list of 1-D complex arrays (input rate); ``decim``: boxcar decimation; ``lo``,
+    ``hi`` (optional, per window, input samples): the span each row covers (default the whole
+    window; ``lo`` is rounded down to a multiple of ``decim``, ``lo == hi`` leaves a row empty).
+    ``value(u)`` takes positions of shape (W, ...) (row w for window w) and returns the sum of
+    window w over [lo, u) samples, exact at multiples of ``decim``, linear in between, clipped
+    to the covered span (so it is the integral from 0 up to a constant per row, which every
+    chip integral and zero-sum correlation cancels; positions outside [lo, hi] are clipped).
+    ``limit[w]`` is the window's usable length (``reply.Primitive.limit``). The rows are stored
+    back to back in one complex64 cumulative sum (each restarting at 0, so its rounding error
+    grows with the row's own length): row w starts at flat index ``rows[w]`` and holds
+    ``ns[w] + 1`` entries.
     """
 
-    def __init__(self, xs: Sequence[np.ndarray], decim: int):
+    def __init__(self, xs: Sequence[np.ndarray], decim: int, lo: Optional[np.ndarray] = None,
+                 hi: Optional[np.ndarray] = None):
         d = max(int(decim), 1)
-        ns = np.array([len(x) // d for x in xs], dtype=np.int64)
         W = len(xs)
         self.decim = d
+        self.limit = window_limits(xs, d)
+        lens = np.array([len(x) for x in xs], dtype=np.int64)
+        lo = np.zeros(W, dtype=np.int64) if lo is None else (np.clip(np.asarray(lo, dtype=np.int64), 0, lens) // d) * d
+        hi = lens if hi is None else np.clip(np.asarray(hi, dtype=np.int64), lo, lens)
+        ns = (hi - lo) // d
+        self.lo = lo
         self.ns = ns
-        self.limit = (ns * d).astype(np.float64)
         self.rows = np.concatenate(([0], np.cumsum(ns + 1)[:-1])).astype(np.int64) if W else ns
-        # cumulative sums and blocks, complex64, flat; each row's sum restarts at 0 (so its
-        # rounding error grows with that window's length only) and ends with a zero block
-        total = int((ns + 1).sum())
-        self.c = np.zeros(total, dtype=np.complex64)
-        self.y = np.zeros(total, dtype=np.complex64)
+        self.c = np.zeros(int((ns + 1).sum()) + 1, dtype=np.complex64)
         for w, x in enumerate(xs):
             n = int(ns[w])
+            if n == 0:
+                continue
             r = int(self.rows[w])
-            yw = x[:n] if d == 1 else np.asarray(x[:n * d], dtype=np.complex64).reshape(n, d).sum(axis=1)
-            self.y[r:r + n] = yw
-            np.cumsum(self.y[r:r + n], out=self.c[r + 1:r + n + 1])
+            i0 = int(lo[w])
+            yw = x[i0:i0 + n] if d == 1 else np.asarray(x[i0:i0 + n * d], dtype=np.complex64).reshape(n, d).sum(axis=1)
+            np.cumsum(yw, out=self.c[r + 1:r + n + 1])
 
     def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
         """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all), complex64."""
         r = self.rows if rows is None else self.rows[rows]
         n = (self.ns if rows is None else self.ns[rows]).astype(np.float64)
+        lo = (self.lo if rows is None else self.lo[rows]).astype(np.float64)
         shape = (-1,) + (1,) * (np.ndim(u) - 1)
-        v = np.minimum(u, n.reshape(shape) * self.decim) if self.decim == 1 else \
-            np.minimum(np.asarray(u, dtype=np.float64) / self.decim, n.reshape(shape))
+        v = np.subtract(u, lo.reshape(shape))
+        if self.decim > 1:
+            v /= self.decim
+        np.minimum(v, n.reshape(shape), out=v)
         np.maximum(v, 0.0, out=v)
         v += r.reshape(shape)      # row offsets (exact: integers < 2^52)
         i = v.astype(np.int64)
         v -= i
-        out = self.y.take(i)
+        c0 = self.c.take(i)
+        out = self.c.take(i + 1)   # at a row's end v - i = 0, so the next row's entry drops out
+        out -= c0
         out *= v.astype(np.float32)
-        out += self.c.take(i)
+        out += c0
         return out
 
     def chip_integrals(self, start: np.ndarray, ell: np.ndarray, k0: int, k: int,
@@ -197,18 +217,19 @@ def _stack_segments(xs: Sequence[np.ndarray], a: np.ndarray, length: int) -> np.
     return out
 
 
-def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, link: LinkParams,
+def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link: LinkParams,
                  blf_nom: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, s2c: np.ndarray, pfa: float,
                  blf_range: float):
     """Presence search of every window: returns (threshold, best, start, blf, status) arrays.
 
-    ``link`` gives the encoding and TRext (shared); ``blf_nom``, ``u_lo``, ``u_hi`` (per
-    window) the nominal BLF and the reply-start search range in samples. The threshold is
+    ``limit``: each window's usable length (:func:`window_limits`); ``link`` gives the encoding
+    and TRext (shared); ``blf_nom``, ``u_lo``, ``u_hi`` (per window) the nominal BLF and the
+    reply-start search range in samples. The threshold is
     ``decode_reply``'s, ``ln(N / pfa)`` with N the candidates of its (BLF, start) grid
     (BLF step ``min(0.02, 0.25 / template chips)`` over +-``blf_range``, start step 1/6 chip,
     starts whose template fits the window), and the decision compares the *exact* template
-    statistic (the one ``decode_reply`` uses: linear-interpolated integrals, complex128) at
-    the located peak with it, so the false-alarm bound is ``decode_reply``'s. The peak is
+    statistic (the one ``decode_reply`` uses: integrals of the input linearly interpolated
+    between samples) at the located peak with it, so the false-alarm bound is ``decode_reply``'s. The peak is
     located coarse to fine, every stage vectorized over the windows (:func:`_locate`):
 
     1. coarse: every other BLF of that grid, template centres every ``D`` input samples
@@ -218,15 +239,15 @@ def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, li
     2. local grids around each of the ``COARSE_PEAKS`` strongest distinct coarse peaks (those
        at least half the strongest) on the same cumulative sum (taps rounded to the nearest
        sample), stepping down to one sample and a quarter BLF step;
-    3. the exact statistic on a 3 x 3 grid (+-0.5 sample, +-1/8 BLF step) around each; the
-       window keeps its strongest exact peak.
+    3. the exact statistic (float32 cumulative sum, interpolated between samples) on a 3 x 3
+       grid (+-0.5 sample, +-1/8 BLF step) around each; the window keeps its strongest.
 
     Windows whose coarse peak stays below ``REFINE_FRACTION`` x threshold are not refined
     (``best`` is then the coarse peak). ``status`` per window: 0 = no reply (``decode_reply``'s
     "no_reply"), 1 = detected (peak at ``start``/``blf`` with exact statistic ``best`` >=
     ``threshold``), 2 = no start fits in the window ("truncated").
     """
-    W = len(prim.limit)
+    W = len(limit)
     _, chips, _ = _template(link)
     c = chips - chips.mean()
     kt = len(c)
@@ -243,7 +264,7 @@ def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, li
     nt = np.where(u_hi >= u_lo, np.maximum(nt, 0), 0)
     ell_min = rate / (2.0 * blf_nom * (1.0 + rels[-1]))
     # starts u_lo + j step_t, j < nt, fit when u + kt ell_min <= limit
-    j_fit = np.floor((prim.limit - kt * ell_min - u_lo) / step_t).astype(np.int64) + 1
+    j_fit = np.floor((limit - kt * ell_min - u_lo) / step_t).astype(np.int64) + 1
     n_valid = np.clip(np.minimum(nt, j_fit), 0, None)
     status = np.where(n_valid > 0, 0, 2)
     threshold = np.where(n_valid > 0, np.log(np.maximum(F * n_valid, 1) / pfa), np.inf)
@@ -253,9 +274,9 @@ def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, li
     rows = np.nonzero(n_valid > 0)[0]
     if rows.size == 0:
         return threshold, best, start, blf, status
-    top, st, bl = _locate(prim, [xs[j] for j in rows], rate, blf_nom[rows], u_lo[rows],
-                          np.minimum(u_hi[rows], prim.limit[rows] - kt * ell_min[rows]),
-                          s2c[rows], idx, w, kt, ec, rels, step_f, rows, threshold[rows])
+    top, st, bl = _locate([xs[j] for j in rows], rate, blf_nom[rows], u_lo[rows],
+                          np.minimum(u_hi[rows], limit[rows] - kt * ell_min[rows]),
+                          s2c[rows], idx, w, kt, ec, rels, step_f, threshold[rows])
     best[rows] = np.where(np.isfinite(top[:, 1]), top[:, 1], top[:, 0])
     start[rows] = st
     blf[rows] = bl
@@ -264,7 +285,7 @@ def batch_search(prim: BatchPrimitive, xs: Sequence[np.ndarray], rate: float, li
     return threshold, best, start, blf, status
 
 
-def _locate(prim, xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, rows, threshold):
+def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, threshold):
     """Coarse-to-fine peak of the template statistic per window (see :func:`batch_search`).
 
     Returns (top (W, 2): coarse peak and exact peak (NaN where not refined), start, blf).
@@ -366,7 +387,14 @@ def _locate(prim, xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step
     el = rate / (2.0 * bl3)
     cpos = (a[ref] + ctr).astype(np.float64)[:, None] + dts[None, :]                    # (R, 3) centres
     u = cpos[:, None, :, None] + el[:, :, None, None] * rel_e[None, None, None, :]       # (R, 3f, 3t, E)
-    corr = np.einsum("...e,e->...", prim.value(u, rows[ref]), w.astype(np.complex128))
+    v = u - a[ref].astype(np.float64)[:, None, None, None]                               # segment samples
+    np.clip(v, 0.0, float(L), out=v)
+    i = np.minimum(v.astype(np.int64), L - 1)
+    v -= i
+    i += base[:, None, None, None]
+    c0 = flat.take(i)
+    pv = (flat.take(i + 1) - c0) * v.astype(np.float32) + c0
+    corr = np.einsum("...e,e->...", pv.astype(np.complex128), w.astype(np.complex128))
     s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[ref, None, None] * el[:, :, None])
     s = s.reshape(len(ref), -1)
     k = np.argmax(s, axis=1)
@@ -600,8 +628,8 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     ``decode_reply``."""
     W = len(xs)
     res: List[Optional[ReplyDecode]] = [None] * W
-    prim = BatchPrimitive(xs, decim)
-    threshold, best, start, blf, status = batch_search(prim, xs, rate, link, blf_nom, u_lo, u_hi, s2c, pfa, blf_range)
+    threshold, best, start, blf, status = batch_search(window_limits(xs, decim), xs, rate, link, blf_nom,
+                                                       u_lo, u_hi, s2c, pfa, blf_range)
     for j in np.nonzero(status == 0)[0]:
         res[j] = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                              detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
@@ -609,6 +637,21 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     det = np.nonzero(status == 1)[0]
     if det.size == 0:
         return res
+    # the primitive covers the detected replies only: from a few chips before the start
+    # (timing refits move it by less than a chip; a Miller chip slip by one) to the window's
+    # end (EPC: the PC sets the length) or past the longest RN16 frame at -22 % BLF
+    m = te.miller_m(link.encoding)
+    ell_max = rate / (2.0 * blf_nom * (1.0 - blf_range))
+    lo = np.full(W, 0, dtype=np.int64)
+    hi = np.zeros(W, dtype=np.int64)
+    lo[det] = np.floor(start[det] - PRIM_GUARD_CHIPS * ell_max[det]).astype(np.int64)
+    if kind == "epc":
+        hi[det] = [len(xs[j]) for j in det]
+    else:
+        n_chips = len(_template(link)[1]) + 2 * m * ((32 if kind == "rn16crc" else 16) + 1)
+        hi[det] = np.ceil(start[det] + (n_chips + PRIM_GUARD_CHIPS) * ell_max[det]).astype(np.int64) + 2 * decim
+    lo = np.where(hi > 0, lo, 0)
+    prim = BatchPrimitive(xs, decim, lo, hi)
     fr = _Frames(prim, det, link, rate, start[det], blf[det], s2c[det])
     fr.refit_channel()
     if kind == "epc":
@@ -795,7 +838,8 @@ class _FineFit:
                 # block sums = differences of the primitive's cumulative sum at integer positions
                 # (exact there); positions past a frame's last block repeat its end (sum 0)
                 kb = np.minimum(np.arange(N + 1)[None, :], nbk[:, None])
-                ci = prim.rows[g.rows[sel]][:, None] + i0[sel][:, None] + kb * Dk
+                rw = g.rows[sel]
+                ci = np.clip((i0[sel] - prim.lo[rw])[:, None] + kb * Dk, 0, prim.ns[rw][:, None]) + prim.rows[rw][:, None]
                 seg = np.diff(prim.c.take(ci).astype(np.complex128), axis=1) / Dk
             else:
                 buf = np.zeros((len(sel), N * Dk), dtype=np.complex64)
