@@ -136,3 +136,224 @@ def test_bad_options_are_input_errors():
     for kw in ({"gen2_pfa": 2.0}, {"gen2_blf_range": 0.9}, {"gen2_link": "X:1"}):
         with pytest.raises(InputError):
             gen2_reader.build(src, _args(**kw), lambda r: None)
+
+
+# --------------------------------------------------------------------------- reply block internals
+def _reads(recs):
+    return [(r.sample, r.kind, r.epc, r.rn16, r.status, r.phase_rad, r.rssi_dbfs, r.snr_db, r.blf_hz, r.t1_s)
+            for r in recs if r.TYPE == "gen2"]
+
+
+def test_reads_do_not_depend_on_drain_interval_chunking_or_command_latency(monkeypatch):
+    """Windows are decoded once closed by the next command (or HISTORY_S past their end), so
+    the per-window decoder gives bit-identical reads whatever the drain interval, chunk sizes
+    and the command decoder's batching; and an empty QueryRep slot never yields a read (a
+    window decoded before its closing Query was reported used to run into that Query and
+    report a 'collided' RN16 at the reader's level)."""
+    from sdr_reader.gen2 import command_block, reply_block
+
+    cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
+    tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
+    x, truth = simulate_inventory(cfg, tags, 24, np.random.default_rng(21))
+    runs = []
+    for drain_s, chunk, batch_s in ((0.0, 65536, None), (0.08, 65536, None), (0.05, 7777, 0.02), (0.1, 100000, 0.1)):
+        monkeypatch.setattr(reply_block, "DRAIN_S", drain_s)
+        if batch_s is not None:
+            monkeypatch.setattr(command_block, "BATCH_S", batch_s)
+        recs = _run(ArraySource(x, 2e6, chunk=chunk), gen2_no_batch=True, commands=True)
+        runs.append(recs)
+        monkeypatch.undo()
+    base = _reads(runs[0])
+    assert len([r for r in base if r[2]]) == sum(1 for w in truth["replies"] if w["kind"] == "epc")
+    for recs in runs[1:]:
+        assert _reads(recs) == base
+    cmds = [r for r in runs[1] if r.TYPE == "gen2_command"]
+    reads = [r for r in runs[1] if r.TYPE == "gen2"]
+    for c, nxt in zip(cmds, cmds[1:]):
+        if c.name == "QueryRep":
+            assert not any(c.end_sample <= r.sample < nxt.sample for r in reads)
+
+
+def test_batched_reads_keep_their_content_across_drain_intervals(monkeypatch):
+    """Batched decoding: the same reads (sample, kind, EPC/RN16, status) at any drain
+    interval; figures agree to the kernel's convergence tolerance."""
+    from sdr_reader.gen2 import reply_block
+
+    cfg = Gen2SimConfig(q=1, ebn0_db=14)
+    tags = [TagModel(epc="E2801160600002040A1B2C3D", h=0.01 * np.exp(1j), blf_error=0.02),
+            TagModel(epc="300833B2DDD9014000000000", h=0.008 * np.exp(2j), blf_error=-0.03)]
+    x, _ = simulate_inventory(cfg, tags, 6, np.random.default_rng(5))
+    out = []
+    for drain_s in (0.0, 0.08):
+        monkeypatch.setattr(reply_block, "DRAIN_S", drain_s)
+        out.append(_reads(_run(ArraySource(x, 2e6))))
+    a, b = out
+    assert [r[:5] for r in a] == [r[:5] for r in b] and len(a) > 10
+    for ra, rb in zip(a, b):
+        assert abs(np.angle(np.exp(1j * (ra[5] - rb[5])))) < 1e-3 and abs(ra[8] / rb[8] - 1) < 1e-4
+
+
+def test_pooled_noise_reference_equals_pool_noise_stats_exactly():
+    from dsp.gen2.reply import NoiseStats, pool_noise_stats
+    from sdr_reader.gen2.reply_block import NOISE_GAPS, _pool_rows
+
+    rng = np.random.default_rng(2)
+    st = []
+    for k in range(40):
+        n = int(rng.choice([8, 200, 371, 372, 1000]))
+        var = float(rng.uniform(1e-6, 1e-4)) if k % 9 else float("nan")
+        bv = float(rng.uniform(1e-5, 1e-3)) if k % 4 else float("nan")
+        st.append(NoiseStats(var, bv, float(rng.uniform(24, 26)), n))
+    for first in (0, 3, 8, 39):
+        got = _pool_rows(np.array([s.var for s in st]), np.array([s.block_var for s in st]),
+                         np.array([s.block_len for s in st]), np.array([s.n for s in st]), first)
+        for k, g in zip(range(first, len(st)), got):
+            want = pool_noise_stats(st[max(0, k - NOISE_GAPS + 1):k + 1])
+            for a, b in zip((g.var, g.block_var, g.block_len, g.n), (want.var, want.block_var, want.block_len, want.n)):
+                assert (a == b) or (np.isnan(a) and np.isnan(b))
+
+
+def test_sample_store_views_and_gathers_across_chunks():
+    from sdr_reader.gen2.reply_block import _SampleStore
+
+    rng = np.random.default_rng(0)
+    x = (rng.standard_normal(5000) + 1j * rng.standard_normal(5000)).astype(np.complex64)
+    st = _SampleStore()
+    st.restart(100)
+    i = 0
+    for n in (700, 1, 1300, 999, 2000, 1000):
+        st.append(x[i:i + n])
+        i += n
+    assert (st.start, st.end) == (100, 5100)
+    for a, b in ((100, 101), (150, 5100), (799, 801), (801, 2002), (2000, 4999)):
+        assert np.array_equal(st.view(a, b), x[a - 100:b - 100])
+    starts = np.array([100, 700, 799, 800, 801, 2100, 4700])
+    assert np.array_equal(st.gather(starts, 371), np.stack([x[s - 100:s + 271] for s in starts]))
+    st.trim(2102)                  # drops the whole chunks that end at or before it
+    assert st.start == 2101 and np.array_equal(st.view(2101, 5100), x[2001:])
+    st.trim(2100)                  # never un-drops
+    assert st.start == 2101
+
+
+def test_record_figures_equal_the_decode_properties():
+    from dsp.gen2.reply import ReplyDecode
+    from sdr_reader.gen2.reply_block import _h_figures
+
+    rng = np.random.default_rng(3)
+    for t in range(3000):
+        h = complex(*(rng.standard_normal(2) * 10 ** rng.uniform(-4, 0, 2)))
+        h = {0: 0j, 1: complex("nan"), 2: complex(-1e-3, -0.0)}.get(t % 400, h)
+        nv = float(10 ** rng.uniform(-9, -3)) if t % 50 else float("nan")
+        r = ReplyDecode(status="ok", kind="rn16", encoding="FM0", trext=False, h=h, noise_var=nv)
+        for a, b in zip((r.phase_rad, r.rssi_dbfs, r.snr_db), _h_figures(h, nv)):
+            assert a == b or (np.isnan(a) and np.isnan(b))
+
+
+def test_build_refuses_command_batching_beyond_the_reply_history(monkeypatch):
+    from sdr_reader.gen2 import reply_block
+
+    class LateCommands(gen2_reader.Gen2CommandBlock):
+        def __init__(self, **kw):
+            super().__init__(**kw)
+            self.batch_s = reply_block.HISTORY_S
+
+    monkeypatch.setattr(gen2_reader, "Gen2CommandBlock", LateCommands)
+    with pytest.raises(ValueError, match="history"):
+        gen2_reader.build(ArraySource(np.zeros(10, np.complex64), 2e6), _args(), lambda r: None)
+
+
+# --------------------------------------------------------------------------- carrier monitor
+class _FullRateMonitor(gen2_reader.CarrierMonitor):
+    """Reference: |x| of every sample, np.median, and the drop-out runs of the whole chunk."""
+
+    def process(self, port, chunk):
+        x = chunk.data
+        if len(x) == 0:
+            return
+        if chunk.lost_before:
+            self.reset()
+        rate = float(chunk.rate)
+        n_clip = int(np.count_nonzero(np.abs(x.view(np.float32)) >= self.clip_level))
+        if n_clip:
+            self.emit("out", ("clipping", chunk.start, n_clip))
+        a = np.abs(x)
+        med = float(np.median(a[::gen2_reader.MEDIAN_STRIDE] if len(a) >= 4096 * gen2_reader.MEDIAN_STRIDE else a))
+        on = med >= self.carrier_min
+        if on != self._carrier:
+            if not on:
+                self.emit("out", ("no_carrier", chunk.start, med))
+            elif self._carrier is False:
+                self.emit("out", ("carrier_back", chunk.start, med))
+            self._carrier = on
+        if not on:
+            return
+        self._level = med if self._level is None else 0.9 * self._level + 0.1 * med
+        self._track_runs(chunk, gen2_reader._runs(a < self.dropout_frac * self._level), len(x),
+                         int(self.dropout_s * rate), rate)
+
+
+def _monitor_events(cls, x, sizes):
+    mon = cls()
+    out = []
+
+    def emit(port, r):
+        if isinstance(r, tuple):
+            out.append(r)
+        elif r.TYPE == "health":
+            out.append(("clipping", r.sample, int(r.detail.split()[0])))
+        elif r.code in ("no_carrier", "carrier_back"):
+            out.append((r.code, r.sample, float(r.message.split("= ")[1].split()[0])))
+        else:
+            out.append((r.code, r.sample, r.message))
+
+    mon._emit = emit
+    anchor = TimeAnchor(0, 2e6)
+    i = k = 0
+    while i < len(x):
+        n = int(sizes[k % len(sizes)])
+        mon.process("in", Chunk(x[i:i + n], i, anchor))
+        i, k = i + n, k + 1
+    return out
+
+
+def test_carrier_monitor_matches_a_full_rate_scan():
+    """Strided screening finds exactly the drop-outs (and clipping, carrier on/off) a scan of
+    every sample finds: runs of 5 us .. 35 ms, some just at the 50 us limit, some across chunk
+    boundaries, chunks of 1000 .. 100000 samples."""
+    rng = np.random.default_rng(11)
+    n_drop = 0
+    for trial in range(16):
+        N = 300000
+        x = (0.5 + 0.02 * (rng.standard_normal(N) + 1j * rng.standard_normal(N))).astype(np.complex64)
+        for _ in range(int(rng.integers(3, 12))):
+            s = int(rng.integers(0, N))
+            L = int(rng.choice([10, 25, 99, 100, 101, 102, 103, 110, 300, 5000, 70000]))
+            x[s:s + L] *= rng.choice([0.0, 0.05, 0.19])
+        if trial % 4 == 0:
+            x[1000:1100] = 1.0
+        if trial == 5:
+            x[100000:200000] = 0
+        sizes = [65536] if trial % 2 else rng.choice([65536, 32768, 40000, 100000, 1000, 33333], size=40)
+        want = _monitor_events(_FullRateMonitor, x, sizes)
+        got = _monitor_events(gen2_reader.CarrierMonitor, x, sizes)
+        assert [(c, s) for c, s, _ in got] == [(c, s) for c, s, _ in want]
+        for (c, _, a), (_, _, b) in zip(got, want):
+            if c in ("no_carrier", "carrier_back"):
+                assert abs(a - b) <= 1e-3 * abs(b)        # printed with 3 digits
+            elif c == "clipping":
+                assert a == b
+        n_drop += sum(1 for c, _, _ in want if c == "carrier_dropout")
+    assert n_drop > 30
+
+
+def test_carrier_median_equals_numpy_median():
+    rng = np.random.default_rng(4)
+    for t in range(500):
+        m = int(rng.integers(2, 400))
+        a = np.abs((rng.standard_normal(m) + 1j * rng.standard_normal(m)).astype(np.complex64))
+        if t % 3 == 0:
+            a = np.round(a, 1)
+        if t % 40 == 0:
+            a[int(rng.integers(0, m))] = np.nan
+        want, got = np.median(a), gen2_reader._median_f32(a)
+        assert (np.isnan(want) and np.isnan(got)) or (want == got and got.dtype == want.dtype)

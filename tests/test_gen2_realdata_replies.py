@@ -104,7 +104,7 @@ def test_flowgraph_decodes_the_rn16s_through_the_ack():
     gen2_reader.build(open_capture(str(REAL), rate=RATE), args, recs.append).run()
     queries = [r for r in recs if r.TYPE == "gen2_command" and r.name == "Query" and r.crc_ok]
     rn16 = [r for r in recs if r.TYPE == "gen2" and r.kind == "rn16" and r.rn16]
-    assert len(queries) >= 100 and len(rn16) >= len(queries) - 3
+    assert len(queries) == 108 and len(rn16) == len(queries)        # every RN16 of the recording
     assert all(len(r.rn16) == 4 and r.encoding == "M2" and r.trext for r in rn16)
     under = [r for r in recs if r.TYPE == "warning" and r.code == "reply_under_command"]
     assert len(under) >= len(rn16)
