@@ -108,7 +108,7 @@ def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
         ratios.append(f.detect_stat / r.detect_stat)
         assert f.valid and (f.epc or f.rn16) == w       # only confident, correct frames are kept
         assert abs(np.angle(f.h * np.conj(r.h))) < 0.05
-        assert abs(20 * np.log10(abs(f.h) / abs(r.h))) < 0.1
+        assert abs(20 * np.log10(abs(f.h) / abs(r.h))) < 0.15    # timing refits stop at slightly different points
         assert abs(f.blf_hz / r.blf_hz - 1) < 2e-3 and abs(f.start - r.start) < 0.1 * ell
         assert f.eye == pytest.approx(r.eye, rel=0.05)
     assert np.median(ratios) >= 0.995

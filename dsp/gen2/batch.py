@@ -433,18 +433,37 @@ class _Frames:
         self.bits = np.zeros((W, 0), dtype=np.uint8)
         self.h = np.zeros(W, dtype=np.complex128)
         self.d = np.zeros(W, dtype=np.complex128)
+        self._z = None           # chip integrals at the timing self._zkey (see chip_z)
+        self._zkey = None
 
     def subset(self, keep: np.ndarray) -> "_Frames":
         f = object.__new__(_Frames)
         f.__dict__.update(self.__dict__)
         for name in ("rows", "start", "blf", "s2c", "levels", "bits", "h", "d"):
             setattr(f, name, getattr(self, name)[keep])
+        if self._z is not None:
+            f._z = self._z[keep]
+            f._zkey = (self._zkey[0][keep], self._zkey[1][keep])
         return f
 
     def put_timing(self, idx: np.ndarray, f: "_Frames") -> None:
         """Copy the timing and channel of ``f`` (a subset) into frames ``idx``."""
         for name in ("start", "blf", "h", "d"):
             getattr(self, name)[idx] = getattr(f, name)
+        self._z = None
+
+    def chip_z(self, n_chips: int) -> np.ndarray:
+        """(W, n_chips) chip integrals from the reply start at the current timing; kept until
+        the timing changes, so the channel refit, the Viterbi statistics and the eye of one
+        timing share one evaluation (the same edges, so the same values)."""
+        z = self._z
+        if z is not None and z.shape[1] >= n_chips and np.array_equal(self._zkey[0], self.start) \
+                and np.array_equal(self._zkey[1], self.blf):
+            return z[:, :n_chips]
+        z = self.prim.chip_integrals(self.start, self.ell(), 0, n_chips, self.rows)
+        self._z = z
+        self._zkey = (self.start.copy(), self.blf.copy())
+        return z
 
     def put(self, idx: np.ndarray, f: "_Frames") -> None:
         """Copy the whole state of ``f`` (a subset with bits of the same length) into ``idx``."""
@@ -466,7 +485,7 @@ class _Frames:
         """LS fit of z_k = ell (d + h c_k) over all known chips (``channel_fit.fit_channel``)."""
         c = self.chips_all()
         ell = self.ell()
-        z = self.prim.chip_integrals(self.start, ell, 0, c.shape[1], self.rows)
+        z = self.chip_z(c.shape[1])
         cm = c.mean(axis=1)
         cc = c - cm[:, None]
         den = (cc * cc).sum(axis=1)
@@ -535,7 +554,7 @@ class _Frames:
     def half_stats(self, n_bits: int) -> Tuple[np.ndarray, np.ndarray]:
         ell = self.ell()
         m = self.m
-        z = self.prim.chip_integrals(self.start, ell, self.kt, 2 * m * n_bits, self.rows)
+        z = self.chip_z(self.kt + 2 * m * n_bits)[:, self.kt:]
         z = z - (ell * self.d)[:, None]
         hs = (z.reshape(len(self.rows), -1, m) * self.q).sum(axis=2)
         y = (hs * np.conj(self.h)[:, None]).real
@@ -563,7 +582,7 @@ class _Frames:
         W = len(self.rows)
         lv = np.concatenate((np.broadcast_to(self.tmpl_levels, (W, len(self.tmpl_levels))), self.levels),
                             axis=1).astype(np.float64)
-        z = self.prim.chip_integrals(self.start, ell, 0, lv.shape[1] * m, self.rows)
+        z = self.chip_z(lv.shape[1] * m)
         z = z - (ell * self.d)[:, None]
         hs = (z.reshape(W, -1, m) * self.q).sum(axis=2)
         ah = np.abs(self.h)
@@ -675,9 +694,9 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             g.refit_channel()
             _grow(g, n_total + 1, 32)
         g.decode(n_total + 1, final=True)
-        moved = _final_rounds(g, n_total + 1)
+        conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"))
         # not converged, or (Miller) locked one chip off: left to decode_reply
-        g = g.subset((moved < CONVERGED_CHIPS) & (g.chip_slip() == 0))
+        g = g.subset(conv & (g.chip_slip() == 0))
         if len(g.rows) == 0:
             continue
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)
@@ -707,36 +726,39 @@ def _grow(g: "_Frames", n_bits: int, seg: int) -> None:
         seg *= 2
 
 
-def _final_rounds(g: "_Frames", n_bits: int) -> np.ndarray:
-    """Whole-frame timing + channel refit and Viterbi rounds (after a whole-frame decode): a
-    frame stops once a refit moves its timing by less than ``CONVERGED_CHIPS`` over the frame
-    (its bits were decoded at a timing that close); at most ``FINAL_ROUNDS`` refits. Returns
-    the last move per frame (>= ``CONVERGED_CHIPS``: not converged)."""
+def _final_rounds(g: "_Frames", n_bits: int, settled: bool) -> np.ndarray:
+    """Whole-frame timing + channel refit and Viterbi rounds (after a whole-frame decode), at
+    most ``FINAL_ROUNDS``. A frame has converged once a refit moves its timing by less than
+    ``CONVERGED_CHIPS`` over the frame (its bits were decoded at a timing that close) or the
+    Viterbi pass after the refit returns the same bits (``decode_reply``'s rule); it then leaves
+    the rounds. ``settled``: the timing is already within a sixth of a chip (an EPC after its
+    grow schedule), so every refit is one early/late pass. Returns the converged mask."""
     n_chips = g.kt + 2 * g.m * n_bits
-    moved_all = np.full(len(g.rows), np.inf)
+    conv = np.zeros(len(g.rows), dtype=bool)
     act = np.arange(len(g.rows))
     for k in range(FINAL_ROUNDS):
         sub = g.subset(act) if act.size < len(g.rows) else g
         start0, blf0 = sub.start.copy(), sub.blf.copy()
-        # the first refit may start up to a third of a chip off; later ones start within a sixth
-        if k == 0:
-            sub.refine_timing()
+        if k == 0 and not settled:
+            sub.refine_timing()          # may start up to a third of a chip off
         else:
             sub.refine_timing(rounds=1, delta0=1.0 / 6.0)
         sub.refit_channel()
-        moved = _moved(sub, start0, blf0, n_chips)
-        moved_all[act] = moved
-        nc = moved >= CONVERGED_CHIPS
-        if nc.any() and k + 1 < FINAL_ROUNDS:
-            sub2 = sub.subset(nc)
+        done = _moved(sub, start0, blf0, n_chips) < CONVERGED_CHIPS
+        redo = np.nonzero(~done)[0]
+        if redo.size:
+            sub2 = sub.subset(redo)
+            prev = sub2.bits.copy()
             sub2.decode(n_bits, final=True)
-            sub.put(np.nonzero(nc)[0], sub2)
+            done[redo] = np.all(sub2.bits == prev, axis=1)
+            sub.put(redo, sub2)
         if sub is not g:
             g.put(act, sub)
-        act = act[nc]
+        conv[act[done]] = True
+        act = act[~done]
         if act.size == 0:
             break
-    return moved_all
+    return conv
 
 
 def _crc16_matrix(n: int) -> Tuple[np.ndarray, int]:
