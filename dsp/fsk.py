@@ -275,19 +275,20 @@ class Channelizer:
         self.n_in = 0
 
     def _rows(self, x: np.ndarray, nb: int) -> np.ndarray:
-        """The next ``nb`` FFT input rows of the stream ``store[:n] + x`` (row j starts at
-        j L) copied into the work array: the rows that begin in the pending store are
-        assembled from both parts, the others are copied straight from ``x`` (no copy of
-        the whole chunk into the store first)."""
+        """The next ``nb`` FFT input rows of the stream ``store[:p] + x`` (row j starts at
+        j L) copied into the work array: rows inside the pending store or straddling it are
+        assembled from the parts, the others are copied straight from ``x`` (no copy of the
+        whole chunk into the store first)."""
         N, L, p = self.N, self.L, self._n
         if len(self._work) < nb:
             self._work = np.zeros((nb, N), dtype=np.complex64)
         X = self._work[:nb]
-        j_in = min(nb, -(-p // L))              # rows starting inside the store (p < N + L)
+        j_in = min(nb, -(-p // L))              # rows starting inside the store
         for j in range(j_in):
-            h = p - j * L                         # store samples in row j (< N: p - jL < N)
-            X[j, :h] = self._store[j * L:p]
-            X[j, h:] = x[:N - h]
+            h = min(p - j * L, N)                 # store samples in row j
+            X[j, :h] = self._store[j * L:j * L + h]
+            if h < N:
+                X[j, h:] = x[:N - h]
         if nb > j_in:
             o = j_in * L - p                      # row j_in starts at x[o]
             view = np.ndarray((nb - j_in, N), dtype=np.complex64, buffer=x, offset=o * x.itemsize,
@@ -295,14 +296,20 @@ class Channelizer:
             np.copyto(X[j_in:], view)
         return X
 
-    def process(self, x: np.ndarray) -> np.ndarray:
+    batch = 4       # FFT rows per call: a multiple of this (pocketfft transforms 4 rows at once)
+
+    def process(self, x: np.ndarray, final: bool = False) -> np.ndarray:
+        """Channel outputs of the blocks completed by ``x`` (in whole batches of ``batch``
+        blocks unless ``final``; the rest stays pending)."""
         x = np.ascontiguousarray(x, dtype=np.complex64)
         self.n_in += len(x)
         p = self._n
         n = p + len(x)
         N, L = self.N, self.L
         nb = (n - N) // L + 1 if n >= N else 0
-        if nb <= 0:
+        if nb > self.batch and not final:
+            nb -= nb % self.batch                 # whole batches of rows (the FFT's vector width)
+        if nb <= 0 or (nb < self.batch and not final):
             if n > len(self._store):
                 st = np.zeros(n, dtype=np.complex64)
                 st[:p] = self._store[:p]
@@ -316,11 +323,13 @@ class Channelizer:
         z = sfft.ifft(Y, axis=2, overwrite_x=True)[:, :, self._valid]       # (nb, C, L/D)
         out = np.ascontiguousarray(z.transpose(1, 0, 2)).reshape(self.n_channels, -1)
         self._block += nb
-        # keep the stream from nb L on: [nb L, n) (its length n - nb L < N)
+        # keep the stream from nb L on: [nb L, n)
         c = nb * L
         rem = n - c
         if len(self._store) < rem:
-            self._store = np.zeros(rem + L, dtype=np.complex64)
+            st = np.zeros(rem + L, dtype=np.complex64)
+            st[:p] = self._store[:p]
+            self._store = st
         if c >= p:
             self._store[:rem] = x[c - p:]
         else:
@@ -338,7 +347,7 @@ class Channelizer:
             return np.zeros((self.n_channels, 0), dtype=np.complex64)
         n_in = self.n_in
         pad = np.zeros(self.N + self.L, dtype=np.complex64)
-        y = self.process(pad)
+        y = self.process(pad, final=True)
         self.n_in = n_in
         return y[:, :want - have]
 
@@ -419,6 +428,26 @@ def _sliding(v: np.ndarray, w: int, exclude_self: bool = False) -> np.ndarray:
     lo, hi = np.maximum(i - w, 0), np.minimum(i + w + 1, n)
     s = cs[hi] - cs[lo]
     return s - v if exclude_self else s
+
+
+def _window_sum(v: np.ndarray, w: int) -> np.ndarray:
+    """``s[i] = v[i] + ... + v[i + w - 1]`` along axis 0 (``len(v) - w + 1`` rows) by doubling:
+    partial sums over 1, 2, 4, ... rows, the ones of ``w``'s binary digits added (about
+    log2(w) + popcount(w) array additions instead of w - 1)."""
+    n = len(v) - w + 1
+    out, pos, part, width = None, 0, v, 1
+    while True:
+        if w & width:
+            seg = part[pos:pos + n]
+            if out is None:
+                out = seg.copy()
+            else:
+                out += seg
+            pos += width
+        if 2 * width > w:
+            return out
+        part = part[:-width] + part[width:]    # sums over 2 width rows
+        width *= 2
 
 
 def _parabola(y: np.ndarray, j: int) -> float:
@@ -640,7 +669,7 @@ def demodulate_bits(y, cfg: FskConfig, nbits: int, known: np.ndarray, coherent: 
 
 def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag_key: int = 0,
                   sample_of=None, invert: bool = False, eps0: float = 0.0,
-                  eps_span: Optional[float] = None) -> PacketResult:
+                  eps_span: Optional[float] = None, abort_header_errors: Optional[int] = None) -> PacketResult:
     """Decode one packet whose header starts near channel offset ``t0`` (samples into ``ls``)
     with clock error near ``eps0`` (within ``+-eps_span``, default the whole tolerance).
 
@@ -648,7 +677,10 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
     header's coherent metric, first decisions; then clock error and timing again over the
     whole packet with the decided bits, final decisions, CRC. ``sample_of(chan_index_float)
     -> int`` maps an absolute channel index to the input-rate index (default: identity).
-    ``invert`` swaps the meaning of F0/F1.
+    ``invert`` swaps the meaning of F0/F1. ``abort_header_errors``: stop after the header
+    stage when the first (per-bit energy) decisions of the header have more wrong bits than
+    this -- not a packet (a partial match or noise); the result then carries those header
+    errors, the first decisions, ``crc_ok`` False and no statistics.
     """
     header = np.asarray(fmt.header, dtype=np.uint8)
     nh = len(header)
@@ -669,6 +701,19 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
     # 2. whole packet: decide; clock and timing again with the decisions (timing: tones
     #    coherent on a grid finer than their fine structure); decide again
     y = {l: v[0] for l, v in dm.sums(eps, [tau], nbits).items()}
+    if abort_header_errors is not None and nbits > nh:
+        E = np.zeros((2, nh))
+        for (tn, k), v in y.items():
+            E[tn] += np.abs(v[:nh]) ** 2
+        herr = int(np.sum((E[1] > E[0]).astype(np.uint8) != hdr))
+        if herr > abort_header_errors:
+            raw = (E[1] > E[0]).astype(np.uint8)
+            first = np.concatenate([raw, np.zeros(nbits - nh, dtype=np.uint8)])
+            hard = first if not invert else 1 - first
+            chan_start = ls.start + tau
+            smp = sample_of(chan_start) if sample_of is not None else int(round(chan_start))
+            return PacketResult(tag_key, smp, chan_start, hard, {}, False if fmt.crc_bits else None, eps, 0.0,
+                                float("-inf"), herr, coherent=coherent, inverted=invert, carrier_hz=ls.carrier_hz)
     bits, M = demodulate_bits(y, cfg, nbits, hdr, coherent)
     if nbits > nh:
         if span > 0:
@@ -805,6 +850,7 @@ class FskReceiver:
     """
 
     max_header_errors = 3       # a candidate with more wrong header bits is not a packet
+    header_abort_slack = 3      # decoding stops after the header stage beyond max + this many errors
     interference_limit = 0.35   # second-signal energy / packet energy that flags a collision
     collision_peak = 0.6        # a second header this strong (relative) inside a packet marks a collision
     relative_peak = 0.0         # candidates below this fraction of a stronger peak within a packet are dropped
@@ -963,11 +1009,12 @@ class FskReceiver:
             fmt = PacketFormat(fmt.preamble, fmt.sync, (), "none")
         self.decodes += 1
         span = self._hyp_step(t)
+        abort = self.max_header_errors + self.header_abort_slack
         res = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=invert_first, eps0=eps0,
-                            eps_span=span)
+                            eps_span=span, abort_header_errors=abort)
         if self.try_inverted and not res.crc_ok:
             res2 = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=not invert_first,
-                                 eps0=eps0, eps_span=span)
+                                 eps0=eps0, eps_span=span, abort_header_errors=abort)
             if res2.crc_ok or res2.header_errors < res.header_errors:
                 res = res2
         return res
@@ -1120,8 +1167,9 @@ class FskReceiver:
     def _follow_carrier(self, c: np.ndarray) -> None:
         """Move every channel by whole bins when the carrier has drifted > 0.6 bin from its
         channel's centre (only on a coherent, i.e. present, carrier)."""
-        p = np.sum(c[1:].astype(np.complex128) * np.conj(c[:-1]))
-        e = float(np.sum(np.abs(c[:-1].astype(np.complex128)) ** 2))
+        c = c.astype(np.complex128)
+        p = np.vdot(c[:-1], c[1:])                 # sum c[m+1] conj(c[m])
+        e = float(np.vdot(c[:-1], c[:-1]).real)
         if e <= 0 or abs(p) < 0.5 * e:
             return
         res = float(np.angle(p)) * self.fc / (2 * np.pi)
@@ -1251,9 +1299,7 @@ class FskReceiver:
             E = np.exp(-2j * np.pi * np.outer(n_r, off) / self.fc).astype(np.complex64)
             V = t.buf[l][a - t.buf0:a - t.buf0 + g * r].reshape(g, r) @ E           # (g, n_hyp)
             V *= self._det_ramp((t.key, l, r), off, r, g)
-            S = V[:g + 1 - L].copy()               # window [i, i + L) blocks -> centred on i + L // 2
-            for i in range(1, L):
-                S += V[i:g + 1 - L + i]
+            S = _window_sum(V, L)                  # window [i, i + L) blocks -> centred on i + L // 2
             p = S.real ** 2
             p += S.imag ** 2
             if l[0] == 1:
