@@ -213,7 +213,7 @@ def test_pooled_noise_reference_equals_pool_noise_stats_exactly():
                 assert (a == b) or (np.isnan(a) and np.isnan(b))
 
 
-def test_sample_store_views_and_gathers_across_chunks():
+def test_sample_store_views_across_chunks():
     from sdr_reader.gen2.reply_block import _SampleStore
 
     rng = np.random.default_rng(0)
@@ -227,8 +227,7 @@ def test_sample_store_views_and_gathers_across_chunks():
     assert (st.start, st.end) == (100, 5100)
     for a, b in ((100, 101), (150, 5100), (799, 801), (801, 2002), (2000, 4999)):
         assert np.array_equal(st.view(a, b), x[a - 100:b - 100])
-    starts = np.array([100, 700, 799, 800, 801, 2100, 4700])
-    assert np.array_equal(st.gather(starts, 371), np.stack([x[s - 100:s + 271] for s in starts]))
+    assert st.view(150, 700).base is not None           # inside one chunk: a view, no copy
     st.trim(2102)                  # drops the whole chunks that end at or before it
     assert st.start == 2101 and np.array_equal(st.view(2101, 5100), x[2001:])
     st.trim(2100)                  # never un-drops

@@ -26,7 +26,7 @@ Decoding is batched (``batch=True``, the default): the ready windows of a drain 
 :func:`dsp.gen2.batch.decode_replies` together (stacked windows, one search / Viterbi / fit
 for all; windows it is not confident about go to :func:`dsp.gen2.reply.decode_reply`);
 ``batch=False`` decodes each through ``decode_reply`` at the same drains. Per drain the
-carrier of every window comes from one gather of all gaps, the gap statistics from one
+carrier of every window comes from one row mean over its stacked gaps, the gap statistics from one
 :func:`dsp.gen2.batch.noise_stats_batch` call, and their pooling (in window order, each
 window: its gap and the previous ones, by sample count, the same sums as
 ``pool_noise_stats``) is vectorized, so every window gets the noise reference it would get
@@ -157,25 +157,6 @@ class _SampleStore:
             s, x = self._starts[k], self._parts[k]
             pieces.append(x[:b - s])
         return np.concatenate(pieces)
-
-    def gather(self, starts: Sequence[int], n: int) -> np.ndarray:
-        """(len(starts), n) rows ``[s, s + n)`` (absolute starts inside the held range)."""
-        out = np.empty((len(starts), n), dtype=np.complex64)
-        ps = np.asarray(self._starts, dtype=np.int64)
-        st = np.asarray(starts, dtype=np.int64)
-        first = np.searchsorted(ps, st, side="right") - 1
-        inside = st + n <= ps[first] + np.array([len(x) for x in self._parts], dtype=np.int64)[first]
-        for k in np.unique(first[inside]).tolist():
-            rows = np.flatnonzero(inside & (first == k))
-            x = self._parts[k]
-            if len(x) >= n:
-                # rows of a strided view of the chunk: one row copy each
-                win = np.lib.stride_tricks.as_strided(x, shape=(len(x) - n + 1, n),
-                                                      strides=(x.strides[0], x.strides[0]), writeable=False)
-                out[rows] = win[st[rows] - ps[k]]
-        for r in np.flatnonzero(~inside).tolist():         # rows across a chunk boundary
-            out[r] = self.view(int(st[r]), int(st[r]) + n)
-        return out
 
 
 _NAN = float("nan")
@@ -423,64 +404,63 @@ class Gen2ReplyBlock(Block):
         """Decode the leading run of ready, unmasked windows together; results are stored on
         the windows and handed out in order by ``_drain`` (records keep the window order).
 
-        Per batch: the carrier (DC) of every window from one gather of all gaps, the gaps'
+        Per batch: the carrier (DC) of every window from one row mean over the stacked gaps, the gaps'
         noise statistics in one :func:`dsp.gen2.batch.noise_stats_batch` call and their
         pooling (each window: its own gap and the NOISE_GAPS - 1 before it) vectorized; then
         one :func:`dsp.gen2.batch.decode_replies` call per reply kind."""
-        ready = []
+        st = self._store
+        todo = []           # (window, its samples), window order
         for v in self._pending:
             if v.result is not None or v.mask_from is not None or not (final or self._ready(v, buf_end, flush)):
                 break
-            ready.append(v)
-        st = self._store
-        rate = self.rate
-        # windows that can be decoded, grouped by gap geometry (one gather per group)
-        geo: Dict[tuple, list] = {}
-        for v in ready:
             cut = v.end > buf_end
-            end = min(v.end, buf_end)
-            t_lo, t_hi, g0, g1, ell0 = v.consts
-            v.result = (None, 0j, cut, None)
+            end = buf_end if cut else v.end
+            g0, g1 = v.consts[2], v.consts[3]
             if v.start < st.start or end <= v.start:
                 v.result = (None, 0j, cut, ("reply_truncated", f"no samples for the reply window after {v.cmd.name}"))
             elif g1 - g0 < 16 or end - v.start < g1:
                 v.result = (None, 0j, cut, ("reply_truncated",
                                             f"window after {v.cmd.name} too short to measure the carrier"))
             else:
-                geo.setdefault((g0, g1), []).append(v)
-        if not geo:
+                v.result = (None, 0j, cut, None)
+                todo.append((v, st.view(v.start, end)))
+        if not todo:
             return
-        todo = []           # (window, dc, gap, ell0), window order kept below
-        for (g0, g1), ws in geo.items():
-            gaps = st.gather(np.array([v.start + g0 for v in ws]), g1 - g0)
-            dcs = gaps.mean(axis=1)                 # the per-window np.mean values (row reductions)
-            gaps -= dcs[:, None]
-            for v, dc, gap in zip(ws, dcs, gaps):
-                todo.append((v, dc, gap))
-        if len(geo) > 1:
-            order = {id(v): k for k, v in enumerate(ready)}
-            todo.sort(key=lambda t: order[id(t[0])])
-        ell0s = [v.consts[4] for v, _, _ in todo]
-        stats = noise_stats_batch([t[2] for t in todo], ell0s)
-        refs = self._pool(todo, stats, ell0s)
+        # carrier (DC): the mean of each gap, one row reduction per gap length (the values of
+        # np.mean per window); the gaps minus their DC are the noise records
+        dcs = [None] * len(todo)
+        by_len: Dict[int, list] = {}
+        for k, (v, _) in enumerate(todo):
+            by_len.setdefault(v.consts[3] - v.consts[2], []).append(k)
+        for ks in by_len.values():
+            rows = np.stack([todo[k][1][todo[k][0].consts[2]:todo[k][0].consts[3]] for k in ks])
+            for k, dc in zip(ks, rows.mean(axis=1)):
+                dcs[k] = dc
+        xds = [x - dc for (_, x), dc in zip(todo, dcs)]
+        gaps = [xd[v.consts[2]:v.consts[3]] for (v, _), xd in zip(todo, xds)]
+        ell0s = [v.consts[4] for v, _ in todo]
+        refs = self._pool(gaps, noise_stats_batch(gaps, ell0s), ell0s)
         self.n_windows += len(todo)
-        groups: Dict[str, list] = {}
-        for (v, dc, gap), ell0, ref in zip(todo, ell0s, refs):
-            dcc = complex(dc)
-            t_lo, t_hi = v.consts[:2]
-            xd = st.view(v.start, min(v.end, buf_end)) - dc
-            v.result = (None, dcc, v.result[2], None)
+        groups: Dict[str, tuple] = {}
+        for (v, _), xd, dc, ref in zip(todo, xds, dcs, refs):
+            v.result = (None, complex(dc), v.result[2], None)
             if self.batch:
-                groups.setdefault(v.kind, []).append((v, xd, ref, (t_lo, t_hi)))
+                g = groups.get(v.kind)
+                if g is None:
+                    g = groups[v.kind] = ([], [], [], [], [])
+                g[0].append(v)
+                g[1].append(xd)
+                g[2].append(v.link)
+                g[3].append(ref)
+                g[4].append(v.consts[:2])
             else:
-                v.result = (self._decode_one(v, xd, ref, (t_lo, t_hi)), dcc, v.result[2], None)
-        for kind, items in groups.items():
-            res = decode_replies([it[1] for it in items], rate, [it[0].link for it in items], kind,
-                                 [it[2] for it in items], search_s=[it[3] for it in items], pfa=self.pfa,
+                v.result = (self._decode_one(v, xd, ref, v.consts[:2]), v.result[1], v.result[2], None)
+        for kind, (ws, xs, links, nrefs, search) in groups.items():
+            res = decode_replies(xs, self.rate, links, kind, nrefs, search_s=search, pfa=self.pfa,
                                  blf_range=self.blf_range, max_epc_words=self.max_epc_words, fallback=False)
-            for (v, xd, noise_ref, search), r in zip(items, res):
+            for v, xd, ref, sr, r in zip(ws, xs, nrefs, search, res):
                 if r is None:
-                    r = self._decode_one(v, xd, noise_ref, search)
+                    r = self._decode_one(v, xd, ref, sr)
                 v.result = (r, v.result[1], v.result[2], None)
 
     def _decode_one(self, v: _Window, xd: np.ndarray, noise_ref: NoiseStats, search, mask=None):
@@ -492,7 +472,7 @@ class Gen2ReplyBlock(Block):
         except ValueError as e:
             return f"after {v.cmd.name}: {e}"
 
-    def _pool(self, todo, stats: List[NoiseStats], ell0s: List[float]) -> List[NoiseStats]:
+    def _pool(self, gaps, stats: List[NoiseStats], ell0s: List[float]) -> List[NoiseStats]:
         """Noise reference of every window of a batch, in window order: its gap pooled with
         the previous NOISE_GAPS - 1 gaps (``pool_noise_stats``); updates the gap history.
         Vectorized unless a gap's chip length differs from a window's by 2 % or more (a new
@@ -511,11 +491,11 @@ class Gen2ReplyBlock(Block):
             bvar = np.array([s.block_var for s in allst], dtype=np.float64)
             n = np.array([s.n for s in allst], dtype=np.int64)
             refs = _pool_rows(var, bvar, blen, n, H)
-            self._gaps = (hist + [(t[2], s) for t, s in zip(todo, stats)])[-NOISE_GAPS:]
+            self._gaps = (hist + list(zip(gaps, stats)))[-NOISE_GAPS:]
             return refs
         refs = []
-        for t, s, e in zip(todo, stats, ell0s):
-            self._gaps.append((t[2], s))
+        for g, s, e in zip(gaps, stats, ell0s):
+            self._gaps.append((g, s))
             del self._gaps[:-NOISE_GAPS]
             refs.append(self._noise_ref(e))
         return refs
