@@ -227,6 +227,8 @@ def main(argv=None):
         for s_ in rss_lengths:
             base = os.path.join(d, f"mem{s_}")
             dur, _ = make(base, s_, cases[0], seed=5)
+            if abs(dur / s_ - 1) > 0.05:          # rounds last a little less than make() assumes
+                dur, _ = make(base, s_ * s_ / dur, cases[0], seed=5)
             print(f"  {dur:6.2f} s capture: {peak_rss_mb(base + '.sigmf-meta'):7.1f} MB")
         print("(stage columns: exclusive CPU s; read = file source and graph overhead; rblock includes noise; "
               "ms/window: reply block + kernels per Query/QueryRep/ACK window)")
