@@ -356,3 +356,29 @@ def test_carrier_median_equals_numpy_median():
             a[int(rng.integers(0, m))] = np.nan
         want, got = np.median(a), gen2_reader._median_f32(a)
         assert (np.isnan(want) and np.isnan(got)) or (want == got and got.dtype == want.dtype)
+
+
+def test_sample_gap_flushes_complete_windows_and_flags_the_cut_one():
+    """At a chunk with lost_before, every window complete before the gap is decoded (as in the
+    gap-free run), the window the gap cuts yields one reply_truncated warning, and decoding
+    resumes after the gap."""
+    cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
+    tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
+    x, _ = simulate_inventory(cfg, tags, 12, np.random.default_rng(21))
+    cut, lost = 70000, 3000
+
+    class GapSource(ArraySource):
+        def chunks(self):
+            anchor = TimeAnchor(0, self.rate)
+            for i in range(0, cut, 65536):
+                yield Chunk(self.x[i:min(i + 65536, cut)], i, anchor)
+            for k, i in enumerate(range(cut + lost, len(self.x), 65536)):
+                yield Chunk(self.x[i:i + 65536], i, anchor, lost if k == 0 else 0)
+
+    full = [(r.sample, r.epc, r.rn16) for r in _run(ArraySource(x, 2e6)) if r.TYPE == "gen2"]
+    recs = _run(GapSource(x, 2e6))
+    reads = [(r.sample, r.epc, r.rn16) for r in recs if r.TYPE == "gen2"]
+    assert [r for r in reads if r[0] < cut - 12000] == [r for r in full if r[0] < cut - 12000]
+    warns = [r for r in recs if r.TYPE == "warning" and r.code == "reply_truncated"]
+    assert len(warns) == 1 and cut - 12000 < warns[0].sample < cut
+    assert sum(1 for r in reads if r[0] > cut + lost and r[1]) >= 5
