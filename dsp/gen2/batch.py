@@ -61,8 +61,13 @@ from .viterbi import viterbi_decode_batch
 COARSE_POINTS_MAX = 60000
 #: coarse search: template centres per chip (decimation of the coarse cumulative sum)
 COARSE_STEPS_PER_CHIP = 3.0
-#: windows whose coarse peak reaches this fraction of the threshold are refined to the exact peak
-REFINE_FRACTION = 0.5
+#: coarse search: BLF step in steps of decode_reply's BLF grid (the 12-chip FM0 template's
+#: statistic falls by about 15 % at 4 % BLF error: the coarse pass only has to find the ridge)
+COARSE_BLF_STEPS = 4
+#: windows whose coarse peak reaches this fraction of the threshold are refined to the exact
+#: peak (the coarse statistic is at least about half the exact one: centre up to D/2 off,
+#: BLF up to half a coarse step off, taps at the nearest sample)
+REFINE_FRACTION = 0.4
 #: chips of margin the decoding primitive covers before a detected reply (and after an RN16)
 PRIM_GUARD_CHIPS = 4.0
 #: distinct coarse peaks per window refined to their exact peak (the strongest exact one is kept)
@@ -232,7 +237,7 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
     between samples) at the located peak with it, so the false-alarm bound is ``decode_reply``'s. The peak is
     located coarse to fine, every stage vectorized over the windows (:func:`_locate`):
 
-    1. coarse: every other BLF of that grid, template centres every ``D`` input samples
+    1. coarse: every ``COARSE_BLF_STEPS``-th BLF of that grid, template centres every ``D`` input samples
        (``COARSE_STEPS_PER_CHIP`` per chip) on the input-rate float32 cumulative sum, edge
        taps rounded to the nearest sample (so each (BLF, edge) is one strided slice over the
        centres);
@@ -308,8 +313,10 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     seg = _stack_segments(xs, a, L)
     c1 = np.zeros((W, L + 1), dtype=np.complex64)
     np.cumsum(seg, axis=1, out=c1[:, 1:])
-    # ---- 1. coarse: every other BLF, centres on the decimated grid, nearest taps
-    fsel = np.arange(0, len(rels), 2)
+    # ---- 1. coarse: every COARSE_BLF_STEPS-th BLF (centred on the nominal), centres every D
+    # samples, nearest taps
+    cs = COARSE_BLF_STEPS
+    fsel = np.arange(((len(rels) - 1) % cs) // 2, len(rels), cs)
     # taps at the nearest input sample, centres every D samples: (BLF, edge) -> one strided slice
     k_fe = np.rint(ells_ref[fsel, None] * rel_e[None, :]).astype(np.int64) + H * D   # (Fc, E)
     view = sliding_window_view(c1, (Tc - 1) * D + 1, axis=1)[:, :, ::D]           # (W, ., Tc)
@@ -320,7 +327,8 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     step_w = max(1, COARSE_POINTS_MAX // max(len(fsel) * len(idx) * Tc, 1))
     ell_c = ells_ref[fsel]
     centre = a[:, None] + (H + np.arange(Tc))[None, :] * D            # (W, Tc) segment centres, samples
-    # distinct peaks: more than one coarse BLF step or about a chip of centres apart
+    # distinct peaks: more than one coarse BLF step (the template's statistic is nearly flat
+    # over a few BLF steps: one ridge, not two replies) or about a chip of centres apart
     sup_f, sup_t = 1, max(1, int(np.ceil(ell_ref / D)))
     for w0 in range(0, W, step_w):
         sl = slice(w0, w0 + step_w)
@@ -359,7 +367,8 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     bn = blf_nom[ref]
     stages = []
     stp = max(1, int(np.ceil(D / 4.0)))
-    stages.append((np.arange(-D, D + 1, stp), step_f * np.arange(-2.0, 2.01, 0.5)))
+    hb = cs / 2.0
+    stages.append((np.arange(-D, D + 1, stp), step_f * np.arange(-hb, hb + 0.01, 1.0)))
     while stp > 1:
         nxt = max(1, int(np.ceil(stp / 4.0)))
         stages.append((np.arange(-stp, stp + 1, nxt), step_f * np.arange(-0.5, 0.51, 0.25)))
