@@ -382,3 +382,25 @@ def test_sample_gap_flushes_complete_windows_and_flags_the_cut_one():
     warns = [r for r in recs if r.TYPE == "warning" and r.code == "reply_truncated"]
     assert len(warns) == 1 and cut - 12000 < warns[0].sample < cut
     assert sum(1 for r in reads if r[0] > cut + lost and r[1]) >= 5
+
+
+def test_read_latency_is_bounded_by_drain_interval_and_history():
+    from sdr_reader.gen2 import reply_block
+
+    cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
+    tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
+    x, _ = simulate_inventory(cfg, tags, 40, np.random.default_rng(22))
+    pos = [0]
+
+    class Tracking(ArraySource):
+        def chunks(self):
+            for c in super().chunks():
+                pos[0] = c.end
+                yield c
+
+    lags = []
+    fg = gen2_reader.build(Tracking(x, 2e6), _args(),
+                           lambda r: lags.append((pos[0] - r.sample) / 2e6) if r.TYPE == "gen2" else None)
+    fg.run()
+    bound = reply_block.DRAIN_S + reply_block.HISTORY_S + 65536 / 2e6
+    assert len(lags) == 80 and max(lags[:-8]) < bound        # the last ones leave at the end of the data
