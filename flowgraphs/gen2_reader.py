@@ -47,7 +47,7 @@ def add_arguments(group) -> None:
                        help="records carry the decoded payload bits as 0/1 text (bits field)")
     group.add_argument("--gen2-no-batch", action="store_true",
                        help="decode every reply window on its own (dsp.gen2.reply.decode_reply) instead of "
-                            "the batched fast path that decodes the windows of a chunk together (same reads; "
+                            "the batched fast path that decodes the windows ready at each drain together (same reads; "
                             "for comparison and debugging)")
     group.add_argument("--gen2-carrier-min", type=float, default=None, metavar="AMP",
                        help="median carrier amplitude per chunk (full scale = 1) below which the capture "
