@@ -3,43 +3,47 @@
 Entry point: :func:`decode_replies`. It takes the windows of one reply kind (each
 the carrier-removed IQ after a reader command, index 0 = the command's end, exactly what
 :func:`dsp.gen2.reply.decode_reply` takes) and returns one :class:`~dsp.gen2.reply.ReplyDecode`
-per window. The work is done with the window axis vectorized:
+per window. The work is done with the window axis vectorized (loops run over search stages,
+refit rounds and bits, never over samples; the per-window Python left is building the
+result objects):
 
-1. The windows are zero-padded to a common length and boxcar-decimated by the same ``D`` as
-   ``decode_reply`` (only when more than 24 samples per chip remain); one cumulative sum per
-   window gives a 2-D integrate-and-dump primitive (:class:`BatchPrimitive`, the values of
-   ``reply.Primitive`` of each window up to rounding: the zero padding keeps the cumulative
-   sum constant past a window's end, which is what the per-window primitive's clipping does;
-   the row offset is added to the position before the floor, which rounds the fractional
-   position to about 1e-10 sample).
-2. The presence search evaluates the same (BLF, start) grid, statistic and threshold
-   ``ln(N_candidates / pfa)`` as ``reply._search`` for every window at once (starts beyond a
-   window's own end are excluded per window, so each window's threshold is its own), then the
-   strongest peak is refined on the same local 9 x 9 grid.
-3. Detected windows are decoded on that peak's hypothesis by a fixed schedule: channel fit
-   on the template; for an EPC, Viterbi over the 16 PC bits (frame length), then a batched
-   early/late timing + BLF update (``reply._Frame.refine_timing``'s formula) and channel
-   refit; Viterbi over the whole frame, then up to three rounds of timing + channel refit and
-   Viterbi (from the second round on, the rounds stop once no frame's timing moved by more
-   than ``CONVERGED_CHIPS`` over the frame); a frame whose last refit still moved its timing
-   by more than that goes to ``decode_reply``, and so does a Miller frame locked one chip
-   off (``reply._Frame.chip_slip``: same bits, h rotated by pi).
-   (A frame whose timing this short schedule gets wrong fails its CRC or eye test and goes
-   to ``decode_reply``, which tracks timing on doubling segments.) The Viterbi pass is
-   :func:`dsp.gen2.viterbi.viterbi_decode_batch` (loop over bits, states x windows vectorized).
-4. The final least-squares fit of (h, d) on block means with its short-FIR residual
-   (:func:`batch_fine_fit`: ``reply._sample_level_fit`` for all frames at once), the collision
-   test and the eye test are those of ``decode_reply`` (``reply._collided``,
-   ``reply._eye_threshold``), so a record means the same whichever path produced it.
+1. Presence search (:func:`batch_search`): the threshold is ``decode_reply``'s,
+   ``ln(N_candidates / pfa)`` over its (BLF, start) grid, and the decision compares the
+   exact template statistic at the located peak with it (so the false-alarm bound, and
+   "noise is never decoded", are ``decode_reply``'s). The peak is located coarse to fine on a
+   float32 cumulative sum of each window's search span: a coarse pass (every
+   ``COARSE_BLF_STEPS``-th BLF, template centres every 1/3 chip, taps at the nearest sample:
+   one strided slice per (BLF, edge)), local grids around the strongest distinct coarse
+   peaks down to one sample and a quarter BLF step, then the exact (interpolated) statistic on
+   a 3 x 3 grid. Windows whose coarse peak stays below ``REFINE_FRACTION`` x threshold are
+   "no_reply" at once.
+2. Only the detected replies get a decoding primitive (:class:`BatchPrimitive`: complex64
+   cumulative sums back to back, from a few chips before the reply to its longest possible
+   end, boxcar-decimated by ``decode_reply``'s ``D`` when more than 24 samples per chip remain).
+3. Decoding on the peak's hypothesis: channel fit on the template; for an EPC, Viterbi over
+   the 16 PC bits (frame length), a batched early/late timing + BLF update
+   (``reply._Frame.refine_timing``'s formula) and channel refit, then ``reply._Frame.grow``'s
+   doubling segments (a frame leaves once its timing has settled); Viterbi over the whole
+   frame, then up to ``FINAL_ROUNDS`` timing + channel refits, each frame stopping once a
+   refit barely moves its timing or leaves its bits unchanged (``decode_reply``'s rule). A
+   frame that has not converged goes to ``decode_reply``, and so does a Miller frame locked
+   one chip off (``reply._Frame.chip_slip``). The chip integrals of one timing are shared by
+   the channel refit, the Viterbi statistics and the eye. The Viterbi pass is
+   :func:`dsp.gen2.viterbi.viterbi_decode_batch`.
+4. The final least-squares fit of (h, d) on block means (:class:`_FineFit`:
+   ``reply._sample_level_fit`` for all frames at once; its short-FIR residual only where an
+   upper bound of it does not already clear the collision test), the collision test and the
+   eye test are those of ``decode_reply`` (``reply._collided``, ``reply._eye_threshold``), so
+   a record means the same whichever path produced it. CRC-16 and frame-length checks run on
+   all frames at once (:func:`crc16_ok_rows`, :func:`epc_frame_bits_rows`).
 
-A window's fast result is kept only when it is a *confident* valid frame: detected, complete,
-not collided, CRC-passing (EPC, RN16+CRC) and, for an RN16 (no CRC), an eye above twice its
-threshold (the rule by which ``decode_reply`` accepts its first candidate). Every other
-detected window (borderline detection, collision, CRC failure, XPC present, truncated frame,
-a PC whose length moves in the final pass, masked windows, Miller-8) is decoded again by
-``decode_reply``, so accuracy cannot fall below the per-window decoder. A window whose
-search statistic stays below the threshold gets the same "no_reply" result as
-``decode_reply`` (same grid, same statistic, same threshold).
+A window's fast result is kept only when it is a *confident* frame: detected, complete,
+converged, eye above its threshold (an RN16, which has no CRC: above twice it, the rule by
+which ``decode_reply`` accepts its first candidate), CRC-passing (EPC, RN16+CRC); flagged
+collided, it is kept as a collided result without payload (``decode_reply``'s rule).
+Every other detected window (CRC failure, XPC present, truncated frame, not converged,
+masked windows, Miller-8) is decoded again by ``decode_reply``. A window whose statistic
+stays below the threshold gets "no_reply" (same threshold as ``decode_reply``).
 
 Positions are fractional input-sample indices from each window's first sample.
 """
