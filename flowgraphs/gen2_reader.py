@@ -21,7 +21,7 @@ from dsp.gen2.channel_fit import circular_mean
 from dsp.gen2.reply import LinkParams
 from sdr_reader.errors import InputError
 from sdr_reader.gen2.command_block import Gen2CommandBlock
-from sdr_reader.gen2.reply_block import HISTORY_S, Gen2ReplyBlock
+from sdr_reader.gen2.reply_block import Gen2ReplyBlock
 from sdr_reader.records import StreamHealth, WarningRecord
 from sdr_reader.runtime import Block, Chunk, Flowgraph, FunctionSink, Messages, Stream
 
@@ -274,11 +274,8 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     _check(args)
     freq = getattr(source, "center_freq", None)
     cmd = Gen2CommandBlock(freq_hz=freq)
-    # The command decoder batches its envelope (speed); a command record may therefore arrive up
-    # to batch_s after its samples, and the reply block must still hold them.
-    if not cmd.batch_s < HISTORY_S - 5e-3:
-        raise ValueError(f"command batching {cmd.batch_s} s leaves no margin in the reply block's"
-                         f" {HISTORY_S} s of history")
+    # the command block's records trail their samples by up to its batch_s: Flowgraph.start
+    # checks that against the reply block's history (Block.latency_s / history_s)
     rep = Gen2ReplyBlock(default_link=_parse_link(getattr(args, "gen2_link", None)),
                          gain_db=getattr(args, "gen2_gain_db", None), freq_hz=freq,
                          pfa=getattr(args, "gen2_pfa", 1e-3), blf_range=getattr(args, "gen2_blf_range", 0.22),

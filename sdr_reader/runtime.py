@@ -99,11 +99,11 @@ class Block:
     outputs: Dict[str, Port] = {}
     name: str = ""
     #: per message output port: the most stream time (s) by which a message may trail the
-    #: samples it describes, i.e. how far behind the block's input position the described
-    #: samples can be when the message leaves (e.g. a decoder that batches its input)
+    #: samples it describes: how far before the first sample of the chunk being processed
+    #: when the message leaves those samples can lie (e.g. a decoder that batches its input)
     latency_s: Dict[str, float] = {}
-    #: per message input port: how far back (s) behind its own stream position a message
-    #: arriving there may point and still be handled (e.g. a block holding history)
+    #: per message input port: how far back (s) before the end of the last chunk it received
+    #: a message arriving there may point and still be handled (e.g. a block holding history)
     history_s: Dict[str, float] = {}
 
     def __init__(self):

@@ -248,7 +248,7 @@ def test_record_figures_equal_the_decode_properties():
             assert a == b or (np.isnan(a) and np.isnan(b))
 
 
-def test_build_refuses_command_batching_beyond_the_reply_history(monkeypatch):
+def test_flowgraph_refuses_command_batching_beyond_the_reply_history(monkeypatch):
     from sdr_reader.gen2 import reply_block
 
     class LateCommands(gen2_reader.Gen2CommandBlock):
@@ -256,9 +256,12 @@ def test_build_refuses_command_batching_beyond_the_reply_history(monkeypatch):
             super().__init__(**kw)
             self.batch_s = reply_block.HISTORY_S
 
+    # the default batching fits
+    gen2_reader.build(ArraySource(np.zeros(10, np.complex64), 2e6), _args(), lambda r: None).run()
     monkeypatch.setattr(gen2_reader, "Gen2CommandBlock", LateCommands)
-    with pytest.raises(ValueError, match="history"):
-        gen2_reader.build(ArraySource(np.zeros(10, np.complex64), 2e6), _args(), lambda r: None)
+    fg = gen2_reader.build(ArraySource(np.zeros(10, np.complex64), 2e6), _args(), lambda r: None)
+    with pytest.raises(ValueError, match="trail its samples by 0.121 s .* holds only 0.12 s of history"):
+        fg.run()
 
 
 # --------------------------------------------------------------------------- carrier monitor

@@ -86,6 +86,10 @@ BATCH_S = 0.1
 BATCH_MARGIN_S = 0.015
 
 
+#: the decoder's look-ahead past a command's end before it is reported (s)
+LOOKAHEAD_S = 1e-3
+
+
 def default_batch_s() -> float:
     """BATCH_S, reduced to ``HISTORY_S - BATCH_MARGIN_S`` of the reply block when that is
     shorter (never below 10 ms)."""
@@ -195,6 +199,12 @@ class Gen2CommandBlock(Block):
         self._pend_start: Optional[int] = None
 
     # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def latency_s(self):
+        """Records trail their command's samples by at most ``batch_s`` plus the look-ahead,
+        counted from the start of the chunk during which they leave (``runtime.Block``)."""
+        return {"out": self.batch_s + LOOKAHEAD_S}
     def start(self, rates: Dict[str, Optional[Fraction]]):
         self.rate = Fraction(rates["in"])
         self.D = max(1, int(float(self.rate) // self.env_rate_hz))
