@@ -730,7 +730,7 @@ def _grow(g: "_Frames", n_bits: int, seg: int) -> None:
         sub = g.subset(act) if act.size < len(g.rows) else g
         sub.decode(seg, final=False)
         start0, blf0 = sub.start.copy(), sub.blf.copy()
-        sub.refine_timing()
+        sub.refine_timing(rounds=1, delta0=1.0 / 6.0)     # the PC refit put it within ell / 6
         sub.refit_channel()
         moved = _moved(sub, start0, blf0, 2 * g.m * (n_bits - seg))
         if sub is not g:
@@ -869,37 +869,41 @@ class _FineFit:
             nbk = nb[sel]
             N = int(nbk.max())
             valid = np.arange(N)[None, :] < nbk[:, None]
-            if prim.decim == 1:
-                # block sums = differences of the primitive's cumulative sum at integer positions
-                # (exact there); positions past a frame's last block repeat its end (sum 0)
-                kb = np.minimum(np.arange(N + 1)[None, :], nbk[:, None])
-                rw = g.rows[sel]
-                ci = np.clip((i0[sel] - prim.lo[rw])[:, None] + kb * Dk, 0, prim.ns[rw][:, None]) + prim.rows[rw][:, None]
-                seg = np.diff(prim.c.take(ci).astype(np.complex128), axis=1) / Dk
-            else:
-                buf = np.zeros((len(sel), N * Dk), dtype=np.complex64)
-                for r, j in enumerate(sel):
-                    w = g.rows[j]
-                    buf[r, :nbk[r] * Dk] = xs[w][i0[j]:i0[j] + nbk[r] * Dk]
-                seg = buf.reshape(len(sel), N, Dk).mean(axis=2, dtype=np.complex128)
-            # block-averaged model waveform (tag_encoding.chips_to_waveform, "average" mode)
-            rate_b = rate / Dk
-            tc = 1.0 / (2.0 * g.blf[sel])
-            t0 = (g.start[sel] - i0[sel]) / rate
-            pp = (np.arange(N + 1)[None, :] / rate_b - t0[:, None]) / tc[:, None]
-            np.clip(pp, 0.0, float(K), out=pp)
-            kk = np.minimum(pp.astype(np.int64), K - 1)
-            rr = (np.arange(len(sel)) * K)[:, None] + kk
-            wp = cum[sel][:, :K].ravel().take(rr) + (pp - kk) * chips[sel].ravel().take(rr)
-            wv = np.diff(wp, axis=1) * (rate_b * tc)[:, None]
+            # block-averaged model waveform (tag_encoding.chips_to_waveform, "average" mode):
+            # differences of the chip waveform's primitive (piecewise linear: np.interp) at the
+            # block edges, in chips from the frame start
+            sc = (Dk / ell[sel])                                     # block length in chips
+            p0 = -(g.start[sel] - i0[sel]) / ell[sel]                # first block edge, chips
+            edges = np.arange(N + 1, dtype=np.float64)
+            kgrid = np.arange(K + 1, dtype=np.float64)
+            wp = np.empty((len(sel), N + 1))
+            # block sums (not means: 1/Dk is applied to the fitted values) of the input
+            segs = np.zeros((len(sel), N), dtype=np.complex64)
+            for r, j in enumerate(sel):
+                wp[r] = np.interp(edges * sc[r] + p0[r], kgrid, cum[j])
+                w = g.rows[j]
+                if prim.decim == 1:
+                    # differences of the primitive's cumulative sum at the block edges (exact)
+                    a0 = int(prim.rows[w] + min(max(i0[j] - prim.lo[w], 0), prim.ns[w]))
+                    nbr = int(min(nbk[r], (prim.rows[w] + prim.ns[w] - a0) // Dk))
+                    cs = prim.c[a0:a0 + nbr * Dk + 1:Dk]
+                    np.subtract(cs[1:], cs[:-1], out=segs[r, :nbr])
+                else:
+                    nbr = int(nbk[r])
+                    segs[r, :nbr] = np.asarray(xs[w][i0[j]:i0[j] + nbr * Dk], dtype=np.complex64).reshape(nbr, Dk).sum(axis=1)
+            wv = np.diff(wp, axis=1)
+            wv *= (1.0 / sc)[:, None]                                # mean chip level per block
             wv[~valid] = 0.0
+            seg = segs.astype(np.complex128)
             nv = nbk.astype(np.float64)
-            # single-tap LS fit (channel_fit.fit_channel with ell = 1) from five sums
+            # single-tap LS fit (channel_fit.fit_channel with ell = 1) from five sums, on block
+            # sums (h, d and the residual rescaled to block means afterwards)
             sw = wv.sum(axis=1)
             sww = np.einsum("rn,rn->r", wv, wv)
             sx = seg.sum(axis=1)
             sxw = np.einsum("rn,rn->r", seg, wv)
-            sxx = np.einsum("rn,rn->r", seg.real, seg.real) + np.einsum("rn,rn->r", seg.imag, seg.imag)
+            sxx = np.einsum("rn,rn->r", segs.real, segs.real, dtype=np.float64) + \
+                np.einsum("rn,rn->r", segs.imag, segs.imag, dtype=np.float64)
             cm = sw / nv
             sm = sx / nv
             den = sww - sw * cm
@@ -907,21 +911,23 @@ class _FineFit:
             dk = sm - hk * cm
             # residual sum of squares of x - d - h w (expanded; the fit makes it the centred form)
             rss = sxx - nv * np.abs(sm) ** 2 - np.abs(hk) ** 2 * den
-            self.h[sel] = hk
-            self.d[sel] = dk
-            self.rv1[sel] = np.maximum(rss, 0.0) / np.maximum(nv - 2, 1) * Dk
+            self.h[sel] = hk / Dk
+            self.d[sel] = dk / Dk
+            self.rv1[sel] = np.maximum(rss, 0.0) / np.maximum(nv - 2, 1) / Dk
             self.ok[sel] = True
-            self.groups.append((sel, L, seg, wv, valid, nv, sm, cm))
+            self.groups.append((sel, L, Dk, segs, wv, valid, nv, sm, cm))
 
     def fir(self, need: np.ndarray) -> np.ndarray:
         """Short-FIR residual variance per input sample of the frames ``need`` (bool per frame;
         NaN elsewhere); the single-tap one where the FIR system is too small or singular."""
         rv = np.full(len(self.h), np.nan)
-        for sel, L, seg, wv, valid, nv, sm, cm in self.groups:
+        for sel, L, Dk, segs, wv, valid, nv, sm, cm in self.groups:
             pick = need[sel]
             if not pick.any():
                 continue
-            sel, seg, wv, valid, nv, sm, cm = sel[pick], seg[pick], wv[pick], valid[pick], nv[pick], sm[pick], cm[pick]
+            sel, wv, valid, nv, cm = sel[pick], wv[pick], valid[pick], nv[pick], cm[pick]
+            seg = segs[pick].astype(np.complex128) / Dk          # block means
+            sm = sm[pick] / Dk
             N = seg.shape[1]
             cc = np.where(valid, wv - cm[:, None], 0.0)
             xc = np.where(valid, seg - sm[:, None], 0.0)
