@@ -39,7 +39,7 @@ Indices: channel indices count from the receiver's first input sample (index 0);
 """
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -365,6 +365,8 @@ class LineSet:
     fc: float
     start: int
     carrier_hz: float = float("nan")
+    reference: str = "none"
+    reference_snr_db: float = float("nan")
 
 
 @dataclass
@@ -378,7 +380,12 @@ class PacketResult:
     fundamental lines (~ Eb/N0 of the fundamentals); ``header_errors``: wrong header bits;
     ``collided``: an overlapping packet on the same pair or a second signal inside this one;
     ``interference``: the collision metric; ``tag_key``: which configured pair; ``carrier_hz``:
-    carrier offset measured over the packet (Hz; NaN without a carrier reference).
+    carrier offset measured over the packet (Hz; NaN without a carrier reference);
+    ``reference``: the lines' phase reference -- "carrier" (the carrier channel smoothed over
+    ``carrier_smooth_s``), "weak" (the same, from a carrier below ``ref_snr_db`` over that
+    window), "none" (too weak to be a phase reference, or no carrier channel: noncoherent
+    per-bit energies when there is a carrier channel); ``reference_snr_db``: the reference's SNR (dB) over
+    ``carrier_smooth_s``.
     """
 
     tag_key: int
@@ -397,6 +404,8 @@ class PacketResult:
     detection_sigma: float = 0.0
     inverted: bool = False
     carrier_hz: float = float("nan")
+    reference: str = "none"
+    reference_snr_db: float = float("nan")
 
 
 def _interp_points(edges: np.ndarray, n1: int):
@@ -770,6 +779,29 @@ def _packet_stats(y, bits: np.ndarray, nb_bit: float) -> Tuple[float, float, flo
     return amp, snr, float(np.max(num / den))
 
 
+def reference_snr_db(c: np.ndarray, n: int, f_res: float = 0.0) -> float:
+    """SNR (dB) of an ``n``-sample boxcar average of the carrier channel ``c`` (a tone in
+    band-limited noise): ``c`` is derotated by ``f_res`` (cycles/sample, its residual
+    frequency) and cut into consecutive ``n``-sample windows whose sums ``B`` are a
+    constant-modulus carrier plus independent complex Gaussian noise; the moment (M2M4)
+    estimator ``S = sqrt(2 M2^2 - M4)``, ``N = M2 - S`` (``Mk = mean |B|^k``) needs no phase,
+    so a residual frequency error or a phase step (the bank re-centring inside the span)
+    does not read as noise. -inf when no carrier shows, NaN for under 3 windows."""
+    c = np.asarray(c)
+    k = len(c) // n
+    if k < 3:
+        return float("nan")
+    d = c[:k * n] * np.exp(-2j * np.pi * f_res * np.arange(k * n))
+    p = np.abs(d.reshape(k, n).sum(axis=1)) ** 2
+    m2, m4 = float(np.mean(p)), float(np.mean(p * p))
+    s2 = 2 * m2 * m2 - m4
+    if s2 <= 0:
+        return float("-inf")
+    sig = math.sqrt(s2)
+    noise = m2 - sig
+    return 10 * math.log10(sig / noise) if noise > 0 else float("inf")
+
+
 # --------------------------------------------------------------------------- streaming receiver
 class _RowBuffer:
     """Channel history of one tag: rows (one per channel) of complex64 samples with
@@ -858,6 +890,9 @@ class FskReceiver:
     self_sqrt = 2.2             # ... or by this times sqrt(its detection sigma) (see _self_limit)
 
     carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
+    ref_snr_db = 15.0           # carrier-reference SNR (dB over carrier_smooth_s) below which it is "weak"
+    noncoherent_snr_db = 5.0    # ... and below this no reference at all (noncoherent decoding)
+    lag_cfo_snr_db = 30.0       # below this reference SNR the carrier offset comes from a ~0.5 ms lag
     detect_block_bits = 384     # detection runs on batches of at least this many bit periods
 
     def __init__(self, rate: float, tags: Sequence[Tuple[FskConfig, PacketFormat]], try_inverted: bool = False,
@@ -943,17 +978,40 @@ class FskReceiver:
     def sample_of(self, chan_index: float) -> int:
         return int(round(chan_index * self.D))
 
-    def _carrier_ref(self, t: _TagState, a: int, b: int) -> Tuple[np.ndarray, float]:
-        """Unit carrier phasor for channel indices [a, b) and the carrier offset (Hz) there."""
+    def _carrier_ref(self, t: _TagState, a: int, b: int) -> Tuple[np.ndarray, float, str, float]:
+        """Unit carrier phasor for channel indices [a, b), the carrier offset (Hz) there, the
+        reference kind and its SNR (dB, over ``carrier_smooth_s``; :func:`reference_snr_db`).
+
+        The reference is the carrier channel smoothed by a centred boxcar of
+        ``carrier_smooth_s``. Its noise is white from one window to the next, so the
+        decoder's coherent sums over a packet average much of it out (a smoother reference
+        with a slightly wrong frequency decodes worse: its error is systematic over the
+        packet). Below ``lag_cfo_snr_db`` the carrier offset is measured at a ~0.5 ms lag
+        (the channel noise's correlation over a few samples biases a lag-1 estimate toward
+        0). Kinds: "carrier" (SNR >= ``ref_snr_db``); "weak" (below, same reference); "none"
+        (SNR < ``noncoherent_snr_db``: no phase reference, the decoder falls back to
+        noncoherent per-bit energies, which decode more packets there; measured with
+        benchmarks/fsk_ber.py --carrier)."""
         w = max(1, int(round(self.carrier_smooth_s * self.fc / 2)))
         lo, hi = max(a - w, t.buf0), min(b + w, t.buf0 + len(t.buf[CARRIER]))
         c = t.buf[CARRIER][lo - t.buf0:hi - t.buf0].astype(np.complex128)
+        res = float(np.angle(np.vdot(c[:-1], c[1:]))) * self.fc / (2 * np.pi) if len(c) > 1 else 0.0
+        snr = reference_snr_db(c, 2 * w + 1, res / self.fc)
+        kind = "carrier"
+        if not snr >= self.lag_cfo_snr_db:
+            lag = max(1, min(len(c) // 4, int(round(5e-4 * self.fc))))
+            res = float(np.angle(np.vdot(c[:-lag], c[lag:]))) * self.fc / (2 * np.pi * lag)
+            snr = reference_snr_db(c, 2 * w + 1, res / self.fc)
+            if not snr >= self.ref_snr_db:
+                kind = "weak" if snr >= self.noncoherent_snr_db else "none"
+        chz = self._mean_bin_hz(lo, hi) + res
+        if kind == "none":
+            return np.ones(b - a, dtype=np.complex64), chz, kind, float(snr)
         cs = np.concatenate([[0], np.cumsum(c)])
         i = np.arange(a, b) - lo
-        s = cs[np.clip(i + w + 1, 0, len(c))] - cs[np.clip(i - w, 0, len(c))]
+        s = cs[np.minimum(i + w + 1, len(c))] - cs[np.maximum(i - w, 0)]
         u = s / np.maximum(np.abs(s), 1e-30)
-        res = float(np.angle(np.sum(c[1:] * np.conj(c[:-1])))) * self.fc / (2 * np.pi) if len(c) > 1 else 0.0
-        return u.astype(np.complex64), self._mean_bin_hz(lo, hi) + res
+        return u.astype(np.complex64), chz, kind, float(snr)
 
     def _mean_bin_hz(self, lo: int, hi: int) -> float:
         """Mean (over channel indices [lo, hi)) of the carrier channel's centre, Hz: the bank
@@ -980,10 +1038,12 @@ class FskReceiver:
         counts bins from the carrier's bin)."""
         data, centres = {}, {}
         N = self.chan.N
-        cref, bc, chz = None, 0, float("nan")
+        cref, bc, chz, kind, rsnr = None, 0, float("nan"), "none", float("nan")
         if self.carrier_chan is not None:
-            cref, chz = self._carrier_ref(t, a, b)
+            cref, chz, kind, rsnr = self._carrier_ref(t, a, b)
             bc = int(self.chan.bins[self.carrier_chan])
+            if kind == "none":
+                cref = None
         for l in t.lines:
             ci = t.chan_idx[l]
             seg = t.buf[l][a - t.buf0:b - t.buf0]
@@ -995,7 +1055,7 @@ class FskReceiver:
                 d = d * np.conj(cref[:len(d)])
             data[l] = d.astype(np.complex64, copy=False)
             centres[l] = ((bl + N // 2) % N - N // 2) * self.rate / N
-        return LineSet(data, centres, self.fc, a, chz)
+        return LineSet(data, centres, self.fc, a, chz, kind, rsnr)
 
     def _decode_at(self, t: _TagState, c0: int, P: int, margin: int, end: int,
                    header_only: bool = False, invert_first: bool = False, eps0: float = 0.0) -> Optional[PacketResult]:
@@ -1010,13 +1070,17 @@ class FskReceiver:
         self.decodes += 1
         span = self._hyp_step(t)
         abort = self.max_header_errors + self.header_abort_slack
-        res = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=invert_first, eps0=eps0,
+        cfg = t.cfg
+        if self.carrier_chan is not None and ls.reference == "none" and cfg.detector != "noncoherent":
+            cfg = replace(cfg, detector="noncoherent")    # no phase reference: per-bit energies
+        res = decode_packet(ls, cfg, fmt, c0 - a, t.key, self.sample_of, invert=invert_first, eps0=eps0,
                             eps_span=span, abort_header_errors=abort)
         if self.try_inverted and not res.crc_ok:
-            res2 = decode_packet(ls, t.cfg, fmt, c0 - a, t.key, self.sample_of, invert=not invert_first,
+            res2 = decode_packet(ls, cfg, fmt, c0 - a, t.key, self.sample_of, invert=not invert_first,
                                  eps0=eps0, eps_span=span, abort_header_errors=abort)
             if res2.crc_ok or res2.header_errors < res.header_errors:
                 res = res2
+        res.reference, res.reference_snr_db = ls.reference, ls.reference_snr_db
         return res
 
     @staticmethod
