@@ -200,5 +200,7 @@ def test_reply_block_batched_and_per_window_give_the_same_reads():
     assert sum(1 for r in va if r.epc) == sum(1 for w in truth["replies"] if w["kind"] == "epc") == 2
     true_samples = [w["sample"] for w in truth["replies"]]
     assert all(min(abs(r.sample - s) for s in true_samples) <= 3 for r in a)
-    assert {(r.sample, r.status) for r in a} <= {(r.sample, r.status) for r in b}
+    # every batched read is a per-window read (collided frames may start a sample apart: the
+    # fast path keeps its own hypothesis, decode_reply the best of its candidates)
+    assert all(any(q.status == r.status and abs(q.sample - r.sample) <= 2 for q in b) for r in a)
     assert any(r.status == "collided" for r in a)

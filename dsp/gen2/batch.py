@@ -76,6 +76,8 @@ REFINE_FRACTION = 0.4
 PRIM_GUARD_CHIPS = 4.0
 #: distinct coarse peaks per window refined to their exact peak (the strongest exact one is kept)
 COARSE_PEAKS = 3
+#: bits decoded before the first timing refit (``decode_reply``'s shortest first segment)
+FIRST_SEGMENT_BITS = 8
 #: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
 #: after the first whole-frame decode
 FINAL_ROUNDS = 3
@@ -448,6 +450,7 @@ class _Frames:
         self.d = np.zeros(W, dtype=np.complex128)
         self._z = None           # chip integrals at the timing self._zkey (see chip_z)
         self._zkey = None
+        self._chips = None       # chips_all() of the current levels
 
     def subset(self, keep: np.ndarray) -> "_Frames":
         f = object.__new__(_Frames)
@@ -457,6 +460,8 @@ class _Frames:
         if self._z is not None:
             f._z = self._z[keep]
             f._zkey = (self._zkey[0][keep], self._zkey[1][keep])
+        if self._chips is not None:
+            f._chips = self._chips[keep]
         return f
 
     def put_timing(self, idx: np.ndarray, f: "_Frames") -> None:
@@ -483,13 +488,17 @@ class _Frames:
         self.put_timing(idx, f)
         self.levels[idx] = f.levels
         self.bits[idx] = f.bits
+        self._chips = None
 
     def ell(self) -> np.ndarray:
         return self.rate / (2.0 * self.blf)
 
     def chips_all(self) -> np.ndarray:
-        data = (self.levels[:, :, None].astype(np.float64) * self.q[None, None, :]).reshape(len(self.rows), -1)
-        return np.concatenate((np.broadcast_to(self.tmpl_chips, (len(self.rows), self.kt)), data), axis=1)
+        """(W, K) chips of the template and the decided levels (kept until the levels change)."""
+        if self._chips is None:
+            data = (self.levels[:, :, None].astype(np.float64) * self.q[None, None, :]).reshape(len(self.rows), -1)
+            self._chips = np.concatenate((np.broadcast_to(self.tmpl_chips, (len(self.rows), self.kt)), data), axis=1)
+        return self._chips
 
     def needed_end(self, n_bits: int) -> np.ndarray:
         return self.start + self.ell() * (self.kt + 2 * self.m * n_bits) + 2.0 * self.prim.decim
@@ -576,6 +585,7 @@ class _Frames:
     def decode(self, n_bits: int, final: bool) -> None:
         a, b = self.half_stats(n_bits)
         self.bits, self.levels = viterbi_decode_batch(a, b, self.enc, last_bit_one=final)
+        self._chips = None
 
     def grow(self, n_bits: int, final: bool, seg: int) -> None:
         """Decode ``n_bits`` on doubling segments from ``seg``, timing + channel refit between."""
@@ -685,6 +695,11 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     lo = np.where(hi > 0, lo, 0)
     prim = BatchPrimitive(xs, decim, lo, hi)
     fr = _Frames(prim, det, link, rate, start[det], blf[det], s2c[det])
+    fr.refit_channel()
+    # a short first segment, then a timing refit: the template alone pins the BLF only to a
+    # few % (its statistic is flat along a BLF ridge), too loose for 16 bits at once
+    fr.decode(FIRST_SEGMENT_BITS, final=False)
+    fr.refine_timing()
     fr.refit_channel()
     if kind == "epc":
         ok = prim.limit[fr.rows] >= fr.needed_end(16)
