@@ -12,7 +12,11 @@ counts 32 errors, i.e. coin flips), noncoherent BFSK theory 0.5 exp(-Eb/2N0), an
 genie-aided per-bit detector (true timing, clock and CFO; energies of the two fundamental
 sidebands added) computed here on the same captures; then the false packets seen.
 
-    python benchmarks/fsk_ber.py [--quick] [--packets N]
+``--harmonics 1,3`` decodes with the third harmonics as well (where they fit in the band);
+``--carrier A`` sets the carrier amplitude (default 0.3 = 30x the tags'; ~0.003-0.005 makes
+the carrier reference weak: the receiver then decodes noncoherently below 5 dB reference SNR).
+
+    python benchmarks/fsk_ber.py [--quick] [--packets N] [--harmonics 1,3] [--carrier 0.3]
 """
 
 import argparse
@@ -53,14 +57,19 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--packets", type=int, default=None, help="packets per Eb/N0 point (multiple of 4)")
     ap.add_argument("--rate", type=float, default=1e6)
+    ap.add_argument("--harmonics", default="1",
+                    help="odd harmonic orders the receiver decodes with, e.g. 1,3 (default 1: fundamentals)")
+    ap.add_argument("--carrier", type=float, default=0.3,
+                    help="carrier amplitude (the tags' is 0.01): below ~0.01 the carrier reference is weak")
     a = ap.parse_args()
+    harm = tuple(sorted({1} | {int(h) for h in a.harmonics.split(",") if h.strip()}))
     ebn0s = [10, 12, 14] if a.quick else [8, 10, 11, 12, 13, 14]
     npk = a.packets or (40 if a.quick else 200)
     rng = np.random.default_rng(1)
     fmt = fsk_v1_format()
     false = decoded = 0
     print(f"fsk-v1 at {a.rate:g} S/s, CFO uniform +-200 kHz, drift 30 Hz/s, clock error uniform +-2 %, "
-          f"{npk} packets/point")
+          f"{npk} packets/point, harmonics {harm}, carrier/tag amplitude {a.carrier / 0.01:g}")
     print(f"{'Eb/N0':>6} {'pkts ok':>8} {'detected':>8} {'BER det':>10} {'BER e2e':>10} {'theory':>10} "
           f"{'genie pkts':>10} {'genie BER':>10} {'bits':>7} {'x RT':>6}")
     for eb in ebn0s:
@@ -74,11 +83,11 @@ def main():
                     for j in range(4)]
             sched = [(j, 0.1 + 0.25 * j) for j in range(4)]
             scene = FskScene(rate=a.rate, duration_s=1.15, tags=tags, cfo_hz=cfo, drift_hz_per_s=30.0,
-                             ebn0_db=float(eb), schedule=sched)
+                             ebn0_db=float(eb), schedule=sched, carrier=a.carrier)
             x, truth = synthesize(scene, rng)
             t0 = time.process_time()
             est = acquire_carrier(x[:65536], a.rate)
-            rx = FskReceiver(a.rate, [(FskConfig(), fmt)], carrier_hz=est.freq_hz if est.ok else 0.0)
+            rx = FskReceiver(a.rate, [(FskConfig(harmonics=harm), fmt)], carrier_hz=est.freq_hz if est.ok else 0.0)
             res = []
             for i in range(0, len(x), 65536):
                 res += rx.process(x[i:i + 65536])

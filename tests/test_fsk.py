@@ -334,3 +334,83 @@ def test_detection_at_low_ebn0_finds_every_packet():
             total += 1
             found += any(abs(r.sample - p["sample"]) < 100 for r in res)
     assert total == 8 and found == 8
+
+
+def test_reference_snr_estimate_ignores_phase_steps_and_residual_frequency():
+    from dsp.fsk import reference_snr_db
+
+    rng = np.random.default_rng(4)
+    n, w = 3300, 33
+    m = np.arange(n)
+    for snr_db in (20.0, 8.0, 3.0):
+        # per-window SNR snr_db: carrier 1, noise variance per sample w / 10^(snr/10)
+        sig = np.exp(2j * np.pi * 40.0 / 31250 * m + 0.7j)
+        sig[n // 2:] *= np.exp(2.1j)                  # a phase step (the bank re-centring)
+        c = sig + ch.awgn(n, np.sqrt(w / 10 ** (snr_db / 10)), rng)
+        est = reference_snr_db(c, w, 40.0 / 31250)
+        assert abs(est - snr_db) < 1.5, (snr_db, est)
+    assert reference_snr_db(ch.awgn(n, 1.0, rng), w) < 0      # noise only
+
+
+def _weak_carrier_run(carrier, seed, force_reference=False):
+    from dsp.carrier import acquire_carrier
+
+    rng = np.random.default_rng(seed)
+    fmt = fsk_v1_format()
+    ok, kinds = 0, []
+    for _ in range(2):
+        tags = [FskTagSim(10 + j, amplitude=0.01, phase=float(rng.uniform(0, 6.28)),
+                          clock_error=float(rng.uniform(-0.02, 0.02)), sensor=int(rng.integers(0, 4096)))
+                for j in range(4)]
+        sc = FskScene(rate=1e6, duration_s=1.15, tags=tags, cfo_hz=float(rng.uniform(-200e3, 200e3)),
+                      drift_hz_per_s=30.0, ebn0_db=14.0, schedule=[(j, 0.1 + 0.25 * j) for j in range(4)],
+                      carrier=carrier)
+        x, truth = synthesize(sc, rng)
+        est = acquire_carrier(x[:65536], 1e6)
+        assert est.ok and abs(est.freq_hz - sc.cfo_hz) < 50
+        rx = FskReceiver(1e6, [(FskConfig(), fmt)], carrier_hz=est.freq_hz)
+        if force_reference:
+            rx.noncoherent_snr_db = -np.inf          # the old behaviour: always the carrier phasor
+        res = _chunked(rx, x, rng)
+        kinds += [r.reference for r in res]
+        for p in truth["packets"]:
+            vals = {"tag_id": p["tag_id"], "seq": p["seq"], "sensor": p["sensor"], "vref": p["vref"]}
+            ok += any(r.crc_ok and not r.collided and r.values == vals for r in res)
+        assert not [r for r in res if r.crc_ok and not r.collided and r.values not in
+                    [{"tag_id": p["tag_id"], "seq": p["seq"], "sensor": p["sensor"], "vref": p["vref"]}
+                     for p in truth["packets"]]]
+    return ok, kinds
+
+
+def test_weak_carrier_reference_falls_back_to_noncoherent_decoding():
+    # carrier 0.3x the tag's amplitude at Eb/N0 14 dB: acquired, but ~3-4 dB over 1 ms as a
+    # phase reference; the coherent decode through it loses most packets, the fallback not
+    ok, kinds = _weak_carrier_run(0.003, 8)
+    ok_ref, _ = _weak_carrier_run(0.003, 8, force_reference=True)
+    assert kinds.count("none") >= 6
+    assert ok >= 5 and ok >= ok_ref + 2, (ok, ok_ref)
+    # a strong carrier stays the phase reference
+    ok, kinds = _weak_carrier_run(0.3, 6)
+    assert ok == 8 and set(kinds) == {"carrier"}
+
+
+def test_cli_warns_once_on_a_weak_carrier_reference(tmp_path):
+    from drivers.sigmf import write_sigmf
+    from sdr_reader.cli import main
+
+    rng = np.random.default_rng(2)
+    tags = [FskTagSim(7 + j, amplitude=0.01, clock_error=0.01 * j, sensor=100 * j) for j in range(2)]
+    sc = FskScene(rate=1e6, duration_s=0.75, tags=tags, cfo_hz=37e3, ebn0_db=16.0, carrier=0.003,
+                  schedule=[(0, 0.12), (1, 0.5)])
+    x, truth = synthesize(sc, rng)
+    write_sigmf(tmp_path / "w", x, 1e6)
+    out = tmp_path / "w.jsonl"
+    assert main(["process", str(tmp_path / "w.sigmf-meta"), "--protocol", "fsk", "--out", str(out), "--quiet"]) == 0
+    recs = [json.loads(l) for l in out.read_text().splitlines()]
+    codes = [r["code"] for r in recs if r["type"] == "warning"]
+    assert len(codes) == len(set(codes)) and set(codes) <= {"weak_carrier_reference", "no_carrier_reference"}
+    assert codes
+    good = [r for r in recs if r["type"] == "sensor" and r["crc_ok"] and not r["collided"]]
+    assert good and all(dict(r["fields"])["sensor"] == 100 * (int(r["tag_id"]) - 7) for r in good)
+    first = min(r["sample"] for r in recs if r["type"] == "warning")
+    assert first <= min(r["sample"] for r in good)       # the warning comes before the packet

@@ -22,7 +22,11 @@ Records:
   fundamental lines. A packet whose CRC fails, or that collided with another on the same
   pair (``collided`` True), carries no fields, tag_id or value -- never a wrong value.
 * :class:`~sdr_reader.records.WarningRecord` ``no_carrier`` / ``carrier_out_of_range`` when
-  acquisition fails (then no sensor records until a discontinuity re-acquires).
+  acquisition fails (then no sensor records until a discontinuity re-acquires);
+  ``weak_carrier_reference`` / ``no_carrier_reference`` (once each, before the first packet
+  concerned) when the carrier is acquired but weak as a phase reference (below 15 dB over
+  1 ms: kept, the cfo measured at a 0.5 ms lag) or too weak for one (below 5 dB: the packet
+  is decoded noncoherently); see ``dsp.fsk.FskReceiver._carrier_ref``.
 
 A discontinuity (``lost_before``) flushes the pending packets, then resets everything.
 """
@@ -43,6 +47,12 @@ from .fsk_profile import FskProfile, check_rate, fsk_v1
 from .records import SensorRead
 
 GEOMETRIES = ("auto", "monostatic", "bistatic")
+
+# PacketResult.reference kinds that deserve a warning record: (code, what it means)
+REFERENCE_WARNINGS = {
+    "weak": ("weak_carrier_reference", "weak phase reference, packets may be lost"),
+    "none": ("no_carrier_reference", "too weak for a phase reference: packets decoded noncoherently"),
+}
 
 
 class FskSensorBlock(Block):
@@ -87,6 +97,7 @@ class FskSensorBlock(Block):
         self._i0 = None          # absolute index of the first sample since the last reset
         self._anchor = None
         self._warned = False
+        self._ref_warned = set()   # carrier-reference kinds already reported
 
     def _receiver(self, carrier_hz: float) -> FskReceiver:
         self.cfo_hz = float(carrier_hz)
@@ -159,6 +170,14 @@ class FskSensorBlock(Block):
         self.packets += 1
         idx = int(self._i0 + r.sample)
         a = self._anchor
+        kind = getattr(r, "reference", "")
+        if self.geometry != "monostatic" and kind in REFERENCE_WARNINGS and kind not in self._ref_warned:
+            self._ref_warned.add(kind)
+            code, what = REFERENCE_WARNINGS[kind]
+            self.emit("out", WarningRecord(
+                sample=idx, time_s=a.seconds(idx), utc=a.utc_at(idx), code=code,
+                message=f"carrier reference {r.reference_snr_db:.1f} dB over 1 ms at the carrier {r.carrier_hz:.0f} Hz: "
+                        f"{what} (CRC-checked values are still reported; reported once)"))
         prof = self.profile
         f0 = self.pairs[r.tag_key][0]
         good = bool(r.crc_ok) and not r.collided
