@@ -8,8 +8,10 @@ import argparse
 import numpy as np
 import pytest
 
+from dsp.crc import crc16_gen2, crc16_gen2_ok, int_to_bits
 from dsp.gen2 import batch
-from dsp.gen2.reply import LinkParams, _sample_level_fit, decode_reply, noise_stats, t1_search_range_s
+from dsp.gen2.reply import (LinkParams, Primitive, _epc_frame_bits, _hex, _sample_level_fit, decode_reply, noise_stats,
+                            t1_search_range_s)
 from dsp.gen2.viterbi import _acs_fm0, viterbi_decode, viterbi_decode_batch
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, reply_window, simulate_inventory
 from flowgraphs import gen2_reader
@@ -52,6 +54,63 @@ def test_batch_noise_stats_are_identical():
             assert np.isnan(st.var)
         else:
             assert (st.var, st.block_var, st.block_len, st.n) == (ref.var, ref.block_var, ref.block_len, ref.n)
+
+
+def test_crc16_rows_is_the_bit_serial_check():
+    rng = np.random.default_rng(3)
+    for n in (16, 17, 32, 128, 144):
+        rows = rng.integers(0, 2, size=(40, n)).astype(np.uint8)
+        # half the rows carry a valid CRC over their first n - 16 bits
+        for r in rows[:20]:
+            if n > 16:
+                r[-16:] = int_to_bits(crc16_gen2(r[:-16]), 16)
+        got = batch.crc16_ok_rows(rows)
+        assert got.tolist() == [crc16_gen2_ok(r) for r in rows]
+        assert got[:20].all() or n == 16
+    assert not batch.crc16_ok_rows(np.zeros((3, 8), dtype=np.uint8)).any()
+
+
+def test_epc_frame_bits_rows_and_hex_are_the_scalar_ones():
+    rng = np.random.default_rng(4)
+    bits = rng.integers(0, 2, size=(200, 40)).astype(np.uint8)
+    n, nx = batch.epc_frame_bits_rows(bits, 31)
+    for b, ni, xi in zip(bits, n, nx):
+        assert (int(ni), int(xi)) == _epc_frame_bits(b, 31)
+    for k in (8, 16, 96):
+        for b in rng.integers(0, 2, size=(20, k)).astype(np.uint8):
+            assert batch._hex_fast(b) == _hex(b)
+
+
+def test_batch_primitive_span_matches_the_per_window_primitive():
+    """Chip integrals inside each row's covered span are those of reply.Primitive (float32
+    rounding); decimated rows too."""
+    rng = np.random.default_rng(5)
+    xs = [(rng.normal(size=n) + 1j * rng.normal(size=n)).astype(np.complex64) for n in (900, 1500, 1203)]
+    for d in (1, 3):
+        lo = np.array([0, 300, 451])
+        hi = np.array([900, 1400, 1203])
+        p = batch.BatchPrimitive(xs, d, lo, hi)
+        assert p.limit.tolist() == [(len(x) // d) * d for x in xs]
+        start = np.array([10.3, 333.7, 500.2])
+        ell = np.array([24.7, 25.1, 26.6])
+        z = p.chip_integrals(start, ell, 0, 20)
+        for w, x in enumerate(xs):
+            ref = Primitive(x, d).chip_integrals(start[w], ell[w], 0, 20)
+            assert np.allclose(z[w], ref, rtol=0, atol=1e-4 * np.abs(ref).max())
+
+
+def test_search_threshold_is_decode_replys_also_for_short_windows():
+    """Same candidate count (hence threshold) and same 'truncated' outcome when no template fits."""
+    link, xs, refs, _ = _windows("FM0", "rn16", 12.0, 6, seed=11)
+    t_lo, t_hi = t1_search_range_s(link)
+    cut = [xs[0], xs[1][:int(t_hi * RATE) + 150], xs[2][:int(t_lo * RATE) + 100], xs[3][:int(t_lo * RATE) + 5]]
+    ref = [decode_reply(x, RATE, link, kind="rn16", search_s=(t_lo, t_hi), noise_ref=nr) for x, nr in zip(cut, refs)]
+    fast = batch.decode_replies(cut, RATE, link, "rn16", refs[:4], search_s=(t_lo, t_hi))
+    for f, r in zip(fast, ref):
+        assert f.status == r.status
+        if np.isfinite(r.detect_threshold):
+            assert f.detect_threshold == pytest.approx(r.detect_threshold, rel=1e-12)
+    assert ref[3].status == "truncated"
 
 
 def _windows(enc, kind, ebn0, n, seed, trext=False, noise_every=5):
