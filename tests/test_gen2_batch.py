@@ -10,8 +10,8 @@ import pytest
 
 from dsp.crc import crc16_gen2, crc16_gen2_ok, int_to_bits
 from dsp.gen2 import batch
-from dsp.gen2.reply import (LinkParams, Primitive, _epc_frame_bits, _hex, _sample_level_fit, decode_reply, noise_stats,
-                            t1_search_range_s)
+from dsp.gen2.reply import (LinkParams, NoiseStats, Primitive, _epc_frame_bits, _hex, _noise_estimates,
+                            _sample_level_fit, decode_reply, noise_stats, t1_search_range_s)
 from dsp.gen2.viterbi import _acs_fm0, viterbi_decode, viterbi_decode_batch
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, reply_window, simulate_inventory
 from flowgraphs import gen2_reader
@@ -79,6 +79,18 @@ def test_epc_frame_bits_rows_and_hex_are_the_scalar_ones():
     for k in (8, 16, 96):
         for b in rng.integers(0, 2, size=(20, k)).astype(np.uint8):
             assert batch._hex_fast(b) == _hex(b)
+
+
+def test_noise_estimates_rows_are_the_scalar_ones():
+    rng = np.random.default_rng(6)
+    refs = [NoiseStats(float(rng.uniform(0.5, 2)), float(rng.uniform(10, 60)), 25.0, int(rng.choice([5, 300, 3000])))
+            for _ in range(100)]
+    refs += [NoiseStats(float("nan"), float("nan"), 25.0, 0), NoiseStats(1.0, float("nan"), 25.0, 4000),
+             NoiseStats(0.0, 3.0, 25.0, 4000)]
+    s2, s2c = batch.noise_estimates_rows(refs, np.full(len(refs), 25.0))
+    for r, a, b in zip(refs, s2, s2c):
+        want = _noise_estimates(r, 25.0)
+        assert np.array_equal([a, b], want, equal_nan=True)
 
 
 def test_batch_primitive_span_matches_the_per_window_primitive():

@@ -53,12 +53,10 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from ..crc import crc16_gen2_ok
 from . import tag_encoding as te
 from .channel_fit import LN2
 from .reply import (SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _collided, _edge_weights,
-                    _epc_frame_bits, _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, _noise_estimates,
-                    decode_reply, noise_stats, t1_search_range_s)
+                    _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 
 #: gathered points per coarse-search pass (several windows at once; temporaries stay in cache)
@@ -69,9 +67,10 @@ COARSE_STEPS_PER_CHIP = 3.0
 #: statistic falls by about 15 % at 4 % BLF error: the coarse pass only has to find the ridge)
 COARSE_BLF_STEPS = 4
 #: windows whose coarse peak reaches this fraction of the threshold are refined to the exact
-#: peak (the coarse statistic is at least about half the exact one: centre up to D/2 off,
-#: BLF up to half a coarse step off, taps at the nearest sample)
-REFINE_FRACTION = 0.4
+#: peak, per encoding: the coarse statistic loses to the centre (up to D/2 off), the BLF (up to
+#: half a coarse step off) and the nearest-sample taps; measured coarse/exact >= 0.58 for FM0
+#: and >= 0.47 for Miller (whose subcarrier makes every chip boundary an edge) from 4 to 15 dB
+REFINE_FRACTION = {"FM0": 0.5, "M2": 0.4, "M4": 0.4, "M8": 0.4}
 #: chips of margin the decoding primitive covers before a detected reply (and after an RN16)
 PRIM_GUARD_CHIPS = 4.0
 #: distinct coarse peaks per window refined to their exact peak (the strongest exact one is kept)
@@ -287,7 +286,7 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
         return threshold, best, start, blf, status
     top, st, bl = _locate([xs[j] for j in rows], rate, blf_nom[rows], u_lo[rows],
                           np.minimum(u_hi[rows], limit[rows] - kt * ell_min[rows]),
-                          s2c[rows], idx, w, kt, ec, rels, step_f, threshold[rows])
+                          s2c[rows], idx, w, kt, ec, rels, step_f, threshold[rows], link.encoding)
     best[rows] = np.where(np.isfinite(top[:, 1]), top[:, 1], top[:, 0])
     start[rows] = st
     blf[rows] = bl
@@ -296,7 +295,7 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
     return threshold, best, start, blf, status
 
 
-def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, threshold):
+def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, threshold, enc):
     """Coarse-to-fine peak of the template statistic per window (see :func:`batch_search`).
 
     Returns (top (W, 2): coarse peak and exact peak (NaN where not refined), start, blf).
@@ -361,7 +360,7 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     blf = np.full(W, np.nan)
     # every coarse peak of a refined window that is at least half its strongest is refined
     # (a candidate row per peak; the window keeps its best exact peak)
-    cand = (ctop >= REFINE_FRACTION * threshold[:, None]) & (ctop >= 0.5 * ctop[:, :1])
+    cand = (ctop >= REFINE_FRACTION[enc] * threshold[:, None]) & (ctop >= 0.5 * ctop[:, :1])
     ref, qk = np.nonzero(cand)
     if ref.size == 0:
         return top, start, blf
@@ -640,9 +639,7 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind: str,
         search_s = [tuple(search_s)] * W
     out: List[Optional[ReplyDecode]] = [None] * W
     ell0 = np.array([rate / (2.0 * lk.blf_hz) for lk in links])
-    est = [_noise_estimates(ns, e) for ns, e in zip(noise_refs, ell0)]
-    s2 = np.array([e[0] for e in est], dtype=np.float64)
-    s2c = np.array([e[1] for e in est], dtype=np.float64)
+    s2, s2c = noise_estimates_rows(noise_refs, ell0)
     usable = np.isfinite(s2c) & (s2c > 0)
     groups = {}
     for j in range(W):
@@ -672,10 +669,10 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     res: List[Optional[ReplyDecode]] = [None] * W
     threshold, best, start, blf, status = batch_search(window_limits(xs, decim), xs, rate, link, blf_nom,
                                                        u_lo, u_hi, s2c, pfa, blf_range)
+    proto = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext).__dict__
     for j in np.nonzero(status == 0)[0]:
-        res[j] = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
-                             detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
-                             noise_var=float(s2[j]))
+        res[j] = _reply_decode(proto, detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
+                               noise_var=float(s2[j]))
     det = np.nonzero(status == 1)[0]
     if det.size == 0:
         return res
@@ -707,7 +704,7 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
         if len(fr.rows) == 0:
             return res
         fr.decode(16, final=False)
-        n_tot = np.array([_epc_frame_bits(b, max_epc_words)[0] for b in fr.bits])
+        n_tot = epc_frame_bits_rows(fr.bits, max_epc_words)[0]
         no_xpc = fr.bits[:, 6] == 0
         groups = [(int(n), fr.subset(no_xpc & (n_tot == n))) for n in np.unique(n_tot[no_xpc])]
     else:
@@ -729,6 +726,32 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             continue
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words)
     return res
+
+
+def noise_estimates_rows(noise_refs: Sequence[NoiseStats], ell0: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``reply._noise_estimates`` of every window at once: (per-sample noise variance,
+    chip-integral variance per sample of chip length) arrays, NaN where unusable."""
+    n = np.array([ns.n for ns in noise_refs], dtype=np.float64)
+    var = np.array([ns.var for ns in noise_refs], dtype=np.float64)
+    bv = np.array([ns.block_var for ns in noise_refs], dtype=np.float64)
+    bl = np.array([ns.block_len for ns in noise_refs], dtype=np.float64)
+    ok = (n >= 16) & np.isfinite(var)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = bv / (bl * var)
+        use_k = np.isfinite(bv) & (var > 0) & (n >= 100 * np.asarray(ell0, dtype=np.float64)) & \
+            (np.abs(10.0 * np.log10(np.maximum(np.where(np.isfinite(k), k, 1.0), 1e-12))) > 1.5)
+    kappa = np.where(use_k, k, 1.0)
+    s2 = np.where(ok, var, np.nan)
+    return s2, np.where(ok, kappa * var, np.nan)
+
+
+def _reply_decode(proto: dict, **fields) -> ReplyDecode:
+    """A ``ReplyDecode`` from a prototype's field dict plus ``fields`` (without re-running the
+    dataclass constructor per window)."""
+    r = object.__new__(ReplyDecode)
+    r.__dict__.update(proto)
+    r.__dict__.update(fields)
+    return r
 
 
 def _moved(g: "_Frames", start0: np.ndarray, blf0: np.ndarray, n_chips) -> np.ndarray:
@@ -1023,16 +1046,18 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
         col2, ratio2 = collided(np.where(col & keep, rvf, np.nan))
         ratio = np.where(col, ratio2, ratio)
         col = col2
+    proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
+                        eye_threshold=eye_thr).__dict__
     for j in np.nonzero(keep)[0]:
         w = g.rows[j]
         start = float(g.start[j])
         b = bits[j].copy()
-        r = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
-                        detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
-                        start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
-                        end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(ff.h[j]),
-                        d=complex(ff.d[j]), noise_var=float(s2[w]), eye=float(eye[j]), eye_threshold=eye_thr,
-                        residual_ratio=float(ratio[j]), collided=bool(col[j]), bits=b, n_samples=float(n_samples[j]))
+        r = _reply_decode(proto, detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
+                          start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
+                          end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(ff.h[j]),
+                          d=complex(ff.d[j]), noise_var=float(s2[w]), eye=float(eye[j]),
+                          residual_ratio=float(ratio[j]), collided=bool(col[j]), bits=b,
+                          n_samples=float(n_samples[j]))
         # a collided frame carries no payload (decode_reply's rule)
         if kind == "rn16":
             r.rn16 = None if col[j] else _hex_fast(b)
