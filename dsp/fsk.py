@@ -684,7 +684,8 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
 
     Steps: clock error from the header (:func:`estimate_clock_offset`), timing from the
     header's coherent metric, first decisions; then clock error and timing again over the
-    whole packet with the decided bits, final decisions, CRC. ``sample_of(chan_index_float)
+    whole packet with the decided bits, final decisions, CRC. Clock, timing and the first
+    decisions use the fundamental lines; the final decisions every configured line. ``sample_of(chan_index_float)
     -> int`` maps an absolute channel index to the input-rate index (default: identity).
     ``invert`` swaps the meaning of F0/F1. ``abort_header_errors``: stop after the header
     stage when the first (per-bit energy) decisions of the header have more wrong bits than
@@ -695,7 +696,11 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
     nh = len(header)
     nbits = fmt.n_bits
     lines = _available_lines(cfg, ls.centres)
-    dm = _Demod(ls, cfg, lines)
+    fund = [l for l in lines if abs(l[1]) == 1]
+    # the fundamentals (81 % of the square wave's power) estimate clock and timing; every
+    # line (harmonics too, when configured) enters the final decisions only
+    dm_all = _Demod(ls, cfg, lines)
+    dm = dm_all if len(fund) == len(lines) else _Demod(ls, cfg, fund)
     hdr = header if not invert else 1 - header
     tol = cfg.clock_tolerance
     span = tol if eps_span is None else min(eps_span, tol)
@@ -731,8 +736,8 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
         tau, _ = estimate_timing(dm, eps, tau, bits, 0.1 * nb, nb / 64)
     if coherent:
         tau, _ = estimate_timing(dm, eps, tau, bits, 1.2 * fine, fine / 10, tones_coherent=True)
-    if nbits > nh:
-        y = {l: v[0] for l, v in dm.sums(eps, [tau], nbits).items()}
+    if nbits > nh or dm_all is not dm:
+        y = {l: v[0] for l, v in dm_all.sums(eps, [tau], nbits).items()}
         bits, M = demodulate_bits(y, cfg, nbits, hdr, coherent)
     hard = bits if not invert else 1 - bits
     raw = (M[1] > M[0]).astype(np.uint8)
