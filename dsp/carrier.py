@@ -31,6 +31,8 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from .nco import FrequencyShift
+
 STATUS_OK = "ok"
 STATUS_NO_CARRIER = "no_carrier"
 STATUS_OUT_OF_RANGE = "out_of_range"
@@ -173,21 +175,30 @@ class Nco:
     """Phase-continuous mixer: ``y = x * exp(-j phi)`` with ``phi`` advancing by 2 pi f / rate.
 
     ``mix(x, freq_hz)`` shifts a line at ``+freq_hz`` to DC; the frequency may change between
-    calls and the phase stays continuous. ``phase`` is the NCO phase (rad) at the next sample.
+    calls and the phase stays continuous. ``phase`` is the NCO phase (rad, in [0, 2 pi)) at
+    the next sample. One implementation with :class:`dsp.nco.FrequencyShift` (this is that
+    mixer at ``-freq_hz``: exact rational phase, no drift over long streams; outputs agree
+    with the former float-phase mixer to ~1e-6, tests/test_carrier.py).
     """
 
     def __init__(self, rate: float, phase0: float = 0.0):
         self.rate = float(rate)
-        self.phase = float(phase0)
+        self.reset(phase0)
 
     def mix(self, x: np.ndarray, freq_hz: float) -> np.ndarray:
-        step = 2 * np.pi * float(freq_hz) / self.rate
-        p = phasor(len(x), -step, -self.phase)
-        self.phase = float(np.mod(self.phase + step * len(x), 2 * np.pi))
-        return (np.asarray(x, dtype=np.complex64) * p).astype(np.complex64, copy=False)
+        f = -float(freq_hz)
+        if f != self._f:
+            self._fs.set_frequency(f)
+            self._f = f
+        return self._fs.process(np.asarray(x, dtype=np.complex64))
+
+    @property
+    def phase(self) -> float:
+        return float((-self._fs.phase) % (2 * np.pi))
 
     def reset(self, phase0: float = 0.0) -> None:
-        self.phase = float(phase0)
+        self._f = 0.0
+        self._fs = FrequencyShift(0.0, self.rate, -float(phase0))
 
 
 def shift_frequency(x: np.ndarray, rate: float, freq_hz: float, phase0: float = 0.0) -> np.ndarray:
@@ -336,6 +347,11 @@ class DcRemover:
 
     For a carrier drifting in phase at w rad/s the residual is ~ A (1.5 w block/rate)^2 / 2
     with ``order=1`` (about -40 dB for 10 Hz with 1 ms blocks).
+
+    Not :class:`dsp.dc.DCTracker`: that one subtracts a one-pole IIR of the block means
+    (time constant ``tau``; a DC drifting at ``v`` leaves ``v (tau + 1.5 block)``), this one
+    the linear extrapolation of the last two means (a linear drift leaves ~0, a step is
+    followed within two blocks); tests/test_carrier.py shows the difference, so the two stay.
     """
 
     def __init__(self, rate: float, block: Optional[int] = None, order: int = 1):

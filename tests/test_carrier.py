@@ -112,3 +112,45 @@ def test_dc_remover_keeps_subcarrier_and_kills_drifting_carrier():
     # chunk invariance
     y1 = DcRemover(rate).process(x)
     assert np.allclose(y, y1, atol=1e-6)
+
+
+def test_nco_is_frequency_shift_with_changing_frequency():
+    # carrier.Nco is dsp.nco.FrequencyShift at -f: the same rotation as a float-phase mixer
+    # exp(-j (phi0 + sum of 2 pi f_k / rate)) when f changes between calls
+    from dsp.nco import FrequencyShift
+
+    rng = np.random.default_rng(3)
+    rate = 2e6
+    x = (_noise(rng, 40000, 1.0)).astype(np.complex64)
+    nco, fs = Nco(rate, 0.4), FrequencyShift(0.0, rate, -0.4)
+    phi, pos, ys, ref, ref2 = 0.4, 0, [], [], []
+    for n in (1, 999, 4096, 7, 20000, 14897):
+        f = float(rng.uniform(-250e3, 250e3))
+        seg = x[pos:pos + n]
+        ys.append(nco.mix(seg, f))
+        fs.set_frequency(-f)
+        ref2.append(fs.process(seg))
+        ref.append(seg * np.exp(-1j * (phi + 2 * np.pi * f / rate * np.arange(n))))
+        phi += 2 * np.pi * f / rate * n
+        assert abs(np.angle(np.exp(1j * (nco.phase - phi)))) < 1e-9
+        pos += n
+    y = np.concatenate(ys)
+    assert np.array_equal(y, np.concatenate(ref2))
+    assert np.max(np.abs(y - np.concatenate(ref))) < 1e-5 * np.max(np.abs(x))
+    assert y.dtype == np.complex64
+
+
+def test_dc_remover_is_not_the_iir_dc_tracker():
+    # why DcRemover is not folded into dsp.dc.DCTracker: on a linearly drifting DC the
+    # two-block extrapolation leaves ~0, the one-pole IIR a lag of v (tau + 1.5 block)
+    from dsp.dc import DCTracker
+
+    rate, n = 1e6, 200000
+    v = 0.2                                   # DC drift per second (full scale)
+    x = (0.3 + v * np.arange(n) / rate).astype(np.complex64)
+    y1 = DcRemover(rate, block=1000).process(x)
+    y2 = DCTracker(time_constant=5000, block=1000).process(x)
+    tail = slice(n // 2, None)
+    assert np.max(np.abs(y1[tail])) < 1e-5
+    lag = v * (5000 + 1.5 * 1000) / rate
+    assert abs(float(np.median(np.abs(y2[tail]))) - lag) < 0.3 * lag
