@@ -15,7 +15,10 @@ Receiver (:class:`FskReceiver`):
 1. :class:`Channelizer` -- an overlap-save FFT filter bank extracts one narrow channel per
    used line (tone x k) and one at the carrier, decimating by ``D`` in the same step
    (zero-phase: channel sample ``m`` is input sample ``m D``); cost ~ one FFT per hop at the
-   input rate. The carrier channel's smoothed phasor is the phase reference of the lines.
+   input rate (rows in batches of 4, pocketfft's vector width). The carrier channel's
+   smoothed phasor is the phase reference of the lines; its SNR is measured per packet
+   (:func:`reference_snr_db`) and a carrier too weak to be a reference (< 5 dB over 1 ms)
+   is not used: that packet is decoded noncoherently (``PacketResult.reference``).
 2. Detection (per tag) -- per-bit tone-energy difference of the fundamental lines of both
    sidebands, each energy that of a bit-long matched filter (r-sample block DFTs at the
    hypothesis' line offset added coherently over the bit, on a 1/6-bit grid), correlated
