@@ -61,7 +61,7 @@ from .viterbi import viterbi_decode_batch
 
 #: gathered points per coarse-search pass (several windows at once; temporaries stay in cache)
 COARSE_POINTS_MAX = 60000
-#: coarse search: template centres per chip (decimation of the coarse cumulative sum)
+#: coarse search: template centres per chip (the centre step D = chip // this, input samples)
 COARSE_STEPS_PER_CHIP = 3.0
 #: coarse search: BLF step in steps of decode_reply's BLF grid (the 12-chip FM0 template's
 #: statistic falls by about 15 % at 4 % BLF error: the coarse pass only has to find the ridge)
@@ -84,8 +84,9 @@ FINAL_ROUNDS = 3
 #: to decode) is decoded whole at once (``reply._Frame.grow`` uses 0.03; the final rounds
 #: refit the whole frame afterwards, so a tenth of a chip of residual drift costs nothing)
 GROW_SETTLED_CHIPS = 0.1
-#: a frame whose last refit still moved its timing by more than this (chips, over the frame)
-#: has not converged: it goes to decode_reply
+#: a refit that moves a frame's timing by less than this (chips, over the frame) leaves its
+#: bits standing (converged without another Viterbi pass); a frame that has not converged
+#: after FINAL_ROUNDS refits (timing still moving and bits still changing) goes to decode_reply
 CONVERGED_CHIPS = 0.02
 
 
@@ -248,7 +249,8 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
        centres);
     2. local grids around each of the ``COARSE_PEAKS`` strongest distinct coarse peaks (those
        at least half the strongest) on the same cumulative sum (taps rounded to the nearest
-       sample), stepping down to one sample and a quarter BLF step;
+       sample), each spanning +-1 step of the previous grid, down to one sample and a quarter
+       BLF step;
     3. the exact statistic (float32 cumulative sum, interpolated between samples) on a 3 x 3
        grid (+-0.5 sample, +-1/8 BLF step) around each; the window keeps its strongest.
 
@@ -370,16 +372,16 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     flat = c1.reshape(-1)
     base = ref * (L + 1)
     bn = blf_nom[ref]
-    stages = []
+    # each stage spans +-1 step of the previous one (the coarse peak may sit one coarse BLF
+    # step off along the ridge), 5 BLFs at half that step, down to one sample and step_f / 4
+    half5 = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
     stp = max(1, int(np.ceil(D / 4.0)))
-    hb = cs / 2.0
-    stages.append((np.arange(-D, D + 1, stp), step_f * np.arange(-hb, hb + 0.01, 1.0)))
-    while stp > 1:
+    stages = [(np.arange(-D, D + 1, stp), step_f * cs * half5)]
+    fstep = cs / 2.0
+    while stp > 1 or fstep > 0.25:
         nxt = max(1, int(np.ceil(stp / 4.0)))
-        stages.append((np.arange(-stp, stp + 1, nxt), step_f * np.arange(-0.5, 0.51, 0.25)))
-        stp = nxt
-    if len(stages) == 1:
-        stages.append((np.arange(-1, 2), step_f * np.arange(-0.5, 0.51, 0.25)))
+        stages.append((np.arange(-stp, stp + 1, nxt), step_f * fstep * half5))
+        stp, fstep = nxt, fstep / 2.0
     for dts, drs in stages:
         rr = rel[:, None] + drs[None, :]                              # (R, nf)
         el = rate / (2.0 * bn[:, None] * (1.0 + rr))                  # (R, nf)
