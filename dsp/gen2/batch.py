@@ -75,6 +75,9 @@ REFINE_FRACTION = {"FM0": 0.5, "M2": 0.4, "M4": 0.4, "M8": 0.4}
 PRIM_GUARD_CHIPS = 4.0
 #: distinct coarse peaks per window refined to their exact peak (the strongest exact one is kept)
 COARSE_PEAKS = 3
+#: a frame flagged collided is returned as such (no payload) only when its eye exceeds this
+#: many times its threshold (a misaligned frame looks collided too, with a lower eye)
+COLLIDED_EYE = 3.0
 #: bits decoded before the first timing refit (``decode_reply``'s shortest first segment)
 FIRST_SEGMENT_BITS = 8
 #: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
@@ -1048,6 +1051,9 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
         col2, ratio2 = collided(np.where(col & keep, rvf, np.nan))
         ratio = np.where(col, ratio2, ratio)
         col = col2
+        # a frame decoded at a wrong timing also leaves a large residual: a collided result is
+        # kept only with a clearly open eye, else decode_reply tries its other candidates
+        keep &= ~col | (eye >= COLLIDED_EYE * eye_thr)
     proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
                         eye_threshold=eye_thr).__dict__
     for j in np.nonzero(keep)[0]:
