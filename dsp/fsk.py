@@ -200,6 +200,7 @@ class Channelizer:
                  atten_db: float = 70.0, min_rate_hz: Optional[float] = None):
         self.rate = float(rate)
         hw = float(half_width_hz)
+        self.half_width = hw
         need = max(4.0 * hw, float(min_rate_hz or 0.0))
         D = 1
         while self.rate / (2 * D) >= need:
@@ -370,6 +371,7 @@ class LineSet:
     carrier_hz: float = float("nan")
     reference: str = "none"
     reference_snr_db: float = float("nan")
+    pass_hz: float = float("inf")      # channel passband half-width (Hz): lines must lie within it
 
 
 @dataclass
@@ -739,6 +741,10 @@ def decode_packet(ls: LineSet, cfg: FskConfig, fmt: PacketFormat, t0: float, tag
         tau, _ = estimate_timing(dm, eps, tau, bits, 0.1 * nb, nb / 64)
     if coherent:
         tau, _ = estimate_timing(dm, eps, tau, bits, 1.2 * fine, fine / 10, tones_coherent=True)
+    if dm_all is not dm:   # harmonics whose line at this eps lies inside their channel
+        keep = [l for l in lines if abs(l[1]) == 1 or
+                abs(dm_all.nu(l, eps) - ls.centres[l]) + 2 * cfg.bit_rate + 300.0 <= ls.pass_hz]
+        dm_all = dm if len(keep) == len(fund) else _Demod(ls, cfg, keep)
     if nbits > nh or dm_all is not dm:
         y = {l: v[0] for l, v in dm_all.sums(eps, [tau], nbits).items()}
         bits, M = demodulate_bits(y, cfg, nbits, hdr, coherent)
@@ -897,6 +903,11 @@ class FskReceiver:
     self_margin = 0.15          # a peak inside a packet is its own bits' partial match unless it exceeds that by this
     self_sqrt = 2.2             # ... or by this times sqrt(its detection sigma) (see _self_limit)
 
+    # harmonic lines (FskConfig.harmonics) get the fundamentals' channel width: a 3rd harmonic
+    # moves by 3 F eps with the clock error, and a bank wide enough for +-3 F tol would halve
+    # its decimation for every channel (~+50 % CPU); a harmonic enters a packet's decisions
+    # only when its line at the packet's estimated clock error lies inside its channel
+    harmonic_full_width = False
     carrier_smooth_s = 1e-3     # carrier reference: centred boxcar length, seconds
     ref_snr_db = 15.0           # carrier-reference SNR (dB over carrier_smooth_s) below which it is "weak"
     noncoherent_snr_db = 5.0    # ... and below this no reference at all (noncoherent decoding)
@@ -922,7 +933,8 @@ class FskReceiver:
                         w = line_half_width(cfg, h, f)
                         if abs(c0 + c) + w <= 0.45 * self.rate or h == 1:
                             lines.append((tone, s * h))
-                            hw = max(hw, w)
+                            if h == 1 or self.harmonic_full_width:
+                                hw = max(hw, w)
             specs.append((key, cfg, fmt, lines))
         self._specs = specs
         flat = []
@@ -1063,7 +1075,7 @@ class FskReceiver:
                 d = d * np.conj(cref[:len(d)])
             data[l] = d.astype(np.complex64, copy=False)
             centres[l] = ((bl + N // 2) % N - N // 2) * self.rate / N
-        return LineSet(data, centres, self.fc, a, chz, kind, rsnr)
+        return LineSet(data, centres, self.fc, a, chz, kind, rsnr, self.chan.half_width)
 
     def _decode_at(self, t: _TagState, c0: int, P: int, margin: int, end: int,
                    header_only: bool = False, invert_first: bool = False, eps0: float = 0.0) -> Optional[PacketResult]:
