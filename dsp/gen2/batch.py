@@ -78,6 +78,9 @@ COARSE_PEAKS = 3
 #: a frame flagged collided is returned as such (no payload) only when its eye exceeds this
 #: many times its threshold (a misaligned frame looks collided too, with a lower eye)
 COLLIDED_EYE = 3.0
+#: ... or exceeds this fraction of the eye the detection statistic predicts (aligned frames
+#: reach about 1; one decoded a third of a chip off about 0.6)
+COLLIDED_EYE_REL = 0.9
 #: a detection below this many times its threshold whose frame fails the eye test is
 #: returned "rejected" (noise past the search) instead of going to decode_reply
 WEAK_DETECTION = 2.0
@@ -1071,8 +1074,12 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
         ratio = np.where(col, ratio2, ratio)
         col = col2
         # a frame decoded at a wrong timing also leaves a large residual: a collided result is
-        # kept only with a clearly open eye, else decode_reply tries its other candidates
-        keep &= ~col | (eye >= COLLIDED_EYE * eye_thr)
+        # kept only with a clearly open eye, or an eye as open as the detection statistic S
+        # predicts for a frame aligned with the template (sqrt(2 m S / sum c^2), c the
+        # mean-removed template chips); else decode_reply tries its other candidates
+        c = g.tmpl_chips - g.tmpl_chips.mean()
+        eye_exp = np.sqrt(2.0 * g.m * np.maximum(best[g.rows], 0.0) / float((c * c).sum()))
+        keep &= ~col | (eye >= COLLIDED_EYE * eye_thr) | (eye >= COLLIDED_EYE_REL * eye_exp)
     proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
                         eye_threshold=eye_thr).__dict__
     for j in np.nonzero(keep)[0]:
