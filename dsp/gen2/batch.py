@@ -40,10 +40,13 @@ result objects):
 A window's fast result is kept only when it is a *confident* frame: detected, complete,
 converged, eye above its threshold (an RN16, which has no CRC: above twice it, the rule by
 which ``decode_reply`` accepts its first candidate), CRC-passing (EPC, RN16+CRC); flagged
-collided, it is kept as a collided result without payload (``decode_reply``'s rule).
-Every other detected window (CRC failure, XPC present, truncated frame, not converged,
-masked windows, Miller-8) is decoded again by ``decode_reply``. A window whose statistic
-stays below the threshold gets "no_reply" (same threshold as ``decode_reply``).
+collided, it is kept as a collided result without payload (``decode_reply``'s rule) only with
+a clearly open eye (``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing
+looks collided too). A weak detection (below ``WEAK_DETECTION`` x threshold) whose frame fails
+the eye test is "rejected" (noise that passed the search). Every other detected window (CRC
+failure, XPC present, truncated frame, not converged, masked windows, Miller-8) is decoded
+again by ``decode_reply``. A window whose statistic stays below the threshold gets
+"no_reply" (same threshold as ``decode_reply``).
 
 Positions are fractional input-sample indices from each window's first sample.
 """
@@ -941,14 +944,14 @@ class _FineFit:
             wv = np.diff(wp, axis=1)
             wv *= (1.0 / sc)[:, None]                                # mean chip level per block
             wv[~valid] = 0.0
-            seg = segs.astype(np.complex128)
             nv = nbk.astype(np.float64)
             # single-tap LS fit (channel_fit.fit_channel with ell = 1) from five sums, on block
-            # sums (h, d and the residual rescaled to block means afterwards)
+            # sums (h, d and the residual rescaled to block means afterwards), accumulated in
+            # double precision
             sw = wv.sum(axis=1)
             sww = np.einsum("rn,rn->r", wv, wv)
-            sx = seg.sum(axis=1)
-            sxw = np.einsum("rn,rn->r", seg, wv)
+            sx = segs.sum(axis=1, dtype=np.complex128)
+            sxw = np.einsum("rn,rn->r", segs.real, wv) + 1j * np.einsum("rn,rn->r", segs.imag, wv)
             sxx = np.einsum("rn,rn->r", segs.real, segs.real, dtype=np.float64) + \
                 np.einsum("rn,rn->r", segs.imag, segs.imag, dtype=np.float64)
             cm = sw / nv
