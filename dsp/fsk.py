@@ -779,7 +779,8 @@ def _packet_stats(y, bits: np.ndarray, nb_bit: float) -> Tuple[float, float, flo
     E_act, E_oth = np.array(E_act), np.array(E_oth)
     n_lines = E_act.shape[0]
     with np.errstate(all="ignore"):
-        noise_line = float(np.nanmedian(E_oth)) / math.log(2) if np.isfinite(E_oth).any() else 0.0
+        fin = E_oth[np.isfinite(E_oth)]       # (the median of the non-NaN values: np.nanmedian's, cheaper)
+        noise_line = float(np.median(fin)) / math.log(2) if len(fin) else 0.0
     sig_bits = np.nansum(E_act, axis=0) - n_lines * noise_line / 2   # each bit: half the lines active
     s_mean = float(np.mean(sig_bits))
     snr = 10 * math.log10(max(s_mean, 1e-30) / max(noise_line, 1e-30))
