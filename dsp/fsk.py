@@ -1010,9 +1010,10 @@ class FskReceiver:
         packet). Below ``lag_cfo_snr_db`` the carrier offset is measured at a ~0.5 ms lag
         (the channel noise's correlation over a few samples biases a lag-1 estimate toward
         0). Kinds: "carrier" (SNR >= ``ref_snr_db``); "weak" (below, same reference); "none"
-        (SNR < ``noncoherent_snr_db``: no phase reference, the decoder falls back to
-        noncoherent per-bit energies, which decode more packets there; measured with
-        benchmarks/fsk_ber.py --carrier)."""
+        (SNR < ``noncoherent_snr_db``: no phase reference -- the phasor only removes the
+        residual frequency measured over the span, which keeps the clock estimate unbiased --
+        and the decoder falls back to noncoherent per-bit energies, which decode more packets
+        there; measured with benchmarks/fsk_ber.py --carrier)."""
         w = max(1, int(round(self.carrier_smooth_s * self.fc / 2)))
         lo, hi = max(a - w, t.buf0), min(b + w, t.buf0 + len(t.buf[CARRIER]))
         c = t.buf[CARRIER][lo - t.buf0:hi - t.buf0].astype(np.complex128)
@@ -1026,8 +1027,9 @@ class FskReceiver:
             if not snr >= self.ref_snr_db:
                 kind = "weak" if snr >= self.noncoherent_snr_db else "none"
         chz = self._mean_bin_hz(lo, hi) + res
-        if kind == "none":
-            return np.ones(b - a, dtype=np.complex64), chz, kind, float(snr)
+        if kind == "none":   # no phase, but the residual frequency (measured over the span) is removed
+            u = np.exp(2j * np.pi * (res / self.fc) * np.arange(b - a))
+            return u.astype(np.complex64), chz, kind, float(snr)
         cs = np.concatenate([[0], np.cumsum(c)])
         i = np.arange(a, b) - lo
         s = cs[np.minimum(i + w + 1, len(c))] - cs[np.maximum(i - w, 0)]
@@ -1063,8 +1065,6 @@ class FskReceiver:
         if self.carrier_chan is not None:
             cref, chz, kind, rsnr = self._carrier_ref(t, a, b)
             bc = int(self.chan.bins[self.carrier_chan])
-            if kind == "none":
-                cref = None
         for l in t.lines:
             ci = t.chan_idx[l]
             seg = t.buf[l][a - t.buf0:b - t.buf0]
