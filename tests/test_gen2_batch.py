@@ -191,6 +191,27 @@ def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
         assert n_fast >= (0.75 if ebn0 >= 10 else 0.5) * n_valid
 
 
+@pytest.mark.parametrize("enc", ["FM0", "M4"])
+def test_noise_windows_are_never_decoded(enc):
+    """Noise-only windows through the batched path (search, weak-detection rejection, fallbacks):
+    no valid read, no RN16 or EPC; detections stay within the per-window bound pfa."""
+    link = LinkParams(enc, False, 40e3)
+    rng = np.random.default_rng(21)
+    t_lo, _ = t1_search_range_s(link)
+    n = 120
+    xs, refs = [], []
+    for _ in range(n):
+        x, _ = reply_window(RATE, enc, rng.integers(0, 2, 16), 0.01, 10.0, 40e3, 250e-6, rng, noise_only=True)
+        xs.append(x)
+        refs.append(noise_stats(x[:int(t_lo * RATE) - 1], RATE / (2 * 40e3)))
+    for kind in ("rn16", "epc"):
+        res = []
+        for k in range(0, n, 60):
+            res += batch.decode_replies(xs[k:k + 60], RATE, link, kind, refs[k:k + 60], pfa=1e-2)
+        assert not any(r.valid or r.rn16 or r.epc for r in res)
+        assert sum(r.status != "no_reply" for r in res) <= 6         # pfa 1e-2: about 1 expected
+
+
 def test_batch_fine_fit_is_the_per_window_fit():
     link, xs, refs, _ = _windows("FM0", "epc", 12.0, 12, seed=9, noise_every=100)
     cap = {}
