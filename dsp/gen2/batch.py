@@ -42,8 +42,7 @@ converged, eye above its threshold (an RN16, which has no CRC: above twice it, t
 which ``decode_reply`` accepts its first candidate), CRC-passing (EPC, RN16+CRC); flagged
 collided, it is kept as a collided result without payload (``decode_reply``'s rule) only with
 a clearly open eye (``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing
-looks collided too). A weak detection (below ``WEAK_DETECTION`` x threshold) whose frame fails
-the eye test is "rejected" (noise that passed the search). Every other detected window (CRC
+looks collided too). Every other detected window (eye test failed, CRC
 failure, XPC present, truncated frame, not converged, masked windows, Miller-8) is decoded
 again by ``decode_reply``. A window whose statistic stays below the threshold gets
 "no_reply" (same threshold as ``decode_reply``).
@@ -84,9 +83,6 @@ COLLIDED_EYE = 3.0
 #: ... or exceeds this fraction of the eye the detection statistic predicts (aligned frames
 #: reach about 1; one decoded a third of a chip off about 0.6)
 COLLIDED_EYE_REL = 0.9
-#: a detection below this many times its threshold whose frame fails the eye test is
-#: returned "rejected" (noise past the search) instead of going to decode_reply
-WEAK_DETECTION = 2.0
 #: bits decoded before the first timing refit (``decode_reply``'s shortest first segment)
 FIRST_SEGMENT_BITS = 8
 #: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
@@ -734,7 +730,7 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             _grow(g, n_total + 1, 32)
         g.decode(n_total + 1, final=True)
         conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"))
-        # not converged, or (Miller) locked one chip off: left to decode_reply (unless rejected)
+        # not converged, or (Miller) locked one chip off: left to decode_reply
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
                 conv & (g.chip_slip() == 0))
     return res
@@ -1020,9 +1016,8 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     """Final fine fit, validity and payload per window; keeps only confident frames: eye above
     its threshold (an RN16: twice it), complete, CRC-passing (EPC, RN16+CRC). Such a frame that
     the collision test flags is kept as a collided result (no payload, like ``decode_reply``'s);
-    a weak detection (below ``WEAK_DETECTION`` x threshold) whose eye fails is "rejected";
     every other frame (and every frame not ``settled``: not converged or a chip slip) is left to
-    ``decode_reply``.
+    ``decode_reply`` (whose other candidates and gentler segment growth may still decode it).
 
     The tests run on all frames at once (eye, frame length, CRC, collision); the collision test
     first uses an upper bound of the short-FIR residual (:meth:`_FineFit.fir_upper`) and computes
@@ -1034,20 +1029,6 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     eye_thr = float(_eye_threshold(n_half))
     n_chips = g.kt + g.levels.shape[1] * g.m
     keep = eye >= eye_thr
-    # a weak detection whose frame fails the eye test is noise that passed the search:
-    # "rejected" (decode_reply's other candidates of such a window are weaker still)
-    det_w = best[g.rows] / threshold[g.rows]
-    proto_r = ReplyDecode(status="rejected", kind=kind, encoding=link.encoding, trext=link.trext,
-                          eye_threshold=eye_thr).__dict__
-    ell_r = g.ell()
-    for j in np.nonzero(~keep & (det_w < WEAK_DETECTION))[0]:
-        w = g.rows[j]
-        st = float(g.start[j])
-        res[w] = _reply_decode(proto_r, detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
-                               noise_var=float(s2[w]), eye=float(eye[j]), reply_start=st,
-                               start=st + float(ell_r[j]) * g.n_pilot_chips, end=st + float(ell_r[j]) * n_chips,
-                               blf_hz=float(g.blf[j]), h=complex(g.h[j]), d=complex(g.d[j]),
-                               n_samples=float(ell_r[j]) * n_chips)
     keep &= settled
     if kind == "rn16":
         keep &= eye > 2.0 * eye_thr
