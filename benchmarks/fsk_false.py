@@ -21,7 +21,7 @@ CRC checks passed, false packets):
    Prints how many collisions had every record flagged (or CRC-failed), how many wrong
    values passed unflagged (must be 0), and the clean packets' success.
 
-    python benchmarks/fsk_false.py [--windows 100000] [--collisions 300] [--ebn0 14]
+    python benchmarks/fsk_false.py [--windows 100000] [--collisions 300] [--ebn0 14] [--carrier 0.3]
 """
 
 import argparse
@@ -53,7 +53,7 @@ def shaped_noise(n: int, sigma: float, resp: np.ndarray, rng) -> np.ndarray:
     return np.fft.ifft(np.fft.fft(w) * H).astype(np.complex64)
 
 
-def noise_windows(n_windows: int, ebn0_db: float, rng, block_windows: int = 2000):
+def noise_windows(n_windows: int, ebn0_db: float, rng, block_windows: int = 2000, carrier: float = 0.3):
     fmt = fsk_v1_format()
     rx = FskReceiver(1e6, [(FskConfig(), fmt)], carrier_hz=0.0)
     D = rx.D
@@ -63,7 +63,7 @@ def noise_windows(n_windows: int, ebn0_db: float, rng, block_windows: int = 2000
     sigma = ch.noise_sigma(0.01 ** 2, 1e6 / 1000.0, ebn0_db) / math.sqrt(D)
     win = int(round(fmt.n_bits * rx.fc / 1000.0))
     nch = rx.chan.n_channels
-    stats = dict(windows=0, detections=0, decodes=0, crc_ok=0, false=0)
+    stats = dict(windows=0, detections=0, decodes=0, crc_ok=0, false=0, references={})
     t0 = time.process_time()
     done = 0
     while done < n_windows:
@@ -72,7 +72,7 @@ def noise_windows(n_windows: int, ebn0_db: float, rng, block_windows: int = 2000
         y = np.empty((nch, n), dtype=np.complex64)
         for c in range(nch):
             y[c] = shaped_noise(n, sigma, resp, rng)
-        y[rx.carrier_chan] += np.complex64(0.3)
+        y[rx.carrier_chan] += np.complex64(carrier)
         final = done + k >= n_windows
         res = rx._consume(y, final=False)
         if final:
@@ -81,6 +81,7 @@ def noise_windows(n_windows: int, ebn0_db: float, rng, block_windows: int = 2000
             stats["detections"] += 1
             stats["crc_ok"] += bool(r.crc_ok)
             stats["false"] += bool(r.crc_ok and not r.collided)
+            stats["references"][r.reference] = stats["references"].get(r.reference, 0) + 1
         done += k
     stats["windows"] = done
     stats["decodes"] = rx.decodes
@@ -139,11 +140,15 @@ def main():
     ap.add_argument("--collisions", type=int, default=300)
     ap.add_argument("--ebn0", type=float, default=14.0)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--carrier", type=float, default=0.3,
+                    help="carrier amplitude in the noise-only windows (0.3: strong; ~0.003: too weak for a "
+                         "phase reference, exercising the noncoherent fallback)")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
     if a.windows:
-        s = noise_windows(a.windows, a.ebn0, rng)
-        print(f"noise-only windows (96 ms each, channel-rate back end, strong carrier, no tag): {s['windows']}")
+        s = noise_windows(a.windows, a.ebn0, rng, carrier=a.carrier)
+        print(f"noise-only windows (96 ms each, channel-rate back end, carrier {a.carrier:g}, no tag): {s['windows']}"
+              f"  (carrier references of the records: {s['references'] or '-'})")
         print(f"  detector candidates decoded: {s['decodes']}, packet records: {s['detections']}, "
               f"CRC good: {s['crc_ok']}, false packets: {s['false']}  ({s['cpu_s']:.0f} CPU s)")
     if a.collisions:

@@ -51,6 +51,11 @@ import scipy.fft as sfft
 from .carrier import phasor
 from .crc import bits_to_int, crc16_ccitt_false, int_to_bits
 
+try:   # scipy's pocketfft binding: strided input and out= (scipy.fft.fft allocates and copies)
+    from scipy.fft._pocketfft.pypocketfft import c2c as _C2C
+except ImportError:   # pragma: no cover - other scipy layouts: the public API (same values)
+    _C2C = None
+
 CRC_KINDS = ("crc16_ccitt_false", "none")
 CARRIER = (-1, 0)   # key of the carrier reference channel in a receiver's channel map
 
@@ -278,27 +283,32 @@ class Channelizer:
         self._block = 0          # next block index m: covers input [m L - K, m L - K + N)
         self.n_in = 0
 
-    def _rows(self, x: np.ndarray, nb: int) -> np.ndarray:
-        """The next ``nb`` FFT input rows of the stream ``store[:p] + x`` (row j starts at
-        j L) copied into the work array: rows inside the pending store or straddling it are
-        assembled from the parts, the others are copied straight from ``x`` (no copy of the
-        whole chunk into the store first)."""
+    def _spectra(self, x: np.ndarray, nb: int) -> np.ndarray:
+        """FFTs of the next ``nb`` blocks of the stream ``store[:p] + x`` (block j starts at
+        j L), in place in the work array: the blocks that begin in the pending store are
+        assembled from both parts, the others copied straight from ``x`` (an overlapping
+        strided view; the copy into the work rows is faster than pocketfft reading the view
+        itself), then one in-place transform (:data:`_C2C`: no allocation, no wrapper copy)."""
         N, L, p = self.N, self.L, self._n
         if len(self._work) < nb:
             self._work = np.zeros((nb, N), dtype=np.complex64)
         X = self._work[:nb]
-        j_in = min(nb, -(-p // L))              # rows starting inside the store
+        j_in = min(nb, -(-p // L))              # blocks starting inside the store
         for j in range(j_in):
-            h = min(p - j * L, N)                 # store samples in row j
+            h = min(p - j * L, N)                 # store samples in block j
             X[j, :h] = self._store[j * L:j * L + h]
             if h < N:
                 X[j, h:] = x[:N - h]
+        body = None
         if nb > j_in:
-            o = j_in * L - p                      # row j_in starts at x[o]
-            view = np.ndarray((nb - j_in, N), dtype=np.complex64, buffer=x, offset=o * x.itemsize,
+            o = j_in * L - p                      # block j_in starts at x[o]
+            body = np.ndarray((nb - j_in, N), dtype=np.complex64, buffer=x, offset=o * x.itemsize,
                               strides=(L * x.itemsize, x.itemsize))
-            np.copyto(X[j_in:], view)
-        return X
+        if body is not None:
+            np.copyto(X[j_in:], body)
+        if _C2C is None:
+            return sfft.fft(X, axis=1, overwrite_x=True)          # in place (contiguous complex64)
+        return _C2C(X, axes=[1], forward=True, inorm=0, out=X)
 
     batch = 4       # FFT rows per call: a multiple of this (pocketfft transforms 4 rows at once)
 
@@ -321,10 +331,14 @@ class Channelizer:
             self._store[p:n] = x
             self._n = n
             return np.zeros((self.n_channels, 0), dtype=np.complex64)
-        X = sfft.fft(self._rows(x, nb), axis=1, overwrite_x=True)      # in place (contiguous complex64)
+        X = self._spectra(x, nb)
         Y = X[:, self._idx]                                                # (nb, C, M)
         Y *= self._hp_rows(nb)
-        z = sfft.ifft(Y, axis=2, overwrite_x=True)[:, :, self._valid]       # (nb, C, L/D)
+        if _C2C is None:
+            Y = sfft.ifft(Y, axis=2, overwrite_x=True)
+        else:
+            _C2C(Y, axes=[2], forward=False, inorm=2, out=Y)              # = ifft, in place
+        z = Y[:, :, self._valid]                                           # (nb, C, L/D)
         out = np.ascontiguousarray(z.transpose(1, 0, 2)).reshape(self.n_channels, -1)
         self._block += nb
         # keep the stream from nb L on: [nb L, n)
