@@ -729,7 +729,7 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
             g.refit_channel()
             _grow(g, n_total + 1, 32)
         g.decode(n_total + 1, final=True)
-        conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"))
+        conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"), n_crc=0 if kind == "rn16" else n_total)
         # not converged, or (Miller) locked one chip off: left to decode_reply
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
                 conv & (g.chip_slip() == 0))
@@ -785,13 +785,16 @@ def _grow(g: "_Frames", n_bits: int, seg: int) -> None:
         seg *= 2
 
 
-def _final_rounds(g: "_Frames", n_bits: int, settled: bool) -> np.ndarray:
+def _final_rounds(g: "_Frames", n_bits: int, settled: bool, n_crc: int = 0) -> np.ndarray:
     """Whole-frame timing + channel refit and Viterbi rounds (after a whole-frame decode), at
     most ``FINAL_ROUNDS``. A frame has converged once a refit moves its timing by less than
     ``CONVERGED_CHIPS`` over the frame (its bits were decoded at a timing that close) or the
     Viterbi pass after the refit returns the same bits (``decode_reply``'s rule); it then leaves
     the rounds. ``settled``: the timing is already within a sixth of a chip (an EPC after its
-    grow schedule), so every refit is one early/late pass. Returns the converged mask."""
+    grow schedule), so every refit is one early/late pass. ``n_crc`` > 0 (frames whose first
+    ``n_crc`` bits end with a CRC-16): a re-decode that breaks a CRC the previous decision
+    passed keeps the previous (verified) bits, as ``decode_reply`` does after a chip slip.
+    Returns the converged mask."""
     n_chips = g.kt + 2 * g.m * n_bits
     conv = np.zeros(len(g.rows), dtype=bool)
     act = np.arange(len(g.rows))
@@ -807,9 +810,16 @@ def _final_rounds(g: "_Frames", n_bits: int, settled: bool) -> np.ndarray:
         redo = np.nonzero(~done)[0]
         if redo.size:
             sub2 = sub.subset(redo)
-            prev = sub2.bits.copy()
+            prev, prev_lv = sub2.bits.copy(), sub2.levels.copy()
             sub2.decode(n_bits, final=True)
-            done[redo] = np.all(sub2.bits == prev, axis=1)
+            same = np.all(sub2.bits == prev, axis=1)
+            if n_crc:
+                back = ~same & crc16_ok_rows(prev[:, :n_crc]) & ~crc16_ok_rows(sub2.bits[:, :n_crc])
+                if back.any():
+                    sub2.bits[back], sub2.levels[back] = prev[back], prev_lv[back]
+                    sub2._chips = None
+                    same |= back
+            done[redo] = same
             sub.put(redo, sub2)
         if sub is not g:
             g.put(act, sub)
