@@ -7,7 +7,7 @@ in a *fresh* subprocess with single-threaded BLAS, and prints CPU seconds, real-
 (capture seconds / CPU seconds, Python start-up excluded, imports included) and peak RSS, then the
 marginal rate from the difference of the two runs. Flat memory: the two peaks should agree.
 
-    python benchmarks/fsk_speed.py [--short 8] [--factor 4]
+    python benchmarks/fsk_speed.py [--short 8] [--factor 4] [--repeat 3]
 
 CPU time (not wall time) is reported because the machine may be shared; still indicative.
 Peak RSS is the child's ``VmHWM`` (/proc/self/status): ``ru_maxrss`` is not usable here,
@@ -67,18 +67,28 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--short", type=float, default=8.0, help="seconds of the short capture")
     ap.add_argument("--factor", type=int, default=4, help="the long capture is this many times longer")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run each capture this many times (interleaved) and keep the least CPU time: "
+                         "on a shared machine the minimum is the least disturbed figure")
     a = ap.parse_args()
     rng = np.random.default_rng(3)
     with tempfile.TemporaryDirectory() as d:
         print(f"sdr-reader process --protocol fsk, 1 MS/s ci16, 2 tags, bistatic CFO 61 kHz")
         print(f"{'seconds':>8} {'packets':>8} {'reads':>6} {'CPU s':>7} {'x RT':>6} {'peak RSS MB':>12}")
         rows = []
+        caps = []
         for reps in (1, a.factor):
             base = os.path.join(d, f"c{reps}")
-            npk = make_capture(base, a.short, reps, rng)
-            out = os.path.join(d, f"r{reps}.jsonl")
-            r = run_child(base + ".sigmf-meta", out)
-            recs = [json.loads(l) for l in open(out)]
+            caps.append((reps, base, make_capture(base, a.short, reps, rng)))
+        best = {}
+        for _ in range(max(1, a.repeat)):
+            for reps, base, _n in caps:
+                r = run_child(base + ".sigmf-meta", os.path.join(d, f"r{reps}.jsonl"))
+                if reps not in best or r["cpu"] < best[reps]["cpu"]:
+                    best[reps] = r
+        for reps, base, npk in caps:
+            r = best[reps]
+            recs = [json.loads(l) for l in open(os.path.join(d, f"r{reps}.jsonl"))]
             good = sum(1 for x in recs if x.get("type") == "sensor" and x.get("crc_ok") and not x.get("collided"))
             secs = a.short * reps
             rows.append((secs, r["cpu"]))
