@@ -50,7 +50,6 @@ import math
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
-from scipy.ndimage import maximum_filter1d
 
 from dsp.gen2 import tag_encoding as te
 from dsp.gen2.batch import decode_replies, noise_stats_batch
@@ -73,6 +72,15 @@ NOISE_GAPS = 8
 MASK_GUARD_S = 6e-6
 #: batched mode: drain on a command message too once this many windows wait
 MAX_PENDING = 256
+
+
+def _dilate(flags: np.ndarray, g: int) -> np.ndarray:
+    """uint8 array: 1 where any of ``flags[k - g .. k + g]`` (clipped to the array) is set
+    (a binary dilation by 2 g + 1 samples through one cumulative sum)."""
+    n = len(flags)
+    c = np.concatenate(([0], np.cumsum(flags, dtype=np.int64)))
+    k = np.arange(n)
+    return (c[np.minimum(k + g + 1, n)] - c[np.maximum(k - g, 0)] > 0).astype(np.uint8)
 
 
 def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
@@ -597,10 +605,9 @@ class Gen2ReplyBlock(Block):
         level = abs(dc)
         if level <= 0 or start >= len(x):
             return mask
-        low = (np.abs(x[start:]) < 0.5 * level).astype(np.uint8)
+        low = np.abs(x[start:]) < 0.5 * level
         g = max(1, int(round(MASK_GUARD_S * self.rate)))
-        low = maximum_filter1d(low, size=2 * g + 1)
-        mask[start:] = 1 - low
+        mask[start:] = 1 - _dilate(low, g)
         return mask
 
     def _record(self, w: _Window, r: ReplyDecode, dc: complex) -> Gen2Read:
