@@ -414,3 +414,7 @@ def test_cli_warns_once_on_a_weak_carrier_reference(tmp_path):
     assert good and all(dict(r["fields"])["sensor"] == 100 * (int(r["tag_id"]) - 7) for r in good)
     first = min(r["sample"] for r in recs if r["type"] == "warning")
     assert first <= min(r["sample"] for r in good)       # the warning comes before the packet
+    # every packet says which reference decoded it, consistent with the warnings
+    refs = {r["carrier_ref"] for r in recs if r["type"] == "sensor"}
+    assert refs <= {"carrier", "weak", "none"} and refs & {"weak", "none"}
+    assert ("none" in refs) == ("no_carrier_reference" in codes)

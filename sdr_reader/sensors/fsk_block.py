@@ -198,4 +198,5 @@ class FskSensorBlock(Block):
             sample=idx, time_s=a.seconds(idx), utc=a.utc_at(idx), protocol="fsk", profile=prof.name,
             tag_id=tag_id, seq=seq, fields=fields, value=value, unit=unit, crc_ok=r.crc_ok, vref_ok=vok,
             collided=bool(r.collided), subcarrier_hz=f0 * (1 + r.clock_error),
-            cfo_hz=float(r.carrier_hz if math.isfinite(r.carrier_hz) else self.cfo_hz), rssi_dbfs=rssi, snr_db=float(r.snr_db)))
+            cfo_hz=float(r.carrier_hz if math.isfinite(r.carrier_hz) else self.cfo_hz), rssi_dbfs=rssi, snr_db=float(r.snr_db),
+            carrier_ref=getattr(r, "reference", None) or None))

@@ -14,6 +14,9 @@ Conventions
 * ``cfo_hz``: carrier offset from the SDR's centre (0 for monostatic).
 * ``rssi_dbfs``: subcarrier power in dBFS (full-scale complex sinusoid = 0 dBFS);
   ``snr_db``: subcarrier-to-noise in the detection bandwidth.
+* ``carrier_ref`` (FSK): the phase reference the packet was decoded against: "carrier" (the
+  carrier's phasor, >= 15 dB over 1 ms), "weak" (the same phasor from a weaker carrier) or
+  "none" (no usable phase: noncoherent per-bit energies); None for analog estimates.
 """
 
 from dataclasses import dataclass
@@ -41,3 +44,4 @@ class SensorRead(Record):
     cfo_hz: Optional[float] = None
     rssi_dbfs: Optional[float] = None
     snr_db: Optional[float] = None
+    carrier_ref: Optional[str] = None
