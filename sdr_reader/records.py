@@ -87,6 +87,29 @@ class Record:
 
 
 _FIELD_NAMES: Dict[type, tuple] = {}
+_FAST_OK: Dict[type, bool] = {}
+
+
+def make_record(cls: type, values: Dict[str, Any]) -> "Record":
+    """``cls(**values)`` for a frozen record dataclass, built by setting its ``__dict__``
+    (about 5x cheaper than the frozen ``__init__``, which sets each field through
+    ``object.__setattr__``; decoders emit a record every few milliseconds of stream).
+
+    ``values`` must name every field exactly once (no defaults are filled in). Falls back to
+    ``cls(**values)`` for a class with ``__post_init__`` or ``__slots__`` (which the shortcut
+    would skip) and raises TypeError, like ``__init__``, on missing or unknown names."""
+    ok = _FAST_OK.get(cls)
+    if ok is None:
+        ok = _FAST_OK[cls] = not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
+    if not ok:
+        return cls(**values)
+    names = _field_names(cls)
+    if len(values) != len(names) or not all(n in values for n in names):
+        raise TypeError(f"{cls.__name__}: make_record needs exactly the fields {names}, "
+                        f"got {tuple(values)}")
+    r = object.__new__(cls)
+    object.__setattr__(r, "__dict__", dict(values))
+    return r
 
 
 def _field_names(cls: type) -> tuple:

@@ -145,3 +145,32 @@ def test_sigint_finishes_the_batch(tmp_path):
     assert con.execute("SELECT count(*) FROM health").fetchone()[0] == total
     assert con.execute("SELECT status FROM runs").fetchone()[0] == "ok"
     con.close()
+
+
+def test_make_record_equals_the_dataclass_constructor_and_checks_names():
+    from dataclasses import dataclass, fields
+
+    import pytest
+
+    from sdr_reader.records import Record, make_record
+    from sdr_reader.sensors.records import SensorRead
+
+    values = {f.name: None for f in fields(SensorRead)}
+    values.update(sample=5, time_s=0.5, protocol="fsk", profile="p", fields=(("sensor", 3),), collided=False)
+    fast, slow = make_record(SensorRead, values), SensorRead(**values)
+    assert fast == slow and hash(fast) == hash(slow) and fast.to_dict() == slow.to_dict()
+    with pytest.raises(Exception):
+        fast.sample = 6                                   # still frozen
+    with pytest.raises(TypeError, match="needs exactly the fields"):
+        make_record(SensorRead, {"sample": 1, "time_s": 0.0})
+
+    @dataclass(frozen=True)
+    class Checked(Record):
+        n: int = 0
+
+        def __post_init__(self):
+            if self.n < 0:
+                raise ValueError("n < 0")
+
+    with pytest.raises(ValueError):                       # __post_init__ is not skipped
+        make_record(Checked, {"sample": 0, "time_s": 0.0, "utc": None, "n": -1})

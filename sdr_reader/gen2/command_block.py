@@ -58,7 +58,6 @@ On a chunk with ``lost_before`` > 0 the commands complete before the gap are emi
 the decoder restarts at the new chunk (a command cut by the gap is dropped).
 """
 
-import dataclasses
 import math
 from fractions import Fraction
 from typing import Dict, List, Optional, Tuple
@@ -70,6 +69,7 @@ from dsp.gen2 import commands as _cmd
 from dsp.gen2 import timing as _timing
 from dsp.gen2.pie import PieCommand, PieDecoder
 
+from ..records import make_record
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command
 
@@ -97,17 +97,6 @@ def default_batch_s() -> float:
     return max(0.01, min(BATCH_S, float(HISTORY_S) - BATCH_MARGIN_S))
 
 
-_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(Gen2Command))   # ClassVars excluded
-# records are built by filling __dict__ (5x cheaper than the frozen dataclass __init__); only
-# when the record class has no __post_init__/__slots__ that this would skip
-_FAST_RECORDS = (not hasattr(Gen2Command, "__post_init__") and "__slots__" not in Gen2Command.__dict__
-                 and set(_RECORD_FIELDS) == {"sample", "time_s", "utc", "name", "bits", "fields", "crc_ok",
-                                             "tari_s", "rtcal_s", "trcal_s", "pw_s", "depth", "end_sample",
-                                             "freq_hz", "channel"})
-
-
-_new = object.__new__
-_setattr = object.__setattr__
 
 
 class _Parser:
@@ -360,11 +349,7 @@ class Gen2CommandBlock(Block):
             "tari_s": tari * s_dur, "rtcal_s": rtcal_s, "trcal_s": trcal_s, "pw_s": pw * s_dur,
             "depth": depth, "end_sample": math.floor(end_pos + 0.5), "freq_hz": self.freq_hz,
             "channel": self.channel}
-        if _FAST_RECORDS:
-            r = _new(Gen2Command)
-            _setattr(r, "__dict__", values)               # the frozen dataclass without __init__
-            return r
-        return Gen2Command(**values)
+        return make_record(Gen2Command, values)
 
     def _query_timing(self, dr, rtcal_s: float, trcal_s: float) -> tuple:
         """The link-timing fields of a Query with a valid CRC (see the module docstring): the
