@@ -624,24 +624,35 @@ class _Frames:
 
 
 # --------------------------------------------------------------------------- entry
-def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind: str,
+_KINDS = ("rn16", "epc", "rn16crc")
+
+
+def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind,
                    noise_refs: Sequence[NoiseStats], search_s=None,
                    pfa: float = 1e-3, blf_range: float = 0.22, max_epc_words: int = 31,
                    fallback: bool = True) -> List[Optional[ReplyDecode]]:
-    """Decode the windows ``xs`` (one reply kind) together; one ``ReplyDecode`` each.
+    """Decode the windows ``xs`` together; one ``ReplyDecode`` each.
 
-    Arguments as :func:`dsp.gen2.reply.decode_reply`, per window: ``links`` one
-    ``LinkParams`` for all or one per window (each Query's measured TRcal gives its own
-    nominal BLF), ``search_s`` None (T1's full range), one (lo, hi) in seconds, or one per
-    window; ``noise_refs`` each window's noise statistics. Windows are batched by encoding,
-    TRext and decimation. A window the fast path is not confident about is decoded by
-    ``decode_reply`` when ``fallback`` (else its entry is None; so is the entry of a window
-    without a usable noise reference, for which ``decode_reply`` raises ValueError).
+    Arguments as :func:`dsp.gen2.reply.decode_reply`, per window: ``kind`` one reply kind for
+    all ("rn16", "epc", "rn16crc") or one per window (a sequence: RN16 and EPC windows of a
+    drain in one call, sharing the presence search, the decoding primitive and the first
+    refits; each window's result is the one a call with its kind alone gives, since every
+    stage after the search is row-wise), ``links`` one ``LinkParams`` for all or one per
+    window (each Query's measured TRcal gives its own nominal BLF), ``search_s`` None (T1's
+    full range), one (lo, hi) in seconds, or one per window; ``noise_refs`` each window's
+    noise statistics. Windows are batched by encoding, TRext and decimation (whatever their
+    kind). A window the fast path is not confident about is decoded by ``decode_reply`` when
+    ``fallback`` (else its entry is None; so is the entry of a window without a usable noise
+    reference, for which ``decode_reply`` raises ValueError).
     """
-    if kind not in ("rn16", "epc", "rn16crc"):
-        raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
     rate = float(rate)
     W = len(xs)
+    kinds = [kind] * W if isinstance(kind, str) else list(kind)
+    if len(kinds) != W:
+        raise ValueError(f"kind: {len(kinds)} kinds for {W} windows")
+    for k in set(kinds):
+        if k not in _KINDS:
+            raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {k!r}")
     links = list(links) if isinstance(links, (list, tuple)) else [links] * W
     if search_s is None:
         search_s = [t1_search_range_s(lk) for lk in links]
@@ -658,7 +669,7 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind: str,
             groups.setdefault(key, []).append(j)
     for (enc, trext, decim), idx in groups.items():
         idx = np.array(idx)
-        res = _fast([xs[j] for j in idx], rate, links[idx[0]], kind, decim,
+        res = _fast([xs[j] for j in idx], rate, links[idx[0]], [kinds[j] for j in idx], decim,
                     np.array([links[j].blf_hz for j in idx]),
                     np.array([search_s[j][0] * rate for j in idx]), np.array([search_s[j][1] * rate for j in idx]),
                     s2[idx], s2c[idx], np.array([noise_refs[j].n for j in idx]), pfa, blf_range, max_epc_words)
@@ -667,22 +678,27 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind: str,
     if fallback:
         for j in range(W):
             if out[j] is None:
-                out[j] = decode_reply(xs[j], rate, links[j], kind=kind, search_s=search_s[j], pfa=pfa,
+                out[j] = decode_reply(xs[j], rate, links[j], kind=kinds[j], search_s=search_s[j], pfa=pfa,
                                       blf_range=blf_range, max_epc_words=max_epc_words, noise_ref=noise_refs[j])
     return out
 
 
-def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pfa, blf_range, max_epc_words):
-    """Fast path proper (windows of one encoding/TRext); None for every window it leaves to
-    ``decode_reply``."""
+def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pfa, blf_range, max_epc_words):
+    """Fast path proper (windows of one encoding/TRext, ``kinds`` one reply kind per window):
+    one presence search, primitive and first refit for all windows, then each kind's frames
+    on their own; None for every window it leaves to ``decode_reply``."""
     W = len(xs)
     res: List[Optional[ReplyDecode]] = [None] * W
+    kinds = np.asarray(kinds, dtype=object)
     threshold, best, start, blf, status = batch_search(window_limits(xs, decim), xs, rate, link, blf_nom,
                                                        u_lo, u_hi, s2c, pfa, blf_range)
-    proto = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext).__dict__
-    for j in np.nonzero(status == 0)[0]:
-        res[j] = _reply_decode(proto, detect_stat=float(best[j]), detect_threshold=float(threshold[j]),
-                               noise_var=float(s2[j]))
+    for kind in _KINDS:
+        sel = np.nonzero((status == 0) & (kinds == kind))[0]
+        if sel.size == 0:
+            continue
+        proto = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext).__dict__
+        for j, b_, t_, n_ in zip(sel.tolist(), best[sel].tolist(), threshold[sel].tolist(), s2[sel].tolist()):
+            res[j] = _reply_decode(proto, detect_stat=b_, detect_threshold=t_, noise_var=n_)
     det = np.nonzero(status == 1)[0]
     if det.size == 0:
         return res
@@ -694,11 +710,12 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     lo = np.full(W, 0, dtype=np.int64)
     hi = np.zeros(W, dtype=np.int64)
     lo[det] = np.floor(start[det] - PRIM_GUARD_CHIPS * ell_max[det]).astype(np.int64)
-    if kind == "epc":
-        hi[det] = [len(xs[j]) for j in det]
-    else:
-        n_chips = len(_template(link)[1]) + 2 * m * ((32 if kind == "rn16crc" else 16) + 1)
-        hi[det] = np.ceil(start[det] + (n_chips + PRIM_GUARD_CHIPS) * ell_max[det]).astype(np.int64) + 2 * decim
+    kt = len(_template(link)[1])
+    k_det = kinds[det]
+    n_bits = np.where(k_det == "rn16crc", 32, 16)
+    hi_short = np.ceil(start[det] + (kt + 2 * m * (n_bits + 1) + PRIM_GUARD_CHIPS) * ell_max[det]).astype(np.int64) \
+        + 2 * decim
+    hi[det] = np.where(k_det == "epc", np.array([len(xs[j]) for j in det], dtype=np.int64), hi_short)
     lo = np.where(hi > 0, lo, 0)
     prim = BatchPrimitive(xs, decim, lo, hi)
     fr = _Frames(prim, det, link, rate, start[det], blf[det], s2c[det])
@@ -708,11 +725,24 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
     fr.decode(FIRST_SEGMENT_BITS, final=False)
     fr.refine_timing()
     fr.refit_channel()
+    for kind in _KINDS:
+        mine = k_det == kind
+        if not mine.any():
+            continue
+        _fast_kind(res, fr if mine.all() else fr.subset(mine), prim, xs, rate, link, kind, s2, n_noise, best,
+                   threshold, max_epc_words)
+    return res
+
+
+def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s2, n_noise, best, threshold,
+               max_epc_words) -> None:
+    """The frames of one reply kind after the shared first refit: (EPC: the PC, hence the
+    frame length) whole-frame Viterbi, final rounds and :func:`_finish` into ``res``."""
     if kind == "epc":
         ok = prim.limit[fr.rows] >= fr.needed_end(16)
         fr = fr.subset(ok)
         if len(fr.rows) == 0:
-            return res
+            return
         fr.decode(16, final=False)
         n_tot = epc_frame_bits_rows(fr.bits, max_epc_words)[0]
         no_xpc = fr.bits[:, 6] == 0
@@ -733,7 +763,6 @@ def _fast(xs, rate, link, kind, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pf
         # not converged, or (Miller) locked one chip off: left to decode_reply
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
                 conv & (g.chip_slip() == 0))
-    return res
 
 
 def noise_estimates_rows(noise_refs: Sequence[NoiseStats], ell0: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

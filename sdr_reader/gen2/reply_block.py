@@ -449,27 +449,20 @@ class Gen2ReplyBlock(Block):
         ell0s = [v.consts[4] for v, _ in todo]
         refs = self._pool(gaps, noise_stats_batch(gaps, ell0s), ell0s)
         self.n_windows += len(todo)
-        groups: Dict[str, tuple] = {}
-        for (v, _), xd, dc, ref in zip(todo, xds, dcs, refs):
-            v.result = (None, complex(dc), v.result[2], None)
-            if self.batch:
-                g = groups.get(v.kind)
-                if g is None:
-                    g = groups[v.kind] = ([], [], [], [], [])
-                g[0].append(v)
-                g[1].append(xd)
-                g[2].append(v.link)
-                g[3].append(ref)
-                g[4].append(v.consts[:2])
-            else:
-                v.result = (self._decode_one(v, xd, ref, v.consts[:2]), v.result[1], v.result[2], None)
-        for kind, (ws, xs, links, nrefs, search) in groups.items():
-            res = decode_replies(xs, self.rate, links, kind, nrefs, search_s=search, pfa=self.pfa,
-                                 blf_range=self.blf_range, max_epc_words=self.max_epc_words, fallback=False)
-            for v, xd, ref, sr, r in zip(ws, xs, nrefs, search, res):
-                if r is None:
-                    r = self._decode_one(v, xd, ref, sr)
-                v.result = (r, v.result[1], v.result[2], None)
+        if not self.batch:
+            for (v, _), xd, dc, ref in zip(todo, xds, dcs, refs):
+                v.result = (self._decode_one(v, xd, ref, v.consts[:2]), complex(dc), v.result[2], None)
+            return
+        # one kernel call for every kind: RN16 and EPC windows share the search pass
+        ws = [v for v, _ in todo]
+        search = [v.consts[:2] for v in ws]
+        res = decode_replies(xds, self.rate, [v.link for v in ws], [v.kind for v in ws], refs, search_s=search,
+                             pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words,
+                             fallback=False)
+        for v, xd, dc, ref, sr, r in zip(ws, xds, dcs, refs, search, res):
+            if r is None:
+                r = self._decode_one(v, xd, ref, sr)
+            v.result = (r, complex(dc), v.result[2], None)
 
     def _decode_one(self, v: _Window, xd: np.ndarray, noise_ref: NoiseStats, search, mask=None):
         """``decode_reply`` of one window (its error text when it cannot be decoded)."""
