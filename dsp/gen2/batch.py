@@ -96,6 +96,9 @@ GROW_SETTLED_CHIPS = 0.1
 #: bits standing (converged without another Viterbi pass); a frame that has not converged
 #: after FINAL_ROUNDS refits (timing still moving and bits still changing) goes to decode_reply
 CONVERGED_CHIPS = 0.02
+#: noise statistics: records measured per pass (temporaries of 64 x ~330 complex stay in
+#: cache: 15 us per record instead of 23 us for 240 at once)
+NOISE_ROWS_MAX = 64
 
 
 def window_limits(xs: Sequence[np.ndarray], decim: int) -> np.ndarray:
@@ -172,48 +175,113 @@ class BatchPrimitive:
 
 
 # --------------------------------------------------------------------------- noise
-def _median_rows(a: np.ndarray) -> np.ndarray:
-    """Row medians through one ``np.partition`` (``np.median(a, axis=1)``'s values)."""
+def _median_rows(a: np.ndarray, overwrite: bool = False) -> np.ndarray:
+    """Row medians (``np.median(a, axis=1)``'s values, as ``channel_fit._median``) through one
+    single-index partition: for an even length n the upper middle ``p[:, n // 2]`` after
+    partitioning there, and the lower middle as the max of the part below it (the same order
+    statistic a second partition index would give). ``overwrite``: partition ``a`` in place
+    (a temporary of the caller's)."""
     n = a.shape[1]
     k = n // 2
+    if overwrite:
+        a.partition(k, axis=1)
+        p = a
+    else:
+        p = np.partition(a, k, axis=1)
     if n % 2:
-        return np.partition(a, k, axis=1)[:, k]
-    p = np.partition(a, (k - 1, k), axis=1)
-    return 0.5 * (p[:, k - 1].astype(np.float64) + p[:, k].astype(np.float64))
+        return p[:, k]
+    return 0.5 * (p[:, :k].max(axis=1).astype(np.float64) + p[:, k].astype(np.float64))
 
 
 def _robust_var_rows(x: np.ndarray) -> np.ndarray:
     """``channel_fit.robust_noise_var`` of every row of ``x`` (rows of >= 8 samples)."""
+    W = x.shape[0]
+    # real and imaginary medians through one partition of a fresh (2 W, n) array
+    ri = np.concatenate((x.real, x.imag))
+    m = _median_rows(ri, overwrite=True).astype(np.float64)
     # a Python complex scalar (as in robust_noise_var) keeps x's precision: cast to it
-    med = (_median_rows(x.real).astype(np.float64) + 1j * _median_rows(x.imag).astype(np.float64)).astype(x.dtype)
+    med = (m[:W] + 1j * m[W:]).astype(x.dtype)
     d = x - med[:, None]
-    return _median_rows(d.real * d.real + d.imag * d.imag).astype(np.float64) / LN2
+    p = d.real * d.real
+    p += d.imag * d.imag
+    return _median_rows(p, overwrite=True).astype(np.float64) / LN2
 
 
-def noise_stats_batch(gaps: Sequence[np.ndarray], ell0s: Sequence[float]) -> List[NoiseStats]:
-    """``reply.noise_stats(gap, ell0)`` of many noise records at once (records of equal
-    length and equal ``floor(ell0)`` share one set of numpy calls); the same values."""
+def _robust_var_ri(ri: np.ndarray) -> np.ndarray:
+    """``_robust_var_rows`` of the complex rows whose real parts are the first half of the
+    real (2 W, n) array ``ri`` and whose imaginary parts the second half (float64: the
+    complex arithmetic is componentwise, so the same values without complex temporaries)."""
+    W = ri.shape[0] // 2
+    m = _median_rows(ri)
+    dr = ri[:W] - m[:W, None]
+    di = ri[W:] - m[W:, None]
+    dr *= dr
+    di *= di
+    dr += di
+    return _median_rows(dr, overwrite=True) / LN2
+
+
+def noise_stats_rows(x: np.ndarray, ell0s) -> Tuple[np.ndarray, np.ndarray]:
+    """(var, block_var) arrays of ``reply.noise_stats(row, ell0)`` for every row of the 2-D
+    array ``x`` (equal-length noise records, >= 16 samples each; ``ell0s`` one chip length for
+    all or one per row), the same values; rows of one ``floor(ell0)`` share one set of numpy
+    calls (no per-row Python). The block sums come from one cumulative sum of the centred
+    records (complex128 as ``channel_fit.block_sum_noise_var``), held as real and imaginary
+    halves of one float64 array. Done ``NOISE_ROWS_MAX`` rows at a time (row-wise results; the
+    temporaries stay in cache)."""
+    x = np.asarray(x)
+    R, n = x.shape
+    ell = np.broadcast_to(np.asarray(ell0s, dtype=np.float64), (R,))
+    if R > NOISE_ROWS_MAX:
+        parts = [noise_stats_rows(x[i:i + NOISE_ROWS_MAX], ell[i:i + NOISE_ROWS_MAX])
+                 for i in range(0, R, NOISE_ROWS_MAX)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    var = _robust_var_rows(x)
+    bv = np.full(R, np.nan)
+    L0s = np.floor(ell).astype(np.int64)
+    todo = [int(v) for v in np.unique(L0s) if v >= 1 and n >= 4 * (v + 1)]
+    if todo:
+        xc = x.astype(np.complex128)
+        mean = xc.mean(axis=1, keepdims=True)          # complex pairwise sum, as x.mean()
+        cs = np.zeros((2 * R, n + 1))
+        np.cumsum(xc.real - mean.real, axis=1, out=cs[:R, 1:])
+        np.cumsum(xc.imag - mean.imag, axis=1, out=cs[R:, 1:])
+        for L0 in todo:
+            rows = np.nonzero(L0s == L0)[0]
+            c = cs if rows.size == R else cs[np.concatenate((rows, rows + R))]
+            v0 = _robust_var_ri(c[:, L0:] - c[:, :-L0])
+            v1 = _robust_var_ri(c[:, L0 + 1:] - c[:, :-(L0 + 1)])
+            w = ell[rows] - L0
+            bv[rows] = (1 - w) * v0 + w * v1
+    return var, bv
+
+
+def noise_stats_batch(gaps, ell0s) -> List[NoiseStats]:
+    """``reply.noise_stats(gap, ell0)`` of many noise records at once, the same values.
+
+    ``gaps``: a 2-D array (one record per row: :func:`noise_stats_rows` without per-row
+    Python) or a sequence of 1-D records (those of equal length stacked and measured together).
+    ``ell0s``: one chip length (samples) per record."""
+    if isinstance(gaps, np.ndarray) and gaps.ndim == 2:
+        R, n = gaps.shape
+        if n < 16:
+            return [noise_stats(g, e) for g, e in zip(gaps, ell0s)]
+        ell = np.asarray(ell0s, dtype=np.float64).reshape(-1)
+        ell = np.broadcast_to(ell, (R,))
+        var, bv = noise_stats_rows(gaps, ell)
+        return [NoiseStats(v, b, e, n) for v, b, e in zip(var.tolist(), bv.tolist(), ell.tolist())]
     out: List[Optional[NoiseStats]] = [None] * len(gaps)
     keys = {}
-    for j, (g, e) in enumerate(zip(gaps, ell0s)):
+    for j, g in enumerate(gaps):
         if len(g) < 16:
-            out[j] = noise_stats(g, e)
+            out[j] = noise_stats(g, ell0s[j])
         else:
-            keys.setdefault((len(g), int(np.floor(e))), []).append(j)
-    for (n, L0), idx in keys.items():
-        x = np.stack([np.asarray(gaps[j], dtype=np.complex128) for j in idx])
-        ell = np.array([float(ell0s[j]) for j in idx])
-        var = _robust_var_rows(np.stack([np.asarray(gaps[j]) for j in idx]))
-        if L0 < 1 or n < 4 * (L0 + 1):
-            bv = np.full(len(idx), np.nan)
-        else:
-            cs = np.concatenate((np.zeros((len(idx), 1)), np.cumsum(x - x.mean(axis=1, keepdims=True), axis=1)), axis=1)
-            v0 = _robust_var_rows(cs[:, L0:] - cs[:, :-L0])
-            v1 = _robust_var_rows(cs[:, L0 + 1:] - cs[:, :-(L0 + 1)])
-            w = ell - L0
-            bv = (1 - w) * v0 + w * v1
-        for r, j in enumerate(idx):
-            out[j] = NoiseStats(float(var[r]), float(bv[r]), float(ell[r]), n)
+            keys.setdefault(len(g), []).append(j)
+    for n, idx in keys.items():
+        ell = [float(ell0s[j]) for j in idx]
+        var, bv = noise_stats_rows(np.stack([np.asarray(gaps[j]) for j in idx]), ell)
+        for j, v, b, e in zip(idx, var.tolist(), bv.tolist(), ell):
+            out[j] = NoiseStats(v, b, e, n)
     return out
 
 

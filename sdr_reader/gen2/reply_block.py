@@ -435,19 +435,24 @@ class Gen2ReplyBlock(Block):
         if not todo:
             return
         # carrier (DC): the mean of each gap, one row reduction per gap length (the values of
-        # np.mean per window); the gaps minus their DC are the noise records
-        dcs = [None] * len(todo)
+        # np.mean per window); those rows minus their DC are the noise records (2-D, one
+        # noise_stats_batch call per gap length)
+        n_todo = len(todo)
+        dcs = [None] * n_todo
+        gaps = [None] * n_todo
+        stats = [None] * n_todo
+        ell0s = [v.consts[4] for v, _ in todo]
         by_len: Dict[int, list] = {}
         for k, (v, _) in enumerate(todo):
             by_len.setdefault(v.consts[3] - v.consts[2], []).append(k)
         for ks in by_len.values():
-            rows = np.stack([todo[k][1][todo[k][0].consts[2]:todo[k][0].consts[3]] for k in ks])
-            for k, dc in zip(ks, rows.mean(axis=1)):
-                dcs[k] = dc
+            rows = np.stack([x[v.consts[2]:v.consts[3]] for v, x in (todo[k] for k in ks)])
+            dc = rows.mean(axis=1)
+            rows -= dc[:, None]
+            for k, d, g, st in zip(ks, dc, rows, noise_stats_batch(rows, [ell0s[k] for k in ks])):
+                dcs[k], gaps[k], stats[k] = d, g, st
         xds = [x - dc for (_, x), dc in zip(todo, dcs)]
-        gaps = [xd[v.consts[2]:v.consts[3]] for (v, _), xd in zip(todo, xds)]
-        ell0s = [v.consts[4] for v, _ in todo]
-        refs = self._pool(gaps, noise_stats_batch(gaps, ell0s), ell0s)
+        refs = self._pool(gaps, stats, ell0s)
         self.n_windows += len(todo)
         if not self.batch:
             for (v, _), xd, dc, ref in zip(todo, xds, dcs, refs):
