@@ -10,6 +10,7 @@ import pytest
 
 from dsp.crc import crc16_gen2, crc16_gen2_ok, int_to_bits
 from dsp.gen2 import batch
+from dsp.gen2.channel_fit import _median
 from dsp.gen2.reply import (LinkParams, NoiseStats, Primitive, _epc_frame_bits, _hex, _noise_estimates,
                             _sample_level_fit, decode_reply, noise_stats, t1_search_range_s)
 from dsp.gen2.viterbi import _acs_fm0, viterbi_decode, viterbi_decode_batch
@@ -54,6 +55,71 @@ def test_batch_noise_stats_are_identical():
             assert np.isnan(st.var)
         else:
             assert (st.var, st.block_var, st.block_len, st.n) == (ref.var, ref.block_var, ref.block_len, ref.n)
+
+
+@pytest.mark.parametrize("n", [301, 302, 330, 331])
+def test_batch_noise_stats_of_2d_arrays_are_identical(n):
+    """A 2-D array of records (more rows than one pass holds, chip lengths with different
+    floors) gives noise_stats' values row by row; so does the list form; even lengths too."""
+    rng = np.random.default_rng(n)
+    R = batch.NOISE_ROWS_MAX + 7
+    g = ((rng.normal(size=(R, n)) + 1j * rng.normal(size=(R, n))) * 1e-3 + (0.2 - 0.1j)).astype(np.complex64)
+    ells = rng.uniform(19.0, 27.0, R)
+    got2d = batch.noise_stats_batch(g, ells)
+    got = batch.noise_stats_batch(list(g), ells)
+    for row, e, a, b in zip(g, ells, got2d, got):
+        ref = noise_stats(row, e)
+        assert (a.var, a.block_var, a.block_len, a.n) == (ref.var, ref.block_var, ref.block_len, ref.n)
+        assert (b.var, b.block_var, b.block_len, b.n) == (ref.var, ref.block_var, ref.block_len, ref.n)
+    # a record too short for block sums of its chip length: NaN block variance, as noise_stats
+    short = batch.noise_stats_batch(g[:3, :60], [25.0] * 3)
+    assert all(np.isnan(st.block_var) and st.var == noise_stats(r, 25.0).var for st, r in zip(short, g[:3, :60]))
+
+
+def test_median_rows_single_partition_is_np_median():
+    """Even lengths through one partition index (the max of the lower part is the lower
+    middle): the values of np.median, with ties and with float32 rows."""
+    rng = np.random.default_rng(4)
+    for n in (8, 9, 10, 301, 302):
+        for x in (rng.integers(0, 4, size=(20, n)).astype(np.float64), rng.normal(size=(20, n))):
+            assert np.array_equal(batch._median_rows(x), np.median(x, axis=1))
+            y = x.copy()
+            assert np.array_equal(batch._median_rows(y, overwrite=True), np.median(x, axis=1))
+        x = rng.normal(size=(5, n)).astype(np.float32)
+        assert batch._median_rows(x).tolist() == [_median(r) for r in x]
+
+
+def test_mixed_kinds_in_one_call_give_each_kinds_results():
+    """RN16 and EPC windows interleaved in one decode_replies call (one search pass) give
+    exactly what a call per kind gives, noise-only windows included; the old call form too."""
+    link, xe, re_, want_e = _windows("FM0", "epc", 10.0, 10, seed=21)
+    _, xr, rr, want_r = _windows("FM0", "rn16", 10.0, 10, seed=22)
+    t_lo, t_hi = t1_search_range_s(link)
+    xs = [x for pair in zip(xe, xr) for x in pair]
+    refs = [r for pair in zip(re_, rr) for r in pair]
+    kinds = ["epc", "rn16"] * 10
+    for fb in (False, True):
+        mixed = batch.decode_replies(xs, RATE, link, kinds, refs, search_s=(t_lo, t_hi), fallback=fb)
+        alone = {"epc": batch.decode_replies(xe, RATE, link, "epc", re_, search_s=(t_lo, t_hi), fallback=fb),
+                 "rn16": batch.decode_replies(xr, RATE, link, "rn16", rr, search_s=(t_lo, t_hi), fallback=fb)}
+        for j, (m, k) in enumerate(zip(mixed, kinds)):
+            a = alone[k][j // 2]
+            assert (m is None) == (a is None)
+            if m is None:
+                continue
+            assert m.kind == k
+            for f in ("status", "epc", "rn16", "pc", "crc_ok", "collided", "start", "blf_hz", "h", "d",
+                      "detect_stat", "eye"):
+                va, vm = getattr(a, f), getattr(m, f)
+                assert va == vm or (isinstance(va, (float, complex)) and np.isnan(va) and np.isnan(vm)), (j, f)
+    # every true reply decoded, no noise window decoded
+    mixed = batch.decode_replies(xs, RATE, [link] * 20, kinds, refs, search_s=[(t_lo, t_hi)] * 20)
+    truth = [w for pair in zip(want_e, want_r) for w in pair]
+    assert [r.epc if k == "epc" else r.rn16 for r, k in zip(mixed, kinds)] == truth
+    with pytest.raises(ValueError):
+        batch.decode_replies(xs, RATE, link, ["epc"] * 3, refs)
+    with pytest.raises(ValueError):
+        batch.decode_replies(xs[:1], RATE, link, ["nope"], refs[:1])
 
 
 def test_crc16_rows_is_the_bit_serial_check():

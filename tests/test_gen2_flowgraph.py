@@ -260,7 +260,8 @@ def test_flowgraph_refuses_command_batching_beyond_the_reply_history(monkeypatch
     gen2_reader.build(ArraySource(np.zeros(10, np.complex64), 2e6), _args(), lambda r: None).run()
     monkeypatch.setattr(gen2_reader, "Gen2CommandBlock", LateCommands)
     fg = gen2_reader.build(ArraySource(np.zeros(10, np.complex64), 2e6), _args(), lambda r: None)
-    with pytest.raises(ValueError, match="trail its samples by 0.121 s .* holds only 0.12 s of history"):
+    h = reply_block.HISTORY_S
+    with pytest.raises(ValueError, match=f"trail its samples by {h + 1e-3:g} s .* holds only {h:g} s of history"):
         fg.run()
 
 

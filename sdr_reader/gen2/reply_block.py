@@ -19,12 +19,13 @@ When windows are decoded: a window is *ready* once its samples are in and the ne
 has closed it, or, when no command follows, once ``HISTORY_S`` of stream has passed its end
 (the command decoder reports a command at most its ``batch_s`` < ``HISTORY_S`` late, so no
 command can still land inside it). Ready windows are decoded at *drains*, every ``DRAIN_S``
-(0.08 s) of stream, at the end of the data, at a sample gap, or when ``MAX_PENDING`` windows
+(0.5 s) of stream, at the end of the data, at a sample gap, or when ``MAX_PENDING`` windows
 wait: so the windows and their reads do not depend on the chunking or on when commands are
 reported (a window decoded before its closing command arrived used to run into that command).
-Decoding is batched (``batch=True``, the default): the ready windows of a drain go through
-:func:`dsp.gen2.batch.decode_replies` together (stacked windows, one search / Viterbi / fit
-for all; windows it is not confident about go to :func:`dsp.gen2.reply.decode_reply`);
+Decoding is batched (``batch=True``, the default): the ready windows of a drain, of every
+reply kind, go through one :func:`dsp.gen2.batch.decode_replies` call (stacked windows, one
+search for all, one Viterbi / fit per kind; windows it is not confident about go to
+:func:`dsp.gen2.reply.decode_reply`);
 ``batch=False`` decodes each through ``decode_reply`` at the same drains. Per drain the
 carrier of every window comes from one row mean over its stacked gaps, the gap statistics from one
 :func:`dsp.gen2.batch.noise_stats_batch` call, and their pooling (in window order, each
@@ -33,9 +34,11 @@ window: its gap and the previous ones, by sample count, the same sums as
 alone. Records and warnings leave in window order. Only reply windows are touched, never the
 whole stream, and the stream is never copied: the block holds the chunks' own arrays.
 
-Latency and memory: a read leaves at most ``DRAIN_S`` + ``HISTORY_S`` (0.2 s) after its
-window's end; the block holds ``HISTORY_S`` of stream plus the pending windows (at most
-``DRAIN_S`` + ``HISTORY_S`` + one window + one chunk), the same for any capture length.
+Latency and memory: a read leaves at most ``DRAIN_S`` + ``HISTORY_S`` (1.1 s of stream) after
+its window's end (a window closed by the next command: ``DRAIN_S`` plus the command decoder's
+latency, ``batch_s`` + 1 ms); the block holds ``HISTORY_S`` of stream plus the pending
+windows (at most ``DRAIN_S`` + ``HISTORY_S`` + one window + one chunk: 1.1 s x rate x 8 bytes,
+17.6 MB at 2 MS/s), the same for any capture length.
 A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
 ``reply_truncated``) and no read. A reply overlapped by the *next command* (a reader that
 does not wait for the reply's end) is decoded again over its whole length with the
@@ -64,14 +67,18 @@ REPLY_KIND = {"Query": "rn16", "QueryRep": "rn16", "QueryAdjust": "rn16", "ACK":
 _M_TO_ENC = {1: "FM0", 2: "M2", 4: "M4", 8: "M8", 0: "FM0", 3: "M8"}
 DC_GUARD_S = 4e-6
 #: stream history held for commands reported late (the command decoder batches up to its
-#: batch_s < HISTORY_S - 5 ms, checked when the gen2 flowgraph is built)
-HISTORY_S = 0.12
-#: stream seconds between drains (windows ready by then are decoded together)
-DRAIN_S = 0.08
+#: batch_s; Flowgraph.start refuses a graph whose command latency, batch_s + 1 ms, is not
+#: below it). 0.6 s x 2 MS/s x 8 bytes = 9.6 MB of IQ.
+HISTORY_S = 0.6
+#: stream seconds between drains (windows ready by then are decoded together: the kernel's
+#: fixed cost is per drain; 1 tag, 1 s at 2 MS/s: 0.08 s drains ~100 ms CPU, 0.3 s ~94,
+#: 0.5 s ~86, 0.9 s ~83)
+DRAIN_S = 0.5
 NOISE_GAPS = 8
 MASK_GUARD_S = 6e-6
-#: batched mode: drain on a command message too once this many windows wait
-MAX_PENDING = 256
+#: batched mode: drain on a command message too once this many windows wait (a dense
+#: inventory at 2 MS/s opens ~400 windows per second: ~200 per drain)
+MAX_PENDING = 1024
 
 
 def _dilate(flags: np.ndarray, g: int) -> np.ndarray:
