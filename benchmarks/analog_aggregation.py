@@ -37,7 +37,10 @@ def main():
     ap.add_argument("--windows", type=int, default=40)
     ap.add_argument("--sigma", type=float, default=0.3, help="per-window estimator error, Hz")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     a = ap.parse_args()
+    if a.quick:
+        a.trials = 200
     rng = np.random.default_rng(a.seed)
     print(f"{a.windows} windows per aggregate, per-window error {a.sigma} Hz, {a.trials} trials")
     print(f"{'scenario':<20}{'mean Hz':>10}{'hist+SG Hz':>12}{'robust Hz':>11}{'oracle Hz':>11}"

@@ -97,7 +97,10 @@ def main():
     ap.add_argument("--rate", type=float, default=250e3)
     ap.add_argument("--window", type=float, default=0.1, help="estimate window, s")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     args = ap.parse_args()
+    if args.quick:
+        args.trials = 40
     rng = np.random.default_rng(args.seed)
     pure_tone(args, rng)
     square_tag(args, rng)

@@ -76,7 +76,10 @@ def main():
     ap.add_argument("--tags", type=int, default=3)
     ap.add_argument("--seconds", type=float, nargs=2, default=(10.0, 40.0))
     ap.add_argument("--ml", action="store_true", help="the ML line fit (ml_refine=True) instead of Candan's interpolation")
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     a = ap.parse_args()
+    if a.quick:
+        a.seconds = (2.0, 8.0)
     rate = a.rate
     print(f"{a.tags} analog tags at {rate:g} S/s, 0.5 s windows, chunks of 65536; one thread; "
           f"line refinement: {'ML (9 bins)' if a.ml else 'Candan'}")

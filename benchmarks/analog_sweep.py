@@ -50,7 +50,10 @@ def main():
     ap.add_argument("--jitter", type=float, default=0.02, help="tag clock linewidth, Hz")
     ap.add_argument("--seeds", type=int, default=2, help="captures per sweep point")
     ap.add_argument("--carrier-linewidth", type=float, default=0.0, help="carrier phase-noise linewidth, Hz")
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     a = ap.parse_args()
+    if a.quick:
+        a.duration, a.seeds = 1.0, 1
     sweep = (5.5, 10, 22, 47, 100, 150, 220, 330, 455)
     print(f"{a.geometry}, {a.rate:g} S/s, {a.duration:g} s per capture x {a.seeds}, line {a.line_dbfs} dBFS, "
           f"noise {a.noise_dbfs} dBFS/sample, jitter {a.jitter} Hz, carrier linewidth {a.carrier_linewidth} Hz")

@@ -143,7 +143,10 @@ def main():
     ap.add_argument("--carrier", type=float, default=0.3,
                     help="carrier amplitude in the noise-only windows (0.3: strong; ~0.003: too weak for a "
                          "phase reference, exercising the noncoherent fallback)")
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     a = ap.parse_args()
+    if a.quick:
+        a.windows, a.collisions = 2000, 20
     rng = np.random.default_rng(a.seed)
     if a.windows:
         s = noise_windows(a.windows, a.ebn0, rng, carrier=a.carrier)

@@ -70,7 +70,10 @@ def main():
     ap.add_argument("--repeat", type=int, default=1,
                     help="run each capture this many times (interleaved) and keep the least CPU time: "
                          "on a shared machine the minimum is the least disturbed figure")
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     a = ap.parse_args()
+    if a.quick:
+        a.short, a.factor = 2.0, 3
     rng = np.random.default_rng(3)
     with tempfile.TemporaryDirectory() as d:
         print(f"sdr-reader process --protocol fsk, 1 MS/s ci16, 2 tags, bistatic CFO 61 kHz")

@@ -196,7 +196,10 @@ def main(argv=None) -> int:
     ap.add_argument("--kernels", action="store_true", help="print per-kernel speeds instead")
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     ap.add_argument("--chain", help=argparse.SUPPRESS)
+    ap.add_argument("--quick", action="store_true", help="a short run (make bench)")
     a = ap.parse_args(argv)
+    if a.quick:
+        a.seconds, a.factor, a.repeat = 1.0, 4, 1
     if a.measure:
         print(json.dumps(measure(a.measure, a.chain, a.chunk, a.repeat)))
         return 0
