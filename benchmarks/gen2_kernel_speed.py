@@ -93,7 +93,10 @@ def main(argv=None):
     p.add_argument("--cases", default="1tag,4tags")
     p.add_argument("--sizes", default="30,90,180")
     p.add_argument("--repeat", type=int, default=3, help="passes per row (best CPU time kept)")
+    p.add_argument("--quick", action="store_true", help="one batch size (90), one pass per row")
     a = p.parse_args(argv)
+    if a.quick:
+        a.sizes, a.repeat = "90", 1
     sizes = [int(s) for s in a.sizes.split(",")]
     print("Gen2 reply kernel (decode_replies, fallback included), CPU us per window, one thread "
           "(noisy under contention)")
