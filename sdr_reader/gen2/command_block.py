@@ -50,9 +50,11 @@ an undefined UpDn code is dropped; commands with a CRC that fails are emitted wi
 ``crc_ok`` False (flagged). ``Gen2CommandBlock.rejected`` counts the drops by reason.
 
 Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (default
-100 ms, kept 15 ms inside the reply block's history; the decoder's fixed cost is per call), so
+0.5 s, kept 15 ms inside the reply block's history; the decoder's fixed cost is ~0.5 ms per
+call, so 0.1 s batches cost ~3.2 ms per 0.22 s of dense 2 MS/s traffic and 0.5 s ~2.5 ms), so
 a record leaves at most ``batch_s`` plus one chunk and a few 100 us blocks after its command's
-last sample arrived. Consumers that hold history for late commands must cover that.
+last sample arrived. Consumers that hold history for late commands must cover that; the block
+declares it as ``latency_s`` and ``Flowgraph.start`` checks it against their ``history_s``.
 
 On a chunk with ``lost_before`` > 0 the commands complete before the gap are emitted and
 the decoder restarts at the new chunk (a command cut by the gap is dropped).
@@ -82,7 +84,7 @@ MIN_NO_CRC_MARGIN = 0.2
 # are gathered; a record leaves at most this long (plus the decoder's look-ahead of a few
 # blocks) after its command's samples arrived. The default is BATCH_S, or less so that it stays
 # BATCH_MARGIN_S inside the history the reply block holds (sdr_reader.gen2.reply_block.HISTORY_S).
-BATCH_S = 0.1
+BATCH_S = 0.5
 BATCH_MARGIN_S = 0.015
 
 
