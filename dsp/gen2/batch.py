@@ -167,11 +167,16 @@ class BatchPrimitive:
         out += c0
         return out
 
+    def edge_values(self, start: np.ndarray, ell: np.ndarray, k0: int, k: int,
+                    rows: Optional[np.ndarray] = None) -> np.ndarray:
+        """(W', k + 1) primitive at the chip edges ``start[w] + ell[w] j``, j = k0 .. k0+k."""
+        edges = start[:, None] + ell[:, None] * (k0 + np.arange(k + 1))[None, :]
+        return self.value(edges, rows)
+
     def chip_integrals(self, start: np.ndarray, ell: np.ndarray, k0: int, k: int,
                        rows: Optional[np.ndarray] = None) -> np.ndarray:
         """(W', k) integrals over chips k0 .. k0+k-1 of length ``ell[w]`` from ``start[w]``."""
-        edges = start[:, None] + ell[:, None] * (k0 + np.arange(k + 1))[None, :]
-        return np.diff(self.value(edges, rows), axis=1)
+        return np.diff(self.edge_values(start, ell, k0, k, rows), axis=1)
 
 
 # --------------------------------------------------------------------------- noise
@@ -525,7 +530,8 @@ class _Frames:
         self.bits = np.zeros((W, 0), dtype=np.uint8)
         self.h = np.zeros(W, dtype=np.complex128)
         self.d = np.zeros(W, dtype=np.complex128)
-        self._z = None           # chip integrals at the timing self._zkey (see chip_z)
+        self._e = None           # primitive at the chip edges of the timing self._zkey (see chip_z)
+        self._z = None           # chip integrals (differences of self._e)
         self._zkey = None
         self._chips = None       # chips_all() of the current levels
 
@@ -535,6 +541,7 @@ class _Frames:
         for name in ("rows", "start", "blf", "s2c", "levels", "bits", "h", "d"):
             setattr(f, name, getattr(self, name)[keep])
         if self._z is not None:
+            f._e = self._e[keep]
             f._z = self._z[keep]
             f._zkey = (self._zkey[0][keep], self._zkey[1][keep])
         if self._chips is not None:
@@ -542,23 +549,44 @@ class _Frames:
         return f
 
     def put_timing(self, idx: np.ndarray, f: "_Frames") -> None:
-        """Copy the timing and channel of ``f`` (a subset) into frames ``idx``."""
+        """Copy the timing and channel of ``f`` (a subset) into frames ``idx`` (with its chip
+        integrals: the rows of both caches, over the chips both hold)."""
         for name in ("start", "blf", "h", "d"):
             getattr(self, name)[idx] = getattr(f, name)
-        self._z = None
+        if self._z is None or f._z is None:
+            self._e = self._z = self._zkey = None
+            return
+        n = min(self._z.shape[1], f._z.shape[1])
+        e, z = self._e[:, :n + 1].copy(), self._z[:, :n].copy()
+        e[idx], z[idx] = f._e[:, :n + 1], f._z[:, :n]
+        k0, k1 = self._zkey[0].copy(), self._zkey[1].copy()
+        k0[idx], k1[idx] = f._zkey
+        self._e, self._z, self._zkey = e, z, (k0, k1)
+
+    def _cache_valid(self) -> bool:
+        return self._z is not None and np.array_equal(self._zkey[0], self.start) \
+            and np.array_equal(self._zkey[1], self.blf)
 
     def chip_z(self, n_chips: int) -> np.ndarray:
         """(W, n_chips) chip integrals from the reply start at the current timing; kept until
-        the timing changes, so the channel refit, the Viterbi statistics and the eye of one
-        timing share one evaluation (the same edges, so the same values)."""
-        z = self._z
-        if z is not None and z.shape[1] >= n_chips and np.array_equal(self._zkey[0], self.start) \
-                and np.array_equal(self._zkey[1], self.blf):
-            return z[:, :n_chips]
-        z = self.prim.chip_integrals(self.start, self.ell(), 0, n_chips, self.rows)
-        self._z = z
+        the timing changes (and extended by the missing chips only), so the channel refit,
+        the Viterbi statistics, the eye and the early/late refit of one timing share one
+        evaluation (the same edges, so the same values)."""
+        if self._cache_valid():
+            z = self._z
+            have = z.shape[1]
+            if have >= n_chips:
+                return z[:, :n_chips]
+            # the edges of chips have .. n_chips - 1 (edge ``have`` is recomputed: the same value)
+            e = self.prim.edge_values(self.start, self.ell(), have, n_chips - have, self.rows)
+            self._e = np.concatenate((self._e, e[:, 1:]), axis=1)
+            self._z = np.concatenate((z, np.diff(e, axis=1)), axis=1)
+            return self._z
+        e = self.prim.edge_values(self.start, self.ell(), 0, n_chips, self.rows)
+        self._e = e
+        self._z = np.diff(e, axis=1)
         self._zkey = (self.start.copy(), self.blf.copy())
-        return z
+        return self._z
 
     def put(self, idx: np.ndarray, f: "_Frames") -> None:
         """Copy the whole state of ``f`` (a subset with bits of the same length) into ``idx``."""
@@ -614,9 +642,21 @@ class _Frames:
         centre = self.start + ell * k / 2.0
         delta = ell * delta0
         offs = np.array([-1.0, 0.0, 1.0])
-        for _ in range(rounds):
-            u = centre[:, None, None] + ell[:, None, None] * r[None, None, :] + delta[:, None, None] * offs[None, :, None]
-            v = self.prim.value(u, self.rows)                                   # (W, 3, E)
+        # the first pass's on-time row is the primitive at the chip edges of the current timing,
+        # which the chip integrals of this timing (the decode before a refit) already hold
+        mid = None
+        if self._cache_valid() and self._e.shape[1] >= k + 1:
+            mid = self._e[:, np.concatenate((np.arange(kf + 1), np.arange(kf, k + 1)))]
+        for rnd in range(rounds):
+            if rnd == 0 and mid is not None:
+                u = centre[:, None, None] + ell[:, None, None] * r[None, None, :] + \
+                    delta[:, None, None] * offs[None, ::2, None]
+                v2 = self.prim.value(u, self.rows)                              # (W, 2, E)
+                v = np.stack((v2[:, 0], mid, v2[:, 1]), axis=1)                  # (W, 3, E)
+            else:
+                u = centre[:, None, None] + ell[:, None, None] * r[None, None, :] + \
+                    delta[:, None, None] * offs[None, :, None]
+                v = self.prim.value(u, self.rows)                               # (W, 3, E)
             C = np.stack((np.einsum("wie,we->wi", v[:, :, :ne], wf),
                           np.einsum("wie,we->wi", v[:, :, ne:], wb)), axis=2).astype(np.complex128)
             ref = C[:, 1] / np.maximum(np.abs(C[:, 1]), 1e-300)                  # (W, 2)
