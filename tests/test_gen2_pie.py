@@ -128,6 +128,33 @@ def test_frame_rows_equal_the_commands():
         assert row == want
 
 
+def test_pushing_a_list_of_pieces_equals_pushing_their_concatenation():
+    """push/push_frames with a list of consecutive pieces (empty ones and a NaN included) give
+    the frames of pushing each piece alone and of the whole envelope at once."""
+    timing = _timing(12.5e-6)
+    env, truth = _train(ALL * 2, 2e6, timing, noise=0.03)
+    env = env.astype(np.float32)
+    env[7] = np.nan                                   # before the first command: no effect on it
+    one = PieDecoder(2e6, start_index=3)
+    want = one.push_frames(env) + one.flush_frames()
+    assert len(want) == len(truth)
+    rng = np.random.default_rng(3)
+    cuts = np.sort(rng.integers(0, env.size, 40))
+    pieces = np.split(env, cuts)                       # includes empty pieces
+    dec = PieDecoder(2e6, start_index=3)
+    got = []
+    for k in range(0, len(pieces), 7):                 # lists of 7 pieces per call
+        got += dec.push_frames(pieces[k:k + 7])
+    got += dec.flush_frames()
+    assert len(got) == len(want)
+    for (r1, b1), (r2, b2) in zip(got, want):
+        assert b1 == b2
+        assert np.array_equal(np.asarray(r1), np.asarray(r2), equal_nan=True)
+    dec2 = PieDecoder(2e6, start_index=3)
+    cmds = dec2.push(pieces[:20]) + dec2.push(tuple(pieces[20:])) + dec2.flush()
+    assert [c.bits for c in cmds] == [b for _, b in want]
+
+
 def test_noise_and_carrier_off_give_no_commands():
     rng = np.random.default_rng(1)
     noise = np.abs(rng.normal(size=200000) + 1j * rng.normal(size=200000)) * 0.1

@@ -348,26 +348,37 @@ class PieDecoder:
         """End the stream: the remaining commands; the decoder is reset after the last sample."""
         return [self._command(m, r) for m, r in self._flush()]
 
-    def push_frames(self, env: np.ndarray) -> List[Tuple[list, str]]:
+    def push_frames(self, env) -> List[Tuple[list, str]]:
         """As :meth:`push`, each command given as ``(row, bits)`` without building a
         ``PieCommand``: ``row`` lists the floats start, end, delimiter, tari, rtcal, trcal (NaN
         without preamble), pw, high, low, depth, margin (``PieCommand`` units); ``bits`` is the
-        '0'/'1' text (the symbols are not given)."""
+        '0'/'1' text (the symbols are not given). ``env`` may also be a list of consecutive
+        envelope pieces (the same as pushing their concatenation, one copy fewer)."""
         return [self._frame(m, r) for m, r in self._push(env)]
 
     def flush_frames(self) -> List[Tuple[list, str]]:
         """As :meth:`flush`, frames as in :meth:`push_frames`."""
         return [self._frame(m, r) for m, r in self._flush()]
 
-    def _push(self, env: np.ndarray) -> list:
-        env = np.asarray(env, dtype=np.float32).ravel()
-        # float32 sum: an overflow to inf only sends a finite envelope through the (exact) slow path
-        if env.size and not np.isfinite(env.sum()):
-            # non-finite samples carry no envelope: NaN is ignored by the level statistics and
-            # never crosses a threshold (a low pulse holding NaN samples stays low)
-            env = np.where(np.isfinite(env), env, np.float32(np.nan))
-        if env.size:
-            self._buf = np.concatenate([self._buf, env]) if self._buf.size else env.copy()
+    def _push(self, env) -> list:
+        # env: one array or a list/tuple of consecutive pieces (joined to the held tail in one
+        # concatenation: the pieces are copied once)
+        pieces = list(env) if isinstance(env, (list, tuple)) else [env]
+        for k, e in enumerate(pieces):
+            e = np.asarray(e, dtype=np.float32).ravel()
+            # float32 sum: an overflow to inf only sends a finite envelope through the (exact) slow path
+            if e.size and not np.isfinite(e.sum()):
+                # non-finite samples carry no envelope: NaN is ignored by the level statistics and
+                # never crosses a threshold (a low pulse holding NaN samples stays low)
+                e = np.where(np.isfinite(e), e, np.float32(np.nan))
+            pieces[k] = e
+        if self._buf.size:
+            pieces.insert(0, self._buf)
+        pieces = [e for e in pieces if e.size]
+        if len(pieces) == 1:
+            self._buf = pieces[0] if pieces[0] is self._buf else pieces[0].copy()
+        elif pieces:
+            self._buf = np.concatenate(pieces)
         end = self._buf0 + self._buf.size
         self._update_blocks(end // self.B)
         ready = max(self._scan, min(end, (self._next_block - 1) * self.B))

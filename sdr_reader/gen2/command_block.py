@@ -221,7 +221,7 @@ class Gen2CommandBlock(Block):
 
     def _push_held(self) -> None:
         if self._held:
-            env = self._held[0] if len(self._held) == 1 else np.concatenate(self._held)
+            env = self._held                     # the decoder joins the pieces to its tail at once
             self._held = []
             self._held_n = 0
             self._emit_all(self._dec.push_frames(env))

@@ -58,7 +58,7 @@ from dsp.gen2 import tag_encoding as te
 from dsp.gen2.batch import decode_replies, noise_stats_batch
 from dsp.gen2.reply import (LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats, pool_noise_stats,
                             t1_search_range_s)
-from ..records import WarningRecord
+from ..records import WarningRecord, make_record
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command, Gen2Read
 
@@ -616,18 +616,23 @@ class Gen2ReplyBlock(Block):
         return mask
 
     def _record(self, w: _Window, r: ReplyDecode, dc: complex) -> Gen2Read:
+        """The ``Gen2Read`` of a decoded window (built by ``records.make_record``: equal to
+        the constructed record, without the frozen ``__init__``)."""
         sample = int(w.start + math.floor(r.start + 0.5))
         anchor = self._anchor
         phase, rssi, snr = _h_figures(r.h, r.noise_var)
-        return Gen2Read(
-            sample=sample, time_s=_seconds(anchor, sample), utc=anchor.utc_at(sample),
-            kind="epc" if w.kind == "epc" else "rn16", epc=r.epc, rn16=r.rn16, pc=r.pc, xpc=r.xpc,
-            crc_ok=r.crc_ok, collided=r.collided, status=self._status(r), phase_rad=phase, rssi_dbfs=rssi,
-            rssi_dbm=(rssi + self.gain_db) if self.gain_db is not None and math.isfinite(rssi) else None,
-            snr_db=snr, blf_hz=r.blf_hz, encoding=w.link.encoding, trext=w.link.trext,
-            freq_hz=self.freq_hz, channel=self.channel, t1_s=r.reply_start / self.rate,
-            dc_i=dc.real, dc_q=dc.imag,
-            bits="".join(str(int(b)) for b in r.bits) if (self.keep_bits and r.bits is not None) else None)
+        gain = self.gain_db
+        link = w.link
+        return make_record(Gen2Read, {
+            "sample": sample, "time_s": _seconds(anchor, sample), "utc": anchor.utc_at(sample),
+            "kind": "epc" if w.kind == "epc" else "rn16", "epc": r.epc, "rn16": r.rn16, "pc": r.pc, "xpc": r.xpc,
+            "crc_ok": r.crc_ok, "collided": r.collided, "status": self._status(r), "phase_rad": phase,
+            "rssi_dbfs": rssi,
+            "rssi_dbm": (rssi + gain) if gain is not None and math.isfinite(rssi) else None,
+            "snr_db": snr, "blf_hz": r.blf_hz, "encoding": link.encoding, "trext": link.trext,
+            "freq_hz": self.freq_hz, "channel": self.channel, "t1_s": r.reply_start / self.rate,
+            "dc_i": dc.real, "dc_q": dc.imag,
+            "bits": "".join(str(int(b)) for b in r.bits) if (self.keep_bits and r.bits is not None) else None})
 
     @staticmethod
     def _status(r: ReplyDecode) -> str:
