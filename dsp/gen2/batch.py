@@ -57,7 +57,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from . import tag_encoding as te
 from .channel_fit import LN2
-from .reply import (SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _collided, _edge_weights,
+from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _edge_weights,
                     _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 
@@ -301,9 +301,9 @@ def _template(link: LinkParams):
 def _stack_segments(xs: Sequence[np.ndarray], a: np.ndarray, length: int) -> np.ndarray:
     """(W, length) complex64: ``xs[w][a[w] : a[w] + length]``, zeros outside the window."""
     out = np.zeros((len(xs), length), dtype=np.complex64)
-    for w, x in enumerate(xs):
-        lo = int(a[w])
-        i0, i1 = max(lo, 0), min(lo + length, len(x))
+    for w, (x, lo) in enumerate(zip(xs, np.asarray(a).tolist())):
+        i0 = lo if lo > 0 else 0
+        i1 = min(lo + length, len(x))
         if i1 > i0:
             out[w, i0 - lo:i1 - lo] = x[i0:i1]
     return out
@@ -854,7 +854,7 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
         fr.decode(16, final=False)
         n_tot = epc_frame_bits_rows(fr.bits, max_epc_words)[0]
         no_xpc = fr.bits[:, 6] == 0
-        groups = [(int(n), fr.subset(no_xpc & (n_tot == n))) for n in np.unique(n_tot[no_xpc])]
+        groups = [(n, fr.subset(no_xpc & (n_tot == n))) for n in sorted(set(n_tot[no_xpc].tolist()))]
     else:
         groups = [(32 if kind == "rn16crc" else 16, fr)]
     for n_total, g in groups:
@@ -888,6 +888,17 @@ def noise_estimates_rows(noise_refs: Sequence[NoiseStats], ell0: np.ndarray) -> 
     kappa = np.where(use_k, k, 1.0)
     s2 = np.where(ok, var, np.nan)
     return s2, np.where(ok, kappa * var, np.nan)
+
+
+def _collided_rows(ratio: np.ndarray, h: np.ndarray, s2: np.ndarray, n_frame: np.ndarray,
+                   n_noise: np.ndarray) -> np.ndarray:
+    """``reply._collided`` of every frame at once (the same arithmetic; False where the
+    residual ratio is not finite)."""
+    with np.errstate(invalid="ignore"):
+        excess = (ratio - 1.0) * s2
+        significant = ratio > 1.0 + 4.0 * np.sqrt(1.0 / np.maximum(n_frame, 1.0)) + \
+            4.0 * 1.3 / np.sqrt(np.maximum(np.asarray(n_noise, dtype=np.float64), 1.0))
+        return np.isfinite(ratio) & significant & (excess > COLLISION_REL * np.abs(h) ** 2)
 
 
 def _reply_decode(proto: dict, **fields) -> ReplyDecode:
@@ -1195,8 +1206,7 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
 
     def collided(rv_):
         ratio = rv_ / s2w
-        return np.array([_collided(float(ratio[j]), complex(ff.h[j]), float(s2w[j]), float(n_samples[j]), int(nn[j]))
-                         for j in range(len(ratio))], dtype=bool), ratio
+        return _collided_rows(ratio, ff.h, s2w, n_samples, nn), ratio
 
     col, ratio = collided(np.where(keep, rv, np.nan))
     if col.any():
