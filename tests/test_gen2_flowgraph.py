@@ -408,3 +408,23 @@ def test_read_latency_is_bounded_by_drain_interval_and_history():
     fg.run()
     bound = reply_block.DRAIN_S + reply_block.HISTORY_S + 65536 / 2e6
     assert len(lags) == 80 and max(lags[:-8]) < bound        # the last ones leave at the end of the data
+
+
+def test_link_from_query_takes_the_first_value_of_each_key():
+    """DR, M and TRext: the first occurrence of each field wins (as ``Record.field``); a Query
+    without M gives no link; BLF = DR / TRcal."""
+    from sdr_reader.gen2.records import Gen2Command
+    from sdr_reader.gen2.reply_block import link_from_query
+
+    def q(fields, trcal=200e-6):
+        return Gen2Command(sample=0, time_s=0.0, name="Query", fields=tuple(fields), crc_ok=True,
+                           rtcal_s=75e-6, trcal_s=trcal)
+
+    link = link_from_query(q([("start_pos", 1.0), ("DR", 64 / 3), ("M", 4), ("TRext", 1), ("M", 1),
+                              ("DR", 8.0), ("TRext", 0)]))
+    assert link.encoding == "M4" and link.trext is True and link.dr == 64 / 3
+    assert abs(link.blf_hz - (64 / 3) / 200e-6) < 1e-9
+    link = link_from_query(q([("TRext", 0), ("M", 2), ("DR", 0)], trcal=100e-6))   # raw DR bit 0 -> 8
+    assert link.encoding == "M2" and link.trext is False and link.blf_hz == 8.0 / 100e-6
+    assert link_from_query(q([("DR", 8.0), ("TRext", 0)])) is None
+    assert link_from_query(q([("DR", 8.0), ("M", 1), ("TRext", 0)], trcal=None)) is None

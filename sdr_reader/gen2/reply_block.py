@@ -92,12 +92,22 @@ def _dilate(flags: np.ndarray, g: int) -> np.ndarray:
 
 def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
     """Link parameters of a decoded Query record (None when a field is missing)."""
-    f = {}
-    for k, v in cmd.fields:           # one pass; the first value of a key, as Record.field
-        f.setdefault(k, v)
-    m = f.get("M")
-    dr = f.get("DR")
-    trext = f.get("TRext")
+    m = dr = trext = None
+    seen = 0                          # one pass, stopped once the three keys are found; the
+    for k, v in cmd.fields:           # first value of a key, as Record.field
+        if k == "M":
+            if not seen & 1:
+                m, seen = v, seen | 1
+        elif k == "DR":
+            if not seen & 2:
+                dr, seen = v, seen | 2
+        elif k == "TRext":
+            if not seen & 4:
+                trext, seen = v, seen | 4
+        else:
+            continue
+        if seen == 7:
+            break
     if m is None or dr is None or cmd.trcal_s is None or not cmd.trcal_s > 0:
         return None
     try:
