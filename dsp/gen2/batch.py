@@ -96,6 +96,9 @@ GROW_SETTLED_CHIPS = 0.1
 #: bits standing (converged without another Viterbi pass); a frame that has not converged
 #: after FINAL_ROUNDS refits (timing still moving and bits still changing) goes to decode_reply
 CONVERGED_CHIPS = 0.02
+#: primitive evaluations: points per pass (the float64/int64 temporaries of ~25k points stay
+#: in L2; measured 11.6 ns per point in passes of 26k points, 13.0 in one pass of 96k)
+VALUE_POINTS_MAX = 24576
 #: noise statistics: records measured per pass (temporaries of 64 x ~330 complex stay in
 #: cache: 15 us per record instead of 23 us for 240 at once)
 NOISE_ROWS_MAX = 64
@@ -147,21 +150,39 @@ class BatchPrimitive:
             np.cumsum(yw, out=self.c[r + 1:r + n + 1])
 
     def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
-        """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all), complex64."""
+        """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all), complex64
+        (``VALUE_POINTS_MAX`` points at a time: the temporaries stay in cache)."""
+        u = np.asarray(u)
+        W = u.shape[0]
+        if u.size <= VALUE_POINTS_MAX or W < 2:
+            return self._value(u, rows)
+        step = max(1, VALUE_POINTS_MAX // max(u.size // W, 1))
+        rr = np.arange(W) if rows is None else np.asarray(rows)
+        out = np.empty(u.shape, dtype=np.complex64)
+        for k in range(0, W, step):
+            out[k:k + step] = self._value(u[k:k + step], rr[k:k + step])
+        return out
+
+    def _value(self, u: np.ndarray, rows: Optional[np.ndarray]) -> np.ndarray:
         r = self.rows if rows is None else self.rows[rows]
-        n = (self.ns if rows is None else self.ns[rows]).astype(np.float64)
-        lo = (self.lo if rows is None else self.lo[rows]).astype(np.float64)
+        n = self.ns if rows is None else self.ns[rows]
+        lo = self.lo if rows is None else self.lo[rows]
         shape = (-1,) + (1,) * (np.ndim(u) - 1)
-        v = np.subtract(u, lo.reshape(shape))
         if self.decim > 1:
+            v = np.subtract(u, lo.astype(np.float64).reshape(shape))
             v /= self.decim
-        np.minimum(v, n.reshape(shape), out=v)
-        np.maximum(v, 0.0, out=v)
-        v += r.reshape(shape)      # row offsets (exact: integers < 2^52)
+            np.minimum(v, n.astype(np.float64).reshape(shape), out=v)
+            np.maximum(v, 0.0, out=v)
+            v += r.reshape(shape)      # row offsets (exact: integers < 2^52)
+        else:
+            # u - lo + r in one rounding (u - lo is exact), clipped to the row's span [r, r + n]
+            v = np.add(u, (r - lo).astype(np.float64).reshape(shape))
+            np.minimum(v, (r + n).astype(np.float64).reshape(shape), out=v)
+            np.maximum(v, r.astype(np.float64).reshape(shape), out=v)
         i = v.astype(np.int64)
         v -= i
         c0 = self.c.take(i)
-        out = self.c.take(i + 1)   # at a row's end v - i = 0, so the next row's entry drops out
+        out = self.c[1:].take(i)   # at a row's end v - i = 0, so the next row's entry drops out
         out -= c0
         out *= v.astype(np.float32)
         out += c0
