@@ -177,6 +177,80 @@ def test_batch_primitive_span_matches_the_per_window_primitive():
             assert np.allclose(z[w], ref, rtol=0, atol=1e-4 * np.abs(ref).max())
 
 
+
+def _reference_value(p, u, w):
+    """The primitive of row ``w`` at positions ``u`` by the original formula: (u - lo) / decim,
+    clipped to [0, n], interpolated between the row's entries (at float32 rounding)."""
+    v = np.clip((np.asarray(u, dtype=np.float64) - p.lo[w]) / p.decim, 0.0, float(p.ns[w]))
+    i = np.minimum(np.floor(v).astype(np.int64), max(int(p.ns[w]) - 1, 0))
+    row = p.c[p.rows[w]:p.rows[w] + p.ns[w] + 1]
+    return row[i] + (row[np.minimum(i + 1, p.ns[w])] - row[i]) * (v - i)
+
+
+def test_primitive_values_in_passes_and_clipping():
+    """value() on more than VALUE_POINTS_MAX points (evaluated in passes) is the one-pass value
+    bit for bit, row subsets included, and positions outside a row's span clip to its ends."""
+    rng = np.random.default_rng(11)
+    xs = [(rng.normal(size=n) + 1j * rng.normal(size=n)).astype(np.complex64) for n in rng.integers(700, 900, 40)]
+    for d in (1, 2):
+        p = batch.BatchPrimitive(xs, d, np.full(40, 100), np.full(40, 650))
+        u = rng.uniform(50.0, 700.0, size=(40, 3, 400))          # some before lo, some after hi
+        assert u.size > batch.VALUE_POINTS_MAX
+        whole = p.value(u)
+        rows = np.arange(3, 40, 2)
+        assert np.array_equal(p.value(u[rows], rows), whole[rows])
+        for w in (0, 17, 39):
+            one = p.value(u[w:w + 1], np.array([w]))[0]
+            assert np.array_equal(one, whole[w])
+            ref = _reference_value(p, u[w], w)
+            assert np.allclose(whole[w], ref, rtol=0, atol=2e-5 * np.abs(ref).max())
+        # clipped: before the span the value is the row's first entry, past it its last
+        early = p.value(np.full((40, 1), 0.0))[:, 0]
+        late = p.value(np.full((40, 1), 1e4))[:, 0]
+        assert np.array_equal(early, p.c[p.rows])
+        assert np.array_equal(late, p.c[p.rows + p.ns])
+
+
+def test_chip_integrals_extended_and_kept_across_puts_are_fresh_ones():
+    """_Frames.chip_z extends its cache by the missing chips only and a subset's timing put back
+    keeps both caches: every value is the one a fresh evaluation at that timing gives."""
+    rng = np.random.default_rng(12)
+    xs = [(rng.normal(size=2000) + 1j * rng.normal(size=2000)).astype(np.complex64) for _ in range(6)]
+    link = LinkParams(encoding="FM0", trext=False, blf_hz=40e3, rtcal_s=75e-6, dr=8.0)
+    prim = batch.BatchPrimitive(xs, 1)
+    rows = np.arange(6)
+    start = rng.uniform(300.0, 400.0, 6)
+    blf = 40e3 * (1 + rng.uniform(-0.03, 0.03, 6))
+    fr = batch._Frames(prim, rows, link, RATE, start, blf, np.ones(6))
+
+    def fresh(f, n):
+        return f.prim.chip_integrals(f.start, f.ell(), 0, n, f.rows)
+
+    a = fr.chip_z(20).copy()
+    b = fr.chip_z(45)
+    assert np.array_equal(b[:, :20], a) and np.array_equal(b, fresh(fr, 45))
+    sub = fr.subset(np.array([1, 4]))
+    sub.start = sub.start + 0.37
+    sub.chip_z(60)
+    fr.put_timing(np.array([1, 4]), sub)
+    assert np.array_equal(fr.chip_z(45), fresh(fr, 45))
+    assert np.array_equal(fr.chip_z(70), fresh(fr, 70))
+
+
+def test_collision_test_of_all_frames_is_the_scalar_one():
+    from dsp.gen2.reply import _collided
+    rng = np.random.default_rng(13)
+    n = 500
+    ratio = rng.uniform(0.8, 2.5, n)
+    ratio[::37] = np.nan
+    h = rng.normal(scale=0.1, size=n) + 1j * rng.normal(scale=0.1, size=n)
+    s2 = rng.uniform(1e-4, 2e-2, n)
+    nf = rng.uniform(50.0, 8000.0, n)
+    nn = rng.integers(1, 2000, n)
+    got = batch._collided_rows(ratio, h, s2, nf, nn)
+    ref = [_collided(float(r), complex(x), float(s), float(f), int(k)) for r, x, s, f, k in zip(ratio, h, s2, nf, nn)]
+    assert got.tolist() == ref and 0 < sum(ref) < n
+
 def test_search_threshold_is_decode_replys_also_for_short_windows():
     """Same candidate count (hence threshold) and same 'truncated' outcome when no template fits."""
     link, xs, refs, _ = _windows("FM0", "rn16", 12.0, 6, seed=11)
