@@ -306,6 +306,8 @@ class Summary:
         self.n_partial = 0
         self.n_collided = 0
         self.n_commands = 0
+        self.n_read = 0                      # valid replies to Read (CRC ok)
+        self.n_read_error = 0                # of which error replies (header bit 1)
         self._warnings: Dict[str, int] = {}
 
     def add(self, record) -> None:
@@ -322,6 +324,13 @@ class Summary:
             if record.kind == "rn16":
                 if record.rn16 is not None:
                     self.n_rn16 += 1
+                return
+            if record.kind == "read":
+                if record.crc_ok and not record.collided:
+                    self.n_read += 1
+                    self.n_read_error += record.error_code is not None
+                elif record.crc_ok is False:
+                    self.n_crc_fail += 1
                 return
             if record.crc_ok is None:
                 self.n_partial += 1          # a reply cut by the next command or the file end
@@ -340,7 +349,8 @@ class Summary:
     def text(self) -> str:
         lines = [f"gen2: {sum(len(d['phase']) for d in self._epc.values())} EPC reads of {len(self._epc)} tags, "
                  f"{self.n_rn16} RN16, {self.n_crc_fail} failed CRC, {self.n_partial} partial EPC, {self.n_collided} collided"
-                 + (f", {self.n_commands} commands" if self.n_commands else "")]
+                 + (f", {self.n_commands} commands" if self.n_commands else "")
+                 + (f", {self.n_read} Read replies ({self.n_read_error} error codes)" if self.n_read else "")]
         lines.append(f"{'EPC':<34}{'reads':>6}{'phase rad':>11}{'RSSI dBFS':>11}{'RSSI dBm':>10}{'SNR dB':>8}")
         for epc in sorted(self._epc):
             d = self._epc[epc]

@@ -14,7 +14,9 @@ i.e. sigma^2 = |h_ref|^2 * samples_per_bit / 10^(EbN0/10).
 
 The reader runs an inventory script: rounds of Query(Q) + 2^Q - 1 QueryReps; in each slot
 the tags whose counter is 0 reply with an RN16; a single reply is ACKed and answered with
-PC + EPC + CRC-16, a collision or an empty slot is not. Truth lists every command and every
+PC + EPC + CRC-16, a collision or an empty slot is not. With ``read_words`` > 0 the reader
+then accesses the tag: Req_RN (reply: a handle + CRC-16) and Read of ``read_words`` TID words
+(reply: header, the words or an error code, the handle, CRC-16). Truth lists every command and every
 reply (sample of the preamble's first sample at the capture rate, EPC, RN16, h, BLF, T1...).
 """
 
@@ -25,7 +27,7 @@ import numpy as np
 
 from dsp.crc import crc16_gen2, int_to_bits
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2.commands import Ack, Query, QueryRep
+from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN
 from dsp.gen2.pie import PieTiming, pie_command_waveform
 from . import channel as ch
 
@@ -44,6 +46,23 @@ class TagModel:
     t1_jitter_s: float = 0.0
     t1_offset_s: float = 0.0
     xpc: Optional[int] = None
+    tid: Optional[str] = None           # TID memory (hex words); None: "E2801160" + the EPC
+
+    def tid_hex(self) -> str:
+        return (self.tid if self.tid is not None else "E2801160" + self.epc).upper()
+
+    def read_reply_bits(self, wordptr: int, wordcount: int, handle: int) -> np.ndarray:
+        """Reply to Read(TID bank, ``wordptr``, ``wordcount`` >= 1) with ``handle``: header 0 +
+        the words + handle + CRC-16, or, past the end of the TID, header 1 + error code 0x03
+        (memory overrun) + handle + CRC-16."""
+        mem = self.tid_hex()
+        words = mem[4 * wordptr:4 * (wordptr + wordcount)]
+        if len(words) < 4 * wordcount:
+            body = np.concatenate(([1], int_to_bits(0x03, 8)))
+        else:
+            body = np.concatenate(([0], int_to_bits(int(words, 16), 16 * wordcount)))
+        data = np.concatenate((body, int_to_bits(handle, 16))).astype(np.uint8)
+        return np.concatenate((data, int_to_bits(crc16_gen2(data), 16))).astype(np.uint8)
 
     def pc_word(self) -> int:
         n_words = len(self.epc) // 4
@@ -85,6 +104,7 @@ class Gen2SimConfig:
     idle_s: float = 400e-6     # gap after a slot without reply before the next command
     round_gap_s: float = 0.0   # carrier-only time after each inventory round
     closing_rep: bool = False  # a QueryRep ends each round (the last ACKed tag leaves; no reply)
+    read_words: int = 0        # > 0: after each EPC, Req_RN then Read(TID, 0, read_words) (access)
     lead_s: float = 300e-6     # carrier-on time before the first command
     tail_s: float = 300e-6
 
@@ -148,8 +168,12 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
         chips, npil = te.reply_chips(enc, bits, cfg.trext)
         events.append(("reply", t_start, (tag_i, chips, blf)))
         pre = t_start + npil / (2.0 * blf)
+        rn_bits = {"rn16": bits[:16], "handle": bits[:16], "read": bits[-32:-16]}.get(kind)
         replies.append({"kind": kind, "tag": tag_i, "epc": tag.epc.upper() if kind == "epc" else None,
-                        "rn16": format(int("".join(map(str, bits[:16])), 2), "04X") if kind == "rn16" else None,
+                        "rn16": None if rn_bits is None else format(int("".join(map(str, rn_bits)), 2), "04X"),
+                        "data": None if kind != "read" or bits[0] else
+                        format(int("".join(map(str, bits[1:-32])), 2), "0{}X".format((len(bits) - 33) // 4)),
+                        "error_code": int("".join(map(str, bits[1:9])), 2) if kind == "read" and bits[0] else None,
                         "sample": int(round(pre * rate)), "start": pre * rate, "t1_s": t1,
                         "blf_hz": blf, "phase_rad": float(np.angle(tag.h)) % (2 * np.pi),
                         "rssi_dbfs": float(10 * np.log10(abs(tag.h) ** 2)), "h": [tag.h.real, tag.h.imag],
@@ -179,6 +203,16 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
             i = who[0]
             end = add_command(Ack(rn16=rn[i]))
             t = add_reply(i, tags[i].epc_reply_bits(), "epc", end, False) + cfg.t2_tpri * tpri
+            if cfg.read_words > 0:
+                # access: a handle (Req_RN -> handle + CRC-16), then Read of the TID bank
+                end = add_command(ReqRN(rn16=rn[i]))
+                handle = int(rng.integers(0, 1 << 16))
+                hb = int_to_bits(handle, 16).astype(np.uint8)
+                hb = np.concatenate((hb, int_to_bits(crc16_gen2(hb), 16))).astype(np.uint8)
+                t = add_reply(i, hb, "handle", end, False) + cfg.t2_tpri * tpri
+                end = add_command(Read(membank=2, wordptr=0, wordcount=cfg.read_words, rn16=handle))
+                t = add_reply(i, tags[i].read_reply_bits(0, cfg.read_words, handle), "read", end,
+                              False) + cfg.t2_tpri * tpri
         if cfg.closing_rep:
             # the QueryRep that moves the last acknowledged tag to its inventoried state: the
             # tags' slot counters are exhausted, so nobody replies
@@ -221,7 +255,7 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
         "noise_sigma": sigma, "cfo_hz": cfg.cfo_hz, "linewidth_hz": cfg.linewidth_hz,
         "tags": [{"epc": tg.epc.upper(), "h": [complex(tg.h).real, complex(tg.h).imag],
                   "phase_rad": float(np.angle(tg.h)) % (2 * np.pi), "blf_error": tg.blf_error,
-                  "t1_jitter_s": tg.t1_jitter_s, "xpc": tg.xpc} for tg in tags],
+                  "t1_jitter_s": tg.t1_jitter_s, "xpc": tg.xpc, "tid": tg.tid_hex()} for tg in tags],
         "commands": commands, "replies": replies,
     }
     return x, truth

@@ -132,6 +132,8 @@ class ReplyDecode:
     epc: Optional[str] = None
     crc_ok: Optional[bool] = None
     n_samples: float = float("nan")      # samples spanned by the frame (for the CRB)
+    data: Optional[str] = None           # Read reply: the memory words read (hex), header 0
+    error_code: Optional[int] = None     # Read reply: the tag's error code, header 1
 
     @property
     def valid(self) -> bool:
@@ -139,6 +141,8 @@ class ReplyDecode:
             return False
         if self.kind == "epc":
             return bool(self.crc_ok) and self.epc is not None
+        if self.kind == "read":
+            return bool(self.crc_ok) and self.rn16 is not None
         return self.rn16 is not None
 
     @property
@@ -509,6 +513,17 @@ def _epc_frame_bits(bits: np.ndarray, max_words: int) -> Tuple[int, int]:
     return 16 + 16 * n_x + 16 * n_words + 16, n_x
 
 
+#: a Read reply with the header bit set: header + 8-bit error code + handle + CRC-16
+READ_ERROR_BITS = 1 + 8 + 16 + 16
+
+
+def read_frame_bits(bits: np.ndarray, n_words: int) -> int:
+    """Payload bits (CRC included) of a reply to Read from its first decoded bit: header 0 ->
+    1 + 16 ``n_words`` (the WordCount asked) + 16 (handle) + 16 (CRC-16); header 1 (an error
+    reply) -> :data:`READ_ERROR_BITS`. The CRC-16 covers everything before it."""
+    return READ_ERROR_BITS if bits[0] else 1 + 16 * int(n_words) + 32
+
+
 def _hex(bits: np.ndarray) -> str:
     n = len(bits)
     return format(bits_to_int(bits), "0{}X".format((n + 3) // 4)) if n else ""
@@ -519,12 +534,14 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
                  noise: Optional[np.ndarray] = None, pfa: float = 1e-3,
                  blf_range: float = 0.22, max_epc_words: int = 31,
                  max_candidates: int = 4, mask: Optional[np.ndarray] = None,
-                 noise_ref: Optional[NoiseStats] = None) -> ReplyDecode:
+                 noise_ref: Optional[NoiseStats] = None, read_words: int = 0) -> ReplyDecode:
     """Detect and decode one tag reply in ``x`` (see module docstring).
 
     ``x``: complex IQ at ``rate`` samples/s, index 0 = end of the command, carrier leakage
     removed. ``kind``: "rn16" (after Query/QueryRep/QueryAdjust) or "epc" (after ACK:
-    PC + [XPC] + EPC + CRC-16) or "rn16crc" (after Req_RN: 16 bits + CRC-16).
+    PC + [XPC] + EPC + CRC-16) or "rn16crc" (after Req_RN: 16 bits + CRC-16) or "read"
+    (after Read: header bit, ``read_words`` memory words (the command's WordCount, >= 1) or an
+    8-bit error code, the handle, CRC-16; ``data``/``error_code`` and ``rn16`` = the handle).
     ``search_s``: (earliest, latest) reply start in seconds after ``x[0]``; default T1's full
     range plus margin (:func:`t1_search_range_s`). ``noise``: noise-only samples at the same
     rate and scale (e.g. the gap before the reply), used for the thresholds, the SNR and the
@@ -537,8 +554,10 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     ``noise_ref``: precomputed :class:`NoiseStats` (e.g. pooled over the gaps of previous
     windows, each measured once); when given, ``noise`` is not used.
     """
-    if kind not in ("rn16", "epc", "rn16crc"):
-        raise ValueError(f"kind must be 'rn16', 'epc' or 'rn16crc', got {kind!r}")
+    if kind not in ("rn16", "epc", "rn16crc", "read"):
+        raise ValueError(f"kind must be 'rn16', 'epc', 'rn16crc' or 'read', got {kind!r}")
+    if kind == "read" and not 1 <= int(read_words) <= 255:
+        raise ValueError(f"a Read reply needs the command's WordCount (1-255), got {read_words!r}")
     rate = float(rate)
     out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext)
     ell0 = rate / (2.0 * link.blf_hz)
@@ -566,7 +585,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     best: Optional[ReplyDecode] = None
     for stat, start, blf in cands:
         r = _decode_candidate(x, rate, prim, link, kind, stat, start, blf, s2, s2c, noise_ref.n,
-                              max_epc_words, mask)
+                              max_epc_words, mask, read_words)
         r.detect_stat, r.detect_threshold = best_stat, threshold
         if r.valid and (kind != "rn16" or r.eye > 2.0 * r.eye_threshold):
             return r
@@ -665,7 +684,8 @@ class _LazyCandidates:
 
 def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str,
                       stat: float, start: float, blf: float, s2: float, s2c: float, n_noise: int,
-                      max_epc_words: int, mask: Optional[np.ndarray] = None) -> ReplyDecode:
+                      max_epc_words: int, mask: Optional[np.ndarray] = None,
+                      read_words: int = 0) -> ReplyDecode:
     """Steps 3-5 for one timing/BLF hypothesis."""
     out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                       noise_var=s2)
@@ -675,11 +695,17 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
     # so the span decodable before a timing refit grows as sqrt(stat) (8 bits at stat 20)
     seg = int(8 * 2 ** np.floor(np.log2(max(1.0, np.sqrt(max(stat, 1.0) / 20.0)))))
     n_x = 0
-    n_total = 32 if kind == "rn16crc" else 16
-    if prim.limit < fr.needed_end(n_total if kind != "epc" else 16):
+    n_total = {"rn16crc": 32, "read": 9}.get(kind, 16)   # read: header + error code first
+    sized = kind in ("epc", "read")         # frame length known only from its first bits
+    if prim.limit < fr.needed_end(n_total):
         return _truncated(out, fr)
-    seg = fr.grow(n_total, final=(kind != "epc"), seg=seg)
-    if kind == "epc":
+    seg = fr.grow(n_total, final=not sized, seg=seg)
+    if kind == "read":
+        n_total = read_frame_bits(fr.bits, read_words)
+        if prim.limit < fr.needed_end(n_total + 1):
+            return _truncated(out, fr)
+        fr.grow(n_total, final=True, seg=seg)
+    elif kind == "epc":
         if fr.bits[6]:  # XI: XPC_W1 follows the PC
             if prim.limit < fr.needed_end(32):
                 return _truncated(out, fr)
@@ -699,8 +725,11 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
         fr.refit_channel()
         prev = fr.bits.copy()
         fr.decode(n_total + 1, final=True)
-        if kind == "epc":
-            n_new, n_x_new = _epc_frame_bits(fr.bits, max_epc_words)
+        if sized:
+            if kind == "epc":
+                n_new, n_x_new = _epc_frame_bits(fr.bits, max_epc_words)
+            else:
+                n_new, n_x_new = read_frame_bits(fr.bits, read_words), 0
             if n_new != n_total and prim.limit >= fr.needed_end(n_new + 1):
                 n_total, n_x = n_new, n_x_new
                 fr.decode(n_total + 1, final=True)
@@ -749,6 +778,14 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
         out.crc_ok = bool(crc16_gen2_ok(bits))
         if out.crc_ok and not out.collided:
             out.rn16 = _hex(bits[:16])
+    elif kind == "read":
+        out.crc_ok = bool(crc16_gen2_ok(bits))
+        if out.crc_ok and not out.collided:
+            out.rn16 = _hex(bits[n_total - 32:n_total - 16])
+            if bits[0]:
+                out.error_code = bits_to_int(bits[1:9])
+            else:
+                out.data = _hex(bits[1:n_total - 32])
     else:
         out.pc = _hex(bits[:16])
         if n_x:

@@ -37,6 +37,8 @@ def add_arguments(p) -> None:
     p.add_argument("--ebn0", type=float, default=20.0, help="Eb/N0 of the first tag's backscatter, dB")
     p.add_argument("--cfo", type=float, default=0.0, help="residual carrier frequency offset, Hz")
     p.add_argument("--linewidth", type=float, default=0.0, help="oscillator linewidth (Wiener phase noise), Hz")
+    p.add_argument("--read-words", type=int, default=0,
+                   help="access each singulated tag: Req_RN, then Read of this many TID words (default 0: none)")
 
 
 def _config(a) -> Gen2SimConfig:
@@ -46,10 +48,12 @@ def _config(a) -> Gen2SimConfig:
         raise InputError(f"simulate gen2: --rate {a.rate:g} is under 4 samples per chip at BLF {a.blf:g}")
     if not 0.5 <= a.depth <= 1.0:
         raise InputError("simulate gen2: --depth must be within 0.5..1")
+    if not 0 <= a.read_words <= 255:
+        raise InputError("simulate gen2: --read-words must be within 0..255 (Read's WordCount)")
     m = {"FM0": 1, "M2": 2, "M4": 4, "M8": 8}[a.encoding]
     return Gen2SimConfig(rate=a.rate, freq_hz=a.freq, tari_s=a.tari, dr=a.dr, blf_hz=a.blf, m=m,
                          trext=a.trext, q=a.q, depth=a.depth, leakage=a.leakage, ebn0_db=a.ebn0,
-                         cfo_hz=a.cfo, linewidth_hz=a.linewidth)
+                         cfo_hz=a.cfo, linewidth_hz=a.linewidth, read_words=a.read_words)
 
 
 def _tags(a, rng):

@@ -23,10 +23,11 @@ from ..records import Record
 
 @dataclass(frozen=True)
 class Gen2Read(Record):
-    """One decoded tag reply (RN16 or PC+EPC+CRC)."""
+    """One decoded tag reply: an RN16 (or a Req_RN handle), PC+EPC+CRC, or a reply to Read
+    (header, words or error code, handle = ``rn16``, CRC-16; ``kind`` "read")."""
 
     TYPE: ClassVar[str] = "gen2"
-    kind: str = "rn16"                 # "rn16" | "epc"
+    kind: str = "rn16"                 # "rn16" (RN16, or a Req_RN handle) | "epc" | "read"
     epc: Optional[str] = None          # uppercase hex, only when crc_ok and not collided
     rn16: Optional[str] = None         # 4 hex digits
     pc: Optional[str] = None           # 4 hex digits (PC word), EPC replies
@@ -48,6 +49,8 @@ class Gen2Read(Record):
     dc_i: Optional[float] = None       # carrier leakage (DC) vector estimated before the reply
     dc_q: Optional[float] = None
     bits: Optional[str] = None         # decoded payload bits as '0'/'1' text (debug/verbose)
+    data: Optional[str] = None         # "read": the memory words read (hex), when crc_ok
+    error_code: Optional[int] = None   # "read": the tag's error code (header bit 1), when crc_ok
 
 
 @dataclass(frozen=True)

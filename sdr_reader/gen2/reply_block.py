@@ -6,7 +6,8 @@ the command decoder, each with ``sample`` and ``end_sample`` at the same rate); 
 :class:`~sdr_reader.gen2.records.Gen2Read` records plus ``WarningRecord`` / ``StreamHealth``.
 
 Which commands expect a reply: Query, QueryRep, QueryAdjust -> RN16; ACK -> PC + EPC + CRC;
-Req_RN -> RN16 + CRC. The link (encoding, TRext, BLF = DR / TRcal, RTcal) comes from the
+Req_RN -> RN16 + CRC; Read (WordCount >= 1) -> header, the words or an error code, the
+handle, CRC-16 (per window through ``decode_reply``, kind "read"). The link (encoding, TRext, BLF = DR / TRcal, RTcal) comes from the
 last Query (``default_link`` until one is seen). The window runs from the command's end to
 the next command's start, or to T1max + the longest possible reply when no command follows.
 The carrier leakage (DC) is measured in the gap before the earliest reply start (from 4 us
@@ -56,14 +57,16 @@ import numpy as np
 
 from dsp.gen2 import tag_encoding as te
 from dsp.gen2.batch import decode_replies, noise_stats_batch
-from dsp.gen2.reply import (LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats, pool_noise_stats,
-                            t1_search_range_s)
+from dsp.gen2.reply import (READ_ERROR_BITS, LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats,
+                            pool_noise_stats, read_frame_bits, t1_search_range_s)
 from ..records import WarningRecord, make_record
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command, Gen2Read
 
 REPLY_KIND = {"Query": "rn16", "QueryRep": "rn16", "QueryAdjust": "rn16", "ACK": "epc",
-              "Req_RN": "rn16crc"}
+              "Req_RN": "rn16crc", "Read": "read"}
+#: Gen2Read.kind per window kind (a Req_RN's handle is an "rn16" read)
+_RECORD_KIND = {"epc": "epc", "read": "read"}
 _M_TO_ENC = {1: "FM0", 2: "M2", 4: "M4", 8: "M8", 0: "FM0", 3: "M8"}
 DC_GUARD_S = 4e-6
 #: stream history held for commands reported late (the command decoder batches up to its
@@ -124,10 +127,11 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 
 class _Window:
-    __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result")
+    __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result", "words")
 
-    def __init__(self, cmd, kind, link, consts, start, end):
+    def __init__(self, cmd, kind, link, consts, start, end, words=0):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
+        self.words = words         # Read: the WordCount asked (the reply's length follows from it)
         self.consts = consts       # (t_lo, t_hi, g0, g1, ell0) of the link, see _gap_consts
         self.closed = False
         self.mask_from = None      # window offset where an overlapping command begins
@@ -355,19 +359,29 @@ class Gen2ReplyBlock(Block):
             return
         if cmd.name == "Query" and cmd.crc_ok is False:
             return
+        words = 0
+        if kind == "read":
+            # the reply's length follows from WordCount; WordCount 0 ("to the end of the bank")
+            # gives no length to check the CRC at, so such replies are not decoded
+            words = cmd.field("WordCount") or 0
+            if cmd.crc_ok is False or not 1 <= words <= 255:
+                return
         link = self._link
         lc = self._lc
         if lc is None or lc[0] is not link:       # a new Query: its link's constants once
             lc = self._lc = (link, self._gap_consts(link), {})
-        n = lc[2].get(kind)
+        n = lc[2].get((kind, words))
         if n is None:
-            n = lc[2][kind] = self._span(link, kind)
+            n = lc[2][(kind, words)] = self._span(link, kind, words)
         start = int(cmd.end_sample)
-        self._pending.append(_Window(cmd, kind, link, lc[1], start, start + n))
+        self._pending.append(_Window(cmd, kind, link, lc[1], start, start + n, words))
 
-    def _span(self, link: LinkParams, kind: str) -> int:
+    def _span(self, link: LinkParams, kind: str, words: int = 0) -> int:
         """Window length in samples when no command follows: T1max + the longest reply."""
-        n_bits = {"rn16": 16, "rn16crc": 32}.get(kind, 16 + 32 + 16 * self.max_epc_words + 16)
+        if kind == "read":
+            n_bits = max(1 + 16 * words + 32, READ_ERROR_BITS)
+        else:
+            n_bits = {"rn16": 16, "rn16crc": 32}.get(kind, 16 + 32 + 16 * self.max_epc_words + 16)
         _, t_hi = t1_search_range_s(link)
         span = t_hi + te.reply_duration_s(link.encoding, n_bits, link.blf_hz * (1 - self.blf_range),
                                           link.trext) + 20e-6
@@ -475,12 +489,19 @@ class Gen2ReplyBlock(Block):
             for (v, _), xd, dc, ref in zip(todo, xds, dcs, refs):
                 v.result = (self._decode_one(v, xd, ref, v.consts[:2]), complex(dc), v.result[2], None)
             return
-        # one kernel call for every kind: RN16 and EPC windows share the search pass
+        # one kernel call for every kind: RN16 and EPC windows share the search pass (replies
+        # to Read, rare and of any length, go to decode_reply one by one)
         ws = [v for v, _ in todo]
         search = [v.consts[:2] for v in ws]
-        res = decode_replies(xds, self.rate, [v.link for v in ws], [v.kind for v in ws], refs, search_s=search,
-                             pfa=self.pfa, blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                             fallback=False)
+        fast = [k for k, v in enumerate(ws) if v.kind != "read"]
+        res = [None] * len(ws)
+        if fast:
+            got = decode_replies([xds[k] for k in fast], self.rate, [ws[k].link for k in fast],
+                                 [ws[k].kind for k in fast], [refs[k] for k in fast],
+                                 search_s=[search[k] for k in fast], pfa=self.pfa, blf_range=self.blf_range,
+                                 max_epc_words=self.max_epc_words, fallback=False)
+            for k, r in zip(fast, got):
+                res[k] = r
         for v, xd, dc, ref, sr, r in zip(ws, xds, dcs, refs, search, res):
             if r is None:
                 r = self._decode_one(v, xd, ref, sr)
@@ -491,7 +512,7 @@ class Gen2ReplyBlock(Block):
         try:
             return decode_reply(xd, self.rate, v.link, kind=v.kind, search_s=search, pfa=self.pfa,
                                 blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                                mask=mask, noise_ref=noise_ref)
+                                mask=mask, noise_ref=noise_ref, read_words=v.words)
         except ValueError as e:
             return f"after {v.cmd.name}: {e}"
 
@@ -563,11 +584,11 @@ class Gen2ReplyBlock(Block):
             # reader ACKs before the RN16 ends): decode again through that command with its
             # carrier dips masked; if that fails, report the partial reply, never as valid
             if w.mask_from is None and np.isfinite(r.reply_start):
-                n_bits = self._frame_bits(w.kind, r)
+                n_bits = self._frame_bits(w, r)
                 if n_bits is not None:
                     dur = te.reply_duration_s(link.encoding, n_bits, r.blf_hz, link.trext)
                     w2 = _Window(w.cmd, w.kind, link, w.consts, w.start,
-                                 w.start + int(np.ceil(r.reply_start + (dur + 40e-6) * rate)))
+                                 w.start + int(np.ceil(r.reply_start + (dur + 40e-6) * rate)), w.words)
                     w2.closed = True
                     w2.mask_from = w.end - w.start
                     self._pending.insert(0, w2)
@@ -601,8 +622,12 @@ class Gen2ReplyBlock(Block):
         return pool_noise_stats([st for _, st in self._gaps])
 
     @staticmethod
-    def _frame_bits(kind: str, r: ReplyDecode) -> Optional[int]:
-        """Data bits of the whole frame when known from the kind (and a decoded PC)."""
+    def _frame_bits(w: "_Window", r: ReplyDecode) -> Optional[int]:
+        """Data bits of the whole frame when known from the kind (and a decoded PC or Read
+        header bit)."""
+        kind = w.kind
+        if kind == "read":
+            return read_frame_bits(r.bits, w.words) if r.bits is not None and len(r.bits) >= 1 else None
         if kind == "rn16":
             return 16
         if kind == "rn16crc":
@@ -635,7 +660,8 @@ class Gen2ReplyBlock(Block):
         link = w.link
         return make_record(Gen2Read, {
             "sample": sample, "time_s": _seconds(anchor, sample), "utc": anchor.utc_at(sample),
-            "kind": "epc" if w.kind == "epc" else "rn16", "epc": r.epc, "rn16": r.rn16, "pc": r.pc, "xpc": r.xpc,
+            "kind": _RECORD_KIND.get(w.kind, "rn16"), "epc": r.epc, "rn16": r.rn16, "pc": r.pc, "xpc": r.xpc,
+            "data": r.data, "error_code": r.error_code,
             "crc_ok": r.crc_ok, "collided": r.collided, "status": self._status(r), "phase_rad": phase,
             "rssi_dbfs": rssi,
             "rssi_dbm": (rssi + gain) if gain is not None and math.isfinite(rssi) else None,
