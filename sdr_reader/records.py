@@ -88,6 +88,7 @@ class Record:
 
 _FIELD_NAMES: Dict[type, tuple] = {}
 _FAST_OK: Dict[type, bool] = {}
+_FAST_NAMES: Dict[type, Any] = {}     # frozenset of field names, None when __init__ is needed
 
 
 def make_record(cls: type, values: Dict[str, Any]) -> "Record":
@@ -98,14 +99,15 @@ def make_record(cls: type, values: Dict[str, Any]) -> "Record":
     ``values`` must name every field exactly once (no defaults are filled in). Falls back to
     ``cls(**values)`` for a class with ``__post_init__`` or ``__slots__`` (which the shortcut
     would skip) and raises TypeError, like ``__init__``, on missing or unknown names."""
-    ok = _FAST_OK.get(cls)
-    if ok is None:
-        ok = _FAST_OK[cls] = not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
-    if not ok:
+    names = _FAST_NAMES.get(cls, False)
+    if names is False:                  # first record of this class
+        fast = not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
+        _FAST_OK[cls] = fast
+        names = _FAST_NAMES[cls] = frozenset(_field_names(cls)) if fast else None
+    if names is None:
         return cls(**values)
-    names = _field_names(cls)
-    if len(values) != len(names) or not all(n in values for n in names):
-        raise TypeError(f"{cls.__name__}: make_record needs exactly the fields {names}, "
+    if values.keys() != names:
+        raise TypeError(f"{cls.__name__}: make_record needs exactly the fields {_field_names(cls)}, "
                         f"got {tuple(values)}")
     r = object.__new__(cls)
     object.__setattr__(r, "__dict__", dict(values))
