@@ -170,25 +170,32 @@ def main(argv=None):
               "(noisy under contention)")
         print(f"{'capture':<8}{'batch':>6}{'calls':>7}{'windows':>8}{'us/window':>10}{'rn16 us':>9}{'epc us':>8}"
               f"{'fallback':>9}{'valid':>6}")
-        for case in a.cases.split(","):
-            base = os.path.join(d, case)
-            make(base, a.seconds, case)
-            calls, kw = record_windows(base + ".sigmf-meta")
-            n_win = len(calls.get("mixed", ()))
-            for size in sizes:
-                for mixed in (False, True):
-                    best = None
-                    for _ in range(max(a.repeat, 1)):
-                        cpu, n_fb, n_valid = run_batches(calls, kw, size, mixed)
-                        if best is None or sum(cpu.values()) < sum(best[0].values()):
-                            best = (cpu, n_fb, n_valid)
-                    cpu, n_fb, n_valid = best
-                    per = {k: 1e6 * cpu[k] / max(len(calls[k]), 1) for k in cpu}
-                    print(f"{case:<8}{size:>6}{'mixed' if mixed else 'kind':>7}{n_win:>8}"
-                          f"{1e6 * sum(cpu.values()) / max(n_win, 1):>10.1f}"
-                          f"{per.get('rn16', float('nan')):>9.1f}{per.get('epc', float('nan')):>8.1f}"
-                          f"{n_fb / max(n_win, 1):>9.1%}{n_valid:>6}")
-                sys.stdout.flush()
+        for case, calls, kw, n_win, size, mixed in _rows(a, sizes, d):
+            best = None
+            for _ in range(max(a.repeat, 1)):
+                cpu, n_fb, n_valid = run_batches(calls, kw, size, mixed)
+                if best is None or sum(cpu.values()) < sum(best[0].values()):
+                    best = (cpu, n_fb, n_valid)
+            cpu, n_fb, n_valid = best
+            per = {k: 1e6 * cpu[k] / max(len(calls[k]), 1) for k in cpu}
+            print(f"{case:<8}{size:>6}{'mixed' if mixed else 'kind':>7}{n_win:>8}"
+                  f"{1e6 * sum(cpu.values()) / max(n_win, 1):>10.1f}"
+                  f"{per.get('rn16', float('nan')):>9.1f}{per.get('epc', float('nan')):>8.1f}"
+                  f"{n_fb / max(n_win, 1):>9.1%}{n_valid:>6}")
+            sys.stdout.flush()
+
+
+def _rows(a, sizes, d):
+    """(case, calls, kw, windows, batch size, mixed) of every table row: each case's capture
+    written and its reply windows recorded once, then every batch size x call form."""
+    for case in a.cases.split(","):
+        base = os.path.join(d, case)
+        make(base, a.seconds, case)
+        calls, kw = record_windows(base + ".sigmf-meta")
+        n_win = len(calls.get("mixed", ()))
+        for size in sizes:
+            for mixed in (False, True):
+                yield case, calls, kw, n_win, size, mixed
 
 
 def ab_main(a, sizes, d, base):
@@ -198,29 +205,23 @@ def ab_main(a, sizes, d, base):
           "(noisy under contention)")
     print(f"{'capture':<8}{'batch':>6}{'calls':>7}{'windows':>8}{'A us':>8}{'B us':>8}{'B/A':>6}"
           f"{'A rn16':>8}{'B rn16':>8}{'A epc':>8}{'B epc':>8}{'differ':>7}{'max dh':>9}")
-    for case in a.cases.split(","):
-        base_path = os.path.join(d, case)
-        make(base_path, a.seconds, case)
-        calls, kw = record_windows(base_path + ".sigmf-meta")
-        n_win = len(calls.get("mixed", ()))
-        for size in sizes:
-            for mixed in (False, True):
-                best = {"A": None, "B": None}
-                n_diff, dh = 0, 0.0
-                for _ in range(max(a.repeat, 1)):
-                    cpu, nd, dhh = run_ab(calls, kw, size, base, mixed)
-                    n_diff, dh = max(n_diff, nd), max(dh, dhh)
-                    for m in best:
-                        if best[m] is None or sum(cpu[m].values()) < sum(best[m].values()):
-                            best[m] = cpu[m]
-                us = {m: 1e6 * sum(best[m].values()) / max(n_win, 1) for m in best}
-                per = {m: {k: 1e6 * best[m][k] / max(len(calls[k]), 1) for k in best[m]} for m in best}
-                print(f"{case:<8}{size:>6}{'mixed' if mixed else 'kind':>7}{n_win:>8}{us['A']:>8.1f}{us['B']:>8.1f}"
-                      f"{us['B'] / max(us['A'], 1e-9):>6.2f}"
-                      f"{per['A'].get('rn16', float('nan')):>8.1f}{per['B'].get('rn16', float('nan')):>8.1f}"
-                      f"{per['A'].get('epc', float('nan')):>8.1f}{per['B'].get('epc', float('nan')):>8.1f}"
-                      f"{n_diff:>7}{dh:>9.1e}")
-                sys.stdout.flush()
+    for case, calls, kw, n_win, size, mixed in _rows(a, sizes, d):
+        best = {"A": None, "B": None}
+        n_diff, dh = 0, 0.0
+        for _ in range(max(a.repeat, 1)):
+            cpu, nd, dhh = run_ab(calls, kw, size, base, mixed)
+            n_diff, dh = max(n_diff, nd), max(dh, dhh)
+            for m in best:
+                if best[m] is None or sum(cpu[m].values()) < sum(best[m].values()):
+                    best[m] = cpu[m]
+        us = {m: 1e6 * sum(best[m].values()) / max(n_win, 1) for m in best}
+        per = {m: {k: 1e6 * best[m][k] / max(len(calls[k]), 1) for k in best[m]} for m in best}
+        print(f"{case:<8}{size:>6}{'mixed' if mixed else 'kind':>7}{n_win:>8}{us['A']:>8.1f}{us['B']:>8.1f}"
+              f"{us['B'] / max(us['A'], 1e-9):>6.2f}"
+              f"{per['A'].get('rn16', float('nan')):>8.1f}{per['B'].get('rn16', float('nan')):>8.1f}"
+              f"{per['A'].get('epc', float('nan')):>8.1f}{per['B'].get('epc', float('nan')):>8.1f}"
+              f"{n_diff:>7}{dh:>9.1e}")
+        sys.stdout.flush()
 
 
 if __name__ == "__main__":
