@@ -265,7 +265,7 @@ def noise_stats_rows(x: np.ndarray, ell0s) -> Tuple[np.ndarray, np.ndarray]:
     var = _robust_var_rows(x)
     bv = np.full(R, np.nan)
     L0s = np.floor(ell).astype(np.int64)
-    todo = [int(v) for v in np.unique(L0s) if v >= 1 and n >= 4 * (v + 1)]
+    todo = [int(v) for v in sorted(set(L0s.tolist())) if v >= 1 and n >= 4 * (v + 1)]
     if todo:
         xc = x.astype(np.complex128)
         mean = xc.mean(axis=1, keepdims=True)          # complex pairwise sum, as x.mean()
