@@ -7,8 +7,8 @@ the command decoder, each with ``sample`` and ``end_sample`` at the same rate); 
 
 Which commands expect a reply: Query, QueryRep, QueryAdjust -> RN16; ACK -> PC + EPC + CRC;
 Req_RN -> RN16 + CRC; Read (WordCount >= 1) -> header, the words or an error code, the
-handle, CRC-16 (per window through ``decode_reply``, kind "read"). The link (encoding, TRext, BLF = DR / TRcal, RTcal) comes from the
-last Query (``default_link`` until one is seen). The window runs from the command's end to
+handle, CRC-16 (per window through ``decode_reply``, kind "read"). The link (encoding,
+TRext, BLF = DR / TRcal, RTcal) comes from the last Query (``default_link`` until one is seen). The window runs from the command's end to
 the next command's start, or to T1max + the longest possible reply when no command follows.
 The carrier leakage (DC) is measured in the gap before the earliest reply start (from 4 us
 after the command's end) and subtracted; that gap, pooled with the gaps of the previous 7
