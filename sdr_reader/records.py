@@ -87,7 +87,6 @@ class Record:
 
 
 _FIELD_NAMES: Dict[type, tuple] = {}
-_FAST_OK: Dict[type, bool] = {}
 _FAST_NAMES: Dict[type, Any] = {}     # frozenset of field names, None when __init__ is needed
 
 
@@ -102,7 +101,6 @@ def make_record(cls: type, values: Dict[str, Any]) -> "Record":
     names = _FAST_NAMES.get(cls, False)
     if names is False:                  # first record of this class
         fast = not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
-        _FAST_OK[cls] = fast
         names = _FAST_NAMES[cls] = frozenset(_field_names(cls)) if fast else None
     if names is None:
         return cls(**values)

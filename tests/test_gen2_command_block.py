@@ -78,7 +78,7 @@ def test_records_at_any_rate(rate):
         twin = Gen2Command(**{f.name: getattr(r, f.name) for f in dc_fields(Gen2Command)})
         assert r == twin and hash(r) == hash(twin) and r.to_dict() == twin.to_dict()
     from sdr_reader import records
-    assert records._FAST_OK[Gen2Command]          # the fast path is the one taken
+    assert records._FAST_NAMES[Gen2Command] is not None     # the fast path is the one taken
     # the Query's link-timing fields are exactly dsp.gen2.timing's
     from dsp.gen2 import timing as T
     t = T.link_timing(8.0, q.rtcal_s, q.trcal_s)

@@ -25,9 +25,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from dsp.crc import crc16_gen2, int_to_bits
+from dsp.crc import int_to_bits
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN
+from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN, with_crc16
 from dsp.gen2.pie import PieTiming, pie_command_waveform
 from . import channel as ch
 
@@ -61,8 +61,7 @@ class TagModel:
             body = np.concatenate(([1], int_to_bits(0x03, 8)))
         else:
             body = np.concatenate(([0], int_to_bits(int(words, 16), 16 * wordcount)))
-        data = np.concatenate((body, int_to_bits(handle, 16))).astype(np.uint8)
-        return np.concatenate((data, int_to_bits(crc16_gen2(data), 16))).astype(np.uint8)
+        return with_crc16(np.concatenate((body, int_to_bits(handle, 16))).astype(np.uint8)).astype(np.uint8)
 
     def pc_word(self) -> int:
         n_words = len(self.epc) // 4
@@ -77,8 +76,7 @@ class TagModel:
             parts.append(int_to_bits(self.xpc & 0x7FFF, 16))   # XEB = 0: no XPC_W2
         if self.epc:
             parts.append(int_to_bits(int(self.epc, 16), 4 * len(self.epc)))
-        data = np.concatenate(parts).astype(np.uint8)
-        return np.concatenate((data, int_to_bits(crc16_gen2(data), 16))).astype(np.uint8)
+        return with_crc16(np.concatenate(parts).astype(np.uint8)).astype(np.uint8)
 
 
 @dataclass
@@ -207,8 +205,7 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
                 # access: a handle (Req_RN -> handle + CRC-16), then Read of the TID bank
                 end = add_command(ReqRN(rn16=rn[i]))
                 handle = int(rng.integers(0, 1 << 16))
-                hb = int_to_bits(handle, 16).astype(np.uint8)
-                hb = np.concatenate((hb, int_to_bits(crc16_gen2(hb), 16))).astype(np.uint8)
+                hb = with_crc16(int_to_bits(handle, 16).astype(np.uint8)).astype(np.uint8)
                 t = add_reply(i, hb, "handle", end, False) + cfg.t2_tpri * tpri
                 end = add_command(Read(membank=2, wordptr=0, wordcount=cfg.read_words, rn16=handle))
                 t = add_reply(i, tags[i].read_reply_bits(0, cfg.read_words, handle), "read", end,
