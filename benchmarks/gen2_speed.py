@@ -25,6 +25,7 @@ shared by several jobs) the speed figures are noisy: compare rows of one run.
     python benchmarks/gen2_speed.py            # 0.25 s and 1.0 s captures; RSS of 0.5 s vs 2 s
     python benchmarks/gen2_speed.py --quick    # 0.25 s captures; RSS of 0.25 s vs 1 s
     python benchmarks/gen2_speed.py --compare  # also the per-window decoder ("1by1" rows)
+    python benchmarks/gen2_speed.py --latency 0.1,0.25   # also at these read latencies ("L0.1" rows)
 
 The reply decoder is the batched path (``dsp.gen2.batch``) unless the row says "1by1".
 """
@@ -82,6 +83,7 @@ class _Args:
     gen2_bits = False
     gen2_carrier_min = None
     gen2_no_batch = False
+    gen2_latency = None
 
 
 class _StageTimer:
@@ -127,14 +129,16 @@ class _StageTimer:
         return g
 
 
-def run_full(meta, timer=None, no_batch=False):
+def run_full(meta, timer=None, no_batch=False, latency=None):
     """CPU seconds of the whole run and its records; ``timer`` gets the per-stage split
     (blocks, plus the reply kernels and the noise statistics the reply block calls);
-    ``no_batch``: every reply window through ``decode_reply`` (``--gen2-no-batch``)."""
+    ``no_batch``: every reply window through ``decode_reply`` (``--gen2-no-batch``);
+    ``latency``: ``--gen2-latency`` (None: the file default)."""
     recs = []
     src = open_capture(meta)
     args = _Args()
     args.gen2_no_batch = no_batch
+    args.gen2_latency = latency
     fg = gen2_reader.build(src, args, recs.append)
     if timer is not None:
         names = {"Gen2CommandBlock": "commands", "Gen2ReplyBlock": "replies", "CarrierMonitor": "monitor"}
@@ -178,6 +182,9 @@ def main(argv=None):
     p.add_argument("--cases", default="1tag,4tags")
     p.add_argument("--compare", action="store_true",
                    help="also run each capture with the per-window reply decoder (--gen2-no-batch)")
+    p.add_argument("--latency", default=None,
+                   help="comma-separated --gen2-latency values (s) to run each capture with, beside the "
+                        "file default (e.g. 0.1,0.25: what a live reader's read latency costs)")
     p.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child_rss:
@@ -192,16 +199,18 @@ def main(argv=None):
     per_022 = []
     with tempfile.TemporaryDirectory() as d:
         print("Gen2 process speed, 2 MS/s cf32 SigMF from disk, one thread (noisy under contention)")
-        print(f"{'capture':<16}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
+        print(f"{'capture':<20}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
               f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'rblock':>7}{'noise':>7}{'kernel':>7}{'monitor':>8}"
               f"{'ms/window':>10}")
         for secs in lengths:
             for case in cases:
                 base = os.path.join(d, f"{case}_{secs}")
                 dur, truth = make(base, secs, case)
-                for no_batch in ((False, True) if a.compare else (False,)):
+                runs = [(False, None)] + ([(True, None)] if a.compare else []) + \
+                    [(False, float(v)) for v in (a.latency.split(",") if a.latency else [])]
+                for no_batch, latency in runs:
                     timer = _StageTimer()
-                    cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch)
+                    cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch, latency)
                     tt = dict(timer.totals)
                     tt["rblock"] = tt.get("replies", 0.0) + tt.get("noise", 0.0)
                     read = max(cpu - sum(v for k, v in timer.totals.items()), 0.0)
@@ -209,8 +218,9 @@ def main(argv=None):
                     n_epc_truth = sum(1 for r in truth["replies"] if r["kind"] == "epc")
                     n_epc = sum(1 for r in recs if getattr(r, "TYPE", "") == "gen2" and r.epc)
                     per = 1e3 * (tt["rblock"] + tt.get("kernel", 0.0)) / max(n_win, 1)
-                    name = CASES[case] + (" 1by1" if no_batch else "")
-                    print(f"{name:<16}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
+                    name = CASES[case] + (" 1by1" if no_batch else "") + \
+                        ("" if latency is None else f" L{latency:g}")
+                    print(f"{name:<20}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
                           f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt['rblock']:>7.3f}"
                           f"{tt.get('noise', 0):>7.3f}{tt.get('kernel', 0):>7.3f}{tt.get('monitor', 0):>8.3f}"
                           f"{per:>10.2f}")
@@ -219,9 +229,9 @@ def main(argv=None):
         print("\nper stage, CPU ms per 0.22 s of stream (budget for 40x real time in brackets)")
         cols = ["commands", "monitor", "rblock", "noise", "kernel"]
         head = "".join(f"{c + (' [%g]' % BUDGET_MS[c] if c in BUDGET_MS else ''):>16}" for c in cols)
-        print(f"{'capture':<16}{'sec':>6}{head}{'total':>9}")
+        print(f"{'capture':<20}{'sec':>6}{head}{'total':>9}")
         for name, dur, ms, cpu in per_022:
-            print(f"{name:<16}{dur:>6.2f}" + "".join(f"{ms.get(c, 0.0):>16.2f}" for c in cols)
+            print(f"{name:<20}{dur:>6.2f}" + "".join(f"{ms.get(c, 0.0):>16.2f}" for c in cols)
                   + f"{1e3 * cpu * 0.22 / dur:>9.2f}")
         print("\npeak RSS of a fresh process (1 tag capture):")
         for s_ in rss_lengths:
@@ -231,7 +241,8 @@ def main(argv=None):
                 dur, _ = make(base, s_ * s_ / dur, cases[0], seed=5)
             print(f"  {dur:6.2f} s capture: {peak_rss_mb(base + '.sigmf-meta'):7.1f} MB")
         print("(stage columns: exclusive CPU s; read = file source and graph overhead; rblock includes noise; "
-              "ms/window: reply block + kernels per Query/QueryRep/ACK window)")
+              "ms/window: reply block + kernels per Query/QueryRep/ACK window; 'L0.1': --gen2-latency 0.1, "
+              "else the file default of 1.1 s)")
 
 
 if __name__ == "__main__":

@@ -62,6 +62,7 @@ class BufferedDeviceSource(Source):
     """
 
     dtype = np.complex64
+    live = True
 
     def __init__(self, device, chunk_samples: int = 65536, n_buffers: int = 16,
                  max_samples: Optional[int] = None, read_timeout_s: float = 1.0,

@@ -21,11 +21,15 @@ from dsp.gen2.channel_fit import circular_mean
 from dsp.gen2.reply import LinkParams
 from sdr_reader.errors import InputError
 from sdr_reader.gen2.command_block import Gen2CommandBlock
-from sdr_reader.gen2.reply_block import Gen2ReplyBlock
+from sdr_reader.gen2.reply_block import DRAIN_S, HISTORY_S, MIN_LATENCY_S, Gen2ReplyBlock, latency_settings
 from sdr_reader.records import StreamHealth, WarningRecord
 from sdr_reader.runtime import Block, Chunk, Flowgraph, FunctionSink, Messages, Stream
 
 ENCODINGS = ("FM0", "M2", "M4", "M8")
+#: read latency bound of the reply block's defaults (files: throughput first)
+FILE_LATENCY_S = DRAIN_S + HISTORY_S
+#: default read latency bound for a live device (``Source.live``)
+LIVE_LATENCY_S = 0.25
 #: CarrierMonitor estimates each chunk's median carrier amplitude from every 8th sample
 MEDIAN_STRIDE = 8
 
@@ -49,6 +53,11 @@ def add_arguments(group) -> None:
                        help="decode every reply window on its own (dsp.gen2.reply.decode_reply) instead of "
                             "the batched fast path that decodes the windows ready at each drain together (same reads; "
                             "for comparison and debugging)")
+    group.add_argument("--gen2-latency", type=float, default=None, metavar="S",
+                       help="longest delay (stream seconds) from the end of a reply to its record, >= "
+                            f"{MIN_LATENCY_S:g}; default {FILE_LATENCY_S:g} s for files (large batches: "
+                            f"fastest), {LIVE_LATENCY_S:g} s for live devices. Shorter costs CPU "
+                            "(smaller decoding batches)")
     group.add_argument("--gen2-carrier-min", type=float, default=None, metavar="AMP",
                        help="median carrier amplitude per chunk (full scale = 1) below which the capture "
                             "counts as having no carrier (no_carrier warning; default 1e-3). Drop-outs are "
@@ -116,6 +125,9 @@ def _check(args) -> None:
     g = getattr(args, "gen2_gain_db", None)
     if g is not None and not math.isfinite(g):
         raise InputError("--gen2-gain-db must be finite")
+    lat = getattr(args, "gen2_latency", None)
+    if lat is not None and not (math.isfinite(lat) and lat >= MIN_LATENCY_S):
+        raise InputError(f"--gen2-latency must be at least {MIN_LATENCY_S:g} s (got {lat})")
 
 
 class CarrierMonitor(Block):
@@ -273,10 +285,17 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     """Source -> command decoder -> reply decoder -> ``on_record`` (plus carrier health)."""
     _check(args)
     freq = getattr(source, "center_freq", None)
-    cmd = Gen2CommandBlock(freq_hz=freq)
+    latency = getattr(args, "gen2_latency", None)
+    if latency is None and getattr(source, "live", False):
+        latency = LIVE_LATENCY_S
+    history = drain = batch = None          # None: the blocks' defaults (FILE_LATENCY_S)
+    if latency is not None:
+        history, drain, batch = latency_settings(latency)
+    cmd = Gen2CommandBlock(freq_hz=freq, batch_s=batch)
     # the command block's records trail their samples by up to its batch_s: Flowgraph.start
     # checks that against the reply block's history (Block.latency_s / history_s)
-    rep = Gen2ReplyBlock(default_link=_parse_link(getattr(args, "gen2_link", None)),
+    rep = Gen2ReplyBlock(history_s=history, drain_s=drain,
+                         default_link=_parse_link(getattr(args, "gen2_link", None)),
                          gain_db=getattr(args, "gen2_gain_db", None), freq_hz=freq,
                          pfa=getattr(args, "gen2_pfa", 1e-3), blf_range=getattr(args, "gen2_blf_range", 0.22),
                          keep_bits=bool(getattr(args, "gen2_bits", False)),

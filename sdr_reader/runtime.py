@@ -229,6 +229,9 @@ class Source:
 
     rate: Fraction
     dtype: Any = np.complex64
+    #: True for a source that delivers samples as a device produces them (a flowgraph then
+    #: favours latency over batch size); files and arrays are not live
+    live: bool = False
 
     def chunks(self) -> Iterator[Chunk]:
         raise NotImplementedError

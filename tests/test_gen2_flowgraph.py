@@ -133,7 +133,8 @@ def test_cut_by_end_of_file_no_carrier_and_clipping():
 def test_bad_options_are_input_errors():
     from sdr_reader.errors import InputError
     src = ArraySource(np.zeros(10, np.complex64), 2e6)
-    for kw in ({"gen2_pfa": 2.0}, {"gen2_blf_range": 0.9}, {"gen2_link": "X:1"}):
+    for kw in ({"gen2_pfa": 2.0}, {"gen2_blf_range": 0.9}, {"gen2_link": "X:1"}, {"gen2_latency": 0.01},
+               {"gen2_latency": float("nan")}):
         with pytest.raises(InputError):
             gen2_reader.build(src, _args(**kw), lambda r: None)
 
@@ -408,6 +409,50 @@ def test_read_latency_is_bounded_by_drain_interval_and_history():
     fg.run()
     bound = reply_block.DRAIN_S + reply_block.HISTORY_S + 65536 / 2e6
     assert len(lags) == 80 and max(lags[:-8]) < bound        # the last ones leave at the end of the data
+
+
+def test_latency_option_bounds_read_delay_and_keeps_the_reads():
+    """--gen2-latency: every read leaves within the bound (plus a chunk and the window's tail
+    after the reply's first sample), with the same reads as the default (throughput) setting;
+    a live source gets LIVE_LATENCY_S unless the option says otherwise."""
+    cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
+    tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
+    x, _ = simulate_inventory(cfg, tags, 40, np.random.default_rng(22))
+    pos = [0]
+
+    class Tracking(ArraySource):
+        def chunks(self):
+            for c in super().chunks():
+                pos[0] = c.end
+                yield c
+
+    def run(src, **kw):
+        got = []
+        fg = gen2_reader.build(src, _args(**kw), lambda r: got.append(((pos[0] - r.sample) / 2e6, r))
+                               if r.TYPE == "gen2" else None)
+        return fg, got
+
+    fg, default = run(Tracking(x, 2e6))
+    fg.run()
+    fg, fast = run(Tracking(x, 2e6), gen2_latency=0.08)
+    rep = [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
+    assert rep.history + rep.drain_s == pytest.approx(0.08)
+    fg.run()
+    assert [_reads([r]) for _, r in fast] == [_reads([r]) for _, r in default]
+    assert len(fast) == 80
+    reply_tail = 0.006                      # window end - reply start: EPC-96 at 40 kHz + T1
+    assert max(lag for lag, _ in fast[:-8]) < 0.08 + 65536 / 2e6 + reply_tail
+    assert max(lag for lag, _ in default[:-8]) > 0.2       # the default batches far longer
+
+    class Live(ArraySource):
+        live = True
+
+    fg, _ = run(Live(x[:1000], 2e6))
+    rep = [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
+    assert rep.history + rep.drain_s == pytest.approx(gen2_reader.LIVE_LATENCY_S)
+    fg, _ = run(Live(x[:1000], 2e6), gen2_latency=0.5)
+    rep = [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
+    assert rep.history + rep.drain_s == pytest.approx(0.5)
 
 
 def test_link_from_query_takes_the_first_value_of_each_key():

@@ -92,11 +92,12 @@ BATCH_MARGIN_S = 0.015
 LOOKAHEAD_S = 1e-3
 
 
-def default_batch_s() -> float:
-    """BATCH_S, reduced to ``HISTORY_S - BATCH_MARGIN_S`` of the reply block when that is
-    shorter (never below 10 ms)."""
-    from .reply_block import HISTORY_S
-    return max(0.01, min(BATCH_S, float(HISTORY_S) - BATCH_MARGIN_S))
+def default_batch_s(history_s: Optional[float] = None) -> float:
+    """BATCH_S, reduced to ``history_s - BATCH_MARGIN_S`` when that is shorter (never below
+    10 ms); ``history_s`` None: the reply block's default ``HISTORY_S``."""
+    if history_s is None:
+        from .reply_block import HISTORY_S as history_s
+    return max(0.01, min(BATCH_S, float(history_s) - BATCH_MARGIN_S))
 
 
 

@@ -39,7 +39,9 @@ Latency and memory: a read leaves at most ``DRAIN_S`` + ``HISTORY_S`` (1.1 s of 
 its window's end (a window closed by the next command: ``DRAIN_S`` plus the command decoder's
 latency, ``batch_s`` + 1 ms); the block holds ``HISTORY_S`` of stream plus the pending
 windows (at most ``DRAIN_S`` + ``HISTORY_S`` + one window + one chunk: 1.1 s x rate x 8 bytes,
-17.6 MB at 2 MS/s), the same for any capture length.
+17.6 MB at 2 MS/s), the same for any capture length. These are the defaults (``HISTORY_S``,
+``DRAIN_S``: the throughput setting for files); a live reader asks for a latency bound
+through ``history_s``/``drain_s`` (:func:`latency_settings`; ``process --gen2-latency``).
 A reply cut by the end of the stream or by a gap yields a ``WarningRecord`` (code
 ``reply_truncated``) and no read. A reply overlapped by the *next command* (a reader that
 does not wait for the reply's end) is decoded again over its whole length with the
@@ -51,7 +53,7 @@ and T1 measured on the part received; ``bits`` the whole data bits before the cu
 
 import bisect
 import math
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -82,6 +84,24 @@ MASK_GUARD_S = 6e-6
 #: batched mode: drain on a command message too once this many windows wait (a dense
 #: inventory at 2 MS/s opens ~400 windows per second: ~200 per drain)
 MAX_PENDING = 1024
+#: the shortest read latency :func:`latency_settings` accepts (s): the command decoder's
+#: batches stay >= 10 ms, BATCH_MARGIN_S inside the history
+MIN_LATENCY_S = 0.06
+
+
+def latency_settings(latency_s: float) -> Tuple[float, float, float]:
+    """(history_s, drain_s, command batch_s) bounding a read's delay after its window's end by
+    ``latency_s`` stream seconds, in the proportions of the defaults (history : drain = 6 : 5;
+    the command decoder's batch ``BATCH_MARGIN_S`` inside the history). Shorter latency means
+    smaller batches, hence more CPU per stream second (``benchmarks/gen2_speed.py
+    --latency``). ValueError below ``MIN_LATENCY_S``."""
+    from .command_block import BATCH_MARGIN_S
+    latency_s = float(latency_s)
+    if not latency_s >= MIN_LATENCY_S:
+        raise ValueError(f"latency must be at least {MIN_LATENCY_S:g} s (got {latency_s:g})")
+    history = latency_s * 6.0 / 11.0
+    drain = latency_s - history
+    return history, drain, history - BATCH_MARGIN_S
 
 
 def _dilate(flags: np.ndarray, g: int) -> np.ndarray:
@@ -261,7 +281,10 @@ class Gen2ReplyBlock(Block):
     ``batch`` (decode the windows ready at a drain together through
     :func:`dsp.gen2.batch.decode_replies`, which falls back to ``decode_reply`` per window
     when not confident; False: every window through ``decode_reply``, at the same drains),
-    ``drain_s`` (stream seconds between drains, default ``DRAIN_S``; 0: at every chunk).
+    ``drain_s`` (stream seconds between drains, default ``DRAIN_S``; 0: at every chunk),
+    ``history_s`` (stream seconds held for late commands and unclosed windows, default
+    ``HISTORY_S``; must exceed ``drain_s``). A read leaves at most ``drain_s + history_s``
+    after its window's end (:func:`latency_settings` picks both for a latency bound).
     """
 
     inputs = {"in": Stream(np.complex64), "commands": Messages(Gen2Command)}
@@ -272,7 +295,7 @@ class Gen2ReplyBlock(Block):
     def __init__(self, default_link: Optional[LinkParams] = None, gain_db: Optional[float] = None,
                  freq_hz: Optional[float] = None, channel: Optional[int] = None, pfa: float = 1e-3,
                  blf_range: float = 0.22, keep_bits: bool = False, max_epc_words: int = 31,
-                 batch: bool = True, drain_s: float = None):
+                 batch: bool = True, drain_s: Optional[float] = None, history_s: Optional[float] = None):
         super().__init__()
         self.batch = batch
         self.default_link = default_link
@@ -283,9 +306,12 @@ class Gen2ReplyBlock(Block):
         self.blf_range = blf_range
         self.keep_bits = keep_bits
         self.max_epc_words = max_epc_words
+        self.history = float(HISTORY_S if history_s is None else history_s)
         self.drain_s = DRAIN_S if drain_s is None else float(drain_s)
-        if not (0.0 <= self.drain_s < HISTORY_S):
-            raise ValueError(f"drain_s must be in [0, HISTORY_S = {HISTORY_S}) s (got {drain_s})")
+        if not (0.0 <= self.drain_s < self.history):
+            raise ValueError(f"drain_s must be in [0, history_s = {self.history:g}) s (got {drain_s})")
+        #: per instance: Flowgraph.start checks the command decoder's latency against it
+        self.history_s = {"commands": self.history}
         self.rate: Optional[float] = None
         self.n_windows = 0
         self.n_truncated = 0
@@ -396,10 +422,10 @@ class Gen2ReplyBlock(Block):
 
     # ---------------------------------------------------------------- work
     def _trim(self) -> None:
-        # keep HISTORY_S of samples even without a pending window: the command decoder may
-        # report a command up to its batch_s (< HISTORY_S) after its samples went by.
+        # keep history_s of samples even without a pending window: the command decoder may
+        # report a command up to its batch_s (< history_s) after its samples went by.
         st = self._store
-        hist = int(HISTORY_S * (self.rate or 0.0))
+        hist = int(self.history * (self.rate or 0.0))
         keep_from = st.end - hist
         for w in self._pending:
             if w.start < keep_from:
@@ -408,10 +434,10 @@ class Gen2ReplyBlock(Block):
 
     def _ready(self, w: _Window, buf_end: int, flush: bool = False) -> bool:
         """A window is decoded once its samples are in and it is closed by the next command,
-        or, without one, once HISTORY_S of stream has passed its end (no command can still
+        or, without one, once ``history_s`` of stream has passed its end (no command can still
         be reported inside it): the same windows whatever the chunking and drain times.
         ``flush``: every command is known (a gap follows): complete windows are ready."""
-        return w.end <= buf_end and (w.closed or flush or w.end + HISTORY_S * self.rate <= buf_end)
+        return w.end <= buf_end and (w.closed or flush or w.end + self.history * self.rate <= buf_end)
 
     def _drain(self, final: bool, flush: bool = False) -> None:
         """Decode the ready windows (all when ``final``: those cut by the end of the data are
