@@ -135,9 +135,122 @@ def reply_window(rate: float, encoding: str, bits: Sequence[int], h: complex, eb
     return x.astype(np.complex64), truth
 
 
+@dataclass(frozen=True)
+class TimedCommand:
+    """A reader command on the air: ``command`` (a builder of :mod:`dsp.gen2.commands`), its
+    delimiter's falling edge at ``t_s`` seconds from the capture's first sample."""
+
+    command: Any
+    t_s: float
+
+
+@dataclass(frozen=True)
+class TimedReply:
+    """A tag reply on the air: tag index ``tag`` (into the TagModel list), payload ``bits``
+    (uint8 0/1, no preamble/dummy), first symbol (pilot included) at ``t_s`` seconds from the
+    capture's first sample, at the tag's actual ``blf_hz``."""
+
+    tag: int
+    bits: np.ndarray
+    t_s: float
+    blf_hz: float
+
+
+def command_truth(cmd, t_s: float, rate: float, timing: PieTiming) -> Tuple[Dict[str, Any], float]:
+    """Truth entry of a command whose delimiter falls at ``t_s`` (s): name, bits, ``sample``
+    (delimiter fall, rounded to the capture rate) and ``end`` (fractional sample of the last
+    symbol's end); returns (entry, end time in s)."""
+    wf = pie_command_waveform(cmd, rate, timing, lead_s=0.0, tail_s=0.0, t0_s=0.0)
+    end_t = t_s + wf.end / rate
+    return {"name": cmd.NAME, "bits": "".join(str(int(b)) for b in cmd.bits()),
+            "sample": int(round(t_s * rate)), "end": end_t * rate}, end_t
+
+
+def reply_truth(tag: "TagModel", tag_i: int, bits: np.ndarray, kind: str, t_start_s: float, t1_s: float,
+                blf_hz: float, enc: str, trext: bool, rate: float, collided: bool) -> Dict[str, Any]:
+    """Truth entry of one reply starting (pilot included) at ``t_start_s``: ``sample`` is the
+    preamble's first sample (pilot excluded) at ``rate``; RN16/handle, Read data or error
+    code decoded from ``bits``; the tag's channel figures (records.py phase convention)."""
+    _, npil = te.reply_chips(enc, bits, trext)
+    pre = t_start_s + npil / (2.0 * blf_hz)
+    rn_bits = {"rn16": bits[:16], "handle": bits[:16], "read": bits[-32:-16]}.get(kind)
+    return {"kind": kind, "tag": tag_i, "epc": tag.epc.upper() if kind == "epc" else None,
+            "rn16": None if rn_bits is None else format(int("".join(map(str, rn_bits)), 2), "04X"),
+            "data": None if kind != "read" or bits[0] else
+            format(int("".join(map(str, bits[1:-32])), 2), "0{}X".format((len(bits) - 33) // 4)),
+            "error_code": int("".join(map(str, bits[1:9])), 2) if kind == "read" and bits[0] else None,
+            "sample": int(round(pre * rate)), "start": pre * rate, "t1_s": t1_s,
+            "blf_hz": blf_hz, "phase_rad": float(np.angle(tag.h)) % (2 * np.pi),
+            "rssi_dbfs": float(10 * np.log10(abs(tag.h) ** 2)), "h": [tag.h.real, tag.h.imag],
+            "collided": collided, "encoding": enc, "trext": trext}
+
+
+def render_capture(cfg: Gen2SimConfig, tags: Sequence[TagModel], commands: Sequence[TimedCommand],
+                   replies: Sequence[TimedReply], t_end_s: float,
+                   rng: np.random.Generator) -> Tuple[np.ndarray, float]:
+    """Render an air log to complex64 IQ of ``ceil(t_end_s * rate)`` samples (the model in
+    the module docstring): every command's PIE envelope at ``cfg``'s timing and depth, every
+    reply (replies overlapping in time add up: collisions), leakage, CFO, phase noise, AWGN.
+    ``rng`` draws the phase noise then the noise (in that order). Returns (samples, sigma)."""
+    rate = float(cfg.rate)
+    enc = te.ENCODINGS[(1, 2, 4, 8).index(cfg.m)]
+    timing = _timing(cfg)
+    n = int(np.ceil(t_end_s * rate))
+    env = np.ones(n, dtype=np.float64)
+    for tc in commands:
+        wf = pie_command_waveform(tc.command, rate, timing, lead_s=0.0, tail_s=0.0, t0_s=0.0)
+        t0 = tc.t_s
+        i0 = int(np.floor(t0 * rate))
+        seg = wf.samples[: max(0, n - i0)]
+        # the waveform's sample k sits at time k / rate after t0 (delimiter fall at t0)
+        frac = t0 * rate - i0
+        pos = np.arange(len(seg)) - frac
+        env[i0:i0 + len(seg)] = np.minimum(env[i0:i0 + len(seg)], np.interp(pos, np.arange(len(seg)), seg))
+    tagsum = np.full(n, sum(complex(tg.h0) - complex(tg.h) for tg in tags), dtype=np.complex128)
+    for tr in replies:
+        chips, _ = te.reply_chips(enc, tr.bits, cfg.trext)
+        t0, blf = tr.t_s, tr.blf_hz
+        i0 = int(np.floor(t0 * rate))
+        dur = len(chips) / (2.0 * blf)
+        i1 = min(n, int(np.ceil((t0 + dur) * rate)) + 1)
+        w = te.chips_to_waveform(chips, rate, blf, i1 - i0, t0_s=t0 - i0 / rate)
+        inside = te.chips_to_waveform(np.ones(len(chips)), rate, blf, i1 - i0, t0_s=t0 - i0 / rate)
+        h = complex(tags[tr.tag].h)
+        # during the reply the tag follows b(t); outside it rests at b = -1 (already in tagsum)
+        tagsum[i0:i1] += h * (w + inside)
+    rx = env * (complex(cfg.leakage) + tagsum)
+    if cfg.cfo_hz:
+        rx = ch.apply_cfo(rx, rate, cfg.cfo_hz)
+    if cfg.linewidth_hz > 0:
+        rx = rx * np.exp(1j * ch.wiener_phase_noise(n, rate, cfg.linewidth_hz, rng))
+    href = abs(complex(tags[cfg.ref_tag].h))
+    spb = rate / te.bit_rate(enc, cfg.blf_hz)
+    sigma = ch.noise_sigma(href ** 2, spb, cfg.ebn0_db)
+    x = (rx + ch.awgn(n, sigma, rng)).astype(np.complex64)
+    return x, sigma
+
+
+def capture_truth(cfg: Gen2SimConfig, tags: Sequence[TagModel], n: int, sigma: float,
+                  commands: List[Dict[str, Any]], replies: List[Dict[str, Any]]) -> Dict[str, Any]:
+    """The truth dict of a rendered capture (configuration, tags, commands, replies)."""
+    enc = te.ENCODINGS[(1, 2, 4, 8).index(cfg.m)]
+    timing = _timing(cfg)
+    return {
+        "kind": "gen2", "rate": float(cfg.rate), "freq_hz": cfg.freq_hz, "n_samples": n, "encoding": enc,
+        "trext": cfg.trext, "blf_hz": cfg.blf_hz, "dr": cfg.dr, "tari_s": cfg.tari_s,
+        "rtcal_s": timing.rtcal, "trcal_s": timing.trcal_s, "depth": cfg.depth, "q": cfg.q,
+        "leakage": [complex(cfg.leakage).real, complex(cfg.leakage).imag], "ebn0_db": cfg.ebn0_db,
+        "noise_sigma": sigma, "cfo_hz": cfg.cfo_hz, "linewidth_hz": cfg.linewidth_hz,
+        "tags": [{"epc": tg.epc.upper(), "h": [complex(tg.h).real, complex(tg.h).imag],
+                  "phase_rad": float(np.angle(tg.h)) % (2 * np.pi), "blf_error": tg.blf_error,
+                  "t1_jitter_s": tg.t1_jitter_s, "xpc": tg.xpc, "tid": tg.tid_hex()} for tg in tags],
+        "commands": commands, "replies": replies,
+    }
+
+
 def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: int,
                        rng: np.random.Generator) -> Tuple[np.ndarray, Dict[str, Any]]:
-    """Synthesize ``n_rounds`` inventory rounds; returns (complex64 samples, truth dict)."""
+    """Synthesize ``n_rounds`` scripted inventory rounds; returns (complex64 samples, truth dict)."""
     if not tags:
         raise ValueError("simulate_inventory needs at least one tag")
     enc = te.ENCODINGS[(1, 2, 4, 8).index(cfg.m)]
@@ -145,17 +258,16 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
     tpri = 1.0 / cfg.blf_hz
     t1_nom = max(timing.rtcal, 10 * tpri)
     rate = float(cfg.rate)
-    events: List[Tuple[str, float, Any]] = []      # (kind, t, payload)
+    air_cmds: List[TimedCommand] = []
+    air_replies: List[TimedReply] = []
     commands: List[Dict[str, Any]] = []
     replies: List[Dict[str, Any]] = []
     t = cfg.lead_s
 
     def add_command(cmd) -> float:
-        wf = pie_command_waveform(cmd, rate, timing, lead_s=0.0, tail_s=0.0, t0_s=0.0)
-        events.append(("cmd", t, wf))
-        end_t = t + wf.end / rate
-        commands.append({"name": cmd.NAME, "bits": "".join(str(int(b)) for b in cmd.bits()),
-                         "sample": int(round(t * rate)), "end": end_t * rate})
+        air_cmds.append(TimedCommand(cmd, t))
+        entry, end_t = command_truth(cmd, t, rate, timing)
+        commands.append(entry)
         return end_t
 
     def add_reply(tag_i: int, bits: np.ndarray, kind: str, t_cmd_end: float, collided: bool) -> float:
@@ -163,20 +275,9 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
         blf = cfg.blf_hz * (1.0 + tag.blf_error)
         t1 = t1_nom + tag.t1_offset_s + (rng.normal(0.0, tag.t1_jitter_s) if tag.t1_jitter_s > 0 else 0.0)
         t_start = t_cmd_end + t1
-        chips, npil = te.reply_chips(enc, bits, cfg.trext)
-        events.append(("reply", t_start, (tag_i, chips, blf)))
-        pre = t_start + npil / (2.0 * blf)
-        rn_bits = {"rn16": bits[:16], "handle": bits[:16], "read": bits[-32:-16]}.get(kind)
-        replies.append({"kind": kind, "tag": tag_i, "epc": tag.epc.upper() if kind == "epc" else None,
-                        "rn16": None if rn_bits is None else format(int("".join(map(str, rn_bits)), 2), "04X"),
-                        "data": None if kind != "read" or bits[0] else
-                        format(int("".join(map(str, bits[1:-32])), 2), "0{}X".format((len(bits) - 33) // 4)),
-                        "error_code": int("".join(map(str, bits[1:9])), 2) if kind == "read" and bits[0] else None,
-                        "sample": int(round(pre * rate)), "start": pre * rate, "t1_s": t1,
-                        "blf_hz": blf, "phase_rad": float(np.angle(tag.h)) % (2 * np.pi),
-                        "rssi_dbfs": float(10 * np.log10(abs(tag.h) ** 2)), "h": [tag.h.real, tag.h.imag],
-                        "collided": collided, "encoding": enc, "trext": cfg.trext})
-        return t_start + len(chips) / (2.0 * blf)
+        air_replies.append(TimedReply(tag_i, bits, t_start, blf))
+        replies.append(reply_truth(tag, tag_i, bits, kind, t_start, t1, blf, enc, cfg.trext, rate, collided))
+        return t_start + te.reply_chips(enc, bits, cfg.trext)[0].size / (2.0 * blf)
 
     for k in range(n_rounds):
         if k:
@@ -215,47 +316,8 @@ def simulate_inventory(cfg: Gen2SimConfig, tags: Sequence[TagModel], n_rounds: i
             # tags' slot counters are exhausted, so nobody replies
             t = add_command(QueryRep()) + cfg.idle_s
     t_total = t + cfg.tail_s
-    n = int(np.ceil(t_total * rate))
-    env = np.ones(n, dtype=np.float64)
-    tagsum = np.full(n, sum(complex(tg.h0) - complex(tg.h) for tg in tags), dtype=np.complex128)
-    for kind, t0, obj in events:
-        i0 = int(np.floor(t0 * rate))
-        if kind == "cmd":
-            seg = obj.samples[: max(0, n - i0)]
-            # the waveform's sample k sits at time k / rate after t0 (delimiter fall at t0)
-            frac = t0 * rate - i0
-            pos = np.arange(len(seg)) - frac
-            env[i0:i0 + len(seg)] = np.minimum(env[i0:i0 + len(seg)], np.interp(pos, np.arange(len(seg)), seg))
-        else:
-            tag_i, chips, blf = obj
-            dur = len(chips) / (2.0 * blf)
-            i1 = min(n, int(np.ceil((t0 + dur) * rate)) + 1)
-            w = te.chips_to_waveform(chips, rate, blf, i1 - i0, t0_s=t0 - i0 / rate)
-            inside = te.chips_to_waveform(np.ones(len(chips)), rate, blf, i1 - i0, t0_s=t0 - i0 / rate)
-            h = complex(tags[tag_i].h)
-            # during the reply the tag follows b(t); outside it rests at b = -1 (already in tagsum)
-            tagsum[i0:i1] += h * (w + inside)
-    rx = env * (complex(cfg.leakage) + tagsum)
-    if cfg.cfo_hz:
-        rx = ch.apply_cfo(rx, rate, cfg.cfo_hz)
-    if cfg.linewidth_hz > 0:
-        rx = rx * np.exp(1j * ch.wiener_phase_noise(n, rate, cfg.linewidth_hz, rng))
-    href = abs(complex(tags[cfg.ref_tag].h))
-    spb = rate / te.bit_rate(enc, cfg.blf_hz)
-    sigma = ch.noise_sigma(href ** 2, spb, cfg.ebn0_db)
-    x = (rx + ch.awgn(n, sigma, rng)).astype(np.complex64)
-    truth = {
-        "kind": "gen2", "rate": rate, "freq_hz": cfg.freq_hz, "n_samples": n, "encoding": enc,
-        "trext": cfg.trext, "blf_hz": cfg.blf_hz, "dr": cfg.dr, "tari_s": cfg.tari_s,
-        "rtcal_s": timing.rtcal, "trcal_s": timing.trcal_s, "depth": cfg.depth, "q": cfg.q,
-        "leakage": [complex(cfg.leakage).real, complex(cfg.leakage).imag], "ebn0_db": cfg.ebn0_db,
-        "noise_sigma": sigma, "cfo_hz": cfg.cfo_hz, "linewidth_hz": cfg.linewidth_hz,
-        "tags": [{"epc": tg.epc.upper(), "h": [complex(tg.h).real, complex(tg.h).imag],
-                  "phase_rad": float(np.angle(tg.h)) % (2 * np.pi), "blf_error": tg.blf_error,
-                  "t1_jitter_s": tg.t1_jitter_s, "xpc": tg.xpc, "tid": tg.tid_hex()} for tg in tags],
-        "commands": commands, "replies": replies,
-    }
-    return x, truth
+    x, sigma = render_capture(cfg, tags, air_cmds, air_replies, t_total, rng)
+    return x, capture_truth(cfg, tags, len(x), sigma, commands, replies)
 
 
 def default_tags(n: int, rng: np.random.Generator, amplitude: float = 0.01,
