@@ -18,6 +18,12 @@ PC + EPC + CRC-16, a collision or an empty slot is not. With ``read_words`` > 0 
 then accesses the tag: Req_RN (reply: a handle + CRC-16) and Read of ``read_words`` TID words
 (reply: header, the words or an error code, the handle, CRC-16). Truth lists every command and every
 reply (sample of the preamble's first sample at the capture rate, EPC, RN16, h, BLF, T1...).
+
+Closed loop (:func:`simulate_closed_loop`): instead of the script, the real
+:class:`sdr_reader.gen2.inventory.InventoryEngine` (Q algorithm, QueryAdjust, ACK/NAK,
+Select, sessions and targets) runs against the tag emulator
+(:class:`drivers.simulator.gen2_tag_logic.SimulatedAir`), and the air log it produces is
+rendered by the same :func:`render_capture` at the timing the loop produced.
 """
 
 from dataclasses import dataclass, field
@@ -27,7 +33,8 @@ import numpy as np
 
 from dsp.crc import int_to_bits
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN, with_crc16
+from dsp.gen2 import timing as T
+from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN, Select, as_bits, parse_command, with_crc16
 from dsp.gen2.pie import PieTiming, pie_command_waveform
 from . import channel as ch
 
@@ -333,3 +340,131 @@ def default_tags(n: int, rng: np.random.Generator, amplitude: float = 0.01,
                             h0=complex(0.5 * amp * np.exp(1j * rng.uniform(0, 2 * np.pi))),
                             blf_error=float(rng.uniform(-blf_error, blf_error)), t1_jitter_s=2e-6))
     return out
+
+
+# =========================================================================== closed loop
+@dataclass(frozen=True)
+class LoopConfig:
+    """The inventory run by :func:`simulate_closed_loop` (the reader's link settings -- Tari,
+    depth, DR, BLF, M, TRext, T2 -- come from :class:`Gen2SimConfig`). ``selects``: Select
+    builders sent once before the first Query; ``sel``: Query Sel (0/1 all, 2 ~SL, 3 SL);
+    ``session``: 0-3; ``target``: "A"/"B"; ``q_start``: the Q algorithm's initial Qfp;
+    ``c``: its step; the inventory stops after ``empty_rounds_to_stop`` rounds without any
+    reply, or after ``max_rounds``."""
+
+    selects: Tuple[Select, ...] = ()
+    sel: int = 0
+    session: int = 0
+    target: str = "A"
+    q_start: float = 4.0
+    c: float = 0.3
+    max_rounds: int = 100
+    empty_rounds_to_stop: int = 2
+
+
+def emulated_tags(cfg: Gen2SimConfig, tags: Sequence[TagModel], rng: np.random.Generator) -> list:
+    """SimTags (protocol emulator + air figures) for ``tags``: each TagLogic gets its EPC,
+    TID (``tid_hex``), XPC and an rng seeded from ``rng``; ``blf_error`` as given; the T1
+    offset and jitter std (seconds) become fractions of the nominal T1 max(RTcal, 10 Tpri)."""
+    from .gen2_tag_logic import SimTag, TagLogic
+
+    timing = _timing(cfg)
+    t1_nom = max(timing.rtcal, 10.0 / cfg.blf_hz)
+    seeds = rng.integers(0, 2 ** 63 - 1, size=len(tags))
+    return [SimTag(TagLogic(tg.epc, np.random.default_rng(int(sd)), tid=tg.tid_hex(), xpc=tg.xpc),
+                   blf_error=float(tg.blf_error), t1_jitter=float(tg.t1_offset_s) / t1_nom,
+                   t1_jitter_std=float(tg.t1_jitter_s) / t1_nom)
+            for tg, sd in zip(tags, seeds)]
+
+
+def _json_fields(fields: Dict[str, Any]) -> Dict[str, Any]:
+    return {k: (v if isinstance(v, (str, int, float, type(None))) else str(v)) for k, v in fields.items()}
+
+
+def air_log_script(cfg: Gen2SimConfig, tags: Sequence[TagModel], log) -> Tuple[
+        List[TimedCommand], List[TimedReply], List[Dict[str, Any]], List[Dict[str, Any]]]:
+    """Timed commands/replies and their truth entries from a SimulatedAir log (times in air
+    seconds = seconds from the capture's first sample). A command's truth adds its decoded
+    ``fields`` (:func:`dsp.gen2.commands.parse_command`), ``start`` (fractional sample of the
+    delimiter's fall; ``sample`` is it rounded), ``start_s``/``end_s``; a reply's
+    adds its ``bits``, ``end_s`` and ``command`` (index in the commands list of the command
+    it answers). Replies answering the same command are ``collided``."""
+    timing = _timing(cfg)
+    rate = float(cfg.rate)
+    enc = te.ENCODINGS[(1, 2, 4, 8).index(cfg.m)]
+    cmds: List[TimedCommand] = []
+    reps: List[TimedReply] = []
+    cmd_truth: List[Dict[str, Any]] = []
+    rep_truth: List[Dict[str, Any]] = []
+    cmd_of_log: Dict[int, int] = {}
+    answers: Dict[int, int] = {}
+    for ev in log:
+        if ev.who != "reader":
+            answers[ev.answers] = answers.get(ev.answers, 0) + 1
+    for k, ev in enumerate(log):
+        if ev.who == "reader":
+            cmd_of_log[k] = len(cmds)
+            cmds.append(TimedCommand(ev.command, ev.start_s))
+            entry, _ = command_truth(ev.command, ev.start_s, rate, timing)
+            entry["fields"] = _json_fields(parse_command(ev.command.bits()).fields)
+            entry["start"], entry["start_s"], entry["end_s"] = ev.start_s * rate, ev.start_s, ev.end_s
+            cmd_truth.append(entry)
+            continue
+        bits = as_bits(ev.bits)
+        reps.append(TimedReply(ev.tag, bits, ev.start_s, float(ev.blf_hz)))
+        entry = reply_truth(tags[ev.tag], ev.tag, bits, ev.what, ev.start_s, float(ev.t1_s), float(ev.blf_hz),
+                            enc, cfg.trext, rate, answers[ev.answers] > 1)
+        entry["bits"], entry["end_s"], entry["command"] = ev.bits, ev.end_s, cmd_of_log[ev.answers]
+        rep_truth.append(entry)
+    return cmds, reps, cmd_truth, rep_truth
+
+
+def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: LoopConfig,
+                         rng: np.random.Generator):
+    """Run the InventoryEngine against the tag emulator and render the air log as IQ.
+
+    The engine talks to :class:`~drivers.simulator.gen2_tag_logic.SimulatedAir` (commands
+    reach the tags as bits; the engine hears the replies through the ideal bit-level
+    decoder: one reply -> its bits, overlapping replies -> a collision) starting
+    ``cfg.lead_s`` into the capture; the capture ends ``cfg.tail_s`` after the last
+    transmission. Returns (complex64 samples, truth, InventoryResult). Truth: as
+    :func:`simulate_inventory` (commands with ``fields``, replies with ``bits``) plus
+    ``mode`` "closed_loop" and ``inventory``: the loop config, the engine's result and the
+    air's timing checks (T1/T2 measured, violations)."""
+    from sdr_reader.gen2.inventory import InventoryConfig, InventoryEngine
+    from .gen2_tag_logic import SimulatedAir
+
+    if not tags:
+        raise ValueError("simulate_closed_loop needs at least one tag")
+    timing = _timing(cfg)
+    sim_tags = emulated_tags(cfg, tags, rng)
+    air = SimulatedAir(sim_tags, timing, phy="bits", rng=np.random.default_rng(int(rng.integers(0, 2 ** 63 - 1))),
+                       start_s=cfg.lead_s)
+    icfg = InventoryConfig(timing=timing, dr=cfg.dr, m=cfg.m, trext=cfg.trext, sel=loop.sel,
+                           session=loop.session, target=loop.target, q_start=loop.q_start, c=loop.c,
+                           empty_rounds_to_stop=loop.empty_rounds_to_stop, max_rounds=loop.max_rounds,
+                           selects=tuple(loop.selects), t2_tpri=cfg.t2_tpri)
+    result = InventoryEngine(air, icfg).run()
+    cmds, reps, cmd_truth, rep_truth = air_log_script(cfg, tags, air.log)
+    t_end = max([cfg.lead_s, air.now_s] + [ev.end_s for ev in air.log]) + cfg.tail_s
+    x, sigma = render_capture(cfg, tags, cmds, reps, t_end, rng)
+    truth = capture_truth(cfg, tags, len(x), sigma, cmd_truth, rep_truth)
+    truth["q"] = next((c["fields"]["Q"] for c in cmd_truth if c["name"] == "Query"), None)
+    truth["mode"] = "closed_loop"
+    truth["inventory"] = {
+        "config": {"sel": loop.sel, "session": loop.session, "target": loop.target, "q_start": loop.q_start,
+                   "c": loop.c, "max_rounds": loop.max_rounds, "empty_rounds_to_stop": loop.empty_rounds_to_stop,
+                   "t2_tpri": cfg.t2_tpri,
+                   "selects": [_json_fields(parse_command(sl.bits()).fields) for sl in loop.selects]},
+        "result": {"epcs": sorted(result.tags),
+                   "tags": {e: {"pc": t.pc, "reads": t.reads, "first_s": t.first_s, "last_s": t.last_s}
+                            for e, t in sorted(result.tags.items())},
+                   "slots": result.slots, "empty": result.empty, "collisions": result.collisions,
+                   "singles": result.singles, "rounds": result.rounds, "nak": result.nak,
+                   "commands": dict(result.commands), "q_trace": list(result.q_trace),
+                   "duration_s": result.duration_s},
+        "air": {"violations": list(air.violations), "t1_s": list(air.t1_measured),
+                "t2_s": [list(v) for v in air.t2_measured]},
+    }
+    return x, truth, result
+

@@ -12,8 +12,12 @@ Truncate bit is ignored; S0 and SL persist while powered; S2/S3 never decay (pow
 :mod:`sdr_reader.gen2.inventory` (``now_s``, ``transmit``, ``receive``) over a population of
 tags. Each tag has its own BLF error (the tag's BLF = nominal x (1 + blf_error)) and T1
 jitter; a reply starts T1 = max(RTcal, 10 Tpri) x (1 + jitter) after the command end
-(Tpri nominal, from the Query's TRcal; |jitter| <= FT keeps it in spec) and lasts (pilot + preamble + bits + dummy) symbols at the tag's BLF and encoding. The
-air logs every transmission and checks:
+(Tpri nominal, from the Query's TRcal; jitter = the tag's constant ``t1_jitter`` plus, per
+reply, a normal draw of std ``t1_jitter_std``; |jitter| <= FT keeps it in spec) and lasts
+(pilot + preamble + bits + dummy) symbols at the tag's BLF and encoding. The air logs every
+transmission (``air.log``: the command builders and each reply's tag, BLF and T1, enough to
+render the exchange as IQ with :func:`drivers.simulator.gen2_capture.simulate_closed_loop`)
+and checks:
 
 * T1: every reply starts within [T1min, T1max] of the standard (nominal BLF, FT table);
 * T2: the next command starts 3..20 Tpri (of the replying tag) after a reply ends (earlier:
@@ -77,11 +81,13 @@ class TagLogic:
     TID and User banks; ``rng``: numpy Generator for slot and RN16 draws.
     """
 
-    def __init__(self, epc: str, rng: np.random.Generator, tid: str = "E2801105", user: str = ""):
+    def __init__(self, epc: str, rng: np.random.Generator, tid: str = "E2801105", user: str = "",
+                 xpc: Optional[int] = None):
         self.epc = epc.upper()
         self.rng = rng
         n = 4 * len(self.epc)
-        self.pc = pc_for_epc(n)
+        self.pc = pc_for_epc(n) | (0x0200 if xpc is not None else 0)    # XI bit when an XPC_W1 is sent
+        self.xpc = None if xpc is None else int(xpc) & 0x7FFF              # XEB = 0: no XPC_W2
         self.epc_bits = _hex_bits(self.epc) if self.epc else np.zeros(0, np.uint8)
         pc_bits = int_to_bits(self.pc, 16)
         body = np.concatenate([pc_bits, self.epc_bits])
@@ -129,7 +135,9 @@ class TagLogic:
         return None
 
     def epc_reply_bits(self) -> str:
-        body = np.concatenate([int_to_bits(self.pc, 16), self.epc_bits])
+        """PC [+ XPC_W1] + EPC + CRC-16 as '0'/'1' text."""
+        xpc = [] if self.xpc is None else [int_to_bits(self.xpc, 16)]
+        body = np.concatenate([int_to_bits(self.pc, 16)] + xpc + [self.epc_bits])
         return C.bits_str(np.concatenate([body, int_to_bits(crc16_gen2(body), 16)]))
 
     def _matches(self, sel: C.Select) -> bool:
@@ -239,23 +247,34 @@ class TagLogic:
 # =========================================================================== air
 @dataclass
 class SimTag:
-    """A tag on the air: its logic plus ``blf_error`` (fraction) and ``t1_jitter`` (fraction of T1)."""
+    """A tag on the air: its logic plus ``blf_error`` (fraction), ``t1_jitter`` (constant
+    fraction of the nominal T1) and ``t1_jitter_std`` (std of a per-reply normal fraction,
+    drawn from the air's rng)."""
 
     logic: TagLogic
     blf_error: float = 0.0
     t1_jitter: float = 0.0
+    t1_jitter_std: float = 0.0
 
 
 @dataclass
 class AirEvent:
-    """A logged transmission: ``who`` ("reader" or "tag<i>"), ``what`` (command or reply
-    kind), ``start_s``/``end_s``, ``bits``."""
+    """A logged transmission: ``who`` ("reader" or "tag<i>"), ``what`` (command name or reply
+    kind), ``start_s``/``end_s`` (air seconds; a reply's start is its first symbol, pilot
+    included), ``bits``. Reader events carry the ``command`` builder; replies their ``tag``
+    index, the tag's actual ``blf_hz``, ``t1_s`` and ``answers`` (index in the log of the
+    command they answer)."""
 
     who: str
     what: str
     start_s: float
     end_s: float
     bits: str = ""
+    command: Any = field(default=None, repr=False)
+    tag: int = -1
+    blf_hz: Optional[float] = None
+    t1_s: Optional[float] = None
+    answers: int = -1
 
 
 def reply_duration_s(n_bits: int, blf: float, m: int, trext: bool) -> float:
@@ -358,7 +377,8 @@ class SimulatedAir:
             gap = start - self._last_cmd_end
             if gap < T.t4_s(self.timing.rtcal) * (1 - 1e-9):
                 self.violations.append(f"T4: {cmd.NAME} {gap * 1e6:.1f} us after the previous command")
-        self.log.append(AirEvent("reader", cmd.NAME, start, end, C.bits_str(cmd.bits())))
+        cmd_index = len(self.log)
+        self.log.append(AirEvent("reader", cmd.NAME, start, end, C.bits_str(cmd.bits()), command=cmd))
         self._last_cmd_end = end
         self._last_replies = []
         seen = cmd if self.phy == "bits" else self._through_pie(cmd)
@@ -378,7 +398,8 @@ class SimulatedAir:
             blf = self._link.blf_hz * (1.0 + tag.blf_error)
             tpri = 1.0 / blf
             # T1 is referenced to the reader's nominal Tpri (the standard's max(RTcal, 10 Tpri))
-            t1 = max(self.timing.rtcal, 10 * self._link.tpri_s) * (1.0 + tag.t1_jitter)
+            jitter = tag.t1_jitter + (float(self.rng.normal(0.0, tag.t1_jitter_std)) if tag.t1_jitter_std > 0 else 0.0)
+            t1 = max(self.timing.rtcal, 10 * self._link.tpri_s) * (1.0 + jitter)
             rep.tag, rep.tpri_s, rep.t1_s = i, tpri, t1
             rep.start_s = end + t1
             rep.end_s = rep.start_s + reply_duration_s(len(rep.bits), blf, self._m, self._trext)
@@ -387,7 +408,8 @@ class SimulatedAir:
             if not self._link.t1_min_s * (1 - 1e-9) <= t1 <= self._link.t1_max_s * (1 + 1e-9):
                 self.violations.append(f"T1 {t1 * 1e6:.1f} us of tag{i} outside "
                                        f"[{self._link.t1_min_s * 1e6:.1f}, {self._link.t1_max_s * 1e6:.1f}] us")
-            self.log.append(AirEvent(f"tag{i}", rep.kind, rep.start_s, rep.end_s, rep.bits))
+            self.log.append(AirEvent(f"tag{i}", rep.kind, rep.start_s, rep.end_s, rep.bits, tag=i,
+                                     blf_hz=blf, t1_s=t1, answers=cmd_index))
         self.now_s = end
         return start, end
 
