@@ -26,6 +26,7 @@ shared by several jobs) the speed figures are noisy: compare rows of one run.
     python benchmarks/gen2_speed.py --quick    # 0.25 s captures; RSS of 0.25 s vs 1 s
     python benchmarks/gen2_speed.py --compare  # also the per-window decoder ("1by1" rows)
     python benchmarks/gen2_speed.py --latency 0.1,0.25   # also at these read latencies ("L0.1" rows)
+    python benchmarks/gen2_speed.py --floor    # also without the reply kernels' cost ("no kernel" rows)
 
 The reply decoder is the batched path (``dsp.gen2.batch``) unless the row says "1by1".
 """
@@ -129,6 +130,42 @@ class _StageTimer:
         return g
 
 
+class KernelReplay:
+    """Records the reply kernels' results (``decode_replies``, ``decode_reply`` as the reply
+    block calls them) during one run and hands the same objects back, in call order, during
+    the next run of the same capture: that run costs everything *but* the reply kernels, the
+    floor that no faster kernel can go below."""
+
+    NAMES = ("decode_replies", "decode_reply")
+
+    def __init__(self):
+        self.results = {n: [] for n in self.NAMES}
+        self._orig = {n: getattr(reply_block, n) for n in self.NAMES}
+
+    def _patch(self, make):
+        for n in self.NAMES:
+            setattr(reply_block, n, make(n))
+
+    def record(self):
+        def make(n):
+            f, out = self._orig[n], self.results[n]
+
+            def g(*a, **k):
+                r = f(*a, **k)
+                out.append(r)
+                return r
+            return g
+        self._patch(make)
+
+    def replay(self):
+        queues = {n: list(v) for n, v in self.results.items()}
+        self._patch(lambda n: (lambda *a, **k: queues[n].pop(0)))
+
+    def restore(self):
+        for n, f in self._orig.items():
+            setattr(reply_block, n, f)
+
+
 def run_full(meta, timer=None, no_batch=False, latency=None):
     """CPU seconds of the whole run and its records; ``timer`` gets the per-stage split
     (blocks, plus the reply kernels and the noise statistics the reply block calls);
@@ -185,6 +222,9 @@ def main(argv=None):
     p.add_argument("--latency", default=None,
                    help="comma-separated --gen2-latency values (s) to run each capture with, beside the "
                         "file default (e.g. 0.1,0.25: what a live reader's read latency costs)")
+    p.add_argument("--floor", action="store_true",
+                   help="also run each capture with the reply kernels' results replayed ('no kernel' rows: "
+                        "the CPU of everything else, which a faster kernel cannot reduce)")
     p.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child_rss:
@@ -199,18 +239,27 @@ def main(argv=None):
     per_022 = []
     with tempfile.TemporaryDirectory() as d:
         print("Gen2 process speed, 2 MS/s cf32 SigMF from disk, one thread (noisy under contention)")
-        print(f"{'capture':<20}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
+        print(f"{'capture':<24}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
               f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'rblock':>7}{'noise':>7}{'kernel':>7}{'monitor':>8}"
               f"{'ms/window':>10}")
         for secs in lengths:
             for case in cases:
                 base = os.path.join(d, f"{case}_{secs}")
                 dur, truth = make(base, secs, case)
-                runs = [(False, None)] + ([(True, None)] if a.compare else []) + \
-                    [(False, float(v)) for v in (a.latency.split(",") if a.latency else [])]
-                for no_batch, latency in runs:
+                runs = [(False, None, "")] + ([(True, None, " 1by1")] if a.compare else []) + \
+                    [(False, float(v), f" L{float(v):g}") for v in (a.latency.split(",") if a.latency else [])] + \
+                    ([(False, None, " no kernel")] if a.floor else [])
+                replay = KernelReplay()
+                for no_batch, latency, suffix in runs:
                     timer = _StageTimer()
-                    cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch, latency)
+                    if suffix == " no kernel":
+                        replay.replay()
+                    elif not no_batch and latency is None:
+                        replay.record()
+                    try:
+                        cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch, latency)
+                    finally:
+                        replay.restore()
                     tt = dict(timer.totals)
                     tt["rblock"] = tt.get("replies", 0.0) + tt.get("noise", 0.0)
                     read = max(cpu - sum(v for k, v in timer.totals.items()), 0.0)
@@ -218,9 +267,8 @@ def main(argv=None):
                     n_epc_truth = sum(1 for r in truth["replies"] if r["kind"] == "epc")
                     n_epc = sum(1 for r in recs if getattr(r, "TYPE", "") == "gen2" and r.epc)
                     per = 1e3 * (tt["rblock"] + tt.get("kernel", 0.0)) / max(n_win, 1)
-                    name = CASES[case] + (" 1by1" if no_batch else "") + \
-                        ("" if latency is None else f" L{latency:g}")
-                    print(f"{name:<20}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
+                    name = CASES[case] + suffix
+                    print(f"{name:<24}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
                           f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt['rblock']:>7.3f}"
                           f"{tt.get('noise', 0):>7.3f}{tt.get('kernel', 0):>7.3f}{tt.get('monitor', 0):>8.3f}"
                           f"{per:>10.2f}")
@@ -229,9 +277,9 @@ def main(argv=None):
         print("\nper stage, CPU ms per 0.22 s of stream (budget for 40x real time in brackets)")
         cols = ["commands", "monitor", "rblock", "noise", "kernel"]
         head = "".join(f"{c + (' [%g]' % BUDGET_MS[c] if c in BUDGET_MS else ''):>16}" for c in cols)
-        print(f"{'capture':<20}{'sec':>6}{head}{'total':>9}")
+        print(f"{'capture':<24}{'sec':>6}{head}{'total':>9}")
         for name, dur, ms, cpu in per_022:
-            print(f"{name:<20}{dur:>6.2f}" + "".join(f"{ms.get(c, 0.0):>16.2f}" for c in cols)
+            print(f"{name:<24}{dur:>6.2f}" + "".join(f"{ms.get(c, 0.0):>16.2f}" for c in cols)
                   + f"{1e3 * cpu * 0.22 / dur:>9.2f}")
         print("\npeak RSS of a fresh process (1 tag capture):")
         for s_ in rss_lengths:
@@ -242,7 +290,7 @@ def main(argv=None):
             print(f"  {dur:6.2f} s capture: {peak_rss_mb(base + '.sigmf-meta'):7.1f} MB")
         print("(stage columns: exclusive CPU s; read = file source and graph overhead; rblock includes noise; "
               "ms/window: reply block + kernels per Query/QueryRep/ACK window; 'L0.1': --gen2-latency 0.1, "
-              "else the file default of 1.1 s)")
+              "else the file default of 1.1 s; 'no kernel': the kernels' results replayed)")
 
 
 if __name__ == "__main__":
