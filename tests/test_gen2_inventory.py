@@ -149,3 +149,28 @@ def test_air_flags_reader_timing_violations():
     s, e = air2.transmit(C.QueryRep(0))
     air2.transmit(C.QueryRep(0), e + 10e-6)     # T4 = 2 RTcal = 75 us
     assert any("T4" in v for v in air2.violations)
+
+
+def test_xpc_reply_and_per_reply_t1_jitter_logged_for_rendering():
+    tag = TagLogic("300833B2DDD90140", np.random.default_rng(0), xpc=0x1234)
+    tag.on_command(C.Query(q=0), 0.0)
+    r = tag.on_command(C.Ack(tag.rn16), 0.001)
+    b = C.as_bits(r.bits)
+    assert C.bits_str(b[:16]) == format((4 << 11) | 0x0200, "016b")      # 4 EPC words, XI set
+    assert C.bits_str(b[16:32]) == format(0x1234, "016b") and crc16_gen2_ok(b)
+    assert parse_epc_reply(r.bits) == (f"{(4 << 11) | 0x0200:04X}", "300833B2DDD90140")
+    timing = PieTiming.with_blf(12.5e-6, 8, 40e3)
+    tags = [SimTag(TagLogic(f"{i:04X}AAAA", np.random.default_rng(i)), blf_error=0.02 * (i - 1),
+                   t1_jitter=0.01, t1_jitter_std=0.01) for i in range(3)]
+    air = SimulatedAir(tags, timing, rng=np.random.default_rng(2))
+    InventoryEngine(air, InventoryConfig(timing=timing, q_start=2.0)).run()
+    assert air.violations == []
+    t1 = np.array(air.t1_measured)
+    nom = max(timing.rtcal, 10 / 40e3)
+    assert abs(np.mean(t1) / nom - 1.01) < 0.006 and 0.005 < np.std(t1) / nom < 0.02
+    reps = [e for e in air.log if e.who != "reader"]
+    assert all(air.log[e.answers].who == "reader" and e.answers < air.log.index(e) for e in reps)
+    for e in reps:
+        assert e.blf_hz == pytest.approx(40e3 * (1 + 0.02 * (e.tag - 1)))
+        assert e.start_s == pytest.approx(air.log[e.answers].end_s + e.t1_s)
+    assert all(e.command is not None and C.bits_str(e.command.bits()) == e.bits for e in air.log if e.who == "reader")
