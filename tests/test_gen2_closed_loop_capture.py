@@ -58,6 +58,8 @@ def test_select_sl_session1_reads_exactly_the_selected_tags(tmp_path):
     reads = [r for r in recs if r["type"] == "gen2"]
 
     assert truth["mode"] == "closed_loop" and truth["inventory"]["air"]["violations"] == []
+    # nothing cut: the capture runs past the reply window of the last (empty) slot
+    assert not [r for r in recs if r["type"] == "warning" or (r["type"] == "health" and r["event"] != "summary")]
     _check_commands_at_truth(cmds, truth["commands"])
 
     # the Select: what the command line asked for, as sent and as decoded
@@ -142,6 +144,7 @@ def test_no_select_every_tag_inventoried_with_query_adjust_and_collisions():
     x, truth, res = simulate_closed_loop(cfg, tags, LoopConfig(q_start=1.0), np.random.default_rng(11))
     assert truth["inventory"]["air"]["violations"] == []
     recs = _decode(x, cfg.rate)
+    assert not [r for r in recs if r.TYPE in ("warning", "health")]
     cmds = [r.to_dict() for r in recs if r.TYPE == "gen2_command"]
     reads = [r for r in recs if r.TYPE == "gen2"]
     _check_commands_at_truth(cmds, truth["commands"])

@@ -419,6 +419,23 @@ def air_log_script(cfg: Gen2SimConfig, tags: Sequence[TagModel], log) -> Tuple[
     return cmds, reps, cmd_truth, rep_truth
 
 
+#: a receiver's widest reply search after a command: T1 x (1 + 0.22 BLF tolerance + 0.1
+#: margin) + 2 us, and an RN16 at 0.78 x BLF (what ``sdr_reader.gen2.reply_block`` listens for)
+LISTEN_T1_FACTOR, LISTEN_BLF_FACTOR, LISTEN_PAD_S = 1.32, 0.78, 22e-6
+
+
+def _last_slot_heard_s(cfg: Gen2SimConfig, log) -> float:
+    """When a receiver's reply window after the last command closes (s): the capture runs
+    at least that long, so the final empty slot is seen whole, not cut by the file's end."""
+    ends = [ev.end_s for ev in log if ev.who == "reader"]
+    if not ends:
+        return 0.0
+    enc = te.ENCODINGS[(1, 2, 4, 8).index(cfg.m)]
+    t1_nom = max(_timing(cfg).rtcal, 10.0 / cfg.blf_hz)
+    return max(ends) + t1_nom * LISTEN_T1_FACTOR + LISTEN_PAD_S + \
+        te.reply_duration_s(enc, 16, cfg.blf_hz * LISTEN_BLF_FACTOR, cfg.trext)
+
+
 def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: LoopConfig,
                          rng: np.random.Generator):
     """Run the InventoryEngine against the tag emulator and render the air log as IQ.
@@ -427,7 +444,8 @@ def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: Loo
     reach the tags as bits; the engine hears the replies through the ideal bit-level
     decoder: one reply -> its bits, overlapping replies -> a collision) starting
     ``cfg.lead_s`` into the capture; the capture ends ``cfg.tail_s`` after the last
-    transmission. Returns (complex64 samples, truth, InventoryResult). Truth: as
+    transmission or after a receiver's reply window following the last command, whichever is
+    later. Returns (complex64 samples, truth, InventoryResult). Truth: as
     :func:`simulate_inventory` (commands with ``fields``, replies with ``bits``) plus
     ``mode`` "closed_loop" and ``inventory``: the loop config, the engine's result and the
     air's timing checks (T1/T2 measured, violations)."""
@@ -446,7 +464,7 @@ def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: Loo
                            selects=tuple(loop.selects), t2_tpri=cfg.t2_tpri)
     result = InventoryEngine(air, icfg).run()
     cmds, reps, cmd_truth, rep_truth = air_log_script(cfg, tags, air.log)
-    t_end = max([cfg.lead_s, air.now_s] + [ev.end_s for ev in air.log]) + cfg.tail_s
+    t_end = max([cfg.lead_s, air.now_s, _last_slot_heard_s(cfg, air.log)] + [ev.end_s for ev in air.log]) + cfg.tail_s
     x, sigma = render_capture(cfg, tags, cmds, reps, t_end, rng)
     truth = capture_truth(cfg, tags, len(x), sigma, cmd_truth, rep_truth)
     truth["q"] = next((c["fields"]["Q"] for c in cmd_truth if c["name"] == "Query"), None)
