@@ -143,6 +143,8 @@ def test_no_select_every_tag_inventoried_with_query_adjust_and_collisions():
     tags = _population(6, 11)
     x, truth, res = simulate_closed_loop(cfg, tags, LoopConfig(q_start=1.0), np.random.default_rng(11))
     assert truth["inventory"]["air"]["violations"] == []
+    x2, truth2, _ = simulate_closed_loop(cfg, tags, LoopConfig(q_start=1.0), np.random.default_rng(11))
+    assert np.array_equal(x, x2) and truth2 == truth          # a seed fixes the whole capture
     recs = _decode(x, cfg.rate)
     assert not [r for r in recs if r.TYPE in ("warning", "health")]
     cmds = [r.to_dict() for r in recs if r.TYPE == "gen2_command"]

@@ -26,14 +26,13 @@ Select, sessions and targets) runs against the tag emulator
 rendered by the same :func:`render_capture` at the timing the loop produced.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from dsp.crc import int_to_bits
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2 import timing as T
 from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN, Select, as_bits, parse_command, with_crc16
 from dsp.gen2.pie import PieTiming, pie_command_waveform
 from . import channel as ch

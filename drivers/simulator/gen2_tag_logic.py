@@ -35,11 +35,11 @@ or more overlapping replies -> "collision"), replaceable by a waveform-level dec
 """
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from dsp.crc import bits_to_int, crc16_gen2, int_to_bits
+from dsp.crc import crc16_gen2, int_to_bits
 from dsp.gen2 import commands as C
 from dsp.gen2 import timing as T
 from dsp.gen2.pie import PieDecoder, PieTiming, pie_command_waveform, pie_edges
