@@ -389,24 +389,40 @@ def test_sample_gap_flushes_complete_windows_and_flags_the_cut_one():
     assert sum(1 for r in reads if r[0] > cut + lost and r[1]) >= 5
 
 
-def test_read_latency_is_bounded_by_drain_interval_and_history():
-    from sdr_reader.gen2 import reply_block
-
+def _one_tag_rounds(n_rounds=40):
+    """40 rounds Query -> RN16 -> ACK -> EPC -> QueryRep of one tag at 2 MS/s (80 reads)."""
     cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
     tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
-    x, _ = simulate_inventory(cfg, tags, 40, np.random.default_rng(22))
+    return simulate_inventory(cfg, tags, n_rounds, np.random.default_rng(22))[0]
+
+
+def _reads_with_lags(x, source_cls=ArraySource, **kw):
+    """(flowgraph, [(lag s, read)]): each read with how far the stream had got (end of the
+    chunk being processed) past the read's first sample when the read left."""
     pos = [0]
 
-    class Tracking(ArraySource):
+    class Tracking(source_cls):
         def chunks(self):
             for c in super().chunks():
                 pos[0] = c.end
                 yield c
 
-    lags = []
-    fg = gen2_reader.build(Tracking(x, 2e6), _args(),
-                           lambda r: lags.append((pos[0] - r.sample) / 2e6) if r.TYPE == "gen2" else None)
+    got = []
+    fg = gen2_reader.build(Tracking(x, 2e6), _args(**kw),
+                           lambda r: got.append(((pos[0] - r.sample) / 2e6, r)) if r.TYPE == "gen2" else None)
+    return fg, got
+
+
+def _reply_block_of(fg):
+    return [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
+
+
+def test_read_latency_is_bounded_by_drain_interval_and_history():
+    from sdr_reader.gen2 import reply_block
+
+    fg, got = _reads_with_lags(_one_tag_rounds())
     fg.run()
+    lags = [lag for lag, _ in got]
     bound = reply_block.DRAIN_S + reply_block.HISTORY_S + 65536 / 2e6
     assert len(lags) == 80 and max(lags[:-8]) < bound        # the last ones leave at the end of the data
 
@@ -415,27 +431,11 @@ def test_latency_option_bounds_read_delay_and_keeps_the_reads():
     """--gen2-latency: every read leaves within the bound (plus a chunk and the window's tail
     after the reply's first sample), with the same reads as the default (throughput) setting;
     a live source gets LIVE_LATENCY_S unless the option says otherwise."""
-    cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
-    tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
-    x, _ = simulate_inventory(cfg, tags, 40, np.random.default_rng(22))
-    pos = [0]
-
-    class Tracking(ArraySource):
-        def chunks(self):
-            for c in super().chunks():
-                pos[0] = c.end
-                yield c
-
-    def run(src, **kw):
-        got = []
-        fg = gen2_reader.build(src, _args(**kw), lambda r: got.append(((pos[0] - r.sample) / 2e6, r))
-                               if r.TYPE == "gen2" else None)
-        return fg, got
-
-    fg, default = run(Tracking(x, 2e6))
+    x = _one_tag_rounds()
+    fg, default = _reads_with_lags(x)
     fg.run()
-    fg, fast = run(Tracking(x, 2e6), gen2_latency=0.08)
-    rep = [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
+    fg, fast = _reads_with_lags(x, gen2_latency=0.08)
+    rep = _reply_block_of(fg)
     assert rep.history + rep.drain_s == pytest.approx(0.08)
     fg.run()
     assert [_reads([r]) for _, r in fast] == [_reads([r]) for _, r in default]
@@ -447,12 +447,11 @@ def test_latency_option_bounds_read_delay_and_keeps_the_reads():
     class Live(ArraySource):
         live = True
 
-    fg, _ = run(Live(x[:1000], 2e6))
-    rep = [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
-    assert rep.history + rep.drain_s == pytest.approx(gen2_reader.LIVE_LATENCY_S)
-    fg, _ = run(Live(x[:1000], 2e6), gen2_latency=0.5)
-    rep = [b for b in fg.blocks if isinstance(b, gen2_reader.Gen2ReplyBlock)][0]
-    assert rep.history + rep.drain_s == pytest.approx(0.5)
+    fg, _ = _reads_with_lags(x[:1000], Live)
+    assert sum(_reply_block_of(fg).history_s.values()) + _reply_block_of(fg).drain_s == \
+        pytest.approx(gen2_reader.LIVE_LATENCY_S)
+    fg, _ = _reads_with_lags(x[:1000], Live, gen2_latency=0.5)
+    assert _reply_block_of(fg).history + _reply_block_of(fg).drain_s == pytest.approx(0.5)
 
 
 def test_link_from_query_takes_the_first_value_of_each_key():
