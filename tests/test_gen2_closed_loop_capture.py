@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-from drivers.simulator.gen2_capture import (Gen2SimConfig, LoopConfig, TagModel, render_capture,
+from drivers.simulator.gen2_capture import (Gen2SimConfig, TagModel, render_capture,
                                             simulate_closed_loop)
 from dsp.gen2 import commands as C
 from dsp.gen2 import timing as T
@@ -141,9 +141,9 @@ def _population(n, seed):
 def test_no_select_every_tag_inventoried_with_query_adjust_and_collisions():
     cfg = Gen2SimConfig(rate=2e6, ebn0_db=20.0)
     tags = _population(6, 11)
-    x, truth, res = simulate_closed_loop(cfg, tags, LoopConfig(q_start=1.0), np.random.default_rng(11))
+    x, truth, res = simulate_closed_loop(cfg, tags, np.random.default_rng(11), q_start=1.0)
     assert truth["inventory"]["air"]["violations"] == []
-    x2, truth2, _ = simulate_closed_loop(cfg, tags, LoopConfig(q_start=1.0), np.random.default_rng(11))
+    x2, truth2, _ = simulate_closed_loop(cfg, tags, np.random.default_rng(11), q_start=1.0)
     assert np.array_equal(x, x2) and truth2 == truth          # a seed fixes the whole capture
     recs = _decode(x, cfg.rate)
     assert not [r for r in recs if r.TYPE in ("warning", "health")]

@@ -33,7 +33,7 @@ import numpy as np
 
 from dsp.crc import int_to_bits
 from dsp.gen2 import tag_encoding as te
-from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN, Select, as_bits, parse_command, with_crc16
+from dsp.gen2.commands import Ack, Query, QueryRep, Read, ReqRN, as_bits, parse_command, with_crc16
 from dsp.gen2.pie import PieTiming, pie_command_waveform
 from . import channel as ch
 
@@ -342,25 +342,6 @@ def default_tags(n: int, rng: np.random.Generator, amplitude: float = 0.01,
 
 
 # =========================================================================== closed loop
-@dataclass(frozen=True)
-class LoopConfig:
-    """The inventory run by :func:`simulate_closed_loop` (the reader's link settings -- Tari,
-    depth, DR, BLF, M, TRext, T2 -- come from :class:`Gen2SimConfig`). ``selects``: Select
-    builders sent once before the first Query; ``sel``: Query Sel (0/1 all, 2 ~SL, 3 SL);
-    ``session``: 0-3; ``target``: "A"/"B"; ``q_start``: the Q algorithm's initial Qfp;
-    ``c``: its step; the inventory stops after ``empty_rounds_to_stop`` rounds without any
-    reply, or after ``max_rounds``."""
-
-    selects: Tuple[Select, ...] = ()
-    sel: int = 0
-    session: int = 0
-    target: str = "A"
-    q_start: float = 4.0
-    c: float = 0.3
-    max_rounds: int = 100
-    empty_rounds_to_stop: int = 2
-
-
 def emulated_tags(cfg: Gen2SimConfig, tags: Sequence[TagModel], rng: np.random.Generator) -> list:
     """SimTags (protocol emulator + air figures) for ``tags``: each TagLogic gets its EPC,
     TID (``tid_hex``), XPC and an rng seeded from ``rng``; ``blf_error`` as given; the T1
@@ -435,9 +416,18 @@ def _last_slot_heard_s(cfg: Gen2SimConfig, log) -> float:
         te.reply_duration_s(enc, 16, cfg.blf_hz * LISTEN_BLF_FACTOR, cfg.trext)
 
 
-def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: LoopConfig,
-                         rng: np.random.Generator):
+#: the InventoryConfig fields a closed-loop run takes from the caller (the link settings --
+#: Tari, depth, DR, BLF, M, TRext, T2 -- come from Gen2SimConfig)
+LOOP_OPTIONS = ("sel", "session", "target", "q_start", "c", "max_rounds", "empty_rounds_to_stop", "selects")
+
+
+def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], rng: np.random.Generator, **loop):
     """Run the InventoryEngine against the tag emulator and render the air log as IQ.
+
+    ``loop``: :class:`sdr_reader.gen2.inventory.InventoryConfig` options (``LOOP_OPTIONS``:
+    Query ``sel``/``session``/``target``, Q algorithm ``q_start``/``c``, the stop rules, and
+    ``selects``, Select builders sent once before the first Query); the engine's defaults for
+    the rest.
 
     The engine talks to :class:`~drivers.simulator.gen2_tag_logic.SimulatedAir` (commands
     reach the tags as bits; the engine hears the replies through the ideal bit-level
@@ -457,10 +447,12 @@ def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: Loo
     sim_tags = emulated_tags(cfg, tags, rng)
     air = SimulatedAir(sim_tags, timing, phy="bits", rng=np.random.default_rng(int(rng.integers(0, 2 ** 63 - 1))),
                        start_s=cfg.lead_s)
-    icfg = InventoryConfig(timing=timing, dr=cfg.dr, m=cfg.m, trext=cfg.trext, sel=loop.sel,
-                           session=loop.session, target=loop.target, q_start=loop.q_start, c=loop.c,
-                           empty_rounds_to_stop=loop.empty_rounds_to_stop, max_rounds=loop.max_rounds,
-                           selects=tuple(loop.selects), t2_tpri=cfg.t2_tpri)
+    unknown = sorted(set(loop) - set(LOOP_OPTIONS))
+    if unknown:
+        raise TypeError(f"simulate_closed_loop: unknown inventory options {unknown}")
+    if "selects" in loop:
+        loop["selects"] = tuple(loop["selects"])
+    icfg = InventoryConfig(timing=timing, dr=cfg.dr, m=cfg.m, trext=cfg.trext, t2_tpri=cfg.t2_tpri, **loop)
     result = InventoryEngine(air, icfg).run()
     cmds, reps, cmd_truth, rep_truth = air_log_script(cfg, tags, air.log)
     t_end = max([cfg.lead_s, air.now_s, _last_slot_heard_s(cfg, air.log)] + [ev.end_s for ev in air.log]) + cfg.tail_s
@@ -469,10 +461,8 @@ def simulate_closed_loop(cfg: Gen2SimConfig, tags: Sequence[TagModel], loop: Loo
     truth["q"] = next((c["fields"]["Q"] for c in cmd_truth if c["name"] == "Query"), None)
     truth["mode"] = "closed_loop"
     truth["inventory"] = {
-        "config": {"sel": loop.sel, "session": loop.session, "target": loop.target, "q_start": loop.q_start,
-                   "c": loop.c, "max_rounds": loop.max_rounds, "empty_rounds_to_stop": loop.empty_rounds_to_stop,
-                   "t2_tpri": cfg.t2_tpri,
-                   "selects": [_json_fields(parse_command(sl.bits()).fields) for sl in loop.selects]},
+        "config": dict({k: getattr(icfg, k) for k in LOOP_OPTIONS if k != "selects"}, t2_tpri=icfg.t2_tpri,
+                       selects=[_json_fields(parse_command(sl.bits()).fields) for sl in icfg.selects]),
         "result": {"epcs": sorted(result.tags),
                    "tags": {e: {"pc": t.pc, "reads": t.reads, "first_s": t.first_s, "last_s": t.last_s}
                             for e, t in sorted(result.tags.items())},

@@ -22,7 +22,7 @@ from typing import Tuple
 import numpy as np
 
 from drivers.simulator import channel as ch
-from drivers.simulator.gen2_capture import (Gen2SimConfig, LoopConfig, default_tags, simulate_closed_loop,
+from drivers.simulator.gen2_capture import (Gen2SimConfig, default_tags, simulate_closed_loop,
                                             simulate_inventory)
 from dsp.gen2 import commands as C
 from ..errors import InputError
@@ -193,22 +193,23 @@ def _sel(text: str) -> int:
     raise InputError(f"simulate gen2: --sel {text!r} is not all, ~SL, SL or 0-3")
 
 
-def _loop(a) -> LoopConfig:
-    """The closed-loop settings; refuses them without --inventory (they would be ignored)."""
+def _loop(a) -> dict:
+    """The closed-loop settings (``simulate_closed_loop``'s inventory options); refuses them
+    without --inventory (they would be ignored)."""
     given = [n for n, v, d in (("--select", a.select, None), ("--sel", a.sel, "all"), ("--session", a.session, "S0"),
                                ("--target", a.target, "A"), ("--q-step", a.q_step, 0.3)) if v != d]
     if not a.inventory:
         if given:
             raise InputError(f"simulate gen2: {', '.join(given)}: only with --inventory (closed-loop inventory)")
-        return LoopConfig()
+        return {}
     if a.read_words:
         raise InputError("simulate gen2: --read-words is for the scripted rounds; the inventory engine "
                          "does not access tags")
     if not 0.1 <= a.q_step <= 0.5:
         raise InputError("simulate gen2: --q-step must be within 0.1..0.5")
     selects: Tuple[C.Select, ...] = tuple(parse_select(s) for s in (a.select or ()))
-    return LoopConfig(selects=selects, sel=_sel(a.sel), session=_session(a.session), target=a.target,
-                      q_start=float(a.q), c=float(a.q_step), max_rounds=_rounds(a))
+    return dict(selects=selects, sel=_sel(a.sel), session=_session(a.session), target=a.target,
+                q_start=float(a.q), c=float(a.q_step), max_rounds=_rounds(a))
 
 
 def run(args, ui) -> int:
@@ -219,7 +220,7 @@ def run(args, ui) -> int:
     loop = _loop(args)
     tags = _tags(args, rng)
     if args.inventory:
-        x, truth, result = simulate_closed_loop(cfg, tags, loop, rng)
+        x, truth, result = simulate_closed_loop(cfg, tags, rng, **loop)
     else:
         x, truth = simulate_inventory(cfg, tags, _rounds(args), rng)
     truth["seed"] = args.seed
