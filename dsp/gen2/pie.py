@@ -60,6 +60,11 @@ FALL_FRAC, RISE_FRAC, EDGE_FRAC = 0.30, 0.45, 0.42
 MIN_BITS = 4
 # accepted delimiter width of a complete frame, in units of the nominal 12.5 us (check_absolute)
 DELIM_SPEC = (0.6, 1.6)
+# frames whose PW measures below this many envelope samples are decoded from the cumulative
+# deficit (see PieDecoder._lowrate); the path exists only at rates where a Gen2 PW (>= 2 us)
+# can be that short
+LOW_PW = 2.5
+GEN2_MIN_PW_S = 2e-6
 
 
 # =========================================================================== encoder
@@ -273,6 +278,15 @@ _setattr = object.__setattr__
 # pulse tuple fields
 _TF, _TR, _LOW, _HIGH = 0, 1, 2, 3
 _NEED_MORE = object()
+
+
+# timing offsets (samples) tried for the next pulse by the low-rate decoder's ML step
+_LR_OFFS = np.array([-0.3, 0.0, 0.3])
+
+
+class _More(Exception):
+    """The low-rate decoder needs envelope samples past those it was given."""
+
 # candidate status in the parser
 _REJECT, _FAST, _SLOW = 0, 1, 2
 
@@ -320,6 +334,9 @@ class PieDecoder:
         self.min_pulse = float(min_pulse_s) * self.rate if (min_pulse_s and check_absolute) else 0.0
         # longest wait for the data-0 / RTcal pulses after a delimiter (samples)
         self.max_head_wait = (12.5e-6 * 1.2 + 4.5 * tari_range_s[1]) * self.rate if check_absolute else 4.0 * self.B
+        # the low-rate (cumulative deficit) path: only with absolute checks, at rates where a Gen2
+        # PW can span fewer than LOW_PW samples
+        self.lowrate = self.check_absolute and GEN2_MIN_PW_S * self.rate < LOW_PW
         self.reset(start_index)
 
     # ------------------------------------------------------------------ state
@@ -600,6 +617,9 @@ class PieDecoder:
 
     def _trim(self) -> None:
         keep_from = min(self._scan - 5 * self.B - 2, self._next_block * self.B)
+        if self.lowrate and self._P.shape[0]:
+            # the low-rate path reads the envelope of a pending frame from its delimiter on
+            keep_from = min(keep_from, int(math.floor(self._P[0, _TF])) - 4)
         keep_from = max(keep_from, self._buf0)
         if keep_from > self._buf0:
             self._buf = self._buf[keep_from - self._buf0:]
@@ -638,7 +658,11 @@ class PieDecoder:
         if n == 0:
             return []
         status, fast = self._fast_structures(P, final)
-        cand = np.flatnonzero(status != _REJECT).tolist()
+        gate = self._lowrate_gate(P) if self.lowrate else None
+        keep = status != _REJECT
+        if gate is not None:
+            keep = keep | gate
+        cand = np.flatnonzero(keep).tolist()
         if not cand:
             self._consume(P, n)
             return []
@@ -654,20 +678,28 @@ class PieDecoder:
             if i < nxt:
                 continue
             r = fast_row.get(i)
+            meas, row = None, 0
             if r is not None:
                 meas, row = meas_fast, r
-            else:
+            elif status[i] != _REJECT:
                 st = self._slow_structure(P, i, final)
                 if st is _NEED_MORE:
                     stop = i
                     break
-                if st is None:
-                    continue
-                trk, kk, pp = st
-                meas = self._measure(P, np.array([i]), np.array([trk]), np.array(kk, dtype=np.int64),
-                                     np.array(pp, dtype=np.int64), np.array([0, len(kk)]))
-                row = 0
-            if not meas["valid"][row]:
+                if st is not None:
+                    trk, kk, pp = st
+                    meas = self._measure(P, np.array([i]), np.array([trk]), np.array(kk, dtype=np.int64),
+                                         np.array(pp, dtype=np.int64), np.array([0, len(kk)]))
+            ok = meas is not None and meas["valid"][row]
+            # few samples per PW: the frame's pulses come from the cumulative deficit instead
+            if gate is not None and gate[i] and (not ok or meas["vals"][row][6] < LOW_PW):
+                lr = self._lowrate(P, i, final)
+                if lr is _NEED_MORE:
+                    stop = i
+                    break
+                if lr is not None:
+                    meas, row, ok = lr, 0, True
+            if not ok:
                 continue
             accepted.append((meas, row))
             nxt = meas["jend"][row]
@@ -678,6 +710,300 @@ class PieDecoder:
         if i:
             self._prev_rise = float(P[i - 1, _TR])
             self._P = P[i:]
+
+    # ------------------------------------------------------------------ low-rate path
+    LR_THR = 0.45      # deficit-peak detection level (samples of deficit in a 2-sample window)
+    LR_END = 0.5       # a symbol exists when its window holds >= this x the reference pulse mass
+    LR_GAIN = 0.7      # timing-loop gain per pulse (early-late correction)
+    LR_ALPHA = 0.25    # smoothing of the data-0 / data-1 length estimates per symbol
+
+    def _lowrate_gate(self, P) -> np.ndarray:
+        """Pulses that may start a low-rate frame: delimiter width within the spec, carrier
+        high for >= 2 x the smallest Tari before it, depth >= ``min_depth``."""
+        tf, tr, lo, hi = P[:, _TF], P[:, _TR], P[:, _LOW], P[:, _HIGH]
+        w = tr - tf
+        pr = np.empty(tf.size)
+        pr[0] = -np.inf if self._prev_rise is None else self._prev_rise
+        pr[1:] = tr[:-1]
+        with np.errstate(invalid="ignore"):
+            g = (w >= self.delim_spec[0]) & (w <= self.delim_spec[1]) & (tf - pr >= 2.0 * self.tari_lo)
+            g &= (hi > 0) & (hi - lo >= self.min_depth * hi)
+        return g
+
+    def _lowrate(self, P, i: int, final: bool):
+        """The frame whose delimiter is pulse ``i``, decoded from the cumulative deficit; a
+        one-frame :meth:`_measure`-style dict, None (no valid frame with PW < ``LOW_PW``
+        samples) or ``_NEED_MORE``.
+
+        With the delimiter's levels (``high`` before it, ``low`` inside it), the normalised
+        deficit u = (high - env) / (high - low) integrates to exactly PW per low pulse whatever
+        the sampling (box-integrated samples, or any unit-DC-gain filter: the mass is only
+        spread). I(t), the integral of u from the region start, is exact at sample boundaries
+        (sample n covers [n - 1/2, n + 1/2)) and linear inside a sample. See
+        :meth:`_lowrate_decode` for the decoding."""
+        f0, r0, lo, hi = (float(v) for v in P[i, :4][[_TF, _TR, _LOW, _HIGH]])
+        prev = float(P[i - 1, _TR]) if i > 0 else self._prev_rise
+        s = int(math.floor(f0)) - 2
+        if s < self._buf0:
+            return None
+        buf_end = self._buf0 + self._buf.size
+        avail = buf_end if final else min(buf_end, self._scan - 2)
+        scale = 1.0 / (hi - lo)
+        n = 256
+        while True:
+            e = min(avail, s + n)
+            seg = self._buf[s - self._buf0:e - self._buf0]
+            u = (hi - seg.astype(np.float64)) * scale
+            bad = np.flatnonzero(u != u)
+            hard = final or bad.size > 0
+            if bad.size:
+                u = u[:bad[0]]                 # no envelope at a NaN: the frame cannot go past it
+            elif final:
+                u = np.concatenate([u, np.zeros(64)])   # after the stream: carrier (no pulse)
+            try:
+                out = self._lowrate_decode(u, s, f0, r0, prev, hi, lo)
+            except _More:
+                if hard or e >= avail:
+                    return None if hard else _NEED_MORE
+                n *= 4
+                continue
+            if out is None:
+                return None
+            out["jend"] = [int(np.searchsorted(P[:, _TF], out["vals"][0][1], side="right"))]
+            return out
+
+    def _lowrate_decode(self, u: np.ndarray, s: int, f0: float, r0: float, prev, hi: float, lo: float):
+        """Decode one frame from the deficit ``u`` of samples s, s+1, ... (raises ``_More`` when
+        it needs samples past ``u``).
+
+        Head: the data-0 and RTcal pulses are the first two deficit peaks after the delimiter
+        (2-sample window mass >= ``LR_THR``, local maximum); each centre is the half-mass point
+        of a window symmetric about it that holds no other pulse, PW the window's mass (mean of
+        the two). Data: after a pulse at c, windows of width W = min(PW, data-1 - data-0)
+        centred at c + data-0 and c + data-1 hold the next pulse's mass (A, B): the bit is
+        B > A (a decision independent of the level calibration), the frame ends when neither
+        holds ``LR_END`` x the reference mass (the head pulses' mass in such windows). The next
+        centre is the predicted one moved by ``LR_GAIN`` x the early-late offset
+        PW (L - E) / (2 (L + E)), E, L the masses in [p - PW, p], [p, p + PW]. Symbol lengths
+        are centre differences (= fall-to-fall = rise-to-rise); ``margin`` is the smallest
+        (winner - loser) / (2 x reference) over the symbols (0.5 ideal). A Query's TRcal pulse
+        is the first peak after an RTcal pulse with no data symbol in either window."""
+        ul = u.tolist()
+        N = len(ul)
+        Cl = [0.0]
+        Cl += np.cumsum(u).tolist()
+        off = 0.5 - s
+
+        def I(t):
+            j = t + off
+            jf = int(j)
+            if jf >= N:
+                raise _More
+            return Cl[jf] + (j - jf) * ul[jf]
+
+        def cross(a, b, target):
+            """first t in [a, b] where I reaches target (b when it never does)."""
+            j = int(a + off)
+            jb = int(b + off)
+            if jb >= N:
+                raise _More
+            t = a
+            while j <= jb:
+                if Cl[j + 1] >= target:
+                    v = ul[j]
+                    t = j - off + ((target - Cl[j]) / v if v > 0 else 0.0)
+                    break
+                j += 1
+            else:
+                return b
+            return min(max(t, a), b)
+
+        def span(a, b):
+            """(half-mass point, mass) of the deficit in [a, b]."""
+            ia, ib = I(a), I(b)
+            return cross(a, b, 0.5 * (ia + ib)), ib - ia
+
+        def lo_edge(t):
+            return math.floor(t + 0.5) - 0.5        # start of the sample holding t
+
+        def hi_edge(t):
+            return math.floor(t + 0.5) + 0.5        # end of the sample holding t
+
+        def edges_fit(c, hp_, a, b):
+            """centre of a lone pulse of half-width hp_ near c by two Gauss-Newton steps on its
+            edges: the samples holding its fall and rise (inside [a, b]) fitted to a pulse of
+            unit deficit (each step moves <= 0.3 sample)."""
+            for _ in range(2):
+                kl = int(math.floor(c - hp_ + 0.5))
+                kr = int(math.floor(c + hp_ + 0.5))
+                if kl == kr or kl - 0.5 < a or kr + 0.5 > b:
+                    break
+                if kr - s >= N:
+                    raise _More
+                ml = min(kl + 0.5, c + hp_) - (c - hp_)          # modelled deficit of those samples
+                mr = (c + hp_) - max(kr - 0.5, c - hp_)
+                d = 0.5 * ((ul[kr - s] - mr) - (ul[kl - s] - ml))
+                c += min(max(d, -0.3), 0.3)
+            return c
+
+        def pulse(c, hp_, tari_):
+            """a pulse near c of half-width hp_: window from the sample holding its fall (long
+            high before it) to the end of the sample holding its rise, at most halfway to the
+            next pulse (>= one data-0 later)."""
+            return span(lo_edge(c - hp_ - 0.5), min(hi_edge(c + hp_), c + 0.5 * tari_ + 0.5 * hp_))
+
+        thr = self.LR_THR
+
+        def peak(t_from, t_to):
+            """first sample n in [t_from, t_to] whose 2-sample mass is a local maximum >= thr."""
+            n0 = int(math.ceil(t_from))
+            n1 = int(math.floor(t_to))
+            j0, j1 = n0 - s, n1 - s
+            if j0 < 2 or j1 < j0:
+                return None
+            if j1 + 2 >= N:
+                raise _More
+            v = u[j0 - 2:j1 + 3]                     # samples n0 - 2 .. n1 + 2
+            m = 0.5 * (v[:-2] + v[2:]) + v[1:-1]     # 2-sample masses of n0 - 1 .. n1 + 1
+            k = np.flatnonzero((m[1:-1] >= thr) & (m[1:-1] >= m[:-2]) & (m[1:-1] > m[2:]))
+            return None if k.size == 0 else float(n0 + k[0])
+
+        # --- head: data-0 pulse (starts >= 0.475 Tari after the delimiter's rise), RTcal pulse
+        n0 = peak(r0 + 1.0, r0 + 1.2 * self.tari_hi + 1.0)
+        if n0 is None:
+            return None
+        # windows end on sample boundaries (where I is exact) in the highs around each pulse
+        b0 = math.floor(r0 + 0.5) + 0.5              # end of the sample holding the delimiter's rise
+        c0, m0 = span(b0, hi_edge(n0 + 1.5))
+        c0, m0 = span(b0, hi_edge(c0 + 0.5 * m0 + 1.0))
+        if not m0 >= thr:
+            return None
+        tari_e = c0 + 0.5 * m0 - r0
+        # RTcal pulse: where the mass counted from the end of the data-0 pulse reaches half
+        # the data-0 mass (the carrier is high for >= 1.9 Tari between them)
+        a1 = hi_edge(c0 + 0.5 * m0)
+        n1 = cross(max(a1, c0 + 1.8 * tari_e), c0 + 3.6 * tari_e + 1.0, I(a1) + 0.5 * m0)
+        c1, m1 = pulse(n1, 0.5 * m0, tari_e)
+        c1, m1 = pulse(c1, 0.5 * m1, tari_e)
+        pw = 0.5 * (m0 + m1)
+        if not (0.0 < pw < LOW_PW) or min(m0, m1) < 0.4 * pw or max(m0, m1) > 1.8 * pw:
+            return None
+        c0 = edges_fit(c0, 0.5 * pw, b0, c0 + 2.0)
+        c1 = edges_fit(c1, 0.5 * pw, c1 - 2.0, c1 + 0.5 * tari_e + 0.25 * pw)
+        # delimiter edges from its own mass and half-mass point (from the carrier before it to
+        # the end of the sample holding its rise)
+        cd, md = span(lo_edge(f0 - 1.0), b0)
+        if abs(md - (r0 - f0)) < 1.0:
+            f0, r0 = cd - 0.5 * md, cd + 0.5 * md
+        tari = c0 + 0.5 * pw - r0
+        rtcal = c1 - c0
+        if not (2.0 * tari <= rtcal <= 3.8 * tari):
+            return None
+        if prev is not None and f0 - prev < rtcal:
+            return None
+        if not abs(I(c1 - pw - 0.5) - I(c0 + pw + 0.5)) < 0.5 * pw:        # a pulse between data-0 and RTcal
+            return None
+        d1 = rtcal - tari
+        hp = 0.5 * pw
+        lr_gain = self.LR_GAIN
+
+        def step(c, T, D1):
+            """ML decision on the pulse after the one at c (data-0 at c + T, data-1 at c + D1,
+            or none), over the samples either can touch, the pulse after it being data-0,
+            data-1 or none too (it can reach the last samples). None (no pulse) or (bit, centre
+            after one Gauss-Newton timing step, margin)."""
+            n_lo = int(math.ceil(c + T - hp - 0.5))
+            n_hi = int(math.floor(c + D1 + hp + 0.5))
+            j0, j1 = n_lo - s, n_hi - s + 1
+            if j1 > N:
+                raise _More
+            obs = u[j0:j1]
+            cells = np.arange(n_lo, n_hi + 1, dtype=float)
+            # rows: next pulse data-0 (0..3k-1) / data-1 (3k..6k-1) at each timing offset, with
+            # the pulse after it data-0 / data-1 / none; last row: no next pulse
+            c1_ = np.concatenate([np.repeat(c + T + _LR_OFFS, 3), np.repeat(c + D1 + _LR_OFFS, 3), [np.nan]])
+            c2_ = c1_ + np.concatenate([np.tile([T, D1, np.nan], 2 * _LR_OFFS.size), [np.nan]])
+            nh = c1_.size
+            cen = np.stack([np.full(nh, c), c1_, c2_], axis=1)[:, :, None]      # (hyp, pulse, 1)
+            ov = np.minimum(cells + 0.5, cen + hp) - np.maximum(cells - 0.5, cen - hp)
+            model = np.where(ov > 0, ov, 0.0).sum(axis=1)                      # NaN pulses give 0
+            sse = ((obs - model) ** 2).sum(axis=1)
+            k3 = 3 * _LR_OFFS.size
+            i0 = int(np.argmin(sse[:k3]))
+            i1 = k3 + int(np.argmin(sse[k3:2 * k3]))
+            s0, s1, sn = float(sse[i0]), float(sse[i1]), float(sse[-1])
+            if not min(s0, s1) < sn:                                         # no pulse (or NaN)
+                return None
+            one = s1 < s0
+            hb, other = (i1, i0) if one else (i0, i1)
+            dd = float(((model[hb] - model[other]) ** 2).sum())     # separation of the two fits
+            mg = min(0.5 * abs(s1 - s0) / dd, 0.5) if dd > 0 else 0.0
+            p = float(c1_[hb])
+            r = obs - model[hb]
+            kl = int(math.floor(p - hp + 0.5)) - n_lo
+            kr = int(math.floor(p + hp + 0.5)) - n_lo
+            if kl != kr and 0 <= kl < r.size and 0 <= kr < r.size:
+                p += lr_gain * min(max(0.5 * float(r[kr] - r[kl]), -0.3), 0.3)
+            return one, p, mg
+
+        # --- TRcal (Query preamble): no symbol after the RTcal pulse, a pulse 1.1-3 RTcal later
+        c = c1
+        trcal = math.nan
+        if step(c1, tari, d1) is None:
+            aT = hi_edge(c1 + hp)
+            nT = cross(max(aT, c1 + d1 + pw), c1 + 3.3 * rtcal + 1.0, I(aT) + hp)
+            cT, mT = pulse(nT, hp, tari)
+            cT, mT = pulse(cT, 0.5 * mT, tari)
+            cT = edges_fit(cT, hp, cT - 2.0, cT + 0.5 * tari + 0.5 * hp)
+            if not (0.4 * pw <= mT <= 1.8 * pw) or abs(I(cT - pw - 0.5) - I(c1 + pw + 0.5)) >= 0.5 * pw:
+                return None
+            trcal = cT - c1
+            c = cT
+        # --- data symbols: sequential ML decisions
+        T, D1 = tari, d1
+        alpha = self.LR_ALPHA
+        bits: List[bool] = []
+        syms: List[float] = []
+        worst = math.inf
+        while len(bits) < self.MAX_PULSES:
+            st = step(c, T, D1)
+            if st is None:
+                break
+            one, p, mg = st
+            worst = min(worst, mg)
+            L_sym = p - c
+            if one:
+                D1 += alpha * (L_sym - D1)
+            else:
+                T += alpha * (L_sym - T)
+            bits.append(one)
+            syms.append(L_sym)
+            c = p
+        nb = len(bits)
+        if nb < MIN_BITS or nb >= self.MAX_PULSES:
+            return None
+        sym = np.array(syms)
+        one_a = np.array(bits)
+        n1_ = int(one_a.sum())
+        nz = nb - n1_
+        tari_m = float(sym[~one_a].mean()) if nz else tari
+        mean1 = float(sym[one_a].mean()) if n1_ else math.nan
+        delim = r0 - f0
+        ok = (2.2 * tari_m <= rtcal <= 3.3 * tari_m) and (self.tari_lo <= tari_m <= self.tari_hi)
+        ok = ok and (n1_ == 0 or abs(mean1 - (rtcal - tari_m)) <= self.DATA1_TOL * tari_m)
+        lo_b = np.where(one_a, 1.2, 0.7) * tari_m
+        hi_b = np.where(one_a, 2.5, 1.35) * tari_m
+        ok = ok and bool(np.all((sym >= lo_b) & (sym <= hi_b)))
+        ok = ok and pw <= 0.8 * tari_m and delim >= self.MIN_DELIM_PW * pw
+        ok = ok and (math.isnan(trcal) or trcal <= 3.3 * rtcal)
+        if not ok:
+            return None
+        end = c + 0.5 * pw
+        depth = min(max(1.0 - lo / hi, 0.0), 1.0)
+        margin = min(max(worst, 0.0), 0.5)
+        chars = "".join("1" if b else "0" for b in bits)
+        return {"valid": [True], "bits": chars, "offs": [0, nb], "sym": syms, "has_tr": [not math.isnan(trcal)],
+                "vals": [[f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin]]}
 
     def _fast_structures(self, P, final: bool = False):
         """Vectorized frame structure for every candidate delimiter.
