@@ -41,7 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dsp.gen2 import commands as C  # noqa: E402
-from dsp.gen2.pie import PieTiming, pie_command_waveform  # noqa: E402
+from dsp.gen2.pie import LOW_PW, PieTiming, pie_command_waveform  # noqa: E402
 from sdr_reader.gen2.command_block import Gen2CommandBlock  # noqa: E402
 from sdr_reader.runtime import Chunk  # noqa: E402
 from sdr_reader.timebase import TimeAnchor  # noqa: E402
@@ -66,20 +66,47 @@ def command_mix(n, rng):
     return out
 
 
-def make_capture(cmds, rate, timing, snr_db, rng, gap_s=(300e-6, 600e-6)):
+#: oversampling of the band-limited ("fir") model: the envelope is synthesised at OS x the rate
+FIR_OS = 8
+
+
+def anti_alias_taps(os_factor=FIR_OS, span=8, cutoff=0.8):
+    """A decimating SDR's anti-alias FIR for the "fir" model: windowed-sinc low-pass (Hamming)
+    designed at ``os_factor`` x the output rate, passband edge ``cutoff`` x the output Nyquist,
+    ``span`` output samples long, unit DC gain."""
+    from scipy.signal import firwin
+    return firwin(span * os_factor + 1, cutoff / os_factor, window="hamming")
+
+
+def make_capture(cmds, rate, timing, snr_db, rng, gap_s=(300e-6, 600e-6), model="area"):
+    """Complex IQ of ``cmds`` and the truth [(start position, bits)].
+
+    ``model``: "area" (each sample holds its interval's mean envelope: ideal edges integrated by
+    the sample hold, :func:`dsp.gen2.pie.pie_waveform`'s default) or "fir" (the same synthesised
+    at FIR_OS x the rate, passed through :func:`anti_alias_taps` and decimated: the band-limited
+    envelope of an SDR's decimation filter). Complex white noise is added at the output rate."""
+    os_ = FIR_OS if model == "fir" else 1
     parts, truth, pos = [], [], 0
     for c in cmds:
         gap = float(rng.uniform(*gap_s))
-        w = pie_command_waveform(c, rate, timing, lead_s=gap, tail_s=0.0)
-        truth.append((pos + w.start, C.bits_str(c.bits())))
+        w = pie_command_waveform(c, rate * os_, timing, lead_s=gap, tail_s=0.0)
+        truth.append(((pos + w.start) / os_, C.bits_str(c.bits())))
         parts.append(w.samples)
         pos += w.samples.size
-    parts.append(np.ones(int(500e-6 * rate)))
+    parts.append(np.ones(int(500e-6 * rate * os_)))
     env = np.concatenate(parts)
+    if model == "fir":
+        env = np.convolve(env, anti_alias_taps(), mode="same")[::os_]      # odd taps: no delay
     sigma = 10 ** (-snr_db / 20) / np.sqrt(2)
     phase = rng.uniform(0, 2 * np.pi)
     x = env * np.exp(1j * phase) + sigma * (rng.normal(size=env.size) + 1j * rng.normal(size=env.size))
     return x.astype(np.complex64), truth
+
+
+def cell_rng(seed, rate, tari, depth, snr, model):
+    """The random stream of one table cell (the same capture whatever other cells run)."""
+    return np.random.default_rng([seed, int(rate), int(round(tari * 1e9)), int(round(depth * 100)),
+                                  int(round(snr * 10)), 0 if model == "area" else 1])
 
 
 def run_block(x, rate, chunk=65536, **kw):
@@ -149,12 +176,13 @@ def main(argv=None):
     rates = [0.4e6, 0.5e6, 1e6, 2e6, 10e6]
     snrs = [20.0, 12.0, 8.0]
     if a.quick:
-        rates, snrs = [0.4e6, 2e6], [20.0, 12.0]
-    rng = np.random.default_rng(a.seed)
+        rates, snrs = [0.4e6, 0.5e6, 2e6], [20.0, 12.0]
     print(f"Command decoding: decoded/sent ({a.commands} commands per cell, half with long data-0 runs); "
           "flagged = other records with a failing CRC; false = other records reported valid "
-          "(wrong bits or invented commands)")
-    print(f"{'rate MS/s':>9} {'Tari us':>7} {'depth':>5} {'SNR dB':>6} {'decoded':>9} {'flagged':>7} {'false':>5}")
+          "(wrong bits or invented commands); model: area = ideal edges integrated by the sample "
+          "hold, fir = band-limited by an anti-alias FIR (8 samples, passband 0.8 Nyquist)")
+    print(f"{'rate MS/s':>9} {'Tari us':>7} {'depth':>5} {'SNR dB':>6} {'model':>5} {'PW smp':>6} "
+          f"{'decoded':>9} {'flagged':>7} {'false':>5}")
     total_ok = total = total_false = total_flag = 0
     for rate in rates:
         for tari in taris:
@@ -163,20 +191,24 @@ def main(argv=None):
                     d1 = 1.5 if tari < 10e-6 else 2.0
                     rtcal = tari * (1 + d1)
                     timing = PieTiming(tari_s=tari, data1_tari=d1, depth=depth, trcal_s=2.0 * rtcal)
-                    cmds = command_mix(a.commands, rng)
-                    x, truth = make_capture(cmds, rate, timing, snr, rng)
-                    recs, D = run_block(x, rate)
-                    ok, flagged, false = score(recs, truth, D, rate)
-                    total_ok += ok
-                    total += len(truth)
-                    total_false += false
-                    total_flag += flagged
-                    note = "  (PW < 2 samples)" if timing.pw * rate < 2.0 else ""
-                    print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {ok:4d}/{len(truth):<4d} "
-                          f"{flagged:7d} {false:5d}{note}")
+                    models = ["area"]
+                    if timing.pw * rate < LOW_PW:
+                        models.append("fir")       # the low-rate path on a band-limited envelope too
+                    for model in models:
+                        rng = cell_rng(a.seed, rate, tari, depth, snr, model)
+                        cmds = command_mix(a.commands, rng)
+                        x, truth = make_capture(cmds, rate, timing, snr, rng, model=model)
+                        recs, D = run_block(x, rate)
+                        ok, flagged, false = score(recs, truth, D, rate)
+                        total_ok += ok
+                        total += len(truth)
+                        total_false += false
+                        total_flag += flagged
+                        print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {model:>5} "
+                              f"{timing.pw * rate / D:6.2f} {ok:4d}/{len(truth):<4d} {flagged:7d} {false:5d}")
     print(f"all cells: {total_ok}/{total} decoded, {total_flag} flagged, {total_false} false")
     speed_captures()
-    speed_table(rng, quick=a.quick)
+    speed_table(np.random.default_rng(a.seed), quick=a.quick)
 
 
 def inventory_stream(rate, seconds, rng):

@@ -64,6 +64,9 @@ DELIM_SPEC = (0.6, 1.6)
 # deficit (see PieDecoder._lowrate); the path exists only at rates where a Gen2 PW (>= 2 us)
 # can be that short
 LOW_PW = 2.5
+# a frame of the trigger path whose PW measures below this is kept only if the low-rate path
+# decodes it (the trigger misses or merges pulses that short)
+LOW_PW_TRIGGER = 0.9 * LOW_PW
 GEN2_MIN_PW_S = 2e-6
 
 
@@ -282,6 +285,28 @@ _NEED_MORE = object()
 
 # timing offsets (samples) tried for the next pulse by the low-rate decoder's ML step
 _LR_OFFS = np.array([-0.3, 0.0, 0.3])
+# edge-smoothing widths (samples) the low-rate decoder chooses from
+_LR_BETAS = (0.0, 0.5, 1.0, 1.5)
+# two consecutive samples whose deficits sum below this are carrier (the end of a pulse)
+_LR_QUIET = 0.4
+
+
+def _pulse_cells(n_lo: int, n_hi: int, centres: np.ndarray, hp: float, beta: float) -> np.ndarray:
+    """Deficit of samples n_lo..n_hi (sample n integrates [n - 1/2, n + 1/2)) for unit-deficit
+    pulses [c - hp, c + hp) at ``centres`` (shape (..., Q); NaN: no pulse), each smoothed by a
+    box of ``beta`` samples (0: ideal edges); summed over the last axis: shape (..., n)."""
+    b = np.arange(n_lo, n_hi + 2, dtype=float) - 0.5                   # sample boundaries
+    lo = (centres - hp)[..., None]
+    w = 2.0 * hp
+    if beta <= 0:
+        F = np.clip(b - lo, 0.0, w)
+    else:
+        def R(t):                                                       # integral of clip(t - lo, 0, w)
+            x = np.clip(t - lo, 0.0, None)
+            return np.where(x < w, 0.5 * x * x, w * (x - 0.5 * w))
+        F = (R(b + 0.5 * beta) - R(b - 0.5 * beta)) / beta
+    F = np.where(F == F, F, 0.0).sum(axis=-2)
+    return F[..., 1:] - F[..., :-1]
 
 
 class _More(Exception):
@@ -699,6 +724,8 @@ class PieDecoder:
                     break
                 if lr is not None:
                     meas, row, ok = lr, 0, True
+                elif ok and meas["vals"][row][6] < LOW_PW_TRIGGER:
+                    ok = False          # pulses this short: the trigger's frame is not trusted
             if not ok:
                 continue
             accepted.append((meas, row))
@@ -716,6 +743,7 @@ class PieDecoder:
     LR_END = 0.5       # a symbol exists when its window holds >= this x the reference pulse mass
     LR_GAIN = 0.7      # timing-loop gain per pulse (early-late correction)
     LR_ALPHA = 0.25    # smoothing of the data-0 / data-1 length estimates per symbol
+    LR_NOISE_K = 20.0  # margin 0.2 needs an SSE gain of >= 0.4 x this x the noise variance
 
     def _lowrate_gate(self, P) -> np.ndarray:
         """Pulses that may start a low-rate frame: delimiter width within the spec, carrier
@@ -869,13 +897,23 @@ class PieDecoder:
             return None if k.size == 0 else float(n0 + k[0])
 
         # --- head: data-0 pulse (starts >= 0.475 Tari after the delimiter's rise), RTcal pulse
-        n0 = peak(r0 + 1.0, r0 + 1.2 * self.tari_hi + 1.0)
-        if n0 is None:
-            return None
         # windows end on sample boundaries (where I is exact) in the highs around each pulse
         b0 = math.floor(r0 + 0.5) + 0.5              # end of the sample holding the delimiter's rise
-        c0, m0 = span(b0, hi_edge(n0 + 1.5))
-        c0, m0 = span(b0, hi_edge(c0 + 0.5 * m0 + 1.0))
+        # data-0 pulse: from b0, the deficit reaches LR_THR, then two quiet samples follow
+        jb = int(b0 + off)                           # first sample after b0
+        je = jb + int(1.2 * self.tari_hi) + 4
+        if je + 3 > N:
+            raise _More
+        uu = u[jb:je + 3]
+        cum = np.cumsum(uu[:-2])
+        k = np.flatnonzero(cum >= thr)
+        if k.size == 0:
+            return None
+        q = np.flatnonzero(uu[k[0] + 1:-1] + uu[k[0] + 2:] < _LR_QUIET)
+        if q.size == 0:
+            return None
+        e0 = b0 + k[0] + q[0] + 2.0                  # end of the first quiet sample after the pulse
+        c0, m0 = span(b0, e0)
         if not m0 >= thr:
             return None
         tari_e = c0 + 0.5 * m0 - r0
@@ -895,16 +933,28 @@ class PieDecoder:
         cd, md = span(lo_edge(f0 - 1.0), b0)
         if abs(md - (r0 - f0)) < 1.0:
             f0, r0 = cd - 0.5 * md, cd + 0.5 * md
-        tari = c0 + 0.5 * pw - r0
         rtcal = c1 - c0
-        if not (2.0 * tari <= rtcal <= 3.8 * tari):
-            return None
+        # data-0 from the delimiter's rise to the data-0 pulse's rise, within Gen2's RTcal of
+        # 2.5-3 Tari (the data symbols refine it; the frame is validated with their mean)
+        tari = min(max(c0 + 0.5 * pw - r0, rtcal / 3.0), rtcal / 2.5)
         if prev is not None and f0 - prev < rtcal:
             return None
         if not abs(I(c1 - pw - 0.5) - I(c0 + pw + 0.5)) < 0.5 * pw:        # a pulse between data-0 and RTcal
             return None
         d1 = rtcal - tari
         hp = 0.5 * pw
+        # edge smoothing of the envelope (0 for ideal edges integrated by the sample hold; an
+        # anti-alias filter spreads them): the box width that best fits the two head pulses
+        n_a, n_b = int(math.floor(c0 - hp - 1.5)), int(math.floor(c0 + hp + 2.5))
+        n_c, n_d = int(math.floor(c1 - hp - 2.5)), int(math.floor(c1 + hp + 1.5))
+        if max(n_b, n_d) - s >= N:
+            raise _More
+        beta, best = 0.0, math.inf
+        for bt in _LR_BETAS:
+            e2 = float(((u[n_a - s:n_b - s + 1] - _pulse_cells(n_a, n_b, np.array([c0]), hp, bt)) ** 2).sum()
+                       + ((u[n_c - s:n_d - s + 1] - _pulse_cells(n_c, n_d, np.array([c1]), hp, bt)) ** 2).sum())
+            if e2 < best:
+                beta, best = bt, e2
         lr_gain = self.LR_GAIN
 
         def step(c, T, D1):
@@ -918,15 +968,13 @@ class PieDecoder:
             if j1 > N:
                 raise _More
             obs = u[j0:j1]
-            cells = np.arange(n_lo, n_hi + 1, dtype=float)
             # rows: next pulse data-0 (0..3k-1) / data-1 (3k..6k-1) at each timing offset, with
             # the pulse after it data-0 / data-1 / none; last row: no next pulse
             c1_ = np.concatenate([np.repeat(c + T + _LR_OFFS, 3), np.repeat(c + D1 + _LR_OFFS, 3), [np.nan]])
             c2_ = c1_ + np.concatenate([np.tile([T, D1, np.nan], 2 * _LR_OFFS.size), [np.nan]])
             nh = c1_.size
-            cen = np.stack([np.full(nh, c), c1_, c2_], axis=1)[:, :, None]      # (hyp, pulse, 1)
-            ov = np.minimum(cells + 0.5, cen + hp) - np.maximum(cells - 0.5, cen - hp)
-            model = np.where(ov > 0, ov, 0.0).sum(axis=1)                      # NaN pulses give 0
+            cen = np.stack([np.full(nh, c), c1_, c2_], axis=1)                  # (hyp, pulse)
+            model = _pulse_cells(n_lo, n_hi, cen, hp, beta)
             sse = ((obs - model) ** 2).sum(axis=1)
             k3 = 3 * _LR_OFFS.size
             i0 = int(np.argmin(sse[:k3]))
@@ -937,7 +985,7 @@ class PieDecoder:
             one = s1 < s0
             hb, other = (i1, i0) if one else (i0, i1)
             dd = float(((model[hb] - model[other]) ** 2).sum())     # separation of the two fits
-            mg = min(0.5 * abs(s1 - s0) / dd, 0.5) if dd > 0 else 0.0
+            mg = (abs(s1 - s0), dd, min(s0, s1), obs.size)
             p = float(c1_[hb])
             r = obs - model[hb]
             kl = int(math.floor(p - hp + 0.5)) - n_lo
@@ -965,13 +1013,17 @@ class PieDecoder:
         bits: List[bool] = []
         syms: List[float] = []
         worst = math.inf
+        fits: List[tuple] = []
         while len(bits) < self.MAX_PULSES:
             st = step(c, T, D1)
             if st is None:
                 break
             one, p, mg = st
-            worst = min(worst, mg)
             L_sym = p - c
+            # the symbol's distance from the pivot (as the trigger path's margin)
+            mt = abs(L_sym - 0.5 * (T + D1)) / (D1 - T) if D1 > T else 0.0
+            worst = min(worst, mt if (L_sym > 0.5 * (T + D1)) == one else 0.0)
+            fits.append(mg)
             if one:
                 D1 += alpha * (L_sym - D1)
             else:
@@ -982,6 +1034,13 @@ class PieDecoder:
         nb = len(bits)
         if nb < MIN_BITS or nb >= self.MAX_PULSES:
             return None
+        # fit margin of each decision: SSE gain of the chosen bit over the other, in units of
+        # their noise-free separation and, so that noise cannot pass for confidence, of
+        # LR_NOISE_K x the frame's residual noise variance per sample
+        fa = np.array(fits)
+        var = float(fa[:, 2].sum() / fa[:, 3].sum())
+        den = np.maximum(fa[:, 1], self.LR_NOISE_K * var)
+        worst = min(worst, float((0.5 * fa[:, 0] / np.where(den > 0, den, np.inf)).min()))
         sym = np.array(syms)
         one_a = np.array(bits)
         n1_ = int(one_a.sum())
@@ -1003,7 +1062,7 @@ class PieDecoder:
         margin = min(max(worst, 0.0), 0.5)
         chars = "".join("1" if b else "0" for b in bits)
         return {"valid": [True], "bits": chars, "offs": [0, nb], "sym": syms, "has_tr": [not math.isnan(trcal)],
-                "vals": [[f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin]]}
+                "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)]]}
 
     def _fast_structures(self, P, final: bool = False):
         """Vectorized frame structure for every candidate delimiter.
