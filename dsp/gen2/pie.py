@@ -64,9 +64,10 @@ DELIM_SPEC = (0.6, 1.6)
 # deficit (see PieDecoder._lowrate); the path exists only at rates where a Gen2 PW (>= 2 us)
 # can be that short
 LOW_PW = 2.5
-# a frame of the trigger path whose PW measures below this is kept only if the low-rate path
+# a frame of the trigger path whose PW measures below this (its edge-level widths read ~10 %
+# short at such rates) is kept only if the low-rate path
 # decodes it (the trigger misses or merges pulses that short)
-LOW_PW_TRIGGER = 0.9 * LOW_PW
+LOW_PW_TRIGGER = 0.8 * LOW_PW
 GEN2_MIN_PW_S = 2e-6
 
 
@@ -285,6 +286,12 @@ _NEED_MORE = object()
 
 # timing offsets (samples) tried for the next pulse by the low-rate decoder's ML step
 _LR_OFFS = np.array([-0.3, 0.0, 0.3])
+# hypothesis rows of the ML step: timing offset, data-0/data-1 of the next pulse, and of the
+# pulse after it (2 = none)
+_LR_OFF1 = np.tile(np.repeat(_LR_OFFS, 3), 2)
+_LR_SEL1 = np.repeat([0, 1], 3 * _LR_OFFS.size)
+_LR_SEL2 = np.tile([0, 1, 2], 2 * _LR_OFFS.size)
+_LR_NH = 6 * _LR_OFFS.size + 1
 # edge-smoothing widths (samples) the low-rate decoder chooses from
 _LR_BETAS = (0.0, 0.5, 1.0, 1.5)
 # two consecutive samples whose deficits sum below this are carrier (the end of a pulse)
@@ -293,19 +300,20 @@ _LR_QUIET = 0.4
 
 def _pulse_cells(n_lo: int, n_hi: int, centres: np.ndarray, hp: float, beta: float) -> np.ndarray:
     """Deficit of samples n_lo..n_hi (sample n integrates [n - 1/2, n + 1/2)) for unit-deficit
-    pulses [c - hp, c + hp) at ``centres`` (shape (..., Q); NaN: no pulse), each smoothed by a
+    pulses [c - hp, c + hp) at ``centres`` (shape (..., Q); a pulse far before n_lo adds 0), each smoothed by a
     box of ``beta`` samples (0: ideal edges); summed over the last axis: shape (..., n)."""
     b = np.arange(n_lo, n_hi + 2, dtype=float) - 0.5                   # sample boundaries
     lo = (centres - hp)[..., None]
     w = 2.0 * hp
     if beta <= 0:
-        F = np.clip(b - lo, 0.0, w)
+        F = np.minimum(np.maximum(b - lo, 0.0), w)
     else:
-        def R(t):                                                       # integral of clip(t - lo, 0, w)
-            x = np.clip(t - lo, 0.0, None)
-            return np.where(x < w, 0.5 * x * x, w * (x - 0.5 * w))
-        F = (R(b + 0.5 * beta) - R(b - 0.5 * beta)) / beta
-    F = np.where(F == F, F, 0.0).sum(axis=-2)
+        def R(t):                                                       # integral of min(max(t - lo, 0), w)
+            x = np.maximum(t - lo, 0.0)
+            y = np.minimum(x, w)
+            return y * (x - 0.5 * y)
+        F = (R(b + 0.5 * beta) - R(b - 0.5 * beta)) * (1.0 / beta)
+    F = F.sum(axis=-2)
     return F[..., 1:] - F[..., :-1]
 
 
@@ -717,7 +725,7 @@ class PieDecoder:
                                          np.array(pp, dtype=np.int64), np.array([0, len(kk)]))
             ok = meas is not None and meas["valid"][row]
             # few samples per PW: the frame's pulses come from the cumulative deficit instead
-            if gate is not None and gate[i] and (not ok or meas["vals"][row][6] < LOW_PW):
+            if gate is not None and gate[i] and (not ok or meas["vals"][row][6] < LOW_PW_TRIGGER):
                 lr = self._lowrate(P, i, final)
                 if lr is _NEED_MORE:
                     stop = i
@@ -969,16 +977,18 @@ class PieDecoder:
                 raise _More
             obs = u[j0:j1]
             # rows: next pulse data-0 (0..3k-1) / data-1 (3k..6k-1) at each timing offset, with
-            # the pulse after it data-0 / data-1 / none; last row: no next pulse
-            c1_ = np.concatenate([np.repeat(c + T + _LR_OFFS, 3), np.repeat(c + D1 + _LR_OFFS, 3), [np.nan]])
-            c2_ = c1_ + np.concatenate([np.tile([T, D1, np.nan], 2 * _LR_OFFS.size), [np.nan]])
-            nh = c1_.size
-            cen = np.stack([np.full(nh, c), c1_, c2_], axis=1)                  # (hyp, pulse)
+            # the pulse after it data-0 / data-1 / none (a pulse far before the samples)
+            cen = np.empty((_LR_NH, 3))
+            cen[:, 0] = c                                                    # the pulse at c
+            cen[:-1, 1] = (c + _LR_OFF1) + np.array([T, D1])[_LR_SEL1]
+            cen[-1, 1:] = -1e4                                              # last row: no next pulse
+            cen[:-1, 2] = cen[:-1, 1] + np.array([T, D1, -1e4])[_LR_SEL2]
             model = _pulse_cells(n_lo, n_hi, cen, hp, beta)
-            sse = ((obs - model) ** 2).sum(axis=1)
+            d = obs - model
+            sse = np.einsum("ij,ij->i", d, d)
             k3 = 3 * _LR_OFFS.size
-            i0 = int(np.argmin(sse[:k3]))
-            i1 = k3 + int(np.argmin(sse[k3:2 * k3]))
+            i0 = int(sse[:k3].argmin())
+            i1 = k3 + int(sse[k3:-1].argmin())
             s0, s1, sn = float(sse[i0]), float(sse[i1]), float(sse[-1])
             if not min(s0, s1) < sn:                                         # no pulse (or NaN)
                 return None
@@ -986,8 +996,8 @@ class PieDecoder:
             hb, other = (i1, i0) if one else (i0, i1)
             dd = float(((model[hb] - model[other]) ** 2).sum())     # separation of the two fits
             mg = (abs(s1 - s0), dd, min(s0, s1), obs.size)
-            p = float(c1_[hb])
-            r = obs - model[hb]
+            p = float(cen[hb, 1])
+            r = d[hb]
             kl = int(math.floor(p - hp + 0.5)) - n_lo
             kr = int(math.floor(p + hp + 0.5)) - n_lo
             if kl != kr and 0 <= kl < r.size and 0 <= kr < r.size:
