@@ -751,6 +751,8 @@ class PieDecoder:
     LR_END = 0.5       # a symbol exists when its window holds >= this x the reference pulse mass
     LR_GAIN = 0.7      # timing-loop gain per pulse (early-late correction)
     LR_ALPHA = 0.25    # smoothing of the data-0 / data-1 length estimates per symbol
+    LR_MIN_MARGIN = 0.05  # frames with a weaker decision are not reported
+    LR_MAX_VAR = 0.1   # largest noise variance of the deficit per sample (fit residual; carrier samples)
     LR_NOISE_K = 20.0  # margin 0.2 needs an SSE gain of >= 0.4 x this x the noise variance
 
     def _lowrate_gate(self, P) -> np.ndarray:
@@ -995,7 +997,8 @@ class PieDecoder:
             one = s1 < s0
             hb, other = (i1, i0) if one else (i0, i1)
             dd = float(((model[hb] - model[other]) ** 2).sum())     # separation of the two fits
-            mg = (abs(s1 - s0), dd, min(s0, s1), obs.size)
+            z = model[hb] <= 0.0                                   # samples the fit calls carrier
+            mg = (abs(s1 - s0), dd, min(s0, s1), obs.size, float(np.dot(obs[z], obs[z])), int(z.sum()))
             p = float(cen[hb, 1])
             r = d[hb]
             kl = int(math.floor(p - hp + 0.5)) - n_lo
@@ -1049,6 +1052,9 @@ class PieDecoder:
         # LR_NOISE_K x the frame's residual noise variance per sample
         fa = np.array(fits)
         var = float(fa[:, 2].sum() / fa[:, 3].sum())
+        # the carrier between the pulses must be clean: mean square deficit where the fit has none
+        if not (var <= self.LR_MAX_VAR and fa[:, 4].sum() <= self.LR_MAX_VAR * max(fa[:, 5].sum(), 1.0)):
+            return None
         den = np.maximum(fa[:, 1], self.LR_NOISE_K * var)
         worst = min(worst, float((0.5 * fa[:, 0] / np.where(den > 0, den, np.inf)).min()))
         sym = np.array(syms)
@@ -1064,12 +1070,15 @@ class PieDecoder:
         hi_b = np.where(one_a, 2.5, 1.35) * tari_m
         ok = ok and bool(np.all((sym >= lo_b) & (sym <= hi_b)))
         ok = ok and pw <= 0.8 * tari_m and delim >= self.MIN_DELIM_PW * pw
+        ok = ok and self.delim_spec[0] <= delim <= self.delim_spec[1]
         ok = ok and (math.isnan(trcal) or trcal <= 3.3 * rtcal)
         if not ok:
             return None
         end = c + 0.5 * pw
         depth = min(max(1.0 - lo / hi, 0.0), 1.0)
         margin = min(max(worst, 0.0), 0.5)
+        if margin < self.LR_MIN_MARGIN:                 # a decision no better than a guess
+            return None
         chars = "".join("1" if b else "0" for b in bits)
         return {"valid": [True], "bits": chars, "offs": [0, nb], "sym": syms, "has_tr": [not math.isnan(trcal)],
                 "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)]]}
