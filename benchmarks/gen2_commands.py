@@ -12,18 +12,26 @@ running level (the reference reader decodes 40 of 50 such commands at 80 % depth
 
 ``snr_db`` is the per-sample carrier SNR at the input rate: |carrier|^2 / E|noise|^2.
 
-Rows marked "(PW < 2 samples)" (Tari 6.25 us at 0.4 and 0.5 MS/s: PW 1.25 and 1.56 samples)
-mostly fail, without false records: depending on where the pulse falls between samples, no
-sample of a 1.25-sample pulse may reach the trigger's fall level (low + 0.30 (high - low)),
-so about 20 % of the low pulses at 0.4 MS/s (3 % at 0.5 MS/s) are missed even without noise
-and a 20-30 pulse command rarely arrives whole; raising the levels trades this for misses at
-12 dB. At 1 MS/s (2.5 samples) every cell at 20 dB decodes.
+``model``: "area" rows hold ideal edges integrated by each sample's hold (the mean envelope of
+its interval); rows where PW spans fewer than 2.5 envelope samples (``PW smp``: Tari 6.25 us
+at 0.4 and 0.5 MS/s, PW 1.25 and 1.56 samples) are repeated with "fir", the envelope
+synthesised at 8x the rate and band-limited by a decimating SDR's anti-alias FIR (Hamming
+windowed sinc, 8 output samples long, passband 0.8 Nyquist), so the decoder is not tuned to
+one sampling model. At such PW the Schmitt trigger misses pulses (no sample of a 1.25-sample
+pulse need reach its fall level), so these frames come from the decoder's low-rate path
+(``PieDecoder._lowrate``: pulse masses and centres from the cumulative deficit, each symbol
+an ML choice between data-0 and data-1 on the sample model, edge smoothing fitted on the
+preamble). At 20 dB they decode like the wider pulses; at 12 dB a 1.25-sample pulse carries
+too little energy for most 20-80-bit commands to arrive without a bit error (and commands
+without CRC need a clear margin), so those cells stay low. Every cell has 0 false records.
 
 The first speed table runs the block alone on the 1 tag and 4 tags captures of
 benchmarks/gen2_speed.py (the budget of issue 3: <= 1 ms CPU per 0.22 s, i.e. >= 200x real
 time). The second gives x real time (signal seconds per CPU second of the block, one core) at
 0.4, 2 and 10 MS/s for a carrier-only stream, an inventory-like stream (simulated inventory
-with FM0 tag replies, ~400 commands/s) and a dense command stream (~1100 commands/s).
+with FM0 tag replies, ~400 commands/s) and a dense command stream (~1100 commands/s, Tari
+12.5 us); at 0.4 MS/s also the dense stream at Tari 6.25 us, whose commands all take the
+low-rate path (about 1 ms of CPU per command: below real time at that density).
 
     python benchmarks/gen2_commands.py            # full tables
     python benchmarks/gen2_commands.py --quick    # fewer configurations, shorter streams
@@ -231,6 +239,15 @@ def dense_stream(rate, seconds, rng):
     return x, len(truth)
 
 
+def dense_short_pw_stream(rate, seconds, rng):
+    """As :func:`dense_stream` with Tari 6.25 us (data-1 1.5 Tari, TRcal 2 RTcal): at 0.4 MS/s
+    every command takes the decoder's low-rate path (PW 1.25 samples)."""
+    timing = PieTiming(tari_s=6.25e-6, data1_tari=1.5, depth=0.9, trcal_s=31.25e-6)
+    n = max(6, int(seconds * 1500))
+    x, truth = make_capture(command_mix(n, rng), rate, timing, 25.0, rng)
+    return x, len(truth)
+
+
 def carrier_stream(rate, seconds, rng):
     n = int(seconds * rate)
     return (np.ones(n) + 0.03 * (rng.normal(size=n) + 1j * rng.normal(size=n))).astype(np.complex64), 0
@@ -276,7 +293,10 @@ def speed_table(rng, quick=False, seconds=None, repeats=3):
     print(f"{'rate MS/s':>9} {'stream':>10} {'cmd/s':>7} {'decoded':>8} {'x real time':>11}")
     for rate in (0.4e6, 2e6, 10e6):
         secs = seconds if rate < 5e6 else seconds / 2
-        for label, make in (("carrier", carrier_stream), ("inventory", inventory_stream), ("dense", dense_stream)):
+        streams = [("carrier", carrier_stream), ("inventory", inventory_stream), ("dense", dense_stream)]
+        if rate < 1e6:
+            streams.append(("dense 6.25", dense_short_pw_stream))
+        for label, make in streams:
             x, nsent = make(rate, secs, rng)
             best = None
             for _ in range(repeats):

@@ -34,6 +34,21 @@ structure. Tari is the mean data-0 symbol, each bit compares its symbol length w
   absolute checks on, 7.5-20 us (Gen2: 12.5 us +-5 %) and Tari within ``tari_range_s``;
 * at least 4 bits and carrier high for >= RTcal before the delimiter.
 
+Below 1 MS/s a Gen2 PW (>= 2 us) can span fewer than 2 samples and the trigger misses pulses.
+There a candidate delimiter the trigger path cannot turn into a frame, or turns into one whose
+PW measures < ``LOW_PW_TRIGGER`` (2) samples, goes through the *low-rate path*
+(``PieDecoder._lowrate``): with the delimiter's levels, the normalised deficit
+(high - env) / (high - low) integrates to exactly PW per low pulse whatever the sampling, so
+pulse masses and half-mass centres give the head (data-0, RTcal, TRcal, PW; Tari from the
+delimiter's rise, within RTcal / 3 .. RTcal / 2.5), and each data symbol is a maximum-likelihood
+choice between data-0, data-1 and no pulse on the sample model (pulses of the measured PW,
+edges smoothed by a box width fitted on the head pulses, a few timing offsets), followed by a
+Gauss-Newton timing step. Its frames (PW < ``LOW_PW`` samples, checked as above plus a clean
+carrier between the pulses) replace the trigger path's; their ``margin`` is the smallest of each
+symbol's distance from the pivot and its fit margin (SSE gain of the chosen bit over the other
+in units of their separation, or of 20 x the noise variance when that is larger; 0.5 ideal).
+At 1 MS/s and above nothing of this runs.
+
 ``PieDecoder.push``/``flush`` give ``PieCommand`` objects; ``push_frames``/``flush_frames``
 give the same commands as plain rows (no object per frame; what the streaming block uses).
 
@@ -368,8 +383,9 @@ class PieDecoder:
         # longest wait for the data-0 / RTcal pulses after a delimiter (samples)
         self.max_head_wait = (12.5e-6 * 1.2 + 4.5 * tari_range_s[1]) * self.rate if check_absolute else 4.0 * self.B
         # the low-rate (cumulative deficit) path: only with absolute checks, at rates where a Gen2
-        # PW can span fewer than LOW_PW samples
-        self.lowrate = self.check_absolute and GEN2_MIN_PW_S * self.rate < LOW_PW
+        # PW (>= 2 us) can span fewer than LOW_PW_TRIGGER samples (below 1 MS/s; at and above it
+        # the trigger path decodes every PW, and the 2 MS/s Gen2 budget pays nothing for it)
+        self.lowrate = self.check_absolute and GEN2_MIN_PW_S * self.rate < LOW_PW_TRIGGER
         self.reset(start_index)
 
     # ------------------------------------------------------------------ state
@@ -693,8 +709,10 @@ class PieDecoder:
         status, fast = self._fast_structures(P, final)
         gate = self._lowrate_gate(P) if self.lowrate else None
         keep = status != _REJECT
-        if gate is not None:
+        lr_set = frozenset()
+        if gate is not None and gate.any():
             keep = keep | gate
+            lr_set = frozenset(np.flatnonzero(gate).tolist())
         cand = np.flatnonzero(keep).tolist()
         if not cand:
             self._consume(P, n)
@@ -725,7 +743,7 @@ class PieDecoder:
                                          np.array(pp, dtype=np.int64), np.array([0, len(kk)]))
             ok = meas is not None and meas["valid"][row]
             # few samples per PW: the frame's pulses come from the cumulative deficit instead
-            if gate is not None and gate[i] and (not ok or meas["vals"][row][6] < LOW_PW_TRIGGER):
+            if i in lr_set and (not ok or meas["vals"][row][6] < LOW_PW_TRIGGER):
                 lr = self._lowrate(P, i, final)
                 if lr is _NEED_MORE:
                     stop = i
