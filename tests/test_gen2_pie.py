@@ -54,8 +54,7 @@ def test_timing_problems_flag_out_of_spec():
 @pytest.mark.parametrize("rate", [0.4e6, 1.0e6, 2.5e6, 10e6])
 @pytest.mark.parametrize("tari", [6.25e-6, 12.5e-6, 25e-6])
 def test_decode_every_command(rate, tari):
-    if rate == 0.4e6 and tari == 6.25e-6:
-        pytest.skip("2.5 samples per Tari: below what an envelope at 0.4 MS/s resolves")
+    # 0.4 MS/s with Tari 6.25 us (PW 1.25 samples): the decoder's low-rate path
     timing = _timing(tari, depth=0.8, data1_tari=1.5 if tari < 10e-6 else 2.0)
     env, truth = _train(ALL, rate, timing, noise=0.02)
     got = decode_pie(env, rate)
