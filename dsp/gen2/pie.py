@@ -332,6 +332,19 @@ def _pulse_cells(n_lo: int, n_hi: int, centres: np.ndarray, hp: float, beta: flo
     return F[..., 1:] - F[..., :-1]
 
 
+def _tie(x):
+    """Squared errors compared by the low-rate decoder, rounded to 1e-9: hypotheses whose fits
+    are equal but for rounding (a pulse inside one sample moved within it, edge smoothing too
+    narrow to reach a sample boundary) tie exactly and the first wins, whatever the summation
+    order (the one-frame and the batched decoder make the same choice)."""
+    return np.round(x, 9)
+
+
+# model values at or below this are carrier (the rounding of smoothed pulse integrals, ~1e-12
+# for the one-frame decoder's far-away placeholder pulses, aside)
+_LR_ZERO = 1e-9
+
+
 class _More(Exception):
     """The low-rate decoder needs envelope samples past those it was given."""
 
@@ -722,6 +735,15 @@ class PieDecoder:
         if fast is not None:
             for r, i in enumerate(fast[0].tolist()):
                 fast_row[i] = r
+        lr_res = {}
+        if lr_set:
+            # the low-rate frames of every candidate that may need one, decoded together
+            need = []
+            for i in sorted(lr_set):
+                r = fast_row.get(i)
+                if r is None or not meas_fast["valid"][r] or meas_fast["vals"][r][6] < LOW_PW_TRIGGER:
+                    need.append(i)
+            lr_res = self._lowrate_many(P, need, final)
         accepted = []   # (measurement dict, row)
         nxt = 0
         stop = n
@@ -744,7 +766,7 @@ class PieDecoder:
             ok = meas is not None and meas["valid"][row]
             # few samples per PW: the frame's pulses come from the cumulative deficit instead
             if i in lr_set and (not ok or meas["vals"][row][6] < LOW_PW_TRIGGER):
-                lr = self._lowrate(P, i, final)
+                lr = lr_res[i] if i in lr_res else self._lowrate(P, i, final)
                 if lr is _NEED_MORE:
                     stop = i
                     break
@@ -979,8 +1001,8 @@ class PieDecoder:
             raise _More
         beta, best = 0.0, math.inf
         for bt in _LR_BETAS:
-            e2 = float(((u[n_a - s:n_b - s + 1] - _pulse_cells(n_a, n_b, np.array([c0]), hp, bt)) ** 2).sum()
-                       + ((u[n_c - s:n_d - s + 1] - _pulse_cells(n_c, n_d, np.array([c1]), hp, bt)) ** 2).sum())
+            e2 = float(_tie(((u[n_a - s:n_b - s + 1] - _pulse_cells(n_a, n_b, np.array([c0]), hp, bt)) ** 2).sum()
+                            + ((u[n_c - s:n_d - s + 1] - _pulse_cells(n_c, n_d, np.array([c1]), hp, bt)) ** 2).sum()))
             if e2 < best:
                 beta, best = bt, e2
         lr_gain = self.LR_GAIN
@@ -1005,7 +1027,7 @@ class PieDecoder:
             cen[:-1, 2] = cen[:-1, 1] + np.array([T, D1, -1e4])[_LR_SEL2]
             model = _pulse_cells(n_lo, n_hi, cen, hp, beta)
             d = obs - model
-            sse = np.einsum("ij,ij->i", d, d)
+            sse = _tie(np.einsum("ij,ij->i", d, d))
             k3 = 3 * _LR_OFFS.size
             i0 = int(sse[:k3].argmin())
             i1 = k3 + int(sse[k3:-1].argmin())
@@ -1015,7 +1037,7 @@ class PieDecoder:
             one = s1 < s0
             hb, other = (i1, i0) if one else (i0, i1)
             dd = float(((model[hb] - model[other]) ** 2).sum())     # separation of the two fits
-            z = model[hb] <= 0.0                                   # samples the fit calls carrier
+            z = model[hb] <= _LR_ZERO                                  # samples the fit calls carrier
             mg = (abs(s1 - s0), dd, min(s0, s1), obs.size, float(np.dot(obs[z], obs[z])), int(z.sum()))
             p = float(cen[hb, 1])
             r = d[hb]
@@ -1100,6 +1122,32 @@ class PieDecoder:
         chars = "".join("1" if b else "0" for b in bits)
         return {"valid": [True], "bits": chars, "offs": [0, nb], "sym": syms, "has_tr": [not math.isnan(trcal)],
                 "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)]]}
+
+    # ------------------------------------------------------------------ low-rate path, batched
+    LR_BATCH = True    # False: every low-rate candidate through the one-frame decoder (tests)
+
+    def _lowrate_many(self, P, cands, final: bool) -> dict:
+        """:meth:`_lowrate` of the candidate delimiters ``cands`` (pulse indices of ``P``), all
+        at once: {i: result}. The same decisions as the one-frame decoder (each frame reads only
+        its own samples), every step being a few array operations over all frames still
+        decoding: the head stage by stage, then one ML symbol decision per step."""
+        cands = [int(i) for i in cands]
+        if not cands:
+            return {}
+        if not self.LR_BATCH:
+            return {i: self._lowrate(P, i, final) for i in cands}
+        ix = np.array(cands, dtype=np.int64)
+        pr = P[np.maximum(ix - 1, 0), _TR]
+        pr[ix == 0] = np.nan if self._prev_rise is None else self._prev_rise
+        st = _LowrateBatch(self, P[ix, _TF], P[ix, _TR], P[ix, _LOW], P[ix, _HIGH], pr, final).run()
+        out = {}
+        tfs = P[:, _TF]
+        for k, i in enumerate(cands):
+            r = st[k]
+            if isinstance(r, dict):
+                r["jend"] = [int(np.searchsorted(tfs, r["vals"][0][1], side="right"))]
+            out[i] = r
+        return out
 
     def _fast_structures(self, P, final: bool = False):
         """Vectorized frame structure for every candidate delimiter.
@@ -1397,6 +1445,469 @@ class PieDecoder:
         c = _new(PieCommand)
         _setattr(c, "__dict__", d)                   # frozen dataclass filled without __init__
         return c
+
+
+
+# status of a frame in _LowrateBatch
+_LR_ALIVE, _LR_NONE, _LR_MORE = 0, 1, 2
+
+
+class _LowrateBatch:
+    """:meth:`PieDecoder._lowrate_decode` for many candidate delimiters at once (vectorized over
+    frames; see :meth:`PieDecoder._lowrate_many`). Frame f reads the deficit
+    u_f(n) = (high_f - env(n)) / (high_f - low_f) of samples s_f, s_f + 1, ... up to (not
+    including) ``lim_f``: the stream's available end (with 64 samples of carrier after it at the
+    end of the stream) or its first NaN sample. A frame that must read further ends as
+    ``_NEED_MORE`` (samples may still come) or None, as the one-frame decoder's ``_More``."""
+
+    def __init__(self, dec: "PieDecoder", f0, r0, lo, hi, prev, final: bool):
+        self.dec = dec
+        F = f0.size
+        self.f0, self.r0 = f0.astype(float), r0.astype(float)
+        self.lo, self.hi, self.prev = lo, hi, prev
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.scale = 1.0 / (hi - lo)
+        s = np.floor(f0).astype(np.int64) - 2
+        self.s = s
+        self.off = 0.5 - s                      # fractional position t -> local index int(t + off)
+        buf, b0 = dec._buf, dec._buf0
+        avail = b0 + buf.size if final else min(b0 + buf.size, dec._scan - 2)
+        self.avail = avail
+        self.status = np.where(s < b0, _LR_NONE, _LR_ALIVE).astype(np.int8)
+        seg = buf[:max(avail - b0, 0)]
+        nanpos = np.flatnonzero(seg != seg) + b0
+        if nanpos.size:
+            k = np.searchsorted(nanpos, s)
+            nan_at = np.where(k < nanpos.size, nanpos[np.minimum(k, nanpos.size - 1)], avail)
+        else:
+            nan_at = np.full(F, avail, dtype=np.int64)
+        has_nan = nan_at < avail
+        lim = np.where(has_nan, nan_at, avail + 64 if final else avail)
+        self.N = lim - s                         # local index of the first sample no read may touch
+        self.more = np.where(has_nan | final, _LR_NONE, _LR_MORE).astype(np.int8)
+        alive = self.status == _LR_ALIVE
+        self.e0 = int(s[alive].min()) if alive.any() else b0
+        self.env = buf[self.e0 - b0:max(avail - b0, self.e0 - b0)].astype(np.float64)
+        self.W = 0
+        self._grow(int(math.ceil(dec.delim_hi + 26.0 * dec.tari_hi)) + 64)
+
+    # ---------------------------------------------------------------- samples
+    def U(self, a, n):
+        """Deficit of frames ``a`` at absolute samples ``n`` (shape (A,) or (A, K); 0 at and after
+        the available end: the carrier appended at the end of the stream)."""
+        v = self.env[np.clip(n - self.e0, 0, max(self.env.size - 1, 0))] if self.env.size else np.zeros(n.shape)
+        hi, sc = self.hi[a], self.scale[a]
+        if n.ndim == 2:
+            hi, sc = hi[:, None], sc[:, None]
+        return np.where(n < self.avail, (hi - v) * sc, 0.0)
+
+    def _grow(self, W: int) -> None:
+        """Local deficit ``Uh`` and its cumulative sum ``Cl`` (Cl[:, j] = sum of u[:j], summed in
+        sample order as the one-frame decoder does) over the first ``W`` samples of each frame."""
+        W = int(W)
+        if W <= self.W:
+            return
+        F = self.s.size
+        Uh = self.U(np.arange(F), self.s[:, None] + np.arange(W))
+        Cl = np.zeros((F, W + 1))
+        np.cumsum(Uh, axis=1, out=Cl[:, 1:])
+        self.Uh, self.Cl, self.W = Uh, Cl, W
+
+    def _kill(self, a, bad, code=None) -> None:
+        """Frames a[bad] end: None (code _LR_NONE) or as reading past their samples (default)."""
+        if bad.any():
+            ab = a[bad]
+            ab = ab[self.status[ab] == _LR_ALIVE]
+            self.status[ab] = self.more[ab] if code is None else code
+
+    def _local(self, a, j, grow: bool = True):
+        """Local indices j (int, shape (A,) or (A, K)) of frames a: frames reading at or past
+        their end are ended; returns clipped indices (the local arrays grown to cover them)."""
+        N = self.N[a] if j.ndim == 1 else self.N[a][:, None]
+        bad = j >= N
+        if bad.any():
+            self._kill(a, bad if j.ndim == 1 else bad.any(axis=1))
+        ok = ~bad
+        if grow and ok.any():
+            top = int(j[ok].max())
+            if top + 1 > self.W:
+                self._grow(max(2 * self.W, top + 2))
+        return np.clip(j, 0, self.W - 1)
+
+    def I(self, a, t):
+        """Cumulative deficit from s at fractional positions t (exact at sample boundaries)."""
+        j = t + self.off[a]
+        jf = self._local(a, j.astype(np.int64))
+        return self.Cl[a, jf] + (j - jf) * self.Uh[a, jf]
+
+    def cross(self, a, lo_t, hi_t, target):
+        """First t in [lo_t, hi_t] where I reaches target (hi_t when it never does)."""
+        off = self.off[a]
+        ja = (lo_t + off).astype(np.int64)
+        jb = self._local(a, (hi_t + off).astype(np.int64))
+        width = max(int((jb - ja).max()) + 1, 1) if a.size else 1
+        J = ja[:, None] + np.arange(width)
+        J = np.minimum(J, self.W - 1)
+        inside = J <= jb[:, None]
+        rows = a[:, None]
+        hit = inside & (self.Cl[rows, J + 1] >= target[:, None])
+        found = hit.any(axis=1)
+        j = ja + hit.argmax(axis=1)
+        j = np.minimum(j, self.W - 1)
+        v = self.Uh[a, j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (j - off) + np.where(v > 0, (target - self.Cl[a, j]) / np.where(v > 0, v, 1.0), 0.0)
+        t = np.minimum(np.maximum(t, lo_t), hi_t)
+        return np.where(found, t, hi_t)
+
+    def span(self, a, lo_t, hi_t):
+        """(half-mass point, mass) of the deficit in [lo_t, hi_t]."""
+        ia, ib = self.I(a, lo_t), self.I(a, hi_t)
+        return self.cross(a, lo_t, hi_t, 0.5 * (ia + ib)), ib - ia
+
+    def pulse(self, a, c, hp_, tari_):
+        return self.span(a, np.floor(c - hp_ - 0.5 + 0.5) - 0.5,
+                         np.minimum(np.floor(c + hp_ + 0.5) + 0.5, c + 0.5 * tari_ + 0.5 * hp_))
+
+    def edges_fit(self, a, c, hp_, lo_b, hi_b):
+        """Two Gauss-Newton steps on the samples holding a lone pulse's edges (see the one-frame
+        decoder)."""
+        c = c.copy()
+        go = np.ones(a.size, dtype=bool)
+        s = self.s[a]
+        for _ in range(2):
+            kl = np.floor(c - hp_ + 0.5)
+            kr = np.floor(c + hp_ + 0.5)
+            go &= ~((kl == kr) | (kl - 0.5 < lo_b) | (kr + 0.5 > hi_b))
+            klr = kl.astype(np.int64) - s
+            krr = kr.astype(np.int64) - s
+            bad = go & (krr >= self.N[a])
+            self._kill(a, bad)
+            go &= ~bad
+            krr = self._local(a[go], krr[go]) if go.any() else krr[go]
+            klr = np.clip(klr[go], 0, self.W - 1)
+            cg, hg = c[go], hp_[go]
+            ml = np.minimum(kl[go] + 0.5, cg + hg) - (cg - hg)
+            mr = (cg + hg) - np.maximum(kr[go] - 0.5, cg - hg)
+            ag = a[go]
+            d = 0.5 * ((self.Uh[ag, krr] - mr) - (self.Uh[ag, klr] - ml))
+            c[go] = cg + np.minimum(np.maximum(d, -0.3), 0.3)
+        return c
+
+    def alive(self, a):
+        return a[self.status[a] == _LR_ALIVE]
+
+    # ---------------------------------------------------------------- decoding
+    def run(self) -> list:
+        """Per frame: a one-frame ``_measure``-style dict, None or ``_NEED_MORE``."""
+        dec = self.dec
+        thr = dec.LR_THR
+        F = self.s.size
+        res: list = [None] * F
+        a = np.flatnonzero(self.status == _LR_ALIVE)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            head = self._head(a, thr) if a.size else None
+            if head is not None:
+                self._data(*head, res)
+        for f in np.flatnonzero(self.status == _LR_MORE).tolist():
+            res[f] = _NEED_MORE
+        return res
+
+    def _head(self, a, thr):
+        """Delimiter, data-0, RTcal, edge smoothing (as the one-frame decoder, stage by stage)."""
+        dec = self.dec
+        s = self.s
+        r0 = self.r0[a]
+        # --- data-0 pulse: from b0 the deficit reaches LR_THR, then two quiet samples follow
+        b0 = np.floor(r0 + 0.5) + 0.5
+        jb = (b0 + self.off[a]).astype(np.int64)
+        L = int(1.2 * dec.tari_hi) + 4
+        self._local(a, jb + L + 2)
+        keep = self.status[a] == _LR_ALIVE
+        a, b0, jb, r0 = a[keep], b0[keep], jb[keep], r0[keep]
+        if a.size == 0:
+            return None
+        uu = self.Uh[a[:, None], np.minimum(jb[:, None] + np.arange(L + 3), self.W - 1)]
+        hit = np.cumsum(uu[:, :-2], axis=1) >= thr
+        k = hit.argmax(axis=1)
+        quiet = (uu[:, :-1] + uu[:, 1:]) < _LR_QUIET          # pair p: samples p, p + 1
+        quiet &= np.arange(L + 2) >= (k + 1)[:, None]
+        ok = hit.any(axis=1) & quiet.any(axis=1)
+        p = quiet.argmax(axis=1)
+        self._kill(a, ~ok, _LR_NONE)
+        a, b0, r0 = a[ok], b0[ok], r0[ok]
+        if a.size == 0:
+            return None
+        e0 = b0 + p[ok] + 1.0
+        c0, m0 = self.span(a, b0, e0)
+        ok = (m0 >= thr) & (self.status[a] == _LR_ALIVE)
+        self._kill(a, ~(m0 >= thr), _LR_NONE)
+        a, b0, r0, c0, m0 = a[ok], b0[ok], r0[ok], c0[ok], m0[ok]
+        if a.size == 0:
+            return None
+        tari_e = c0 + 0.5 * m0 - r0
+        # --- RTcal pulse
+        a1 = np.floor(c0 + 0.5 * m0 + 0.5) + 0.5
+        tg = self.I(a, a1) + 0.5 * m0
+        n1 = self.cross(a, np.maximum(a1, c0 + 1.8 * tari_e), c0 + 3.6 * tari_e + 1.0, tg)
+        c1, m1 = self.pulse(a, n1, 0.5 * m0, tari_e)
+        c1, m1 = self.pulse(a, c1, 0.5 * m1, tari_e)
+        pw = 0.5 * (m0 + m1)
+        ok = (0.0 < pw) & (pw < LOW_PW) & (np.minimum(m0, m1) >= 0.4 * pw) & (np.maximum(m0, m1) <= 1.8 * pw)
+        al = self.status[a] == _LR_ALIVE
+        self._kill(a, al & ~ok, _LR_NONE)
+        ok &= al
+        a, b0, r0, c0, c1, pw, tari_e = a[ok], b0[ok], r0[ok], c0[ok], c1[ok], pw[ok], tari_e[ok]
+        if a.size == 0:
+            return None
+        hp = 0.5 * pw
+        c0 = self.edges_fit(a, c0, hp, b0, c0 + 2.0)
+        c1 = self.edges_fit(a, c1, hp, c1 - 2.0, c1 + 0.5 * tari_e + 0.25 * pw)
+        # --- delimiter edges from its mass and half-mass point
+        f0 = self.f0[a]
+        cd, md = self.span(a, np.floor(f0 - 1.0 + 0.5) - 0.5, b0)
+        fix = np.abs(md - (r0 - f0)) < 1.0
+        f0 = np.where(fix, cd - 0.5 * md, f0)
+        r0 = np.where(fix, cd + 0.5 * md, r0)
+        rtcal = c1 - c0
+        tari = np.minimum(np.maximum(c0 + 0.5 * pw - r0, rtcal / 3.0), rtcal / 2.5)
+        prev = self.prev[a]
+        ok = ~(prev == prev) | ~(f0 - prev < rtcal)
+        ok &= np.abs(self.I(a, c1 - pw - 0.5) - self.I(a, c0 + pw + 0.5)) < 0.5 * pw
+        al = self.status[a] == _LR_ALIVE
+        self._kill(a, al & ~ok, _LR_NONE)
+        ok &= al
+        a, f0, r0, c0, c1, pw, hp, rtcal, tari = (v[ok] for v in (a, f0, r0, c0, c1, pw, hp, rtcal, tari))
+        if a.size == 0:
+            return None
+        # --- edge smoothing: the box width that best fits the two head pulses
+        sa = s[a]
+        n_a, n_b = np.floor(c0 - hp - 1.5).astype(np.int64), np.floor(c0 + hp + 2.5).astype(np.int64)
+        n_c, n_d = np.floor(c1 - hp - 2.5).astype(np.int64), np.floor(c1 + hp + 1.5).astype(np.int64)
+        self._local(a, np.maximum(n_b, n_d) - sa)
+        keep = self.status[a] == _LR_ALIVE
+        a, f0, r0, c0, c1, pw, hp, rtcal, tari, sa, n_a, n_b, n_c, n_d = (
+            v[keep] for v in (a, f0, r0, c0, c1, pw, hp, rtcal, tari, sa, n_a, n_b, n_c, n_d))
+        if a.size == 0:
+            return None
+        best = np.full(a.size, np.inf)
+        beta = np.zeros(a.size)
+        for bt in _LR_BETAS:
+            e2 = _tie(self._fit_err(a, n_a, n_b, c0, hp, bt) + self._fit_err(a, n_c, n_d, c1, hp, bt))
+            better = e2 < best
+            beta = np.where(better, bt, beta)
+            best = np.where(better, e2, best)
+        return a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta
+
+    def _fit_err(self, a, n_lo, n_hi, c, hp, beta):
+        """Squared error of samples n_lo..n_hi against one unit pulse at c (box-smoothed by beta)."""
+        K = n_hi - n_lo + 1
+        kk = np.arange(int(K.max()))
+        n = n_lo[:, None] + kk
+        inside = kk < K[:, None]
+        obs = np.where(inside, self.U(a, n), 0.0)
+        bnd = (n_lo - 0.5)[:, None] + np.minimum(np.arange(kk.size + 1), K[:, None])
+        Fb = _cell_F(bnd - (c - hp)[:, None], (2.0 * hp)[:, None], beta)
+        d = obs - (Fb[:, 1:] - Fb[:, :-1])
+        return np.einsum("ij,ij->i", d, d)
+
+    def _step(self, a, c, T, D1, hp, beta):
+        """The one-frame decoder's ``step`` for frames a (pulse at c, data-0 at c + T, data-1 at
+        c + D1): (has a next pulse, bit, next centre, the six fit-margin terms), frames reading
+        past their samples being ended."""
+        s = self.s[a]
+        n_lo = np.ceil(c + T - hp - 0.5).astype(np.int64)
+        n_hi = np.floor(c + D1 + hp + 0.5).astype(np.int64)
+        self._local(a, n_hi - s, grow=False)
+        K = n_hi - n_lo + 1
+        Km = int(K.max())
+        kk = np.arange(Km)
+        inside = kk < K[:, None]
+        obs = np.where(inside, self.U(a, n_lo[:, None] + kk), 0.0)
+        # boundaries of samples n_lo .. n_hi (repeated past the last: cells there are 0)
+        bnd = (n_lo - 0.5)[:, None] + np.minimum(np.arange(Km + 1), K[:, None])      # (A, Km+1)
+        w = (2.0 * hp)[:, None]
+        TD = np.stack([T, D1], axis=1)                                              # (A, 2)
+        p1 = (c[:, None] + _LR_OFFS)[:, None, :] + TD[:, :, None]                   # (A, 2 sel, 3 off)
+        p2 = p1[..., None] + TD[:, None, None, :]                                   # (A, 2, 3, 2)
+        lo_c = (c - hp)[:, None]
+        bt = beta[:, None]
+        Fc = _cell_F(bnd - lo_c, w, bt)
+        Gc = Fc[:, 1:] - Fc[:, :-1]
+        B1 = bnd[:, None, :]
+        F1 = _cell_F(B1 - (p1 - hp[:, None, None]).reshape(a.size, 6, 1), w[:, None], bt[:, None])
+        G1 = (F1[..., 1:] - F1[..., :-1]).reshape(a.size, 2, 3, Km)
+        F2 = _cell_F(B1 - (p2 - hp[:, None, None, None]).reshape(a.size, 12, 1), w[:, None], bt[:, None])
+        G2 = (F2[..., 1:] - F2[..., :-1]).reshape(a.size, 2, 3, 2, Km)
+        r0 = obs - Gc
+        r1 = r0[:, None, None, :] - G1
+        r2 = r1[:, :, :, None, :] - G2
+        S = np.empty((a.size, 2, 3, 3))
+        S[..., :2] = np.einsum("...k,...k->...", r2, r2)
+        S[..., 2] = np.einsum("...k,...k->...", r1, r1)
+        sn = np.einsum("ij,ij->i", r0, r0)
+        S9 = _tie(S.reshape(a.size, 2, 9))
+        sn = _tie(sn)
+        i0 = S9[:, 0].argmin(axis=1)
+        i1 = S9[:, 1].argmin(axis=1)
+        ar = np.arange(a.size)
+        s0, s1 = S9[ar, 0, i0], S9[ar, 1, i1]
+        has = np.minimum(s0, s1) < sn
+        one = s1 < s0
+        sel = one.astype(np.int64)
+        ih = np.where(one, i1, i0)
+        io = np.where(one, i0, i1)
+
+        def model(sl, i):
+            o, k2 = i // 3, i % 3
+            m = Gc + G1[ar, sl, o]
+            return m + np.where((k2 < 2)[:, None], G2[ar, sl, o, np.minimum(k2, 1)], 0.0)
+
+        mh = model(sel, ih)
+        mo = model(1 - sel, io)
+        dm = mh - mo
+        dd = np.einsum("ij,ij->i", dm, dm)
+        z = (mh <= _LR_ZERO) & inside
+        zo = np.where(z, obs, 0.0)
+        mg = np.stack([np.abs(s1 - s0), dd, np.minimum(s0, s1), K.astype(float),
+                       np.einsum("ij,ij->i", zo, zo), z.sum(axis=1).astype(float)], axis=1)
+        p = p1[ar, sel, ih // 3]
+        r = obs - mh
+        kl = np.floor(p - hp + 0.5).astype(np.int64) - n_lo
+        kr = np.floor(p + hp + 0.5).astype(np.int64) - n_lo
+        gn = (kl != kr) & (kl >= 0) & (kl < K) & (kr >= 0) & (kr < K)
+        klc, krc = np.clip(kl, 0, Km - 1), np.clip(kr, 0, Km - 1)
+        corr = np.minimum(np.maximum(0.5 * (r[ar, krc] - r[ar, klc]), -0.3), 0.3)
+        p = np.where(gn, p + self.dec.LR_GAIN * corr, p)
+        return has, one, p, mg
+
+    def _data(self, a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta, res) -> None:
+        """TRcal (Query preamble), the data symbols (one ML decision per step for every frame
+        still decoding) and the frame checks; fills ``res``."""
+        dec = self.dec
+        d1 = rtcal - tari
+        F = self.s.size
+        trcal = np.full(a.size, np.nan)
+        c = c1.copy()
+        has, _one, _p, _mg = self._step(a, c1, tari, d1, hp, beta)
+        al = self.status[a] == _LR_ALIVE
+        t = np.flatnonzero(al & ~has)
+        if t.size:
+            at = a[t]
+            c1t, hpt, pwt, tt, rt = c1[t], hp[t], pw[t], tari[t], rtcal[t]
+            aT = np.floor(c1t + hpt + 0.5) + 0.5
+            tg = self.I(at, aT) + hpt
+            nT = self.cross(at, np.maximum(aT, c1t + d1[t] + pwt), c1t + 3.3 * rt + 1.0, tg)
+            cT, mT = self.pulse(at, nT, hpt, tt)
+            cT, mT = self.pulse(at, cT, 0.5 * mT, tt)
+            cT = self.edges_fit(at, cT, hpt, cT - 2.0, cT + 0.5 * tt + 0.5 * hpt)
+            ok = (0.4 * pwt <= mT) & (mT <= 1.8 * pwt)
+            ok &= np.abs(self.I(at, cT - pwt - 0.5) - self.I(at, c1t + pwt + 0.5)) < 0.5 * pwt
+            self._kill(at, ~ok, _LR_NONE)
+            trcal[t] = cT - c1t
+            c[t] = cT
+        keep = self.status[a] == _LR_ALIVE
+        a, f0, r0, c, pw, hp, rtcal, tari, d1, beta, trcal = (
+            v[keep] for v in (a, f0, r0, c, pw, hp, rtcal, tari, d1, beta, trcal))
+        if a.size == 0:
+            return
+        # --- data symbols: every frame still decoding takes one ML decision per step
+        A = a.size
+        cap = 32
+        bits = np.zeros((A, cap), dtype=bool)
+        syms = np.zeros((A, cap))
+        fits = np.zeros((A, cap, 6))
+        nb = np.zeros(A, dtype=np.int64)
+        worst = np.full(A, np.inf)
+        T, D1 = tari.copy(), d1.copy()
+        alpha = dec.LR_ALPHA
+        act = np.arange(A)                       # frames (rows of the arrays above) still decoding
+        maxp = dec.MAX_PULSES
+        k = 0
+        while act.size and k < maxp:
+            if k == cap:
+                cap *= 2
+                bits = np.concatenate([bits, np.zeros_like(bits)], axis=1)
+                syms = np.concatenate([syms, np.zeros_like(syms)], axis=1)
+                fits = np.concatenate([fits, np.zeros_like(fits)], axis=1)
+            fa = a[act]
+            ca, Ta, Da = c[act], T[act], D1[act]
+            has, one, p, mg = self._step(fa, ca, Ta, Da, hp[act], beta[act])
+            has &= self.status[fa] == _LR_ALIVE
+            act, one, p, mg, ca, Ta, Da = act[has], one[has], p[has], mg[has], ca[has], Ta[has], Da[has]
+            L = p - ca
+            piv = 0.5 * (Ta + Da)
+            spread = Da - Ta
+            mt = np.where(spread > 0, np.abs(L - piv) / np.where(spread > 0, spread, 1.0), 0.0)
+            worst[act] = np.minimum(worst[act], np.where((L > piv) == one, mt, 0.0))
+            fits[act, k] = mg
+            D1[act] = np.where(one, Da + alpha * (L - Da), Da)
+            T[act] = np.where(one, Ta, Ta + alpha * (L - Ta))
+            bits[act, k] = one
+            syms[act, k] = L
+            nb[act] += 1
+            c[act] = p
+            k += 1
+        # --- frame checks
+        al = self.status[a] == _LR_ALIVE
+        al &= (nb >= MIN_BITS) & (nb < maxp)
+        kk = np.arange(bits.shape[1])
+        inb = kk < nb[:, None]
+        fsum = np.where(inb[..., None], fits, 0.0).sum(axis=1)
+        var = fsum[:, 2] / np.maximum(fsum[:, 3], 1.0)
+        al &= (var <= dec.LR_MAX_VAR) & (fsum[:, 4] <= dec.LR_MAX_VAR * np.maximum(fsum[:, 5], 1.0))
+        den = np.maximum(fits[..., 1], dec.LR_NOISE_K * var[:, None])
+        g = np.where(inb, np.where(den > 0, 0.5 * fits[..., 0] / np.where(den > 0, den, 1.0), 0.0), np.inf)
+        worst = np.minimum(worst, g.min(axis=1))
+        one = bits & inb
+        zero = ~bits & inb
+        n1 = one.sum(axis=1)
+        nz = zero.sum(axis=1)
+        tari_m = np.where(nz > 0, np.where(zero, syms, 0.0).sum(axis=1) / np.maximum(nz, 1), tari)
+        mean1 = np.where(n1 > 0, np.where(one, syms, 0.0).sum(axis=1) / np.maximum(n1, 1), np.nan)
+        delim = r0 - f0
+        al &= (2.2 * tari_m <= rtcal) & (rtcal <= 3.3 * tari_m) & (dec.tari_lo <= tari_m) & (tari_m <= dec.tari_hi)
+        al &= (n1 == 0) | (np.abs(mean1 - (rtcal - tari_m)) <= dec.DATA1_TOL * tari_m)
+        tm = tari_m[:, None]
+        sym_ok = (syms >= np.where(bits, 1.2, 0.7) * tm) & (syms <= np.where(bits, 2.5, 1.35) * tm)
+        al &= np.all(sym_ok | ~inb, axis=1)
+        al &= (pw <= 0.8 * tari_m) & (delim >= dec.MIN_DELIM_PW * pw)
+        al &= (dec.delim_spec[0] <= delim) & (delim <= dec.delim_spec[1])
+        al &= ~(trcal > 3.3 * rtcal)
+        end = c + 0.5 * pw
+        hi, lo = self.hi[a], self.lo[a]
+        depth = np.minimum(np.maximum(1.0 - lo / hi, 0.0), 1.0)
+        margin = np.minimum(np.maximum(worst, 0.0), 0.5)
+        al &= margin >= dec.LR_MIN_MARGIN
+        for r in np.flatnonzero(al).tolist():
+            n = int(nb[r])
+            chars = (bits[r, :n].astype(np.uint8) + 48).tobytes().decode("ascii")
+            vals = [float(v) for v in (f0[r], end[r], delim[r], tari_m[r], rtcal[r], trcal[r], pw[r],
+                                       hi[r], lo[r], depth[r], margin[r])]
+            res[int(a[r])] = {"valid": [True], "bits": chars, "offs": [0, n], "sym": syms[r, :n].tolist(),
+                              "has_tr": [not math.isnan(trcal[r])], "vals": [vals]}
+
+
+def _cell_F(x, w, beta):
+    """Integral up to a sample boundary of a unit-deficit pulse of width ``w`` whose low starts
+    ``x`` samples before that boundary, edges smoothed by a box of ``beta`` samples (0: ideal);
+    broadcasting over all arguments (``beta`` scalar or array)."""
+    hard = np.minimum(np.maximum(x, 0.0), w)
+    if np.isscalar(beta):
+        if beta <= 0:
+            return hard
+        bs = beta
+    else:
+        if not (beta > 0).any():
+            return hard
+        bs = np.where(beta > 0, beta, 1.0)
+
+    def R(t):
+        xx = np.maximum(t, 0.0)
+        y = np.minimum(xx, w)
+        return y * (xx - 0.5 * y)
+    sm = (R(x + 0.5 * bs) - R(x - 0.5 * bs)) * (1.0 / bs)
+    return sm if np.isscalar(beta) else np.where(beta > 0, sm, hard)
 
 
 def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:
