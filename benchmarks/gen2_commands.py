@@ -174,7 +174,12 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--speed", action="store_true", help="only the speed table")
+    ap.add_argument("--lowrate-margin", action="store_true",
+                    help="only the low-rate path's no-CRC margin study (decoded and false records vs threshold)")
     a = ap.parse_args(argv)
+    if a.lowrate_margin:
+        margin_study(a.seed, quick=a.quick)
+        return
     if a.speed:
         speed_captures()
         speed_table(np.random.default_rng(a.seed), quick=a.quick)
@@ -217,6 +222,121 @@ def main(argv=None):
     print(f"all cells: {total_ok}/{total} decoded, {total_flag} flagged, {total_false} false")
     speed_captures()
     speed_table(np.random.default_rng(a.seed), quick=a.quick)
+
+
+#: thresholds of the low-rate no-CRC margin rule compared by :func:`margin_study`
+MARGIN_STEPS = (0.05, 0.08, 0.1, 0.12, 0.15, 0.2)
+
+
+class _MarginBlock(Gen2CommandBlock):
+    """The command block with every no-CRC frame emitted, each record paired with its frame's
+    margin and low-rate flag in ``seen``, so one decode serves every threshold."""
+
+    def __init__(self, **kw):
+        super().__init__(min_margin=0.0, min_margin_lowrate=0.0, **kw)
+        self.seen = []
+
+    def _record(self, row, bits):
+        r = super()._record(row, bits)
+        if r is not None:
+            self.seen.append((r, row[10], row[11] == 1.0))
+        return r
+
+
+def _margin_run(x, rate, chunk=65536):
+    blk = _MarginBlock()
+    blk._emit = lambda port, item: None
+    blk.start({"in": Fraction(rate).limit_denominator(1000)})
+    anchor = TimeAnchor(0, Fraction(rate).limit_denominator(1000))
+    for s in range(0, x.size, chunk):
+        blk.process("in", Chunk(x[s:s + chunk], s, anchor))
+    blk.finish()
+    return blk.seen, blk.D
+
+
+def _kept(seen, thr_lowrate):
+    """Records the block emits when low-rate no-CRC frames need ``thr_lowrate`` (others keep
+    MIN_NO_CRC_MARGIN)."""
+    from sdr_reader.gen2.command_block import _NO_CRC, MIN_NO_CRC_MARGIN
+    out = []
+    for r, margin, lowrate in seen:
+        if r.crc_ok is None and r.name in _NO_CRC:
+            if margin < (thr_lowrate if lowrate else MIN_NO_CRC_MARGIN):
+                continue
+        out.append(r)
+    return out
+
+
+def margin_study(seed=1, commands=300, noise_s=10.0, quick=False):
+    """Decoded and false records of the low-rate path against the no-CRC margin threshold of its
+    frames (MARGIN_STEPS): the benchmark table's low-rate cells (0.4/0.5 MS/s, Tari 6.25 us,
+    depth 0.8/1.0, both models, 20/12/8 dB: decoded), then noisy command streams at 8, 10 and 12
+    dB (``commands`` each, other random streams), noise-only and carrier-only envelopes
+    (``noise_s`` seconds per rate) for false records. Commands with a CRC are unaffected."""
+    if quick:
+        commands, noise_s = 100, 2.0
+    rates, depths, models = (0.4e6, 0.5e6), (0.8, 1.0), ("area", "fir")
+    tari = 6.25e-6
+    timing_of = {d: PieTiming(tari_s=tari, data1_tari=1.5, depth=d, trcal_s=2.0 * tari * 2.5) for d in depths}
+    print()
+    print("Low-rate path (Tari 6.25 us at 0.4/0.5 MS/s): records kept vs the no-CRC margin threshold of "
+          "its frames (other frames keep %.2f)" % 0.2)
+    hdr = " ".join(f"{t:>9.2f}" for t in MARGIN_STEPS)
+    print(f"{'set':<38} {'frames':>6} {hdr}")
+    # 1. the table's cells (same streams as the table): decoded / sent
+    dec = np.zeros(len(MARGIN_STEPS), dtype=int)
+    fal = np.zeros(len(MARGIN_STEPS), dtype=int)
+    sent = 0
+    for rate in rates:
+        for depth in depths:
+            for snr in (20.0, 12.0, 8.0):
+                for model in models:
+                    rng = cell_rng(seed, rate, tari, depth, snr, model)
+                    cmds = command_mix(50, rng)
+                    x, truth = make_capture(cmds, rate, timing_of[depth], snr, rng, model=model)
+                    seen, D = _margin_run(x, rate)
+                    sent += len(truth)
+                    for k, t in enumerate(MARGIN_STEPS):
+                        ok, _fl, fa = score(_kept(seen, t), truth, D, rate)
+                        dec[k] += ok
+                        fal[k] += fa
+    print(f"{'table cells: decoded':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in dec))
+    print(f"{'table cells: false':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in fal))
+    # 2. noisy streams, other random draws: false records (and decoded, for scale)
+    dec[:] = 0
+    fal[:] = 0
+    sent = 0
+    for rate in rates:
+        for depth in depths:
+            for snr in (12.0, 10.0, 8.0):
+                for model in models:
+                    rng = cell_rng(seed + 1000, rate, tari, depth, snr, model)
+                    cmds = command_mix(commands, rng)
+                    x, truth = make_capture(cmds, rate, timing_of[depth], snr, rng, model=model)
+                    seen, D = _margin_run(x, rate)
+                    sent += len(truth)
+                    for k, t in enumerate(MARGIN_STEPS):
+                        ok, _fl, fa = score(_kept(seen, t), truth, D, rate)
+                        dec[k] += ok
+                        fal[k] += fa
+    print(f"{'8-12 dB streams: decoded':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in dec))
+    print(f"{'8-12 dB streams: false':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in fal))
+    # 3. noise only and carrier only (every record is false)
+    fal[:] = 0
+    rng = np.random.default_rng([seed, 77])
+    for rate in rates:
+        n = int(noise_s * rate)
+        for kind in ("noise", "carrier 20 dB", "carrier 8 dB"):
+            if kind == "noise":
+                x = (rng.normal(size=n) + 1j * rng.normal(size=n)) * 0.1
+            else:
+                sig = 10 ** (-float(kind.split()[1]) / 20) / np.sqrt(2)
+                x = 1.0 + sig * (rng.normal(size=n) + 1j * rng.normal(size=n))
+            seen, _D = _margin_run(x.astype(np.complex64), rate)
+            for k, t in enumerate(MARGIN_STEPS):
+                fal[k] += len(_kept(seen, t))
+    print(f"{'noise/carrier %.0f s: false' % (noise_s * 3 * len(rates)):<38} {'-':>6} "
+          + " ".join(f"{v:9d}" for v in fal))
 
 
 def inventory_stream(rate, seconds, rng):

@@ -117,7 +117,7 @@ def test_frame_rows_equal_the_commands():
         rows += dec.push_frames(env[i:i + 3001])
     rows += dec.flush_frames()
     assert len(rows) == len(whole) == len(truth)
-    keys = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin")
+    keys = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin", "lowrate")
     for (row, bits), c in zip(rows, whole):
         assert bits == c.bits
         want = [getattr(c, k) for k in keys]

@@ -245,7 +245,8 @@ class PieCommand:
     without preamble), ``pw`` (mean low-pulse width of the symbols). ``high``/``low``:
     envelope levels; ``depth`` = 1 - low / high. ``symbols``: each data symbol's length.
     ``margin``: min over symbols of |symbol - RTcal / 2| / (RTcal - 2 Tari) (0.5 when ideal;
-    near 0: a bit may be wrong)."""
+    near 0: a bit may be wrong; for a low-rate frame also bounded by its fit margin).
+    ``lowrate``: True when the frame came from the low-rate (cumulative deficit) path."""
 
     start: float
     end: float
@@ -261,6 +262,7 @@ class PieCommand:
     depth: float
     symbols: Tuple[float, ...] = field(default=(), repr=False)
     margin: float = 0.5
+    lowrate: bool = False
 
 
 def _sliding_max(a: np.ndarray, before: int, after: int, c0: int, c1: int) -> np.ndarray:
@@ -290,7 +292,7 @@ def _mean(a: np.ndarray) -> float:
 
 
 # PieCommand fields in the order of the rows of _measure's "vals"
-_VAL_KEYS = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin")
+_VAL_KEYS = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin", "lowrate")
 _new = object.__new__
 _setattr = object.__setattr__
 
@@ -430,7 +432,8 @@ class PieDecoder:
     def push_frames(self, env) -> List[Tuple[list, str]]:
         """As :meth:`push`, each command given as ``(row, bits)`` without building a
         ``PieCommand``: ``row`` lists the floats start, end, delimiter, tari, rtcal, trcal (NaN
-        without preamble), pw, high, low, depth, margin (``PieCommand`` units); ``bits`` is the
+        without preamble), pw, high, low, depth, margin (``PieCommand`` units), lowrate (1.0 for a
+        frame of the low-rate path, else 0.0); ``bits`` is the
         '0'/'1' text (the symbols are not given). ``env`` may also be a list of consecutive
         envelope pieces (the same as pushing their concatenation, one copy fewer)."""
         return [self._frame(m, r) for m, r in self._push(env)]
@@ -1121,7 +1124,7 @@ class PieDecoder:
             return None
         chars = "".join("1" if b else "0" for b in bits)
         return {"valid": [True], "bits": chars, "offs": [0, nb], "sym": syms, "has_tr": [not math.isnan(trcal)],
-                "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)]]}
+                "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)] + [1.0]]}
 
     # ------------------------------------------------------------------ low-rate path, batched
     LR_BATCH = True    # False: every low-rate candidate through the one-frame decoder (tests)
@@ -1424,7 +1427,8 @@ class PieDecoder:
         margin = np.minimum.reduceat(dist, seg)
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
-        vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin], axis=1).tolist()
+        vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin,
+                         np.zeros(nf)], axis=1).tolist()
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
                 "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals}
 
@@ -1437,6 +1441,7 @@ class PieDecoder:
     def _command(m, r) -> "PieCommand":
         o0, o1 = m["offs"][r], m["offs"][r + 1]
         d = dict(zip(_VAL_KEYS, m["vals"][r]))        # one frame's row of measurements
+        d["lowrate"] = d["lowrate"] == 1.0
         d["bits"] = m["bits"][o0:o1]
         d["preamble"] = has_tr = m["has_tr"][r]
         if not has_tr:
@@ -1714,43 +1719,52 @@ class _LowrateBatch:
     def _step(self, a, c, T, D1, hp, beta):
         """The one-frame decoder's ``step`` for frames a (pulse at c, data-0 at c + T, data-1 at
         c + D1): (has a next pulse, bit, next centre, the six fit-margin terms), frames reading
-        past their samples being ended."""
+        past their samples being ended. Frames with smoothing (beta > 0) must follow those
+        without (see :func:`_cell_F`)."""
+        A = a.size
+        n0 = int(np.count_nonzero(beta == 0))
         s = self.s[a]
         n_lo = np.ceil(c + T - hp - 0.5).astype(np.int64)
         n_hi = np.floor(c + D1 + hp + 0.5).astype(np.int64)
         self._local(a, n_hi - s, grow=False)
         K = n_hi - n_lo + 1
         Km = int(K.max())
-        kk = np.arange(Km)
-        inside = kk < K[:, None]
-        obs = np.where(inside, self.U(a, n_lo[:, None] + kk), 0.0)
-        # boundaries of samples n_lo .. n_hi (repeated past the last: cells there are 0)
-        bnd = (n_lo - 0.5)[:, None] + np.minimum(np.arange(Km + 1), K[:, None])      # (A, Km+1)
+        # windows aligned on their last sample: boundary column j sits Km - j samples before the
+        # end of sample n_hi (clamped to the window's start: cells there are 0); cell j is sample
+        # n_hi - (Km - 1 - j)
+        back = np.arange(Km, -1, -1)
+        end = (n_hi + 0.5)[:, None]
+        bnd = np.maximum(end - back, (n_lo - 0.5)[:, None])                          # (A, Km+1)
+        inside = back[1:] < K[:, None]
+        obs = np.where(inside, self.U(a, n_hi[:, None] - back[1:]), 0.0)
         w = (2.0 * hp)[:, None]
         TD = np.stack([T, D1], axis=1)                                              # (A, 2)
         p1 = (c[:, None] + _LR_OFFS)[:, None, :] + TD[:, :, None]                   # (A, 2 sel, 3 off)
         p2 = p1[..., None] + TD[:, None, None, :]                                   # (A, 2, 3, 2)
-        lo_c = (c - hp)[:, None]
-        bt = beta[:, None]
-        Fc = _cell_F(bnd - lo_c, w, bt)
+        Fc = _cell_F(bnd - (c - hp)[:, None], w, beta[:, None], n0)
         Gc = Fc[:, 1:] - Fc[:, :-1]
-        B1 = bnd[:, None, :]
-        F1 = _cell_F(B1 - (p1 - hp[:, None, None]).reshape(a.size, 6, 1), w[:, None], bt[:, None])
-        G1 = (F1[..., 1:] - F1[..., :-1]).reshape(a.size, 2, 3, Km)
-        F2 = _cell_F(B1 - (p2 - hp[:, None, None, None]).reshape(a.size, 12, 1), w[:, None], bt[:, None])
-        G2 = (F2[..., 1:] - F2[..., :-1]).reshape(a.size, 2, 3, 2, Km)
+        F1 = _cell_F(bnd[:, None, :] - (p1 - hp[:, None, None]).reshape(A, 6, 1), w[:, None],
+                     beta[:, None, None], n0)
+        G1 = (F1[..., 1:] - F1[..., :-1]).reshape(A, 2, 3, Km)
+        # the pulse after the next one reaches only the last cells: columns <= jz hold none of it
+        m2 = p2.reshape(A, 12).min(axis=1) - hp - 0.5 * beta
+        jz = int(min(max(np.floor(Km - (n_hi + 0.5 - m2) - 1e-6).min(), 0), Km))
+        F2 = _cell_F(bnd[:, None, jz:] - (p2 - hp[:, None, None, None]).reshape(A, 12, 1), w[:, None],
+                     beta[:, None, None], n0)
+        G2t = (F2[..., 1:] - F2[..., :-1]).reshape(A, 2, 3, 2, Km - jz)
         r0 = obs - Gc
         r1 = r0[:, None, None, :] - G1
-        r2 = r1[:, :, :, None, :] - G2
-        S = np.empty((a.size, 2, 3, 3))
-        S[..., :2] = np.einsum("...k,...k->...", r2, r2)
-        S[..., 2] = np.einsum("...k,...k->...", r1, r1)
-        sn = np.einsum("ij,ij->i", r0, r0)
-        S9 = _tie(S.reshape(a.size, 2, 9))
-        sn = _tie(sn)
+        S = np.empty((A, 2, 3, 3))
+        r1a, r1b = r1[..., :jz], r1[..., jz:]
+        pre = np.einsum("...k,...k->...", r1a, r1a)
+        r2b = r1b[:, :, :, None, :] - G2t
+        S[..., :2] = pre[..., None] + np.einsum("...k,...k->...", r2b, r2b)
+        S[..., 2] = pre + np.einsum("...k,...k->...", r1b, r1b)
+        sn = _tie(np.einsum("ij,ij->i", r0, r0))
+        S9 = _tie(S.reshape(A, 2, 9))
         i0 = S9[:, 0].argmin(axis=1)
         i1 = S9[:, 1].argmin(axis=1)
-        ar = np.arange(a.size)
+        ar = np.arange(A)
         s0, s1 = S9[ar, 0, i0], S9[ar, 1, i1]
         has = np.minimum(s0, s1) < sn
         one = s1 < s0
@@ -1761,7 +1775,8 @@ class _LowrateBatch:
         def model(sl, i):
             o, k2 = i // 3, i % 3
             m = Gc + G1[ar, sl, o]
-            return m + np.where((k2 < 2)[:, None], G2[ar, sl, o, np.minimum(k2, 1)], 0.0)
+            m[:, jz:] += np.where((k2 < 2)[:, None], G2t[ar, sl, o, np.minimum(k2, 1)], 0.0)
+            return m
 
         mh = model(sel, ih)
         mo = model(1 - sel, io)
@@ -1773,10 +1788,12 @@ class _LowrateBatch:
                        np.einsum("ij,ij->i", zo, zo), z.sum(axis=1).astype(float)], axis=1)
         p = p1[ar, sel, ih // 3]
         r = obs - mh
+        # the samples holding the chosen pulse's fall and rise, as columns
         kl = np.floor(p - hp + 0.5).astype(np.int64) - n_lo
         kr = np.floor(p + hp + 0.5).astype(np.int64) - n_lo
         gn = (kl != kr) & (kl >= 0) & (kl < K) & (kr >= 0) & (kr < K)
-        klc, krc = np.clip(kl, 0, Km - 1), np.clip(kr, 0, Km - 1)
+        sh = Km - K
+        klc, krc = np.clip(kl + sh, 0, Km - 1), np.clip(kr + sh, 0, Km - 1)
         corr = np.minimum(np.maximum(0.5 * (r[ar, krc] - r[ar, klc]), -0.3), 0.3)
         p = np.where(gn, p + self.dec.LR_GAIN * corr, p)
         return has, one, p, mg
@@ -1785,8 +1802,11 @@ class _LowrateBatch:
         """TRcal (Query preamble), the data symbols (one ML decision per step for every frame
         still decoding) and the frame checks; fills ``res``."""
         dec = self.dec
+        # frames without edge smoothing first (_cell_F forms the smoothed integrals of the others)
+        order = np.argsort(beta > 0, kind="stable")
+        a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta = (
+            v[order] for v in (a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta))
         d1 = rtcal - tari
-        F = self.s.size
         trcal = np.full(a.size, np.nan)
         c = c1.copy()
         has, _one, _p, _mg = self._step(a, c1, tari, d1, hp, beta)
@@ -1883,31 +1903,33 @@ class _LowrateBatch:
             n = int(nb[r])
             chars = (bits[r, :n].astype(np.uint8) + 48).tobytes().decode("ascii")
             vals = [float(v) for v in (f0[r], end[r], delim[r], tari_m[r], rtcal[r], trcal[r], pw[r],
-                                       hi[r], lo[r], depth[r], margin[r])]
+                                       hi[r], lo[r], depth[r], margin[r])] + [1.0]
             res[int(a[r])] = {"valid": [True], "bits": chars, "offs": [0, n], "sym": syms[r, :n].tolist(),
                               "has_tr": [not math.isnan(trcal[r])], "vals": [vals]}
 
 
-def _cell_F(x, w, beta):
+def _cell_F(x, w, beta, n0: int = 0):
     """Integral up to a sample boundary of a unit-deficit pulse of width ``w`` whose low starts
     ``x`` samples before that boundary, edges smoothed by a box of ``beta`` samples (0: ideal);
-    broadcasting over all arguments (``beta`` scalar or array)."""
+    broadcasting over all arguments. ``beta`` a scalar, or an array over the first axis whose
+    first ``n0`` rows are 0 and the others > 0 (the smoothed integral is formed for those only)."""
     hard = np.minimum(np.maximum(x, 0.0), w)
     if np.isscalar(beta):
         if beta <= 0:
             return hard
-        bs = beta
-    else:
-        if not (beta > 0).any():
-            return hard
-        bs = np.where(beta > 0, beta, 1.0)
+        return _smooth_F(x, w, beta)
+    if n0 < x.shape[0]:
+        ws = w[n0:] if np.ndim(w) and np.shape(w)[0] == x.shape[0] else w
+        hard[n0:] = _smooth_F(x[n0:], ws, beta[n0:])
+    return hard
 
-    def R(t):
+
+def _smooth_F(x, w, beta):
+    def R(t):                      # integral of min(max(t, 0), w)
         xx = np.maximum(t, 0.0)
         y = np.minimum(xx, w)
         return y * (xx - 0.5 * y)
-    sm = (R(x + 0.5 * bs) - R(x - 0.5 * bs)) * (1.0 / bs)
-    return sm if np.isscalar(beta) else np.where(beta > 0, sm, hard)
+    return (R(x + 0.5 * beta) - R(x - 0.5 * beta)) * (1.0 / beta)
 
 
 def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:

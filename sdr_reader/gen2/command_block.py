@@ -80,6 +80,9 @@ from .records import Gen2Command
 _NO_CRC = frozenset(("ACK", "QueryRep", "QueryAdjust", "NAK"))
 # smallest accepted distance of any symbol from the pivot, as a fraction of (data-1 - data-0)
 MIN_NO_CRC_MARGIN = 0.2
+# the same for frames of the PIE decoder's low-rate path (``PieCommand.lowrate``), whose margin
+# is also bounded by the frame's noise level
+MIN_NO_CRC_MARGIN_LOWRATE = 0.2
 # envelope held before each decoder call (s): the decoder's fixed cost is per call, so chunks
 # are gathered; a record leaves at most this long (plus the decoder's look-ahead of a few
 # blocks) after its command's samples arrived. The default is BATCH_S, or less so that it stays
@@ -170,6 +173,7 @@ class Gen2CommandBlock(Block):
 
     def __init__(self, env_rate_hz: float = 1e6, freq_hz: Optional[float] = None,
                  channel: Optional[int] = None, reply_margin_s: float = 20e-6, batch_s: Optional[float] = None,
+                 min_margin: float = MIN_NO_CRC_MARGIN, min_margin_lowrate: float = MIN_NO_CRC_MARGIN_LOWRATE,
                  **decoder_options):
         super().__init__()
         self.batch_s = default_batch_s() if batch_s is None else float(batch_s)
@@ -179,6 +183,8 @@ class Gen2CommandBlock(Block):
         self.freq_hz = freq_hz
         self.channel = channel
         self.reply_margin_s = float(reply_margin_s)
+        self.min_margin = float(min_margin)
+        self.min_margin_lowrate = float(min_margin_lowrate)
         self.decoder_options = decoder_options
         self.rate: Optional[Fraction] = None
         self.D = 1
@@ -311,18 +317,18 @@ class Gen2CommandBlock(Block):
         """Turn a decoded PIE frame (envelope positions) into a record (input-rate indices);
         None for a frame that is not a valid command (counted in ``rejected``)."""
         row = [c.start, c.end, c.delimiter, c.tari, c.rtcal, math.nan if c.trcal is None else c.trcal, c.pw,
-               c.high, c.low, c.depth, c.margin]
+               c.high, c.low, c.depth, c.margin, 1.0 if c.lowrate else 0.0]
         return self._record(row, c.bits)
 
     def _record(self, row: list, bits: str) -> Optional[Gen2Command]:
         """:meth:`to_record` of a frame given as :meth:`dsp.gen2.pie.PieDecoder.push_frames`
         rows it: start, end, delimiter, tari, rtcal, trcal (NaN: no preamble), pw, high, low,
         depth, margin."""
-        start, end, delimiter, tari, rtcal, trcal, pw, _high, _low, depth, margin = row
+        start, end, delimiter, tari, rtcal, trcal, pw, _high, _low, depth, margin, lowrate = row
         name, pfields, crc_ok = self._parse(bits)
         if crc_ok is None:
             if name in _NO_CRC:
-                if margin < MIN_NO_CRC_MARGIN:
+                if margin < (self.min_margin_lowrate if lowrate else self.min_margin):
                     self.rejected["margin"] += 1
                     return None
                 if name == "QueryAdjust" and pfields[1][1] is None:
