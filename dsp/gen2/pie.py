@@ -334,16 +334,9 @@ def _pulse_cells(n_lo: int, n_hi: int, centres: np.ndarray, hp: float, beta: flo
     return F[..., 1:] - F[..., :-1]
 
 
-def _tie(x):
-    """Squared errors compared by the low-rate decoder, rounded to 1e-9: hypotheses whose fits
-    are equal but for rounding (a pulse inside one sample moved within it, edge smoothing too
-    narrow to reach a sample boundary) tie exactly and the first wins, whatever the summation
-    order (the one-frame and the batched decoder make the same choice)."""
-    return np.round(x, 9)
-
-
-# model values at or below this are carrier (the rounding of smoothed pulse integrals, ~1e-12
-# for the one-frame decoder's far-away placeholder pulses, aside)
+# model values at or below this are carrier: the smoothed pulse integrals of samples a pulse
+# does not touch are 0 but for rounding (~1e-12 for the one-frame decoder's far-away placeholder
+# pulses), which must not decide whether a sample counts as carrier
 _LR_ZERO = 1e-9
 
 
@@ -1004,8 +997,8 @@ class PieDecoder:
             raise _More
         beta, best = 0.0, math.inf
         for bt in _LR_BETAS:
-            e2 = float(_tie(((u[n_a - s:n_b - s + 1] - _pulse_cells(n_a, n_b, np.array([c0]), hp, bt)) ** 2).sum()
-                            + ((u[n_c - s:n_d - s + 1] - _pulse_cells(n_c, n_d, np.array([c1]), hp, bt)) ** 2).sum()))
+            e2 = float(((u[n_a - s:n_b - s + 1] - _pulse_cells(n_a, n_b, np.array([c0]), hp, bt)) ** 2).sum()
+                       + ((u[n_c - s:n_d - s + 1] - _pulse_cells(n_c, n_d, np.array([c1]), hp, bt)) ** 2).sum())
             if e2 < best:
                 beta, best = bt, e2
         lr_gain = self.LR_GAIN
@@ -1030,7 +1023,7 @@ class PieDecoder:
             cen[:-1, 2] = cen[:-1, 1] + np.array([T, D1, -1e4])[_LR_SEL2]
             model = _pulse_cells(n_lo, n_hi, cen, hp, beta)
             d = obs - model
-            sse = _tie(np.einsum("ij,ij->i", d, d))
+            sse = np.einsum("ij,ij->i", d, d)
             k3 = 3 * _LR_OFFS.size
             i0 = int(sse[:k3].argmin())
             i1 = k3 + int(sse[k3:-1].argmin())
@@ -1453,6 +1446,8 @@ class PieDecoder:
 
 
 
+# boundary columns of _LowrateBatch._step (distance in samples from the window's end)
+_BACK = np.arange(4096, -1, -1)
 # status of a frame in _LowrateBatch
 _LR_ALIVE, _LR_NONE, _LR_MORE = 0, 1, 2
 
@@ -1489,6 +1484,7 @@ class _LowrateBatch:
         has_nan = nan_at < avail
         lim = np.where(has_nan, nan_at, avail + 64 if final else avail)
         self.N = lim - s                         # local index of the first sample no read may touch
+        self.lim = lim
         self.more = np.where(has_nan | final, _LR_NONE, _LR_MORE).astype(np.int8)
         alive = self.status == _LR_ALIVE
         self.e0 = int(s[alive].min()) if alive.any() else b0
@@ -1698,59 +1694,79 @@ class _LowrateBatch:
         best = np.full(a.size, np.inf)
         beta = np.zeros(a.size)
         for bt in _LR_BETAS:
-            e2 = _tie(self._fit_err(a, n_a, n_b, c0, hp, bt) + self._fit_err(a, n_c, n_d, c1, hp, bt))
+            e2 = self._fit_err(a, n_a, n_b, c0, hp, bt) + self._fit_err(a, n_c, n_d, c1, hp, bt)
             better = e2 < best
             beta = np.where(better, bt, beta)
             best = np.where(better, e2, best)
         return a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta
 
     def _fit_err(self, a, n_lo, n_hi, c, hp, beta):
-        """Squared error of samples n_lo..n_hi against one unit pulse at c (box-smoothed by beta)."""
+        """Squared error of samples n_lo..n_hi against one unit pulse at c (box-smoothed by
+        beta), in the one-frame decoder's arithmetic (the same operations on windows of the same
+        length, so equal fits of two widths compare as they do there)."""
         K = n_hi - n_lo + 1
-        kk = np.arange(int(K.max()))
-        n = n_lo[:, None] + kk
-        inside = kk < K[:, None]
-        obs = np.where(inside, self.U(a, n), 0.0)
-        bnd = (n_lo - 0.5)[:, None] + np.minimum(np.arange(kk.size + 1), K[:, None])
-        Fb = _cell_F(bnd - (c - hp)[:, None], (2.0 * hp)[:, None], beta)
-        d = obs - (Fb[:, 1:] - Fb[:, :-1])
-        return np.einsum("ij,ij->i", d, d)
+        out = np.empty(a.size)
+        for k in np.unique(K).tolist():
+            g = np.flatnonzero(K == k)
+            obs = self.U(a[g], n_lo[g, None] + np.arange(k))
+            b = (n_lo[g, None] + np.arange(k + 1)).astype(float) - 0.5
+            lo = (c[g] - hp[g])[:, None]
+            w = (2.0 * hp[g])[:, None]
+            if beta <= 0:
+                F = np.minimum(np.maximum(b - lo, 0.0), w)
+            else:
+                def R(t):
+                    x = np.maximum(t - lo, 0.0)
+                    y = np.minimum(x, w)
+                    return y * (x - 0.5 * y)
+                F = (R(b + 0.5 * beta) - R(b - 0.5 * beta)) * (1.0 / beta)
+            out[g] = ((obs - (F[:, 1:] - F[:, :-1])) ** 2).sum(axis=1)
+        return out
 
-    def _step(self, a, c, T, D1, hp, beta):
+    def _step(self, a, c, T, D1, hp, beta, n0=None):
         """The one-frame decoder's ``step`` for frames a (pulse at c, data-0 at c + T, data-1 at
         c + D1): (has a next pulse, bit, next centre, the six fit-margin terms), frames reading
-        past their samples being ended. Frames with smoothing (beta > 0) must follow those
-        without (see :func:`_cell_F`)."""
+        past their samples being ended. Frames with smoothing (beta > 0) must follow the
+        ``n0`` frames without (see :func:`_cell_F`)."""
         A = a.size
-        n0 = int(np.count_nonzero(beta == 0))
-        s = self.s[a]
+        if n0 is None:
+            n0 = int(np.count_nonzero(beta == 0))
         n_lo = np.ceil(c + T - hp - 0.5).astype(np.int64)
         n_hi = np.floor(c + D1 + hp + 0.5).astype(np.int64)
-        self._local(a, n_hi - s, grow=False)
+        bad = n_hi >= self.lim[a]
+        if bad.any():
+            self._kill(a, bad)
         K = n_hi - n_lo + 1
         Km = int(K.max())
         # windows aligned on their last sample: boundary column j sits Km - j samples before the
         # end of sample n_hi (clamped to the window's start: cells there are 0); cell j is sample
         # n_hi - (Km - 1 - j)
-        back = np.arange(Km, -1, -1)
-        end = (n_hi + 0.5)[:, None]
-        bnd = np.maximum(end - back, (n_lo - 0.5)[:, None])                          # (A, Km+1)
+        back = _BACK[_BACK.size - Km - 1:] if Km < _BACK.size else np.arange(Km, -1, -1)
+        bnd = np.maximum((n_hi + 0.5)[:, None] - back, (n_lo - 0.5)[:, None])            # (A, Km+1)
         inside = back[1:] < K[:, None]
-        obs = np.where(inside, self.U(a, n_hi[:, None] - back[1:]), 0.0)
-        w = (2.0 * hp)[:, None]
-        TD = np.stack([T, D1], axis=1)                                              # (A, 2)
-        p1 = (c[:, None] + _LR_OFFS)[:, None, :] + TD[:, :, None]                   # (A, 2 sel, 3 off)
-        p2 = p1[..., None] + TD[:, None, None, :]                                   # (A, 2, 3, 2)
-        Fc = _cell_F(bnd - (c - hp)[:, None], w, beta[:, None], n0)
-        Gc = Fc[:, 1:] - Fc[:, :-1]
-        F1 = _cell_F(bnd[:, None, :] - (p1 - hp[:, None, None]).reshape(A, 6, 1), w[:, None],
-                     beta[:, None, None], n0)
-        G1 = (F1[..., 1:] - F1[..., :-1]).reshape(A, 2, 3, Km)
-        # the pulse after the next one reaches only the last cells: columns <= jz hold none of it
-        m2 = p2.reshape(A, 12).min(axis=1) - hp - 0.5 * beta
+        obs = self.obs(a, n_hi, back[1:], inside)
+        w = (2.0 * hp)[:, None, None]
+        bt = beta[:, None, None]
+        # the pulse at c and the next one's six positions ((c + offset) + data-0 / data-1)
+        P7 = np.empty((A, 7))
+        P7[:, 0] = c
+        co = c[:, None] + _LR_OFFS
+        P7[:, 1:4] = co + T[:, None]
+        P7[:, 4:7] = co + D1[:, None]
+        hpc = hp[:, None]
+        F7 = _cell_F(bnd[:, None, :] - (P7 - hpc)[:, :, None], w, bt, n0)
+        G7 = F7[..., 1:] - F7[..., :-1]
+        Gc = G7[:, 0]
+        G1 = G7[:, 1:].reshape(A, 2, 3, Km)
+        # the pulse after the next one (data-0 / data-1 after each) reaches only the last cells:
+        # columns <= jz hold none of it
+        p1 = P7[:, 1:]
+        P12 = np.empty((A, 6, 2))
+        P12[:, :, 0] = p1 + T[:, None]
+        P12[:, :, 1] = p1 + D1[:, None]
+        m2 = P12.reshape(A, 12).min(axis=1) - hp - 0.5 * beta
         jz = int(min(max(np.floor(Km - (n_hi + 0.5 - m2) - 1e-6).min(), 0), Km))
-        F2 = _cell_F(bnd[:, None, jz:] - (p2 - hp[:, None, None, None]).reshape(A, 12, 1), w[:, None],
-                     beta[:, None, None], n0)
+        F2 = _cell_F(bnd[:, None, jz:] - (P12.reshape(A, 12) - hpc)[:, :, None], w, bt, n0)
         G2t = (F2[..., 1:] - F2[..., :-1]).reshape(A, 2, 3, 2, Km - jz)
         r0 = obs - Gc
         r1 = r0[:, None, None, :] - G1
@@ -1760,8 +1776,8 @@ class _LowrateBatch:
         r2b = r1b[:, :, :, None, :] - G2t
         S[..., :2] = pre[..., None] + np.einsum("...k,...k->...", r2b, r2b)
         S[..., 2] = pre + np.einsum("...k,...k->...", r1b, r1b)
-        sn = _tie(np.einsum("ij,ij->i", r0, r0))
-        S9 = _tie(S.reshape(A, 2, 9))
+        sn = np.einsum("ij,ij->i", r0, r0)
+        S9 = S.reshape(A, 2, 9)
         i0 = S9[:, 0].argmin(axis=1)
         i1 = S9[:, 1].argmin(axis=1)
         ar = np.arange(A)
@@ -1771,32 +1787,43 @@ class _LowrateBatch:
         sel = one.astype(np.int64)
         ih = np.where(one, i1, i0)
         io = np.where(one, i0, i1)
-
-        def model(sl, i):
-            o, k2 = i // 3, i % 3
-            m = Gc + G1[ar, sl, o]
-            m[:, jz:] += np.where((k2 < 2)[:, None], G2t[ar, sl, o, np.minimum(k2, 1)], 0.0)
-            return m
-
-        mh = model(sel, ih)
-        mo = model(1 - sel, io)
-        dm = mh - mo
-        dd = np.einsum("ij,ij->i", dm, dm)
+        oh = ih // 3
+        # residuals of the chosen and the other hypothesis
+        rh = r1[ar, sel, oh]
+        ro = r1[ar, 1 - sel, io // 3]
+        kh, ko = ih % 3, io % 3
+        rh[:, jz:] -= np.where((kh < 2)[:, None], G2t[ar, sel, oh, kh & 1], 0.0)
+        ro[:, jz:] -= np.where((ko < 2)[:, None], G2t[ar, 1 - sel, io // 3, ko & 1], 0.0)
+        dm = ro - rh
+        mh = obs - rh
         z = (mh <= _LR_ZERO) & inside
         zo = np.where(z, obs, 0.0)
-        mg = np.stack([np.abs(s1 - s0), dd, np.minimum(s0, s1), K.astype(float),
-                       np.einsum("ij,ij->i", zo, zo), z.sum(axis=1).astype(float)], axis=1)
-        p = p1[ar, sel, ih // 3]
-        r = obs - mh
+        mg = np.empty((A, 6))
+        mg[:, 0] = np.abs(s1 - s0)
+        mg[:, 1] = np.einsum("ij,ij->i", dm, dm)
+        mg[:, 2] = np.minimum(s0, s1)
+        mg[:, 3] = K
+        mg[:, 4] = np.einsum("ij,ij->i", zo, zo)
+        mg[:, 5] = z.sum(axis=1)
+        p = p1[ar, sel * 3 + oh]
         # the samples holding the chosen pulse's fall and rise, as columns
         kl = np.floor(p - hp + 0.5).astype(np.int64) - n_lo
         kr = np.floor(p + hp + 0.5).astype(np.int64) - n_lo
         gn = (kl != kr) & (kl >= 0) & (kl < K) & (kr >= 0) & (kr < K)
         sh = Km - K
-        klc, krc = np.clip(kl + sh, 0, Km - 1), np.clip(kr + sh, 0, Km - 1)
-        corr = np.minimum(np.maximum(0.5 * (r[ar, krc] - r[ar, klc]), -0.3), 0.3)
+        klc = np.minimum(np.maximum(kl + sh, 0), Km - 1)
+        krc = np.minimum(np.maximum(kr + sh, 0), Km - 1)
+        d = rh[ar, krc] - rh[ar, klc]
+        corr = np.minimum(np.maximum(0.5 * d, -0.3), 0.3)
         p = np.where(gn, p + self.dec.LR_GAIN * corr, p)
         return has, one, p, mg
+
+    def obs(self, a, n_hi, back, inside):
+        """Deficit of frames a at samples n_hi - back (columns; 0 where not ``inside``)."""
+        j = (n_hi - self.s[a])[:, None] - back
+        if int(j.max()) < self.W:
+            return np.where(inside, self.Uh[a[:, None], np.maximum(j, 0)], 0.0)
+        return np.where(inside, self.U(a, n_hi[:, None] - back), 0.0)
 
     def _data(self, a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta, res) -> None:
         """TRcal (Query preamble), the data symbols (one ML decision per step for every frame
@@ -1809,9 +1836,10 @@ class _LowrateBatch:
         d1 = rtcal - tari
         trcal = np.full(a.size, np.nan)
         c = c1.copy()
-        has, _one, _p, _mg = self._step(a, c1, tari, d1, hp, beta)
+        # the first decision after the RTcal pulse; none: a TRcal pulse may follow
+        first = self._step(a, c1, tari, d1, hp, beta)
         al = self.status[a] == _LR_ALIVE
-        t = np.flatnonzero(al & ~has)
+        t = np.flatnonzero(al & ~first[0])
         if t.size:
             at = a[t]
             c1t, hpt, pwt, tt, rt = c1[t], hp[t], pw[t], tari[t], rtcal[t]
@@ -1829,30 +1857,32 @@ class _LowrateBatch:
         keep = self.status[a] == _LR_ALIVE
         a, f0, r0, c, pw, hp, rtcal, tari, d1, beta, trcal = (
             v[keep] for v in (a, f0, r0, c, pw, hp, rtcal, tari, d1, beta, trcal))
+        first = tuple(v[keep] for v in first)
         if a.size == 0:
             return
-        # --- data symbols: every frame still decoding takes one ML decision per step
+        # --- data symbols: every frame still decoding takes one ML decision per step; the
+        # decisions are kept as per-step arrays (frame row, bit, symbol length, fit terms)
         A = a.size
-        cap = 32
-        bits = np.zeros((A, cap), dtype=bool)
-        syms = np.zeros((A, cap))
-        fits = np.zeros((A, cap, 6))
-        nb = np.zeros(A, dtype=np.int64)
         worst = np.full(A, np.inf)
         T, D1 = tari.copy(), d1.copy()
         alpha = dec.LR_ALPHA
         act = np.arange(A)                       # frames (rows of the arrays above) still decoding
         maxp = dec.MAX_PULSES
+        R_, B_, L_, M_ = [], [], [], []
+        notr = trcal != trcal                    # no TRcal: the first decision is known already
         k = 0
         while act.size and k < maxp:
-            if k == cap:
-                cap *= 2
-                bits = np.concatenate([bits, np.zeros_like(bits)], axis=1)
-                syms = np.concatenate([syms, np.zeros_like(syms)], axis=1)
-                fits = np.concatenate([fits, np.zeros_like(fits)], axis=1)
             fa = a[act]
             ca, Ta, Da = c[act], T[act], D1[act]
-            has, one, p, mg = self._step(fa, ca, Ta, Da, hp[act], beta[act])
+            if k == 0:
+                has, one, p, mg = (v.copy() for v in first)
+                tr_ = np.flatnonzero(~notr)
+                if tr_.size:
+                    st = self._step(fa[tr_], ca[tr_], Ta[tr_], Da[tr_], hp[tr_], beta[tr_])
+                    for dst, src in zip((has, one, p, mg), st):
+                        dst[tr_] = src
+            else:
+                has, one, p, mg = self._step(fa, ca, Ta, Da, hp[act], beta[act])
             has &= self.status[fa] == _LR_ALIVE
             act, one, p, mg, ca, Ta, Da = act[has], one[has], p[has], mg[has], ca[has], Ta[has], Da[has]
             L = p - ca
@@ -1860,37 +1890,53 @@ class _LowrateBatch:
             spread = Da - Ta
             mt = np.where(spread > 0, np.abs(L - piv) / np.where(spread > 0, spread, 1.0), 0.0)
             worst[act] = np.minimum(worst[act], np.where((L > piv) == one, mt, 0.0))
-            fits[act, k] = mg
             D1[act] = np.where(one, Da + alpha * (L - Da), Da)
             T[act] = np.where(one, Ta, Ta + alpha * (L - Ta))
-            bits[act, k] = one
-            syms[act, k] = L
-            nb[act] += 1
+            R_.append(act)
+            B_.append(one)
+            L_.append(L)
+            M_.append(mg)
             c[act] = p
             k += 1
-        # --- frame checks
+        fr = np.concatenate(R_)
+        nb = np.bincount(fr, minlength=A)
         al = self.status[a] == _LR_ALIVE
         al &= (nb >= MIN_BITS) & (nb < maxp)
-        kk = np.arange(bits.shape[1])
-        inb = kk < nb[:, None]
-        fsum = np.where(inb[..., None], fits, 0.0).sum(axis=1)
-        var = fsum[:, 2] / np.maximum(fsum[:, 3], 1.0)
-        al &= (var <= dec.LR_MAX_VAR) & (fsum[:, 4] <= dec.LR_MAX_VAR * np.maximum(fsum[:, 5], 1.0))
-        den = np.maximum(fits[..., 1], dec.LR_NOISE_K * var[:, None])
-        g = np.where(inb, np.where(den > 0, 0.5 * fits[..., 0] / np.where(den > 0, den, 1.0), 0.0), np.inf)
-        worst = np.minimum(worst, g.min(axis=1))
-        one = bits & inb
-        zero = ~bits & inb
-        n1 = one.sum(axis=1)
-        nz = zero.sum(axis=1)
-        tari_m = np.where(nz > 0, np.where(zero, syms, 0.0).sum(axis=1) / np.maximum(nz, 1), tari)
-        mean1 = np.where(n1 > 0, np.where(one, syms, 0.0).sum(axis=1) / np.maximum(n1, 1), np.nan)
+        if not al.any():
+            return
+        srt = np.argsort(fr, kind="stable")      # per frame, its decisions in order
+        fr = fr[srt]
+        bits = np.concatenate(B_)[srt]
+        syms = np.concatenate(L_)[srt]
+        mg = np.concatenate(M_)[srt]
+        # --- frame checks (segments of frames with at least one decision)
+        offs = np.zeros(A + 1, dtype=np.int64)
+        np.cumsum(nb, out=offs[1:])
+        seg_f = np.flatnonzero(nb > 0)
+        seg = offs[seg_f]
+
+        def per_frame(ufunc, v, empty):
+            out = np.full(A, empty, dtype=float)
+            out[seg_f] = ufunc.reduceat(v, seg)
+            return out
+
+        fsum = np.zeros((A, 4))
+        fsum[seg_f] = np.add.reduceat(mg[:, 2:], seg, axis=0)
+        var = fsum[:, 0] / np.maximum(fsum[:, 1], 1.0)
+        al &= (var <= dec.LR_MAX_VAR) & (fsum[:, 2] <= dec.LR_MAX_VAR * np.maximum(fsum[:, 3], 1.0))
+        den = np.maximum(mg[:, 1], dec.LR_NOISE_K * var[fr])
+        g = np.where(den > 0, 0.5 * mg[:, 0] / np.where(den > 0, den, 1.0), 0.0)
+        worst = np.minimum(worst, per_frame(np.minimum, g, np.inf))
+        n1 = per_frame(np.add, bits.astype(float), 0.0)
+        nz = nb - n1
+        tari_m = np.where(nz > 0, per_frame(np.add, np.where(bits, 0.0, syms), 0.0) / np.maximum(nz, 1), tari)
+        mean1 = np.where(n1 > 0, per_frame(np.add, np.where(bits, syms, 0.0), 0.0) / np.maximum(n1, 1), np.nan)
         delim = r0 - f0
         al &= (2.2 * tari_m <= rtcal) & (rtcal <= 3.3 * tari_m) & (dec.tari_lo <= tari_m) & (tari_m <= dec.tari_hi)
         al &= (n1 == 0) | (np.abs(mean1 - (rtcal - tari_m)) <= dec.DATA1_TOL * tari_m)
-        tm = tari_m[:, None]
-        sym_ok = (syms >= np.where(bits, 1.2, 0.7) * tm) & (syms <= np.where(bits, 2.5, 1.35) * tm)
-        al &= np.all(sym_ok | ~inb, axis=1)
+        tm = tari_m[fr]
+        sym_bad = (syms < np.where(bits, 1.2, 0.7) * tm) | (syms > np.where(bits, 2.5, 1.35) * tm)
+        al &= per_frame(np.add, sym_bad.astype(float), 0.0) == 0
         al &= (pw <= 0.8 * tari_m) & (delim >= dec.MIN_DELIM_PW * pw)
         al &= (dec.delim_spec[0] <= delim) & (delim <= dec.delim_spec[1])
         al &= ~(trcal > 3.3 * rtcal)
@@ -1899,13 +1945,18 @@ class _LowrateBatch:
         depth = np.minimum(np.maximum(1.0 - lo / hi, 0.0), 1.0)
         margin = np.minimum(np.maximum(worst, 0.0), 0.5)
         al &= margin >= dec.LR_MIN_MARGIN
-        for r in np.flatnonzero(al).tolist():
-            n = int(nb[r])
-            chars = (bits[r, :n].astype(np.uint8) + 48).tobytes().decode("ascii")
-            vals = [float(v) for v in (f0[r], end[r], delim[r], tari_m[r], rtcal[r], trcal[r], pw[r],
-                                       hi[r], lo[r], depth[r], margin[r])] + [1.0]
-            res[int(a[r])] = {"valid": [True], "bits": chars, "offs": [0, n], "sym": syms[r, :n].tolist(),
-                              "has_tr": [not math.isnan(trcal[r])], "vals": [vals]}
+        ok = np.flatnonzero(al)
+        if ok.size == 0:
+            return
+        chars = (bits.astype(np.uint8) + 48).tobytes().decode("ascii")
+        sl = syms.tolist()
+        vals = np.stack([f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin, np.ones(A)],
+                        axis=1)[ok].tolist()
+        has_tr = (trcal == trcal)[ok].tolist()
+        for j, r in enumerate(ok.tolist()):
+            o0, o1 = int(offs[r]), int(offs[r + 1])
+            res[int(a[r])] = {"valid": [True], "bits": chars[o0:o1], "offs": [0, o1 - o0], "sym": sl[o0:o1],
+                              "has_tr": [has_tr[j]], "vals": [vals[j]]}
 
 
 def _cell_F(x, w, beta, n0: int = 0):
