@@ -264,3 +264,33 @@ def test_non_finite_samples_do_not_poison_the_levels():
     recs = run_block(bursts, rate, chunks)
     sent = {C.bits_str(c.bits()) for _, _, c in truth}
     assert len(recs) >= len(truth) - 2 and all(r.bits in sent for r in recs)
+
+
+def test_no_crc_margin_thresholds_of_the_two_decoder_paths():
+    """Commands without CRC need margin >= min_margin (trigger path) or >= min_margin_lowrate
+    (frames of the decoder's low-rate path, ``lowrate`` 1.0 in the row); CRC commands ignore both."""
+    from sdr_reader.gen2.command_block import MIN_NO_CRC_MARGIN, MIN_NO_CRC_MARGIN_LOWRATE, _Clock
+
+    def blk(**kw):
+        b = Gen2CommandBlock(**kw)
+        b.start({"in": Fraction(400000)})
+        b._clock = _Clock(TimeAnchor(0, Fraction(400000)))
+        return b
+
+    def row(margin, lowrate):
+        return [100.0, 130.0, 5.0, 2.5, 6.25, float("nan"), 1.25, 1.0, 0.1, 0.9, margin, lowrate]
+
+    rep = C.bits_str(C.QueryRep(1).bits())
+    read = C.bits_str(C.Read(membank=3, wordptr=0, wordcount=1, rn16=0x1234).bits())
+    assert MIN_NO_CRC_MARGIN == MIN_NO_CRC_MARGIN_LOWRATE == 0.2      # measured: lower lets noise in
+    for lowrate in (0.0, 1.0):
+        b = blk()
+        assert b._record(row(0.19, lowrate), rep) is None and b.rejected["margin"] == 1
+        assert b._record(row(0.21, lowrate), rep).name == "QueryRep"
+        assert b._record(row(0.0, lowrate), read).crc_ok is True
+    b = blk(min_margin_lowrate=0.1)
+    assert b._record(row(0.15, 1.0), rep).name == "QueryRep"
+    assert b._record(row(0.15, 0.0), rep) is None
+    b = blk(min_margin=0.1)
+    assert b._record(row(0.15, 0.0), rep).name == "QueryRep"
+    assert b._record(row(0.15, 1.0), rep) is None

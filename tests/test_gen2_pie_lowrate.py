@@ -133,3 +133,81 @@ def test_nan_inside_a_frame_is_no_crash():
     env[k] = np.nan
     got = decode_pie(env, rate)
     assert [g.bits for g in got] == [truth[0][2], truth[2][2]]
+
+
+class _OneFrame(PieDecoder):
+    """The decoder with every low-rate candidate decoded alone (the one-frame reference)."""
+
+    LR_BATCH = False
+
+
+def _same(a, b):
+    """Two decodes give the same commands: bits, preamble and flags equal, numbers within 1e-9."""
+    assert [(x.bits, x.preamble, x.lowrate) for x in a] == [(y.bits, y.preamble, y.lowrate) for y in b]
+    for x, y in zip(a, b):
+        for k in ("start", "end", "delimiter", "tari", "rtcal", "pw", "high", "low", "depth", "margin"):
+            assert getattr(x, k) == pytest.approx(getattr(y, k), abs=1e-9), k
+        assert (x.trcal is None) == (y.trcal is None)
+        assert x.symbols == pytest.approx(y.symbols, abs=1e-9)
+
+
+@pytest.mark.parametrize("rate,fir,noise", [(0.4e6, False, 0.02), (0.4e6, True, 0.1), (0.5e6, True, 0.2),
+                                            (0.5e6, False, 0.15)])
+def test_batched_low_rate_frames_equal_the_one_frame_decoder(rate, fir, noise):
+    """All candidates of a call are decoded together (one ML decision per step for every frame);
+    each frame must come out as when decoded alone, noisy and rejected frames included (at
+    0.2 noise most frames are rejected or lose bits: the same ones)."""
+    for depth, seed in ((0.8, 1), (1.0, 2)):
+        env, truth = _train(ALL * 2, rate, _timing(depth), noise=noise, seed=seed, fir=fir)
+        one = _OneFrame(rate)
+        want = one.push(env) + one.flush()
+        got = decode_pie(env, rate)
+        _same(got, want)
+        if noise <= 0.02:
+            assert [g.bits for g in got] == [t[2] for t in truth]
+
+
+class _Singles(PieDecoder):
+    """The batched low-rate decoder given one candidate per batch."""
+
+    def _lowrate_many(self, P, cands, final):
+        out = {}
+        for i in cands:
+            out.update(super()._lowrate_many(P, [i], final))
+        return out
+
+
+def test_a_frame_decodes_alike_alone_and_among_others():
+    """A batch shares arrays between frames: no frame may read another's samples or state
+    (frames with and without preamble, edge smoothing and lengths differ in one batch)."""
+    rate = 0.4e6
+    for fir in (False, True):
+        env, truth = _train(ALL * 2, rate, _timing(0.9), noise=0.05, seed=8, fir=fir)
+        whole = decode_pie(env, rate)
+        assert [g.bits for g in whole] == [t[2] for t in truth]
+        single = _Singles(rate)
+        _same(whole, single.push(env) + single.flush())
+
+
+def test_low_rate_flag_marks_the_path():
+    rate = 0.4e6
+    env, _ = _train(ALL, rate, _timing(0.9), noise=0.02, seed=4)
+    assert all(g.lowrate for g in decode_pie(env, rate))
+    env, _ = _train(ALL, rate, _timing(0.9, 25e-6), noise=0.02, seed=4)     # PW 5 samples: trigger path
+    got = decode_pie(env, rate)
+    assert len(got) == len(ALL) and not any(g.lowrate for g in got)
+
+
+def test_command_cut_by_the_end_of_the_stream():
+    """The stream ends inside the last command: the commands before it as from the one-frame
+    decoder, no crash, nothing invented (the cut frame reads carrier after the end)."""
+    rate = 0.5e6
+    env, truth = _train(ALL[:4], rate, _timing(0.8), noise=0.02, seed=6)
+    for cut in (truth[3][0] + 4, truth[3][0] + 20, truth[3][1] - 3):
+        e = env[:int(cut)]
+        one = _OneFrame(rate)
+        want = one.push(e) + one.flush()
+        got = decode_pie(e, rate)
+        _same(got, want)
+        assert [g.bits for g in got[:3]] == [t[2] for t in truth[:3]]
+        assert len(got) == 3 or got[3].bits != truth[3][2] or cut >= truth[3][1] - 3
