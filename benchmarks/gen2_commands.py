@@ -29,13 +29,19 @@ The first speed table runs the block alone on the 1 tag and 4 tags captures of
 benchmarks/gen2_speed.py (the budget of issue 3: <= 1 ms CPU per 0.22 s, i.e. >= 200x real
 time). The second gives x real time (signal seconds per CPU second of the block, one core) at
 0.4, 2 and 10 MS/s for a carrier-only stream, an inventory-like stream (simulated inventory
-with FM0 tag replies, ~400 commands/s) and a dense command stream (~1100 commands/s, Tari
+with FM0 tag replies, ~400 commands/s) and a dense command stream (~1500 commands/s, Tari
 12.5 us); at 0.4 MS/s also the dense stream at Tari 6.25 us, whose commands all take the
-low-rate path (about 1 ms of CPU per command: below real time at that density).
+low-rate path (decoded together per decoder call: ~0.1 ms of CPU per command, most of it
+~80 steps of array operations over all frames of a call; was ~1 ms one frame at a time).
 
-    python benchmarks/gen2_commands.py            # full tables
-    python benchmarks/gen2_commands.py --quick    # fewer configurations, shorter streams
-    python benchmarks/gen2_commands.py --speed    # speed tables only
+``--lowrate-margin`` measures the no-CRC margin rule for the low-rate path's frames: decoded
+commands of the table's low-rate cells and false records of other noisy (8-12 dB) low-rate
+streams, noise-only and carrier-only envelopes, for thresholds 0.05-0.2 (the block uses 0.2).
+
+    python benchmarks/gen2_commands.py                  # full tables
+    python benchmarks/gen2_commands.py --quick          # fewer configurations, shorter streams
+    python benchmarks/gen2_commands.py --speed          # speed tables only
+    python benchmarks/gen2_commands.py --lowrate-margin # the margin study only (~2 min)
 """
 
 import argparse

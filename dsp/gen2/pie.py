@@ -46,8 +46,17 @@ edges smoothed by a box width fitted on the head pulses, a few timing offsets), 
 Gauss-Newton timing step. Its frames (PW < ``LOW_PW`` samples, checked as above plus a clean
 carrier between the pulses) replace the trigger path's; their ``margin`` is the smallest of each
 symbol's distance from the pivot and its fit margin (SSE gain of the chosen bit over the other
-in units of their separation, or of 20 x the noise variance when that is larger; 0.5 ideal).
-At 1 MS/s and above nothing of this runs.
+in units of their separation, or of 20 x the noise variance when that is larger; 0.5 ideal),
+and they carry ``lowrate`` True. At 1 MS/s and above nothing of this runs.
+
+The low-rate candidates of one ``push`` are decoded together (``_LowrateBatch``, used unless
+``LR_BATCH`` is False): the head stage by stage over all frames, then one ML symbol decision per
+step for every frame still decoding (a step costs a few dozen array operations whatever the
+number of frames). Each frame reads only its own samples, so its result is the one-frame
+decoder's (``_lowrate``, kept as the reference): the same decisions, numbers equal to ~1e-12.
+Two details make that exact: the edge-smoothing fit is computed in the one-frame arithmetic
+(widths 0 and 0.5 often fit the head pulses equally, the first smallest wins), and a fitted
+sample counts as carrier when its model is <= 1e-9 (not by the sign of rounding noise).
 
 ``PieDecoder.push``/``flush`` give ``PieCommand`` objects; ``push_frames``/``flush_frames``
 give the same commands as plain rows (no object per frame; what the streaming block uses).
@@ -733,13 +742,21 @@ class PieDecoder:
                 fast_row[i] = r
         lr_res = {}
         if lr_set:
-            # the low-rate frames of every candidate that may need one, decoded together
-            need = []
-            for i in sorted(lr_set):
-                r = fast_row.get(i)
-                if r is None or not meas_fast["valid"][r] or meas_fast["vals"][r][6] < LOW_PW_TRIGGER:
-                    need.append(i)
-            lr_res = self._lowrate_many(P, need, final)
+            # the low-rate frames of every candidate that may need one, decoded together; not
+            # those inside a trigger frame that needs no low-rate decoding (the pulses of a
+            # frame with wide pulses pass the gate too, and are skipped below; a candidate left
+            # out but reached is decoded alone, with the same result)
+            covered = np.zeros(n + 1, dtype=np.int64)
+            trusted = np.zeros(n, dtype=bool)            # valid trigger frame with PW >= LOW_PW_TRIGGER
+            if meas_fast is not None:
+                ci = fast[0]
+                good = np.array(meas_fast["valid"], dtype=bool)
+                good &= np.array([v[6] for v in meas_fast["vals"]]) >= LOW_PW_TRIGGER
+                trusted[ci[good]] = True
+                np.add.at(covered, ci[good] + 1, 1)
+                np.add.at(covered, np.minimum(np.array(meas_fast["jend"], dtype=np.int64)[good], n), -1)
+            skip = (np.cumsum(covered[:n]) > 0) | trusted
+            lr_res = self._lowrate_many(P, np.flatnonzero(gate & ~skip).tolist(), final)
         accepted = []   # (measurement dict, row)
         nxt = 0
         stop = n
@@ -1961,26 +1978,31 @@ class _LowrateBatch:
 
 def _cell_F(x, w, beta, n0: int = 0):
     """Integral up to a sample boundary of a unit-deficit pulse of width ``w`` whose low starts
-    ``x`` samples before that boundary, edges smoothed by a box of ``beta`` samples (0: ideal);
-    broadcasting over all arguments. ``beta`` a scalar, or an array over the first axis whose
-    first ``n0`` rows are 0 and the others > 0 (the smoothed integral is formed for those only)."""
-    hard = np.minimum(np.maximum(x, 0.0), w)
-    if np.isscalar(beta):
-        if beta <= 0:
-            return hard
-        return _smooth_F(x, w, beta)
+    ``x`` samples before that boundary, edges smoothed by a box of ``beta`` samples (0: ideal).
+    ``x`` (a temporary: overwritten with the result) has frames on its first axis; ``w`` and
+    ``beta`` broadcast against it, the first ``n0`` frames having beta 0 and the others > 0
+    (the smoothed integral is formed for those only)."""
+    h = x[:n0]
+    np.maximum(h, 0.0, out=h)
+    np.minimum(h, w[:n0], out=h)
     if n0 < x.shape[0]:
-        ws = w[n0:] if np.ndim(w) and np.shape(w)[0] == x.shape[0] else w
-        hard[n0:] = _smooth_F(x[n0:], ws, beta[n0:])
-    return hard
+        xs, ws, bs = x[n0:], w[n0:], beta[n0:]
+        hb = 0.5 * bs
+        r1 = _ramp_integral(xs + hb, ws)
+        r1 -= _ramp_integral(xs - hb, ws)
+        r1 *= 1.0 / bs
+        xs[...] = r1
+    return x
 
 
-def _smooth_F(x, w, beta):
-    def R(t):                      # integral of min(max(t, 0), w)
-        xx = np.maximum(t, 0.0)
-        y = np.minimum(xx, w)
-        return y * (xx - 0.5 * y)
-    return (R(x + 0.5 * beta) - R(x - 0.5 * beta)) * (1.0 / beta)
+def _ramp_integral(t, w):
+    """Integral of min(max(t, 0), w) from -inf to t (``t`` is overwritten)."""
+    np.maximum(t, 0.0, out=t)
+    y = np.minimum(t, w)
+    y2 = 0.5 * y
+    t -= y2
+    t *= y
+    return t
 
 
 def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:

@@ -45,8 +45,11 @@ Validity: a frame is emitted only when it is a command. Frames whose bits fit no
 (``name`` "unknown") are dropped unless their last 16 bits are a valid CRC-16 (an 8-bit-code
 command this parser does not decode, e.g. Write or Lock: emitted as "unknown" with
 ``crc_ok`` True); commands without a CRC (ACK, QueryRep, QueryAdjust, NAK) are dropped when a
-symbol lies near the data-0/data-1 pivot (``PieCommand.margin`` < 0.2) and a QueryAdjust with
-an undefined UpDn code is dropped; commands with a CRC that fails are emitted with
+symbol lies near the data-0/data-1 pivot (``PieCommand.margin`` < ``min_margin``, 0.2; frames of
+the decoder's low-rate path, ``PieCommand.lowrate``, < ``min_margin_lowrate``, also 0.2: a lower
+one recovers some commands at 20 dB but lets noise through, see
+``benchmarks/gen2_commands.py --lowrate-margin``) and a QueryAdjust with an undefined UpDn code
+is dropped; commands with a CRC that fails are emitted with
 ``crc_ok`` False (flagged). ``Gen2CommandBlock.rejected`` counts the drops by reason.
 
 Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (default
@@ -159,8 +162,10 @@ class Gen2CommandBlock(Block):
     ``env_rate_hz``: target envelope rate (default 1 MS/s: ``D = floor(rate / 1e6)``);
     ``batch_s``: envelope gathered before each decoder call (None: :func:`default_batch_s`);
     ``freq_hz``/``channel``: copied into every record; ``reply_margin_s``: margin of the
-    reply window given in Query fields; ``decoder_options``: passed to ``PieDecoder``
-    (``min_depth``, ``block_s``, ``tari_range_s``, ``floor_frac``).
+    reply window given in Query fields; ``min_margin`` / ``min_margin_lowrate``: smallest
+    ``PieCommand.margin`` of a command without CRC from the decoder's trigger / low-rate path;
+    ``decoder_options``: passed to ``PieDecoder`` (``min_depth``, ``block_s``, ``tari_range_s``,
+    ``floor_frac``).
 
     ``rejected`` counts the decoded frames that were not emitted, by reason: "unknown" (no
     command layout matches the bit count/prefix and no valid CRC-16), "margin" (a command
@@ -323,7 +328,7 @@ class Gen2CommandBlock(Block):
     def _record(self, row: list, bits: str) -> Optional[Gen2Command]:
         """:meth:`to_record` of a frame given as :meth:`dsp.gen2.pie.PieDecoder.push_frames`
         rows it: start, end, delimiter, tari, rtcal, trcal (NaN: no preamble), pw, high, low,
-        depth, margin."""
+        depth, margin, lowrate (1.0: the decoder's low-rate path)."""
         start, end, delimiter, tari, rtcal, trcal, pw, _high, _low, depth, margin, lowrate = row
         name, pfields, crc_ok = self._parse(bits)
         if crc_ok is None:
