@@ -211,3 +211,24 @@ def test_command_cut_by_the_end_of_the_stream():
         _same(got, want)
         assert [g.bits for g in got[:3]] == [t[2] for t in truth[:3]]
         assert len(got) == 3 or got[3].bits != truth[3][2] or cut >= truth[3][1] - 3
+
+
+def test_pulses_of_trigger_frames_are_not_low_rate_candidates():
+    """At Tari 25 us and 0.4 MS/s every data pulse (PW 5 samples) looks like a delimiter to the
+    low-rate gate; inside a valid trigger frame none is decoded by the low-rate path (they would
+    cost a batch each and be skipped anyway), and the commands are those of the trigger path."""
+    rate = 0.4e6
+    seen = []
+
+    class _Count(PieDecoder):
+        def _lowrate_many(self, P, cands, final):
+            seen.extend(cands)
+            return super()._lowrate_many(P, cands, final)
+
+    env, truth = _train(ALL * 2, rate, _timing(0.8, 25e-6), noise=0.03, seed=3)
+    dec = _Count(rate)
+    got = dec.push(env) + dec.flush()
+    assert [g.bits for g in got] == [t[2] for t in truth]
+    assert len(seen) == 0
+    old = _TriggerOnly(rate)
+    assert got == old.push(env) + old.flush()
