@@ -1744,7 +1744,8 @@ class _LowrateBatch:
         """The one-frame decoder's ``step`` for frames a (pulse at c, data-0 at c + T, data-1 at
         c + D1): (has a next pulse, bit, next centre, the six fit-margin terms), frames reading
         past their samples being ended. Frames with smoothing (beta > 0) must follow the
-        ``n0`` frames without (see :func:`_cell_F`)."""
+        ``n0`` frames without (see :func:`_cell_F`). Arrays hold frames on their last axis (long
+        inner loops: a window has only ~4 samples)."""
         A = a.size
         if n0 is None:
             n0 = int(np.count_nonzero(beta == 0))
@@ -1755,66 +1756,66 @@ class _LowrateBatch:
             self._kill(a, bad)
         K = n_hi - n_lo + 1
         Km = int(K.max())
-        # windows aligned on their last sample: boundary column j sits Km - j samples before the
+        # windows aligned on their last sample: boundary row j sits Km - j samples before the
         # end of sample n_hi (clamped to the window's start: cells there are 0); cell j is sample
         # n_hi - (Km - 1 - j)
-        back = _BACK[_BACK.size - Km - 1:] if Km < _BACK.size else np.arange(Km, -1, -1)
-        bnd = np.maximum((n_hi + 0.5)[:, None] - back, (n_lo - 0.5)[:, None])            # (A, Km+1)
-        inside = back[1:] < K[:, None]
-        obs = self.obs(a, n_hi, back[1:], inside)
-        w = (2.0 * hp)[:, None, None]
-        bt = beta[:, None, None]
+        back = (_BACK[_BACK.size - Km - 1:] if Km < _BACK.size else np.arange(Km, -1, -1))[:, None]
+        bnd = np.maximum((n_hi + 0.5) - back, n_lo - 0.5)                              # (Km+1, A)
+        inside = back[1:] < K
+        obs = self.obs(a, n_hi, back[1:], inside)                                       # (Km, A)
+        w = 2.0 * hp
         # the pulse at c and the next one's six positions ((c + offset) + data-0 / data-1)
-        P7 = np.empty((A, 7))
-        P7[:, 0] = c
-        co = c[:, None] + _LR_OFFS
-        P7[:, 1:4] = co + T[:, None]
-        P7[:, 4:7] = co + D1[:, None]
-        hpc = hp[:, None]
-        F7 = _cell_F(bnd[:, None, :] - (P7 - hpc)[:, :, None], w, bt, n0)
-        G7 = F7[..., 1:] - F7[..., :-1]
-        Gc = G7[:, 0]
-        G1 = G7[:, 1:].reshape(A, 2, 3, Km)
+        P7 = np.empty((7, A))
+        P7[0] = c
+        co = c + _LR_OFFS[:, None]
+        P7[1:4] = co + T
+        P7[4:7] = co + D1
+        F7 = _cell_F_last(bnd - (P7 - hp)[:, None, :], w, beta, n0)                     # (7, Km+1, A)
+        G7 = F7[:, 1:] - F7[:, :-1]
+        Gc = G7[0]
+        G1 = G7[1:].reshape(2, 3, Km, A)
         # the pulse after the next one (data-0 / data-1 after each) reaches only the last cells:
-        # columns <= jz hold none of it
-        p1 = P7[:, 1:]
-        P12 = np.empty((A, 6, 2))
-        P12[:, :, 0] = p1 + T[:, None]
-        P12[:, :, 1] = p1 + D1[:, None]
-        m2 = P12.reshape(A, 12).min(axis=1) - hp - 0.5 * beta
+        # rows <= jz hold none of it
+        p1 = P7[1:]
+        P12 = np.empty((6, 2, A))
+        P12[:, 0] = p1 + T
+        P12[:, 1] = p1 + D1
+        P12 = P12.reshape(12, A)
+        m2 = P12.min(axis=0) - hp - 0.5 * beta
         jz = int(min(max(np.floor(Km - (n_hi + 0.5 - m2) - 1e-6).min(), 0), Km))
-        F2 = _cell_F(bnd[:, None, jz:] - (P12.reshape(A, 12) - hpc)[:, :, None], w, bt, n0)
-        G2t = (F2[..., 1:] - F2[..., :-1]).reshape(A, 2, 3, 2, Km - jz)
+        F2 = _cell_F_last(bnd[jz:] - (P12 - hp)[:, None, :], w, beta, n0)               # (12, Km+1-jz, A)
+        G2t = (F2[:, 1:] - F2[:, :-1]).reshape(2, 3, 2, Km - jz, A)
         r0 = obs - Gc
-        r1 = r0[:, None, None, :] - G1
-        S = np.empty((A, 2, 3, 3))
-        r1a, r1b = r1[..., :jz], r1[..., jz:]
-        pre = np.einsum("...k,...k->...", r1a, r1a)
-        r2b = r1b[:, :, :, None, :] - G2t
-        S[..., :2] = pre[..., None] + np.einsum("...k,...k->...", r2b, r2b)
-        S[..., 2] = pre + np.einsum("...k,...k->...", r1b, r1b)
-        sn = np.einsum("ij,ij->i", r0, r0)
-        S9 = S.reshape(A, 2, 9)
-        i0 = S9[:, 0].argmin(axis=1)
-        i1 = S9[:, 1].argmin(axis=1)
+        r1 = r0 - G1                                                                    # (2, 3, Km, A)
+        r1a, r1b = r1[:, :, :jz], r1[:, :, jz:]
+        pre = (r1a * r1a).sum(axis=2)
+        r2b = r1b[:, :, None] - G2t
+        S = np.empty((2, 3, 3, A))
+        S[:, :, :2] = pre[:, :, None] + (r2b * r2b).sum(axis=3)
+        S[:, :, 2] = pre + (r1b * r1b).sum(axis=2)
+        sn = (r0 * r0).sum(axis=0)
+        S9 = S.reshape(2, 9, A)
+        i0 = S9[0].argmin(axis=0)
+        i1 = S9[1].argmin(axis=0)
         ar = np.arange(A)
-        s0, s1 = S9[ar, 0, i0], S9[ar, 1, i1]
+        s0, s1 = S9[0, i0, ar], S9[1, i1, ar]
         has = np.minimum(s0, s1) < sn
         one = s1 < s0
         sel = one.astype(np.int64)
         ih = np.where(one, i1, i0)
         io = np.where(one, i0, i1)
-        oh = ih // 3
-        # residuals of the chosen and the other hypothesis
-        rh = r1[ar, sel, oh]
-        ro = r1[ar, 1 - sel, io // 3]
+        oh, oo = ih // 3, io // 3
         kh, ko = ih % 3, io % 3
-        rh[:, jz:] -= np.where((kh < 2)[:, None], G2t[ar, sel, oh, kh & 1], 0.0)
-        ro[:, jz:] -= np.where((ko < 2)[:, None], G2t[ar, 1 - sel, io // 3, ko & 1], 0.0)
+        # residuals of the chosen and the other hypothesis, (A, Km)
+        rh = r1[sel, oh, :, ar]
+        ro = r1[1 - sel, oo, :, ar]
+        rh[:, jz:] -= np.where((kh < 2)[:, None], G2t[sel, oh, kh & 1, :, ar], 0.0)
+        ro[:, jz:] -= np.where((ko < 2)[:, None], G2t[1 - sel, oo, ko & 1, :, ar], 0.0)
+        obs_t = obs.T
         dm = ro - rh
-        mh = obs - rh
-        z = (mh <= _LR_ZERO) & inside
-        zo = np.where(z, obs, 0.0)
+        mh = obs_t - rh
+        z = (mh <= _LR_ZERO) & inside.T
+        zo = np.where(z, obs_t, 0.0)
         mg = np.empty((A, 6))
         mg[:, 0] = np.abs(s1 - s0)
         mg[:, 1] = np.einsum("ij,ij->i", dm, dm)
@@ -1822,7 +1823,7 @@ class _LowrateBatch:
         mg[:, 3] = K
         mg[:, 4] = np.einsum("ij,ij->i", zo, zo)
         mg[:, 5] = z.sum(axis=1)
-        p = p1[ar, sel * 3 + oh]
+        p = p1[sel * 3 + oh, ar]
         # the samples holding the chosen pulse's fall and rise, as columns
         kl = np.floor(p - hp + 0.5).astype(np.int64) - n_lo
         kr = np.floor(p + hp + 0.5).astype(np.int64) - n_lo
@@ -1836,11 +1837,11 @@ class _LowrateBatch:
         return has, one, p, mg
 
     def obs(self, a, n_hi, back, inside):
-        """Deficit of frames a at samples n_hi - back (columns; 0 where not ``inside``)."""
-        j = (n_hi - self.s[a])[:, None] - back
+        """Deficit of frames a (last axis) at samples n_hi - back (rows; 0 where not ``inside``)."""
+        j = (n_hi - self.s[a]) - back
         if int(j.max()) < self.W:
-            return np.where(inside, self.Uh[a[:, None], np.maximum(j, 0)], 0.0)
-        return np.where(inside, self.U(a, n_hi[:, None] - back), 0.0)
+            return np.where(inside, self.Uh[a, np.maximum(j, 0)], 0.0)
+        return np.where(inside, self.U(a, (n_hi - back).T).T, 0.0)
 
     def _data(self, a, f0, r0, c0, c1, pw, hp, rtcal, tari, beta, res) -> None:
         """TRcal (Query preamble), the data symbols (one ML decision per step for every frame
@@ -1987,6 +1988,21 @@ def _cell_F(x, w, beta, n0: int = 0):
     np.minimum(h, w[:n0], out=h)
     if n0 < x.shape[0]:
         xs, ws, bs = x[n0:], w[n0:], beta[n0:]
+        hb = 0.5 * bs
+        r1 = _ramp_integral(xs + hb, ws)
+        r1 -= _ramp_integral(xs - hb, ws)
+        r1 *= 1.0 / bs
+        xs[...] = r1
+    return x
+
+
+def _cell_F_last(x, w, beta, n0: int):
+    """:func:`_cell_F` with frames on the last axis of ``x`` (``w``, ``beta``: one per frame)."""
+    h = x[..., :n0]
+    np.maximum(h, 0.0, out=h)
+    np.minimum(h, w[:n0], out=h)
+    if n0 < x.shape[-1]:
+        xs, ws, bs = x[..., n0:], w[n0:], beta[n0:]
         hb = 0.5 * bs
         r1 = _ramp_integral(xs + hb, ws)
         r1 -= _ramp_integral(xs - hb, ws)
