@@ -1723,8 +1723,10 @@ class _LowrateBatch:
         length, so equal fits of two widths compare as they do there)."""
         K = n_hi - n_lo + 1
         out = np.empty(a.size)
-        for k in np.unique(K).tolist():
+        for k in range(int(K.min()), int(K.max()) + 1):
             g = np.flatnonzero(K == k)
+            if g.size == 0:
+                continue
             obs = self.U(a[g], n_lo[g, None] + np.arange(k))
             b = (n_lo[g, None] + np.arange(k + 1)).astype(float) - 0.5
             lo = (c[g] - hp[g])[:, None]
