@@ -31,7 +31,7 @@ time). The second gives x real time (signal seconds per CPU second of the block,
 0.4, 2 and 10 MS/s for a carrier-only stream, an inventory-like stream (simulated inventory
 with FM0 tag replies, ~400 commands/s) and a dense command stream (~1500 commands/s, Tari
 12.5 us); at 0.4 MS/s also the dense stream at Tari 6.25 us, whose commands all take the
-low-rate path (decoded together per decoder call: ~0.1 ms of CPU per command, most of it
+low-rate path (decoded together per decoder call: ~0.08 ms of CPU per command, most of it
 ~80 steps of array operations over all frames of a call; was ~1 ms one frame at a time).
 
 ``--lowrate-margin`` measures the no-CRC margin rule for the low-rate path's frames: decoded

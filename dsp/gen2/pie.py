@@ -1772,7 +1772,7 @@ class _LowrateBatch:
         co = c + _LR_OFFS[:, None]
         P7[1:4] = co + T
         P7[4:7] = co + D1
-        F7 = _cell_F_last(bnd - (P7 - hp)[:, None, :], w, beta, n0)                     # (7, Km+1, A)
+        F7 = _cell_F(bnd - (P7 - hp)[:, None, :], w, beta, n0)                     # (7, Km+1, A)
         G7 = F7[:, 1:] - F7[:, :-1]
         Gc = G7[0]
         G1 = G7[1:].reshape(2, 3, Km, A)
@@ -1785,7 +1785,7 @@ class _LowrateBatch:
         P12 = P12.reshape(12, A)
         m2 = P12.min(axis=0) - hp - 0.5 * beta
         jz = int(min(max(np.floor(Km - (n_hi + 0.5 - m2) - 1e-6).min(), 0), Km))
-        F2 = _cell_F_last(bnd[jz:] - (P12 - hp)[:, None, :], w, beta, n0)               # (12, Km+1-jz, A)
+        F2 = _cell_F(bnd[jz:] - (P12 - hp)[:, None, :], w, beta, n0)               # (12, Km+1-jz, A)
         G2t = (F2[:, 1:] - F2[:, :-1]).reshape(2, 3, 2, Km - jz, A)
         r0 = obs - Gc
         r1 = r0 - G1                                                                    # (2, 3, Km, A)
@@ -1979,27 +1979,12 @@ class _LowrateBatch:
                               "has_tr": [has_tr[j]], "vals": [vals[j]]}
 
 
-def _cell_F(x, w, beta, n0: int = 0):
+def _cell_F(x, w, beta, n0: int):
     """Integral up to a sample boundary of a unit-deficit pulse of width ``w`` whose low starts
     ``x`` samples before that boundary, edges smoothed by a box of ``beta`` samples (0: ideal).
-    ``x`` (a temporary: overwritten with the result) has frames on its first axis; ``w`` and
-    ``beta`` broadcast against it, the first ``n0`` frames having beta 0 and the others > 0
+    ``x`` (a temporary: overwritten with the result) has frames on its last axis; ``w`` and
+    ``beta`` hold one value per frame, the first ``n0`` frames having beta 0 and the others > 0
     (the smoothed integral is formed for those only)."""
-    h = x[:n0]
-    np.maximum(h, 0.0, out=h)
-    np.minimum(h, w[:n0], out=h)
-    if n0 < x.shape[0]:
-        xs, ws, bs = x[n0:], w[n0:], beta[n0:]
-        hb = 0.5 * bs
-        r1 = _ramp_integral(xs + hb, ws)
-        r1 -= _ramp_integral(xs - hb, ws)
-        r1 *= 1.0 / bs
-        xs[...] = r1
-    return x
-
-
-def _cell_F_last(x, w, beta, n0: int):
-    """:func:`_cell_F` with frames on the last axis of ``x`` (``w``, ``beta``: one per frame)."""
     h = x[..., :n0]
     np.maximum(h, 0.0, out=h)
     np.minimum(h, w[:n0], out=h)
