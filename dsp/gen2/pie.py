@@ -1507,7 +1507,7 @@ class _LowrateBatch:
         self.e0 = int(s[alive].min()) if alive.any() else b0
         self.env = buf[self.e0 - b0:max(avail - b0, self.e0 - b0)].astype(np.float64)
         self.W = 0
-        self._grow(int(math.ceil(dec.delim_hi + 26.0 * dec.tari_hi)) + 64)
+        self._grow(int(math.ceil(dec.delim_hi + 8.0 * dec.tari_hi)) + 64)
 
     # ---------------------------------------------------------------- samples
     def U(self, a, n):
