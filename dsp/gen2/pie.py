@@ -750,11 +750,10 @@ class PieDecoder:
             trusted = np.zeros(n, dtype=bool)            # valid trigger frame with PW >= LOW_PW_TRIGGER
             if meas_fast is not None:
                 ci = fast[0]
-                good = np.array(meas_fast["valid"], dtype=bool)
-                good &= np.array([v[6] for v in meas_fast["vals"]]) >= LOW_PW_TRIGGER
+                good = meas_fast["trusted"]
                 trusted[ci[good]] = True
                 np.add.at(covered, ci[good] + 1, 1)
-                np.add.at(covered, np.minimum(np.array(meas_fast["jend"], dtype=np.int64)[good], n), -1)
+                np.add.at(covered, np.minimum(meas_fast["jend_a"][good], n), -1)
             skip = (np.cumsum(covered[:n]) > 0) | trusted
             lr_res = self._lowrate_many(P, np.flatnonzero(gate & ~skip).tolist(), final)
         accepted = []   # (measurement dict, row)
@@ -1440,7 +1439,8 @@ class PieDecoder:
         vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin,
                          np.zeros(nf)], axis=1).tolist()
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
-                "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals}
+                "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals,
+                "trusted": valid & (pw >= LOW_PW_TRIGGER), "jend_a": last + 1}
 
     @staticmethod
     def _frame(m, r) -> Tuple[list, str]:
