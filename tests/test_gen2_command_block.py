@@ -278,7 +278,7 @@ def test_no_crc_margin_thresholds_of_the_two_decoder_paths():
         return b
 
     def row(margin, lowrate):
-        return [100.0, 130.0, 5.0, 2.5, 6.25, float("nan"), 1.25, 1.0, 0.1, 0.9, margin, lowrate]
+        return [100.0, 130.0, 5.0, 2.5, 6.25, float("nan"), 1.25, 1.0, 0.1, 0.9, margin, lowrate, 1e3]
 
     rep = C.bits_str(C.QueryRep(1).bits())
     read = C.bits_str(C.Read(membank=3, wordptr=0, wordcount=1, rn16=0x1234).bits())

@@ -117,13 +117,18 @@ def test_frame_rows_equal_the_commands():
         rows += dec.push_frames(env[i:i + 3001])
     rows += dec.flush_frames()
     assert len(rows) == len(whole) == len(truth)
-    keys = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin", "lowrate")
+    keys = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin", "lowrate",
+            "evidence")
     for (row, bits), c in zip(rows, whole):
         assert bits == c.bits
         want = [getattr(c, k) for k in keys]
         if c.trcal is None:
             assert np.isnan(row[5])
             want[5] = row[5]
+        # evidence: a number for the frames of <= 18 bits (no CRC), NaN for the others
+        assert (len(bits) <= 18) == (row[12] == row[12])
+        if len(bits) > 18:
+            want[12] = row[12]
         assert row == want
 
 

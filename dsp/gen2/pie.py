@@ -272,6 +272,7 @@ class PieCommand:
     symbols: Tuple[float, ...] = field(default=(), repr=False)
     margin: float = 0.5
     lowrate: bool = False
+    evidence: float = math.nan
 
 
 def _sliding_max(a: np.ndarray, before: int, after: int, c0: int, c1: int) -> np.ndarray:
@@ -301,7 +302,8 @@ def _mean(a: np.ndarray) -> float:
 
 
 # PieCommand fields in the order of the rows of _measure's "vals"
-_VAL_KEYS = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin", "lowrate")
+_VAL_KEYS = ("start", "end", "delimiter", "tari", "rtcal", "trcal", "pw", "high", "low", "depth", "margin", "lowrate",
+             "evidence")
 _new = object.__new__
 _setattr = object.__setattr__
 
@@ -381,7 +383,7 @@ class PieDecoder:
     def __init__(self, rate: float, min_depth: float = 0.5, block_s: float = 100e-6,
                  tari_range_s: Tuple[float, float] = (5e-6, 30e-6), check_absolute: bool = True,
                  block_samples: Optional[int] = None, floor_frac: float = 0.2, start_index: int = 0,
-                 min_pulse_s: Optional[float] = 1.0e-6):
+                 min_pulse_s: Optional[float] = 1.0e-6, evidence_target: Optional[float] = None):
         self.rate = float(rate)
         self.min_depth = float(min_depth)
         self.B = int(block_samples) if block_samples else max(4, int(round(block_s * self.rate)))
@@ -403,6 +405,12 @@ class PieDecoder:
         # PW (>= 2 us) can span fewer than LOW_PW_TRIGGER samples (below 1 MS/s; at and above it
         # the trigger path decodes every PW, and the 2 MS/s Gen2 budget pays nothing for it)
         self.lowrate = self.check_absolute and GEN2_MIN_PW_S * self.rate < LOW_PW_TRIGGER
+        # carrier kept before the first pending pulse (frame_evidence reads RTcal before a delimiter)
+        self._ev_scale = self.rate if check_absolute else 4.0 * self.B / 100e-6
+        self._ev_pre = max(st[0] for st in EVIDENCE_STAGES) * self._ev_scale
+        self._post_need = max(st[5] for st in EVIDENCE_STAGES)      # carrier after a frame (RTcal)
+        self.evidence_target = math.log(self.rate * 3.6e5) if evidence_target is None else float(evidence_target)
+        self._pre_keep = max(3.3 * self.tari_hi if check_absolute else 4.0 * self.B, self._ev_pre) + EVIDENCE_GUARD + 8
         self.reset(start_index)
 
     # ------------------------------------------------------------------ state
@@ -421,6 +429,7 @@ class PieDecoder:
         self._last_rise_k: Optional[int] = None
         self._P = np.zeros((0, 4))                     # pending pulses: fall, rise, low mean, high mean
         self._prev_rise: Optional[float] = None        # rise of the pulse before _P[0]
+        self._last_end = -math.inf                     # end of the last reported frame
 
     # ------------------------------------------------------------------ public
     def push(self, env: np.ndarray) -> List[PieCommand]:
@@ -468,6 +477,7 @@ class PieDecoder:
         ready = max(self._scan, min(end, (self._next_block - 1) * self.B))
         self._run_trigger(ready, final=False)
         out = self._parse(final=False)
+        self._add_evidence(out)
         self._trim()
         return out
 
@@ -477,8 +487,37 @@ class PieDecoder:
             self._update_blocks(-(-end // self.B), partial_end=end)
         self._run_trigger(end, final=True)
         out = self._parse(final=True)
+        self._add_evidence(out)
         self.reset(end)
         return out
+
+    def _add_evidence(self, out: list) -> None:
+        """Append :func:`frame_evidence` to the row of every accepted frame (its samples are
+        still in the buffer: :meth:`_trim` keeps the carrier before the first pending pulse)."""
+        if not out:
+            return
+        rows = [m["vals"][r] for m, r in out]
+        bits = [m["bits"][m["offs"][r]:m["offs"][r + 1]] for m, r in out]
+        free = (self.delim_spec[1] - self.delim_spec[0]) if self.check_absolute else 4.0 * self.B
+        # the carrier before a frame is read from the end of the previous frame on
+        after = np.array([self._last_end] + [row[1] for row in rows[:-1]])
+        self._last_end = rows[-1][1]
+        ev = None
+        for stage in EVIDENCE_STAGES:
+            pre_s, budget = stage[0], stage[1:]
+            if ev is None:
+                ev = frame_evidence(self._buf, self._buf0, rows, bits, free, pre_s * self._ev_scale, *budget,
+                                    after=after)
+                continue
+            low = np.flatnonzero(~(ev >= self.evidence_target + math.log(len(EVIDENCE_STAGES))))
+            if low.size:
+                ev2 = frame_evidence(self._buf, self._buf0, [rows[i] for i in low], [bits[i] for i in low],
+                                     free, pre_s * self._ev_scale, *budget, after=after[low])
+                ev[low] = np.fmax(ev[low], ev2)
+        ev -= math.log(len(EVIDENCE_STAGES))
+        nan = math.nan
+        for row, e in zip(rows, ev.tolist()):
+            row.append(e if e == e else nan)          # one NaN object: equal rows compare equal
 
     # ------------------------------------------------------------------ level tracking
     def _update_blocks(self, upto_block: int, partial_end: Optional[int] = None) -> None:
@@ -683,10 +722,12 @@ class PieDecoder:
         self._P = np.concatenate([self._P, new]) if self._P.size else new
 
     def _trim(self) -> None:
-        keep_from = min(self._scan - 5 * self.B - 2, self._next_block * self.B)
-        if self.lowrate and self._P.shape[0]:
-            # the low-rate path reads the envelope of a pending frame from its delimiter on
-            keep_from = min(keep_from, int(math.floor(self._P[0, _TF])) - 4)
+        keep_from = min(self._scan - 5 * self.B - 2, self._next_block * self.B,
+                        int(self._scan - self.EDGE_SEARCH - self._pre_keep) - 2)
+        if self._P.shape[0]:
+            # the low-rate path reads the envelope of a pending frame from its delimiter on, and
+            # frame_evidence the carrier up to RTcal (<= 3.3 x the largest Tari) before it
+            keep_from = min(keep_from, int(math.floor(self._P[0, _TF] - self._pre_keep)) - 4)
         keep_from = max(keep_from, self._buf0)
         if keep_from > self._buf0:
             self._buf = self._buf[keep_from - self._buf0:]
@@ -788,6 +829,11 @@ class PieDecoder:
                     ok = False          # pulses this short: the trigger's frame is not trusted
             if not ok:
                 continue
+            if not final and meas["offs"][row + 1] - meas["offs"][row] <= EVIDENCE_MAX_BITS:
+                v = meas["vals"][row]
+                if v[1] + max(self._post_need * v[4], 4.0) + EVIDENCE_GUARD + 1.0 >= self._buf0 + self._buf.size:
+                    stop = i                # frame_evidence reads carrier after the end: wait for it
+                    break
             accepted.append((meas, row))
             nxt = meas["jend"][row]
         self._consume(P, stop)
@@ -2006,6 +2052,189 @@ def _ramp_integral(t, w):
     t -= y2
     t *= y
     return t
+
+
+
+# =========================================================================== frame evidence
+#: frames of at most this many bits get an ``evidence`` value (the commands without a CRC:
+#: QueryRep 4, NAK 8, QueryAdjust 9, ACK 18 bits); longer frames get NaN
+EVIDENCE_MAX_BITS = 18
+#: guard (samples) between a pulse edge and the carrier samples that measure the noise
+EVIDENCE_GUARD = 1.0
+#: the two evidence stages: (carrier window before the delimiter in s (at least RTcal), samples
+#: read at most (evenly strided beyond) in it, per low pulse, per high gap between pulses, and
+#: after the end; True: the noise estimate starts from the median and MAD, for a window that may
+#: hold the previous command). A frame short of the target after the first (cheap) stage is measured again
+#: with the second; its evidence is the larger, less ln 2 (two tests).
+EVIDENCE_STAGES = ((100e-6, 1.0, 48, 3, 1, 0.6, 8, False),
+                   (0.0, 2.0, 256, 12, 8, 1.9, 256, False),
+                   (400e-6, 1.0, 160, 12, 6, 1.9, 64, True))
+#: carrier samples more than this many std below / above the carrier mean of the previous pass
+#: are left out of the noise estimate (another command's pulses, a drop-out), EVIDENCE_PASSES
+#: passes; on Gaussian noise this drops ~0.02 % of the samples (the std shrinks by < 0.5 %)
+EVIDENCE_TRIM = (3.5, 5.0)
+EVIDENCE_PASSES = 3
+#: carrier read after a command's end, in RTcal (Gen2: T1 >= RTcal (1 - FT) - 2 us, FT <= 22 %)
+EVIDENCE_POST_RTCAL = 0.6
+
+
+def _spans(lo: np.ndarray, hi: np.ndarray, most):
+    """Sample indices n = lo, lo + st, ... <= hi of each span (st = ceil(count / most), at most
+    ``most`` (scalar or one per span) per span; empty spans give nothing) and the span of each
+    index."""
+    cnt = np.maximum(hi - lo + 1, 0)
+    st = np.maximum(1, -(-cnt // most))
+    k = -(-cnt // st)
+    tot = int(k.sum())
+    span = np.repeat(np.arange(lo.size), k)
+    first = np.cumsum(k) - k
+    j = np.arange(tot) - np.repeat(first, k)
+    return lo[span] + j * st[span], span
+
+
+def _t_log_sf(t: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """ln P(T > t) for Student's t with ``nu`` degrees of freedom (the matched-filter statistic
+    with the noise std estimated from nu + 1 samples); the tail's leading term where the
+    probability underflows."""
+    from scipy.special import betaln, stdtr
+    t = np.asarray(t, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        p = np.log(stdtr(nu, -t))
+    a = 0.5 * nu
+    x = nu / (nu + t * t)
+    with np.errstate(divide="ignore"):
+        tail = math.log(0.5) + a * np.log(x) - np.log(a) - betaln(a, 0.5)
+    return np.where(np.isfinite(p) & (p > -600.0), p, np.where(t > 0, tail, p))
+
+
+def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_freedom: float,
+                   pre_samples: float = 150.0, pre_rtcal: float = 1.0, pre_most: int = 64, per_pulse: int = 4,
+                   per_gap: int = 2, post_rtcal: float = EVIDENCE_POST_RTCAL, post_most: int = 12, robust: bool = False, after: Optional[np.ndarray] = None,
+                   detail: bool = False):
+    """Evidence (nats) that each frame is a PIE command rather than noise on a carrier.
+
+    ``buf`` holds envelope samples ``buf0``, ``buf0 + 1``, ...; ``rows``/``bits`` are
+    :meth:`PieDecoder.push_frames` rows (start, end, delimiter, tari, rtcal, trcal, pw, ...) and
+    bit strings. Sample n integrates positions [n - 1/2, n + 1/2).
+
+    The frame's low pulses are rebuilt from its row: the delimiter [start, start + delimiter),
+    then each symbol (data-0 = tari, RTcal, TRcal when present, then data-0 = tari or data-1 =
+    RTcal - tari per bit, stretched to end at ``end``) as [symbol end - pw, symbol end). The
+    carrier level ``c`` and the noise std ``sigma`` of the envelope are measured on the frame's
+    own carrier samples (>= EVIDENCE_GUARD samples from every pulse edge): RTcal before the
+    delimiter, the highs between pulses, and EVIDENCE_POST_RTCAL x RTcal after the end (quiet
+    carrier until T1). The pulses' matched-filter statistic, with o_n the overlap of sample n
+    with its pulse,
+
+        z = sum_n o_n (c - x_n) / (sigma sqrt(sum_n o_n^2)),
+
+    is N(0, 1) on a carrier without a command for any one placement of the pulses, so
+    P(z > t) <= exp(-t^2 / 2). The decoder searched many placements: each pulse could sit at
+    about F = max(1, 1.8 tari) x max(1, 1.4 pw) positions (the accepted symbol lengths 0.7-2.5
+    Tari times the accepted widths 0.4-1.8 PW; the delimiter: ``delim_freedom`` widths), so
+    by the union bound the expected number of noise frames that reach z per start sample is
+    <= exp(-(z^2 / 2 - sum ln F)). Returned: sign(z) z^2 / 2 - sum over pulses of ln F; a
+    caller requires ln(start samples per false alarm) of it (``sdr_reader.gen2.command_block``).
+    NaN for frames of more than EVIDENCE_MAX_BITS bits and for frames whose samples are not in
+    ``buf`` (or with fewer than 3 carrier samples); NaN samples are ignored.
+    """
+    nf = len(rows)
+    out = np.full(nf, np.nan)
+    sel = [i for i in range(nf) if len(bits[i]) <= EVIDENCE_MAX_BITS]
+    if not sel or buf.size == 0:
+        return out
+    R = np.array([rows[i][:7] for i in sel], dtype=np.float64)
+    start, end, delim, tari, rtcal, trcal, pw = R.T
+    has_tr = trcal == trcal
+    nb = np.array([len(bits[i]) for i in sel], dtype=np.int64)
+    nh = 2 + has_tr.astype(np.int64)
+    ns = nh + nb                                          # symbols per frame
+    m = len(sel)
+    fid = np.repeat(np.arange(m), ns)
+    o = np.cumsum(ns) - ns                                # first symbol of each frame
+    pos = np.arange(fid.size) - o[fid]                    # symbol number within its frame
+    flat_bits = np.frombuffer("".join(bits[i] for i in sel).encode("ascii"), dtype=np.uint8) == 49
+    L = np.where(flat_bits[np.maximum(0, np.minimum(flat_bits.size - 1,
+                                                    np.arange(fid.size) - np.repeat(o + nh - (np.cumsum(nb) - nb), ns)))],
+                 (rtcal - tari)[fid], tari[fid])
+    L = np.where(pos == 0, tari[fid], np.where(pos == 1, rtcal[fid], L))
+    L = np.where((pos == 2) & has_tr[fid], np.where(has_tr, trcal, 0.0)[fid], L)
+    # cumulative length within each frame (row-wise cumsum: no rounding shared across frames)
+    Lm = np.zeros((m, int(ns.max())))
+    Lm[fid, pos] = L
+    Cm = np.cumsum(Lm, axis=1)
+    rel = Cm[fid, pos]
+    tot = Cm[np.arange(m), ns - 1]
+    scale = np.where(tot > 0, (end - start - delim) / np.where(tot > 0, tot, 1.0), 1.0)
+    rise = start[fid] + delim[fid] + rel * scale[fid]
+    fall = rise - pw[fid]
+    # pulses: the delimiter of each frame, then the symbols' pulses
+    pf = np.concatenate([start, fall])
+    pr = np.concatenate([start + delim, rise])
+    pid = np.concatenate([np.arange(m), fid])
+    # carrier intervals: before the delimiter, between pulses, after the end
+    g = EVIDENCE_GUARD
+    prev_rise = np.concatenate([[0.0], rise[:-1]])
+    prev_rise = np.where(pos == 0, (start + delim)[fid], prev_rise)
+    ca = np.concatenate([start - np.maximum(pre_rtcal * rtcal, float(pre_samples)) - g, prev_rise + g, end + g])
+    cb = np.concatenate([start - g, fall - g, end + np.maximum(post_rtcal * rtcal, 4.0) + g])
+    if after is not None:                                 # not into the previous frame
+        ca[:m] = np.maximum(ca[:m], np.asarray(after, dtype=np.float64)[np.array(sel)] + g)
+    cid = np.concatenate([np.arange(m), fid, np.arange(m)])
+    most = np.concatenate([np.full(m, pre_most), np.full(fid.size, per_gap), np.full(m, post_most)])
+    lim = buf0 + buf.size                                 # carrier windows clipped to the buffer
+    n_c, sc = _spans(np.maximum(np.ceil(ca + 0.5).astype(np.int64), buf0),
+                     np.minimum(np.floor(cb - 0.5).astype(np.int64), lim - 1), most)
+    n_p, sp = _spans(np.floor(pf + 0.5).astype(np.int64), np.floor(pr + 0.5).astype(np.int64), per_pulse)
+    fc, fp = cid[sc], pid[sp]
+    missing = np.zeros(m, dtype=bool)
+    bad = (n_p < buf0) | (n_p >= lim)
+    if bad.any():
+        missing[fp[bad]] = True
+    xc = buf[np.clip(n_c - buf0, 0, buf.size - 1)].astype(np.float64)
+    xp = buf[np.clip(n_p - buf0, 0, buf.size - 1)].astype(np.float64)
+    okc = xc == xc
+    xc = np.where(okc, xc, 0.0)
+    w = okc.astype(np.float64)
+    if robust:                            # first pass: median and MAD of each frame's samples
+        order = np.lexsort((np.where(okc, xc, np.inf), fc))
+        cnt = np.bincount(fc, weights=w, minlength=m).astype(np.int64)
+        first = np.searchsorted(fc[order], np.arange(m))
+        med = xc[order][np.minimum(first + cnt // 2, xc.size - 1)]
+        dev = np.abs(xc - med[fc])
+        order = np.lexsort((np.where(okc, dev, np.inf), fc))
+        mad = dev[order][np.minimum(first + cnt // 2, xc.size - 1)]
+        sr = 1.4826 * mad[fc]
+        dv = xc - med[fc]
+        w = np.where(okc & (dv >= -EVIDENCE_TRIM[0] * sr) & (dv <= EVIDENCE_TRIM[1] * sr), 1.0, 0.0)
+    for _ in range(EVIDENCE_PASSES):      # mean/std, then again without the samples TRIM std off
+        k = np.bincount(fc, weights=w, minlength=m)
+        s1 = np.bincount(fc, weights=w * xc, minlength=m)
+        s2 = np.bincount(fc, weights=w * xc * xc, minlength=m)
+        kk = np.maximum(k, 1.0)
+        c = s1 / kk
+        var = np.maximum(s2 / kk - c * c, 0.0) * kk / np.maximum(k - 1.0, 1.0)
+        sigma = np.sqrt(var)
+        dev = xc - c[fc]
+        sf = sigma[fc]
+        w = np.where(okc & (dev >= -EVIDENCE_TRIM[0] * sf) & (dev <= EVIDENCE_TRIM[1] * sf), 1.0, 0.0)
+    sigma = np.maximum(sigma, 1e-6 * np.abs(c) + 1e-30)
+    ov = np.minimum(pr[sp], n_p + 0.5) - np.maximum(pf[sp], n_p - 0.5)
+    okp = xp == xp
+    ov = np.where(okp, np.maximum(ov, 0.0), 0.0)
+    d = np.bincount(fp, weights=ov * (c[fp] - np.where(okp, xp, 0.0)), minlength=m)
+    v = np.bincount(fp, weights=ov * ov, minlength=m)
+    z = d / (sigma * np.sqrt(np.maximum(v, 1e-30)))
+    lnF = np.log(2.0 * np.maximum(1.0, 1.8 * tari / np.maximum(pw, 1.0)))
+    search = ns * lnF + math.log(max(1.0, delim_freedom))
+    ev = -_t_log_sf(z, np.maximum(k - 1.0, 1.0)) - search
+    ev = np.where(missing | (k < 4) | (v <= 0), np.nan, ev)
+    out[np.array(sel)] = ev
+    if detail:
+        return out, {"sel": sel, "c": c, "sigma": sigma, "n_carrier": k, "z": z, "search": search,
+                     "n_pulse": np.bincount(fp, minlength=m), "carrier_idx": n_c, "carrier_span": sc,
+                     "carrier_used": w, "pulse_idx": n_p, "pulse_overlap": ov}
+    return out
 
 
 def decode_pie(envelope: np.ndarray, rate: float, start_index: int = 0, **options) -> List[PieCommand]:

@@ -86,6 +86,9 @@ MIN_NO_CRC_MARGIN = 0.2
 # the same for frames of the PIE decoder's low-rate path (``PieCommand.lowrate``), whose margin
 # is also bounded by the frame's noise level
 MIN_NO_CRC_MARGIN_LOWRATE = 0.2
+# stream time per expected false command without CRC (s) by the union bound of
+# dsp.gen2.pie.frame_evidence: such a frame needs evidence >= ln(envelope rate x FALSE_ALARM_S)
+FALSE_ALARM_S = 3600.0
 # envelope held before each decoder call (s): the decoder's fixed cost is per call, so chunks
 # are gathered; a record leaves at most this long (plus the decoder's look-ahead of a few
 # blocks) after its command's samples arrived. The default is BATCH_S, or less so that it stays
@@ -179,6 +182,7 @@ class Gen2CommandBlock(Block):
     def __init__(self, env_rate_hz: float = 1e6, freq_hz: Optional[float] = None,
                  channel: Optional[int] = None, reply_margin_s: float = 20e-6, batch_s: Optional[float] = None,
                  min_margin: float = MIN_NO_CRC_MARGIN, min_margin_lowrate: float = MIN_NO_CRC_MARGIN_LOWRATE,
+                 false_alarm_s: float = FALSE_ALARM_S,
                  **decoder_options):
         super().__init__()
         self.batch_s = default_batch_s() if batch_s is None else float(batch_s)
@@ -190,6 +194,7 @@ class Gen2CommandBlock(Block):
         self.reply_margin_s = float(reply_margin_s)
         self.min_margin = float(min_margin)
         self.min_margin_lowrate = float(min_margin_lowrate)
+        self.false_alarm_s = float(false_alarm_s)
         self.decoder_options = decoder_options
         self.rate: Optional[Fraction] = None
         self.D = 1
@@ -198,6 +203,7 @@ class Gen2CommandBlock(Block):
         self._clock: Optional[_Clock] = None
         self._parse = _Parser()
         self.rejected: Dict[str, int] = {"unknown": 0, "margin": 0, "updn": 0}
+        self.rejected_evidence = 0
         self._pend = np.zeros(0, dtype=np.float32)
         self._pend_start: Optional[int] = None
 
@@ -213,6 +219,8 @@ class Gen2CommandBlock(Block):
         self.D = max(1, int(float(self.rate) // self.env_rate_hz))
         self._s_dur = self.D / float(self.rate)
         self._half = (self.D - 1) / 2.0
+        # frames without CRC: evidence >= ln(envelope samples per false alarm), see frame_evidence
+        self.min_evidence = math.log(float(self.rate) / self.D * self.false_alarm_s)
         return {}
 
     def reset(self) -> None:
@@ -256,7 +264,8 @@ class Gen2CommandBlock(Block):
             start = first
             self._pend_start = first
             env_rate = float(self.rate) / D
-            self._dec = PieDecoder(env_rate, start_index=first // D, **self.decoder_options)
+            self._dec = PieDecoder(env_rate, start_index=first // D, evidence_target=self.min_evidence,
+                                   **self.decoder_options)
         else:
             a = np.abs(chunk.data).astype(np.float32, copy=False)
         if D == 1:
@@ -322,19 +331,22 @@ class Gen2CommandBlock(Block):
         """Turn a decoded PIE frame (envelope positions) into a record (input-rate indices);
         None for a frame that is not a valid command (counted in ``rejected``)."""
         row = [c.start, c.end, c.delimiter, c.tari, c.rtcal, math.nan if c.trcal is None else c.trcal, c.pw,
-               c.high, c.low, c.depth, c.margin, 1.0 if c.lowrate else 0.0]
+               c.high, c.low, c.depth, c.margin, 1.0 if c.lowrate else 0.0, c.evidence]
         return self._record(row, c.bits)
 
     def _record(self, row: list, bits: str) -> Optional[Gen2Command]:
         """:meth:`to_record` of a frame given as :meth:`dsp.gen2.pie.PieDecoder.push_frames`
         rows it: start, end, delimiter, tari, rtcal, trcal (NaN: no preamble), pw, high, low,
         depth, margin, lowrate (1.0: the decoder's low-rate path)."""
-        start, end, delimiter, tari, rtcal, trcal, pw, _high, _low, depth, margin, lowrate = row
+        start, end, delimiter, tari, rtcal, trcal, pw, _high, _low, depth, margin, lowrate, evidence = row
         name, pfields, crc_ok = self._parse(bits)
         if crc_ok is None:
             if name in _NO_CRC:
                 if margin < (self.min_margin_lowrate if lowrate else self.min_margin):
                     self.rejected["margin"] += 1
+                    return None
+                if evidence < self.min_evidence:           # NaN (not measurable): margin rule only
+                    self.rejected_evidence += 1
                     return None
                 if name == "QueryAdjust" and pfields[1][1] is None:
                     self.rejected["updn"] += 1
