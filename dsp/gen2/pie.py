@@ -409,7 +409,10 @@ class PieDecoder:
         self._ev_scale = self.rate if check_absolute else 4.0 * self.B / 100e-6
         self._ev_pre = max(st[0] for st in EVIDENCE_STAGES) * self._ev_scale
         self._post_need = max(st[5] for st in EVIDENCE_STAGES)      # carrier after a frame (RTcal)
-        self.evidence_target = math.log(self.rate * 3.6e5) if evidence_target is None else float(evidence_target)
+        self._range_q = range_quantile(self.B)
+        self._ln_tests = math.log(1 + len(EVIDENCE_STAGES))
+        self._delim_free = (self.delim_spec[1] - self.delim_spec[0]) if self.check_absolute else 4.0 * self.B
+        self.evidence_target = math.log(self.rate * 3600.0) if evidence_target is None else float(evidence_target)
         self._pre_keep = max(3.3 * self.tari_hi if check_absolute else 4.0 * self.B, self._ev_pre) + EVIDENCE_GUARD + 8
         self.reset(start_index)
 
@@ -491,33 +494,59 @@ class PieDecoder:
         self.reset(end)
         return out
 
+    def _bound_column(self, start, delim, tari, trcal, pw, high, low, nbits) -> np.ndarray:
+        """The evidence column of :meth:`_measure`'s rows: :func:`evidence_bound` (the frame's
+        measured levels against the noise bound from the range of the level-tracking block before
+        its delimiter) less ln(number of tests), for frames of at most EVIDENCE_MAX_BITS bits;
+        NaN for longer frames. Frames below ``evidence_target`` are measured by
+        :meth:`_add_evidence` once accepted."""
+        nbits = np.asarray(nbits)
+        out = np.full(nbits.size, np.nan)
+        sel = nbits <= EVIDENCE_MAX_BITS
+        if not sel.any():
+            return out
+        bi = np.floor(start[sel] / self.B).astype(np.int64) - 1 - self._bfirst
+        ok = (bi >= 0) & (bi < self._bmax.size)
+        if self._bmax.size:
+            bi = np.clip(bi, 0, self._bmax.size - 1)
+            rng_ = np.where(ok, self._bmax[bi] - self._bmin[bi], np.nan)
+        else:
+            rng_ = np.full(bi.size, np.nan)
+        vals = np.stack([start[sel], start[sel], delim[sel], tari[sel], tari[sel], trcal[sel], pw[sel],
+                         high[sel], low[sel]], axis=1)
+        b = evidence_bound(vals, nbits[sel], rng_, self._range_q, self._delim_free)
+        out[sel] = np.where(b == b, b, -np.inf) - self._ln_tests
+        return out
+
     def _add_evidence(self, out: list) -> None:
-        """Append :func:`frame_evidence` to the row of every accepted frame (its samples are
-        still in the buffer: :meth:`_trim` keeps the carrier before the first pending pulse)."""
+        """Complete the evidence column (nats, see :func:`frame_evidence`) of the accepted frames
+        whose cheap bound (:meth:`_bound_column`; -inf for low-rate frames) is below
+        ``evidence_target``: the EVIDENCE_STAGES of :func:`frame_evidence` in turn, until one
+        clears it (their samples are still in the buffer: :meth:`_trim` keeps the carrier before
+        the first pending pulse). The value is the largest of the tests, less ln(number of
+        tests). Frames of more than EVIDENCE_MAX_BITS bits keep NaN."""
         if not out:
             return
         rows = [m["vals"][r] for m, r in out]
-        bits = [m["bits"][m["offs"][r]:m["offs"][r + 1]] for m, r in out]
-        free = (self.delim_spec[1] - self.delim_spec[0]) if self.check_absolute else 4.0 * self.B
-        # the carrier before a frame is read from the end of the previous frame on
-        after = np.array([self._last_end] + [row[1] for row in rows[:-1]])
+        target = self.evidence_target
+        todo = [i for i, row in enumerate(rows) if row[12] < target]
+        if todo:
+            after = np.array([rows[i - 1][1] if i else self._last_end for i in todo])
+            bits = [out[i][0]["bits"][out[i][0]["offs"][out[i][1]]:out[i][0]["offs"][out[i][1] + 1]] for i in todo]
+            sub = [rows[i] for i in todo]
+            ev = np.array([row[12] for row in sub]) + self._ln_tests
+            idx = np.arange(len(todo))
+            for stage in EVIDENCE_STAGES:
+                pre_s, budget = stage[0], stage[1:]
+                e2 = frame_evidence(self._buf, self._buf0, [sub[k] for k in idx], [bits[k] for k in idx],
+                                    self._delim_free, pre_s * self._ev_scale, *budget, after=after[idx])
+                ev[idx] = np.fmax(ev[idx], e2)
+                idx = idx[~(ev[idx] - self._ln_tests >= target)]
+                if not idx.size:
+                    break
+            for row, e in zip(sub, (ev - self._ln_tests).tolist()):
+                row[12] = e
         self._last_end = rows[-1][1]
-        ev = None
-        for stage in EVIDENCE_STAGES:
-            pre_s, budget = stage[0], stage[1:]
-            if ev is None:
-                ev = frame_evidence(self._buf, self._buf0, rows, bits, free, pre_s * self._ev_scale, *budget,
-                                    after=after)
-                continue
-            low = np.flatnonzero(~(ev >= self.evidence_target + math.log(len(EVIDENCE_STAGES))))
-            if low.size:
-                ev2 = frame_evidence(self._buf, self._buf0, [rows[i] for i in low], [bits[i] for i in low],
-                                     free, pre_s * self._ev_scale, *budget, after=after[low])
-                ev[low] = np.fmax(ev[low], ev2)
-        ev -= math.log(len(EVIDENCE_STAGES))
-        nan = math.nan
-        for row, e in zip(rows, ev.tolist()):
-            row.append(e if e == e else nan)          # one NaN object: equal rows compare equal
 
     # ------------------------------------------------------------------ level tracking
     def _update_blocks(self, upto_block: int, partial_end: Optional[int] = None) -> None:
@@ -1179,7 +1208,8 @@ class PieDecoder:
             return None
         chars = "".join("1" if b else "0" for b in bits)
         return {"valid": [True], "bits": chars, "offs": [0, nb], "sym": syms, "has_tr": [not math.isnan(trcal)],
-                "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)] + [1.0]]}
+                "vals": [[float(v) for v in (f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin)]
+                         + [1.0, -math.inf if nb <= EVIDENCE_MAX_BITS else math.nan]]}
 
     # ------------------------------------------------------------------ low-rate path, batched
     LR_BATCH = True    # False: every low-rate candidate through the one-frame decoder (tests)
@@ -1482,8 +1512,9 @@ class PieDecoder:
         margin = np.minimum.reduceat(dist, seg)
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
+        ev0 = self._bound_column(tf[ci], delim, tari, trcal, pw, high, low, nsym)
         vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin,
-                         np.zeros(nf)], axis=1).tolist()
+                         np.zeros(nf), ev0], axis=1).tolist()
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
                 "sym": sym.tolist(), "has_tr": has_tr.tolist(), "vals": vals,
                 "trusted": valid & (pw >= LOW_PW_TRIGGER), "jend_a": last + 1}
@@ -1498,6 +1529,8 @@ class PieDecoder:
         o0, o1 = m["offs"][r], m["offs"][r + 1]
         d = dict(zip(_VAL_KEYS, m["vals"][r]))        # one frame's row of measurements
         d["lowrate"] = d["lowrate"] == 1.0
+        if d["evidence"] != d["evidence"]:
+            d["evidence"] = math.nan                 # one NaN object: equal commands compare equal
         d["bits"] = m["bits"][o0:o1]
         d["preamble"] = has_tr = m["has_tr"][r]
         if not has_tr:
@@ -2016,7 +2049,8 @@ class _LowrateBatch:
             return
         chars = (bits.astype(np.uint8) + 48).tobytes().decode("ascii")
         sl = syms.tolist()
-        vals = np.stack([f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin, np.ones(A)],
+        todo = np.where(offs[1:] - offs[:-1] <= EVIDENCE_MAX_BITS, -np.inf, np.nan)   # evidence: see _add_evidence
+        vals = np.stack([f0, end, delim, tari_m, rtcal, trcal, pw, hi, lo, depth, margin, np.ones(A), todo],
                         axis=1)[ok].tolist()
         has_tr = (trcal == trcal)[ok].tolist()
         for j, r in enumerate(ok.tolist()):
@@ -2090,6 +2124,51 @@ def _spans(lo: np.ndarray, hi: np.ndarray, most):
     first = np.cumsum(k) - k
     j = np.arange(tot) - np.repeat(first, k)
     return lo[span] + j * st[span], span
+
+
+#: probability that the noise std exceeds the bound :func:`evidence_bound` takes from a block's range
+EVIDENCE_RANGE_P = 1e-9
+
+
+def search_nats(n_pulses, tari, pw, delim_freedom: float):
+    """ln of the number of pulse placements a noise frame could take (the union bound of
+    :func:`frame_evidence`): each pulse after the delimiter at one of 2 x max(1, 1.8 tari /
+    max(pw, 1)) resolvable positions and widths (symbol lengths 0.7-2.5 Tari, widths 0.4-1.8
+    PW, resolved to about one PW), the delimiter at one of ``delim_freedom`` widths (samples)."""
+    lnF = np.log(2.0 * np.maximum(1.0, 1.8 * np.asarray(tari) / np.maximum(np.asarray(pw), 1.0)))
+    return np.asarray(n_pulses) * lnF + math.log(max(1.0, delim_freedom))
+
+
+def range_quantile(n: int, p: float = EVIDENCE_RANGE_P) -> float:
+    """q with P(range of n iid Gaussian samples < q sigma) <= p, from the bound
+    P(range < q sigma) <= n (2 Phi(q / 2) - 1)^(n - 1) (all samples in one band of width q sigma
+    starting at the smallest)."""
+    from scipy.special import ndtri
+    n = max(int(n), 2)
+    return float(2.0 * ndtri(0.5 * (1.0 + (p / n) ** (1.0 / (n - 1)))))
+
+
+def evidence_bound(vals: np.ndarray, nbits: np.ndarray, block_range: np.ndarray, q: float,
+                   delim_freedom: float) -> np.ndarray:
+    """A cheap lower bound of a frame's evidence (nats), from numbers the decoder has already.
+
+    ``vals``: rows (start, end, delimiter, tari, rtcal, trcal, pw, high, low) of the frames:
+    ``high``/``low`` are the means of the interior samples of the highs before the pulses and of
+    the pulses (about K max(1, tari - pw - 2) and K max(1, pw - 2) samples for K pulses);
+    ``block_range``: max - min of the envelope over a level-tracking block of n samples before
+    the delimiter (NaN: unknown). With sigma <= range / ``q`` (:func:`range_quantile`: fails
+    with probability <= EVIDENCE_RANGE_P; a block holding anything but carrier only widens
+    it), z = (high - low) / (sigma sqrt(1 / n_low + 1 / n_high)) is, for one placement of the
+    pulses on a carrier without command, at most N(0, 1); the bound is z |z| / 2 less
+    :func:`search_nats` (NaN where the range is unknown)."""
+    start, end, delim, tari, rtcal, trcal, pw, hi, lo = vals.T
+    k = 3 + (trcal == trcal).astype(np.int64) + nbits
+    n_lo = k * np.maximum(1.0, pw - 2.0)
+    n_hi = k * np.maximum(1.0, tari - pw - 2.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (hi - lo) * q / (block_range * np.sqrt(1.0 / n_lo + 1.0 / n_hi))
+    z = np.where(block_range > 0, z, np.where(block_range == 0, np.inf * np.sign(hi - lo), np.nan))
+    return 0.5 * z * np.abs(z) - search_nats(k, tari, pw, delim_freedom)
 
 
 def _t_log_sf(t: np.ndarray, nu: np.ndarray) -> np.ndarray:
@@ -2225,8 +2304,7 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     d = np.bincount(fp, weights=ov * (c[fp] - np.where(okp, xp, 0.0)), minlength=m)
     v = np.bincount(fp, weights=ov * ov, minlength=m)
     z = d / (sigma * np.sqrt(np.maximum(v, 1e-30)))
-    lnF = np.log(2.0 * np.maximum(1.0, 1.8 * tari / np.maximum(pw, 1.0)))
-    search = ns * lnF + math.log(max(1.0, delim_freedom))
+    search = search_nats(ns, tari, pw, delim_freedom)
     ev = -_t_log_sf(z, np.maximum(k - 1.0, 1.0)) - search
     ev = np.where(missing | (k < 4) | (v <= 0), np.nan, ev)
     out[np.array(sel)] = ev
