@@ -412,6 +412,7 @@ class PieDecoder:
         self._range_q = range_quantile(self.B)
         self._ln_tests = math.log(1 + len(EVIDENCE_STAGES))
         self._delim_free = (self.delim_spec[1] - self.delim_spec[0]) if self.check_absolute else 4.0 * self.B
+        self._tari_span = (self.tari_hi - self.tari_lo) if self.check_absolute else None
         self.evidence_target = math.log(self.rate * 3600.0) if evidence_target is None else float(evidence_target)
         self._pre_keep = max(3.3 * self.tari_hi if check_absolute else 4.0 * self.B, self._ev_pre) + EVIDENCE_GUARD + 8
         self.reset(start_index)
@@ -494,7 +495,7 @@ class PieDecoder:
         self.reset(end)
         return out
 
-    def _bound_column(self, start, delim, tari, trcal, pw, high, low, nbits) -> np.ndarray:
+    def _bound_column(self, start, delim, tari, rtcal, trcal, pw, high, low, nbits) -> np.ndarray:
         """The evidence column of :meth:`_measure`'s rows: :func:`evidence_bound` (the frame's
         measured levels against the noise bound from the range of the level-tracking block before
         its delimiter) less ln(number of tests), for frames of at most EVIDENCE_MAX_BITS bits;
@@ -512,9 +513,9 @@ class PieDecoder:
             rng_ = np.where(ok, self._bmax[bi] - self._bmin[bi], np.nan)
         else:
             rng_ = np.full(bi.size, np.nan)
-        vals = np.stack([start[sel], start[sel], delim[sel], tari[sel], tari[sel], trcal[sel], pw[sel],
+        vals = np.stack([start[sel], start[sel], delim[sel], tari[sel], rtcal[sel], trcal[sel], pw[sel],
                          high[sel], low[sel]], axis=1)
-        b = evidence_bound(vals, nbits[sel], rng_, self._range_q, self._delim_free)
+        b = evidence_bound(vals, nbits[sel], rng_, self._range_q, self._delim_free, self._tari_span)
         out[sel] = np.where(b == b, b, -np.inf) - self._ln_tests
         return out
 
@@ -539,7 +540,8 @@ class PieDecoder:
             for stage in EVIDENCE_STAGES:
                 pre_s, budget = stage[0], stage[1:]
                 e2 = frame_evidence(self._buf, self._buf0, [sub[k] for k in idx], [bits[k] for k in idx],
-                                    self._delim_free, pre_s * self._ev_scale, *budget, after=after[idx])
+                                    self._delim_free, pre_s * self._ev_scale, *budget, after=after[idx],
+                                    tari_span=self._tari_span)
                 ev[idx] = np.fmax(ev[idx], e2)
                 idx = idx[~(ev[idx] - self._ln_tests >= target)]
                 if not idx.size:
@@ -1512,7 +1514,7 @@ class PieDecoder:
         margin = np.minimum.reduceat(dist, seg)
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
-        ev0 = self._bound_column(tf[ci], delim, tari, trcal, pw, high, low, nsym)
+        ev0 = self._bound_column(tf[ci], delim, tari, rtcal, trcal, pw, high, low, nsym)
         vals = np.stack([tf[ci], tr[last], delim, tari, rtcal, trcal, pw, high, low, depth, margin,
                          np.zeros(nf), ev0], axis=1).tolist()
         return {"valid": valid.tolist(), "jend": (last + 1).tolist(), "bits": chars, "offs": offs.tolist(),
@@ -2130,13 +2132,34 @@ def _spans(lo: np.ndarray, hi: np.ndarray, most):
 EVIDENCE_RANGE_P = 1e-9
 
 
-def search_nats(n_pulses, tari, pw, delim_freedom: float):
-    """ln of the number of pulse placements a noise frame could take (the union bound of
-    :func:`frame_evidence`): each pulse after the delimiter at one of 2 x max(1, 1.8 tari /
-    max(pw, 1)) resolvable positions and widths (symbol lengths 0.7-2.5 Tari, widths 0.4-1.8
-    PW, resolved to about one PW), the delimiter at one of ``delim_freedom`` widths (samples)."""
-    lnF = np.log(2.0 * np.maximum(1.0, 1.8 * np.asarray(tari) / np.maximum(np.asarray(pw), 1.0)))
-    return np.asarray(n_pulses) * lnF + math.log(max(1.0, delim_freedom))
+def search_nats(nsym, tari, pw, delim_freedom: float, nbits=None, rtcal=None, has_tr=None,
+                tari_span: Optional[float] = None):
+    """ln of the number of distinct frames a noise frame could be (the union bound of
+    :func:`frame_evidence`; samples units), the smaller of two counts:
+
+    * per pulse: each of the ``nsym`` symbol pulses at one of 2 x max(1, 1.8 tari / max(pw, 1))
+      resolvable positions and widths (symbol lengths 0.7-2.5 Tari, widths 0.4-1.8 PW,
+      resolved to about one PW), the delimiter at one of ``delim_freedom`` widths;
+    * per parameter (the statistic depends on the pulses only through start, delimiter, Tari,
+      RTcal, TRcal, PW, end and the bits): Tari within ``tari_span`` and the end each resolved to
+      PW / nsym (a change moves the last pulse nsym times as far), RTcal within 1.1 Tari and
+      TRcal within 1.9 RTcal likewise, PW within 0.8 Tari resolved to max(0.5, PW / 4), the
+      delimiter, and 2^nbits bit patterns (needs ``nbits``, ``rtcal``, ``has_tr``, ``tari_span``).
+    """
+    nsym = np.asarray(nsym, dtype=np.float64)
+    tari = np.asarray(tari, dtype=np.float64)
+    pw = np.asarray(pw, dtype=np.float64)
+    ln_d = math.log(max(1.0, delim_freedom))
+    per_pulse = nsym * np.log(2.0 * np.maximum(1.0, 1.8 * tari / np.maximum(pw, 1.0))) + ln_d
+    if tari_span is None:
+        return per_pulse
+    r = nsym / np.maximum(pw, 1.0)
+    ln_t = np.log(np.maximum(1.0, tari_span * r))
+    ln_r = np.log(np.maximum(1.0, 1.1 * tari * r))
+    ln_tr = np.where(np.asarray(has_tr, dtype=bool), np.log(np.maximum(1.0, 1.9 * np.asarray(rtcal) * r)), 0.0)
+    ln_pw = np.log(np.maximum(1.0, 0.8 * tari / np.maximum(0.5, 0.25 * pw)))
+    param = 2.0 * ln_t + ln_r + ln_tr + ln_pw + np.asarray(nbits) * math.log(2.0) + ln_d
+    return np.minimum(per_pulse, param)
 
 
 def range_quantile(n: int, p: float = EVIDENCE_RANGE_P) -> float:
@@ -2149,7 +2172,7 @@ def range_quantile(n: int, p: float = EVIDENCE_RANGE_P) -> float:
 
 
 def evidence_bound(vals: np.ndarray, nbits: np.ndarray, block_range: np.ndarray, q: float,
-                   delim_freedom: float) -> np.ndarray:
+                   delim_freedom: float, tari_span: Optional[float] = None) -> np.ndarray:
     """A cheap lower bound of a frame's evidence (nats), from numbers the decoder has already.
 
     ``vals``: rows (start, end, delimiter, tari, rtcal, trcal, pw, high, low) of the frames:
@@ -2168,7 +2191,7 @@ def evidence_bound(vals: np.ndarray, nbits: np.ndarray, block_range: np.ndarray,
     with np.errstate(divide="ignore", invalid="ignore"):
         z = (hi - lo) * q / (block_range * np.sqrt(1.0 / n_lo + 1.0 / n_hi))
     z = np.where(block_range > 0, z, np.where(block_range == 0, np.inf * np.sign(hi - lo), np.nan))
-    return 0.5 * z * np.abs(z) - search_nats(k, tari, pw, delim_freedom)
+    return 0.5 * z * np.abs(z) - search_nats(k - 1, tari, pw, delim_freedom, nbits, rtcal, trcal == trcal, tari_span)
 
 
 def _t_log_sf(t: np.ndarray, nu: np.ndarray) -> np.ndarray:
@@ -2189,7 +2212,7 @@ def _t_log_sf(t: np.ndarray, nu: np.ndarray) -> np.ndarray:
 def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_freedom: float,
                    pre_samples: float = 150.0, pre_rtcal: float = 1.0, pre_most: int = 64, per_pulse: int = 4,
                    per_gap: int = 2, post_rtcal: float = EVIDENCE_POST_RTCAL, post_most: int = 12, robust: bool = False, after: Optional[np.ndarray] = None,
-                   detail: bool = False):
+                   detail: bool = False, tari_span: Optional[float] = None):
     """Evidence (nats) that each frame is a PIE command rather than noise on a carrier.
 
     ``buf`` holds envelope samples ``buf0``, ``buf0 + 1``, ...; ``rows``/``bits`` are
@@ -2303,8 +2326,10 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     ov = np.where(okp, np.maximum(ov, 0.0), 0.0)
     d = np.bincount(fp, weights=ov * (c[fp] - np.where(okp, xp, 0.0)), minlength=m)
     v = np.bincount(fp, weights=ov * ov, minlength=m)
-    z = d / (sigma * np.sqrt(np.maximum(v, 1e-30)))
-    search = search_nats(ns, tari, pw, delim_freedom)
+    so = np.bincount(fp, weights=ov, minlength=m)
+    # var of sum o_n (c_hat - x_n) on a carrier: sigma^2 (sum o^2 + (sum o)^2 / k), c_hat from k samples
+    z = d / (sigma * np.sqrt(np.maximum(v + so * so / np.maximum(k, 1.0), 1e-30)))
+    search = search_nats(ns, tari, pw, delim_freedom, nb, rtcal, has_tr, tari_span)
     ev = -_t_log_sf(z, np.maximum(k - 1.0, 1.0)) - search
     ev = np.where(missing | (k < 4) | (v <= 0), np.nan, ev)
     out[np.array(sel)] = ev
