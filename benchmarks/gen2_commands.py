@@ -45,6 +45,7 @@ streams, noise-only and carrier-only envelopes, for thresholds 0.05-0.2 (the blo
 """
 
 import argparse
+import math
 import sys
 import time
 from fractions import Fraction
@@ -56,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dsp.gen2 import commands as C  # noqa: E402
 from dsp.gen2.pie import LOW_PW, PieTiming, pie_command_waveform  # noqa: E402
-from sdr_reader.gen2.command_block import Gen2CommandBlock  # noqa: E402
+from sdr_reader.gen2.command_block import _NO_CRC, Gen2CommandBlock  # noqa: E402
 from sdr_reader.runtime import Chunk  # noqa: E402
 from sdr_reader.timebase import TimeAnchor  # noqa: E402
 
@@ -182,9 +183,14 @@ def main(argv=None):
     ap.add_argument("--speed", action="store_true", help="only the speed table")
     ap.add_argument("--lowrate-margin", action="store_true",
                     help="only the low-rate path's no-CRC margin study (decoded and false records vs threshold)")
+    ap.add_argument("--false", action="store_true",
+                    help="only the false-command tables (carrier-only / noise-only streams, noisy command streams)")
     a = ap.parse_args(argv)
     if a.lowrate_margin:
         margin_study(a.seed, quick=a.quick)
+        return
+    if a.false:
+        false_command_tables(a.seed, quick=a.quick)
         return
     if a.speed:
         speed_captures()
@@ -226,6 +232,7 @@ def main(argv=None):
                         print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {depth:5.2f} {snr:6.1f} {model:>5} "
                               f"{timing.pw * rate / D:6.2f} {ok:4d}/{len(truth):<4d} {flagged:7d} {false:5d}")
     print(f"all cells: {total_ok}/{total} decoded, {total_flag} flagged, {total_false} false")
+    false_command_tables(a.seed, quick=a.quick)
     speed_captures()
     speed_table(np.random.default_rng(a.seed), quick=a.quick)
 
@@ -343,6 +350,157 @@ def margin_study(seed=1, commands=300, noise_s=10.0, quick=False):
                 fal[k] += len(_kept(seen, t))
     print(f"{'noise/carrier %.0f s: false' % (noise_s * 3 * len(rates)):<38} {'-':>6} "
           + " ".join(f"{v:9d}" for v in fal))
+
+
+#: rates and per-sample carrier SNRs of the false-command table ("noise": no carrier at all)
+FALSE_RATES = (0.4e6, 0.5e6, 1e6, 2e6, 10e6)
+FALSE_SNRS = (6.0, 8.0, 10.0, 12.0, 20.0)
+
+
+class _TapBlock(Gen2CommandBlock):
+    """The command block, each emitted record paired with its frame's path ("trigger" or
+    "low-rate", from the decoder row's lowrate flag) in ``seen``; the no-CRC records its
+    evidence test drops (the ones the margin rule alone, before that test, emitted) in
+    ``dropped``."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.seen = []
+        self.dropped = []
+
+    def _record(self, row, bits):
+        thr = self.min_evidence
+        self.min_evidence = -math.inf                  # the record as the margin rule alone gives it
+        try:
+            r = super()._record(row, bits)
+        finally:
+            self.min_evidence = thr
+        if r is None:
+            return None
+        item = (r, "low-rate" if row[11] == 1.0 else "trigger")
+        if r.crc_ok is None and r.name in _NO_CRC and not row[12] >= thr:
+            self.rejected_evidence += 1
+            self.dropped.append(item)
+            return None
+        self.seen.append(item)
+        return r
+
+
+def _tap_run(pieces, rate, chunk=65536):
+    """Feed the IQ pieces (an iterable of consecutive complex64 arrays) to a _TapBlock in
+    ``chunk``-sample chunks; (seen, D, samples fed, rejected counts)."""
+    blk = _TapBlock()
+    blk._emit = lambda port, item: None
+    blk.start({"in": Fraction(rate).limit_denominator(1000)})
+    anchor = TimeAnchor(0, Fraction(rate).limit_denominator(1000))
+    pos = 0
+    for x in pieces:
+        for s in range(0, x.size, chunk):
+            blk.process("in", Chunk(x[s:s + chunk], pos + s, anchor))
+        pos += x.size
+    blk.finish()
+    return blk.seen, blk.D, pos, blk.dropped
+
+
+def _stream_pieces(kind, snr_db, rate, seconds, rng, piece_s=0.5):
+    """Carrier-only (amplitude 1, complex white noise at ``snr_db`` per-sample SNR, random phase)
+    or noise-only (``kind`` "noise": complex white noise of std 0.1 per component) IQ, made
+    piece by piece (flat memory at 10 MS/s)."""
+    n_tot = int(seconds * rate)
+    n_piece = max(1, int(piece_s * rate))
+    phase = np.exp(1j * rng.uniform(0, 2 * np.pi))
+    sig = 0.1 if kind == "noise" else 10 ** (-snr_db / 20) / np.sqrt(2)
+    done = 0
+    while done < n_tot:
+        n = min(n_piece, n_tot - done)
+        x = np.empty(n, dtype=np.complex64)
+        x.real = rng.standard_normal(n, dtype=np.float32)
+        x.imag = rng.standard_normal(n, dtype=np.float32)
+        x *= np.float32(sig)
+        if kind != "noise":
+            x += np.complex64(phase)
+        done += n
+        yield x
+
+
+def _describe(seen):
+    """'name/path' counts of records, e.g. 'QueryRep/trigger x2'."""
+    from collections import Counter
+    c = Counter(f"{r.name}/{path}" for r, path in seen)
+    return ", ".join(f"{k} x{v}" for k, v in sorted(c.items())) or "-"
+
+
+def false_command_tables(seed=1, quick=False):
+    """False command records (every record of a stream without commands is false) per minute of
+    carrier-only stream at per-sample carrier SNR FALSE_SNRS and rates FALSE_RATES, and of
+    noise-only stream (no carrier); then false records among noisy (8-12 dB) command streams
+    (the table's mix, Tari 6.25 and 25 us, depth 0.8, both models where PW is short). Each
+    false record is named with its command and the decoder path it came from; "dropped" counts
+    the no-CRC frames the command block rejected by their evidence (``rejected_evidence``).
+    Seconds per cell: 20 (6 at 10 MS/s); ``quick``: 2 (1 at 10 MS/s) and fewer commands."""
+    secs_lo, secs_hi = (2.0, 1.0) if quick else (20.0, 6.0)
+    n_cmds = 60 if quick else 300
+    print()
+    print("False command records from streams without commands (per-sample carrier SNR; noise: no carrier): "
+          "false (per minute of stream) with the evidence test; margin-only = what the no-CRC margin rule "
+          "alone emitted (the rule before the evidence test), each named command/decoder path")
+    print(f"{'rate MS/s':>9} {'stream':>9} {'seconds':>7} {'false':>5} {'per min':>7} {'margin-only':>11}  "
+          "records (margin-only)")
+    total_s = 0.0
+    total_false = total_old = 0
+    for rate in FALSE_RATES:
+        secs = secs_lo if rate < 5e6 else secs_hi
+        for kind in ["noise"] + [f"{v:g} dB" for v in FALSE_SNRS]:
+            snr = None if kind == "noise" else float(kind.split()[0])
+            rng = np.random.default_rng([seed, int(rate), 0 if snr is None else int(snr * 10), 99])
+            seen, _D, n, dropped = _tap_run(_stream_pieces("noise" if snr is None else "carrier", snr, rate, secs,
+                                                           rng), rate)
+            dur = n / rate
+            total_s += dur
+            total_false += len(seen)
+            total_old += len(seen) + len(dropped)
+            print(f"{rate / 1e6:9.1f} {kind:>9} {dur:7.1f} {len(seen):5d} {len(seen) / dur * 60:7.2f} "
+                  f"{len(seen) + len(dropped):11d}  {_describe(seen + dropped)}")
+    print(f"all streams: {total_false} false records in {total_s / 60:.1f} min "
+          f"({total_false / (total_s / 60):.2f} per min); margin rule alone: {total_old}")
+    print()
+    print(f"False records among noisy command streams ({n_cmds} commands each, the table's mix, depth 0.8): "
+          "decoded/sent, flagged (failing CRC), false (reported valid, not sent)")
+    print(f"{'rate MS/s':>9} {'Tari us':>7} {'SNR dB':>6} {'model':>5} {'decoded':>9} {'flagged':>7} "
+          f"{'false':>5} {'margin-only':>11} {'lost':>4}  false records (margin-only)")
+    tot_ok = tot = tot_false = tot_old = tot_lost = 0
+    for rate in FALSE_RATES:
+        for tari in (6.25e-6, 25e-6):
+            d1 = 1.5 if tari < 10e-6 else 2.0
+            timing = PieTiming(tari_s=tari, data1_tari=d1, depth=0.8, trcal_s=2.0 * tari * (1 + d1))
+            models = ["area"] + (["fir"] if timing.pw * rate < LOW_PW else [])
+            for snr in (12.0, 10.0, 8.0):
+                for model in models:
+                    rng = cell_rng(seed + 2000, rate, tari, 0.8, snr, model)
+                    x, truth = make_capture(command_mix(n_cmds, rng), rate, timing, snr, rng, model=model)
+                    seen, D, _n, dropped = _tap_run([x], rate)
+                    recs = [r for r, _p in seen]
+                    ok, flagged, false = score(recs, truth, D, rate)
+                    # the margin rule alone: the same records plus the dropped ones
+                    both = seen + dropped
+                    ok_old, _fl, false_old = score([r for r, _p in both], truth, D, rate)
+                    used = set()
+                    tol = 2 + D + 3e-6 * rate
+                    for start, bits in truth:
+                        for i, (r, _p) in enumerate(both):
+                            if i not in used and r.bits == bits and abs(r.sample - start) <= tol:
+                                used.add(i)
+                                break
+                    bad = [it for i, it in enumerate(both) if i not in used and it[0].crc_ok is not False]
+                    tot_ok += ok
+                    tot += len(truth)
+                    tot_false += false
+                    tot_old += false_old
+                    tot_lost += ok_old - ok
+                    print(f"{rate / 1e6:9.1f} {tari * 1e6:7.2f} {snr:6.1f} {model:>5} {ok:4d}/{len(truth):<4d} "
+                          f"{flagged:7d} {false:5d} {false_old:11d} {ok_old - ok:4d}  {_describe(bad)}")
+    print(f"all command streams: {tot_ok}/{tot} decoded, {tot_false} false; margin rule alone: {tot_old} false, "
+          f"{tot_lost} more decoded (lost = commands the evidence test drops)")
 
 
 def inventory_stream(rate, seconds, rng):
