@@ -36,12 +36,27 @@ low-rate path (decoded together per decoder call: ~0.08 ms of CPU per command, m
 
 ``--lowrate-margin`` measures the no-CRC margin rule for the low-rate path's frames: decoded
 commands of the table's low-rate cells and false records of other noisy (8-12 dB) low-rate
-streams, noise-only and carrier-only envelopes, for thresholds 0.05-0.2 (the block uses 0.2).
+streams, noise-only and carrier-only envelopes, for thresholds 0.05-0.2 (the block uses 0.2;
+frames the evidence test drops are not counted).
+
+``--false`` (also part of the full and --quick runs) gives the false-command tables: records
+per minute of carrier-only stream at per-sample SNR 6-20 dB and of noise-only stream, at 0.4,
+0.5, 1, 2 and 10 MS/s (20 s per cell, 6 s at 10 MS/s: 8.6 min in all; --quick 2 s / 1 s), and
+false records among noisy (8-12 dB) command streams (300 commands per cell), each named with
+its command and decoder path, beside what the no-CRC margin rule alone emitted (the rule before
+the evidence test of ``dsp.gen2.pie.frame_evidence``). Measured (seed 1): 0 false records with
+the evidence test, 32 with the margin rule alone (QueryReps, 31 from the trigger path, all at
+0.4-2 MS/s); command streams: 0 false (1 with the margin rule alone), 4702/10800 decoded, 10
+fewer than the margin rule alone (0.5-1 MS/s, Tari 6.25 us, 8-12 dB: pulses of 1.5-3 samples
+whose evidence does not clear the one-per-hour bound). In the main table the evidence test
+costs 7 commands of the weakest cells (QueryReps/ACKs at 0.5-1 MS/s, Tari 6.25 us, 8-12 dB,
+and one at 0.5 MS/s Tari 12.5 us 8 dB).
 
     python benchmarks/gen2_commands.py                  # full tables
     python benchmarks/gen2_commands.py --quick          # fewer configurations, shorter streams
     python benchmarks/gen2_commands.py --speed          # speed tables only
     python benchmarks/gen2_commands.py --lowrate-margin # the margin study only (~2 min)
+    python benchmarks/gen2_commands.py --false          # the false-command tables only (~2 min)
 """
 
 import argparse

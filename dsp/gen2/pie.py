@@ -65,6 +65,25 @@ Each command carries ``margin``, the smallest distance of a symbol from the pivo
 data-1 - data-0 (0.5 for ideal symbols): commands without a CRC should be trusted only when it
 is comfortable (``sdr_reader.gen2.command_block`` requires 0.2). Whether the bit count and
 prefix match a command layout is for the parser (:func:`dsp.gen2.commands.parse_command`).
+
+Evidence (frames of at most EVIDENCE_MAX_BITS = 18 bits, i.e. every command without a CRC;
+NaN for longer frames). On a noisy carrier the trigger finds dips with PIE timing, and a
+4-bit QueryRep has no CRC to expose them, so each such frame carries ``evidence`` (nats): how
+far its pulses stand above the frame's own measured noise, against a union bound over the
+placements a noise frame could take (:func:`frame_evidence`): the matched-filter statistic
+z of the pulse deficits (the frame's pulses rebuilt from its row, carrier level and noise std
+from its own carrier samples: before the delimiter, between the pulses and in the quiet after
+the end, which Gen2's T1/T4 keep free of reader pulses), whose null law is Student's t with
+the carrier samples' degrees of freedom, less ln of the number of placements
+(:func:`search_nats`: per pulse or per timing parameter, the smaller). The expected number of
+noise frames per start sample with evidence >= E is then <= exp(-E), so a caller requiring
+ln(envelope samples per false alarm) bounds the false-alarm rate (the command block: one per
+hour of stream). A cheap first test (:func:`evidence_bound`: the trigger's level means
+against a noise bound from the range of the level block before the delimiter) settles the
+strong frames in :meth:`PieDecoder._measure` at no measurable cost; the rest go through
+EVIDENCE_STAGES (a short window, the T4-clean 2 RTcal on each side, a robust 400 us window;
+their union costs ln 4). A frame of <= 18 bits is reported once 1.9 RTcal of envelope after
+its end is buffered.
 """
 
 import math
@@ -255,7 +274,10 @@ class PieCommand:
     envelope levels; ``depth`` = 1 - low / high. ``symbols``: each data symbol's length.
     ``margin``: min over symbols of |symbol - RTcal / 2| / (RTcal - 2 Tari) (0.5 when ideal;
     near 0: a bit may be wrong; for a low-rate frame also bounded by its fit margin).
-    ``lowrate``: True when the frame came from the low-rate (cumulative deficit) path."""
+    ``lowrate``: True when the frame came from the low-rate (cumulative deficit) path.
+    ``evidence``: nats by which the frame's pulses stand above its measured noise beyond the
+    union bound of noise frames (see module doc; NaN for frames of more than 18 bits, or when
+    not measurable)."""
 
     start: float
     end: float
@@ -448,7 +470,7 @@ class PieDecoder:
         """As :meth:`push`, each command given as ``(row, bits)`` without building a
         ``PieCommand``: ``row`` lists the floats start, end, delimiter, tari, rtcal, trcal (NaN
         without preamble), pw, high, low, depth, margin (``PieCommand`` units), lowrate (1.0 for a
-        frame of the low-rate path, else 0.0); ``bits`` is the
+        frame of the low-rate path, else 0.0), evidence (nats, NaN for frames of > 18 bits); ``bits`` is the
         '0'/'1' text (the symbols are not given). ``env`` may also be a list of consecutive
         envelope pieces (the same as pushing their concatenation, one copy fewer)."""
         return [self._frame(m, r) for m, r in self._push(env)]
@@ -2097,11 +2119,10 @@ def _ramp_integral(t, w):
 EVIDENCE_MAX_BITS = 18
 #: guard (samples) between a pulse edge and the carrier samples that measure the noise
 EVIDENCE_GUARD = 1.0
-#: the two evidence stages: (carrier window before the delimiter in s (at least RTcal), samples
-#: read at most (evenly strided beyond) in it, per low pulse, per high gap between pulses, and
-#: after the end; True: the noise estimate starts from the median and MAD, for a window that may
-#: hold the previous command). A frame short of the target after the first (cheap) stage is measured again
-#: with the second; its evidence is the larger, less ln 2 (two tests).
+#: the evidence stages of frame_evidence, tried in turn while a frame stays below the target:
+#: (pre_samples in s, pre_rtcal, pre_most, per_pulse, per_gap, post_rtcal, post_most, robust);
+#: with the cheap bound of PieDecoder._bound_column first, the evidence kept is the largest of
+#: the 4 tests less ln 4.
 EVIDENCE_STAGES = ((100e-6, 1.0, 48, 3, 1, 0.6, 8, False),
                    (0.0, 2.0, 256, 12, 8, 1.9, 256, False),
                    (400e-6, 1.0, 160, 12, 6, 1.9, 64, True))
@@ -2223,22 +2244,31 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     then each symbol (data-0 = tari, RTcal, TRcal when present, then data-0 = tari or data-1 =
     RTcal - tari per bit, stretched to end at ``end``) as [symbol end - pw, symbol end). The
     carrier level ``c`` and the noise std ``sigma`` of the envelope are measured on the frame's
-    own carrier samples (>= EVIDENCE_GUARD samples from every pulse edge): RTcal before the
-    delimiter, the highs between pulses, and EVIDENCE_POST_RTCAL x RTcal after the end (quiet
-    carrier until T1). The pulses' matched-filter statistic, with o_n the overlap of sample n
-    with its pulse,
+    own carrier samples (>= EVIDENCE_GUARD samples from every pulse edge): a window before the
+    delimiter, the highs between pulses, and a window after the end (quiet carrier until T1;
+    Gen2's T4 >= 2 RTcal keeps reader pulses out of 2 RTcal on either side). The pulses'
+    matched-filter statistic, with o_n the overlap of sample n with its pulse,
 
         z = sum_n o_n (c - x_n) / (sigma sqrt(sum_n o_n^2)),
 
-    is N(0, 1) on a carrier without a command for any one placement of the pulses, so
-    P(z > t) <= exp(-t^2 / 2). The decoder searched many placements: each pulse could sit at
-    about F = max(1, 1.8 tari) x max(1, 1.4 pw) positions (the accepted symbol lengths 0.7-2.5
-    Tari times the accepted widths 0.4-1.8 PW; the delimiter: ``delim_freedom`` widths), so
-    by the union bound the expected number of noise frames that reach z per start sample is
-    <= exp(-(z^2 / 2 - sum ln F)). Returned: sign(z) z^2 / 2 - sum over pulses of ln F; a
-    caller requires ln(start samples per false alarm) of it (``sdr_reader.gen2.command_block``).
-    NaN for frames of more than EVIDENCE_MAX_BITS bits and for frames whose samples are not in
-    ``buf`` (or with fewer than 3 carrier samples); NaN samples are ignored.
+    (the denominator also holds (sum o)^2 / k for the carrier level estimated from k samples)
+    follows Student's t with k - 1 degrees of freedom on a carrier without a command, for any
+    one placement of the pulses. The decoder searched many placements; by the union bound over
+    them (:func:`search_nats`) the expected number of noise frames per start sample whose
+    statistic reaches z is <= exp(-(-ln P_t(T > z) - ln N_placements)). Returned:
+    -ln P_t(T > z) - ln N_placements; a caller requires ln(start samples per false alarm) of it
+    (``sdr_reader.gen2.command_block``).
+
+    Options: ``pre_samples``/``pre_rtcal``: the carrier window before the delimiter is
+    max(pre_rtcal x RTcal, pre_samples) long (and starts after ``after``, the previous frame's
+    end, when given); ``post_rtcal``: the window after the end in RTcal; ``pre_most``,
+    ``per_gap``, ``post_most``, ``per_pulse``: samples read at most per window / high gap /
+    pulse (evenly strided beyond); ``robust``: start the noise estimate from the median and MAD
+    (a window that may hold an undecoded command); the estimate then drops samples more than
+    EVIDENCE_TRIM std off in EVIDENCE_PASSES passes. ``tari_span``: the decoder's accepted Tari
+    range (samples) for the per-parameter count. ``detail``: also return the intermediate
+    values (dict). NaN for frames of more than EVIDENCE_MAX_BITS bits, for frames whose pulse
+    samples are not in ``buf`` and with fewer than 4 carrier samples; NaN samples are ignored.
     """
     nf = len(rows)
     out = np.full(nf, np.nan)

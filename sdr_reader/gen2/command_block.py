@@ -52,6 +52,17 @@ one recovers some commands at 20 dB but lets noise through, see
 is dropped; commands with a CRC that fails are emitted with
 ``crc_ok`` False (flagged). ``Gen2CommandBlock.rejected`` counts the drops by reason.
 
+Commands without a CRC also need their frame's ``evidence`` (:func:`dsp.gen2.pie.frame_evidence`:
+the pulses' matched-filter statistic against the frame's own measured noise, less the union
+bound over the placements a noise frame could take) >= ln(envelope rate x ``false_alarm_s``)
+(default FALSE_ALARM_S: one hour), which bounds the expected false commands from a carrier or
+noise to one per ``false_alarm_s`` of stream; NaN (not measurable) leaves the margin rule alone.
+The margin rule alone let ~11 false QueryReps per minute through on 0.4-0.5 MS/s carrier at
+6-12 dB (``benchmarks/gen2_commands.py --false``: 32 in 8.6 min of carrier/noise over all rates,
+0 with the evidence test); the test costs the weakest commands a few (10 of 4712 decoded in its noisy
+command streams, all at 0.5-1 MS/s, Tari 6.25 us, 8-12 dB). Drops are counted in
+``rejected_evidence`` (apart from ``rejected``, whose keys other code checks).
+
 Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (default
 0.5 s, kept 15 ms inside the reply block's history; the decoder's fixed cost is ~0.5 ms per
 call, so 0.1 s batches cost ~3.2 ms per 0.22 s of dense 2 MS/s traffic and 0.5 s ~2.5 ms), so
@@ -167,13 +178,15 @@ class Gen2CommandBlock(Block):
     ``freq_hz``/``channel``: copied into every record; ``reply_margin_s``: margin of the
     reply window given in Query fields; ``min_margin`` / ``min_margin_lowrate``: smallest
     ``PieCommand.margin`` of a command without CRC from the decoder's trigger / low-rate path;
-    ``decoder_options``: passed to ``PieDecoder`` (``min_depth``, ``block_s``, ``tari_range_s``,
-    ``floor_frac``).
+    ``false_alarm_s``: stream time per expected false command without CRC (the evidence
+    test, see module docstring); ``decoder_options``: passed to ``PieDecoder`` (``min_depth``,
+    ``block_s``, ``tari_range_s``, ``floor_frac``).
 
     ``rejected`` counts the decoded frames that were not emitted, by reason: "unknown" (no
     command layout matches the bit count/prefix and no valid CRC-16), "margin" (a command
     without CRC with a symbol too close to the data-0/data-1 decision pivot), "updn" (a
-    QueryAdjust with an UpDn code the standard does not define).
+    QueryAdjust with an UpDn code the standard does not define); ``rejected_evidence`` the
+    commands without CRC whose evidence is below ``min_evidence``.
     """
 
     inputs = {"in": Stream(np.complex64)}
