@@ -431,7 +431,7 @@ class PieDecoder:
         self._ev_scale = self.rate if check_absolute else 4.0 * self.B / 100e-6
         self._ev_pre = max(st[0] for st in EVIDENCE_STAGES) * self._ev_scale
         self._post_need = max(st[5] for st in EVIDENCE_STAGES)      # carrier after a frame (RTcal)
-        self._range_q = range_quantile(self.B)
+        self._range_q = range_quantile(self.B, EVIDENCE_RANGE_P / EVIDENCE_BLOCKS)
         self._ln_tests = math.log(1 + len(EVIDENCE_STAGES))
         self._delim_free = (self.delim_spec[1] - self.delim_spec[0]) if self.check_absolute else 4.0 * self.B
         self._tari_span = (self.tari_hi - self.tari_lo) if self.check_absolute else None
@@ -528,13 +528,17 @@ class PieDecoder:
         sel = nbits <= EVIDENCE_MAX_BITS
         if not sel.any():
             return out
-        bi = np.floor(start[sel] / self.B).astype(np.int64) - 1 - self._bfirst
-        ok = (bi >= 0) & (bi < self._bmax.size)
-        if self._bmax.size:
-            bi = np.clip(bi, 0, self._bmax.size - 1)
-            rng_ = np.where(ok, self._bmax[bi] - self._bmin[bi], np.nan)
-        else:
-            rng_ = np.full(bi.size, np.nan)
+        # the quietest of the EVIDENCE_BLOCKS level blocks before the delimiter's block (a tag
+        # reply or the previous command widens the others); the bound's p is shared among them
+        b0 = np.floor(start[sel] / self.B).astype(np.int64) - 1 - self._bfirst
+        rng_ = np.full(b0.size, np.inf)
+        for j in range(EVIDENCE_BLOCKS):
+            bi = b0 - j
+            ok = (bi >= 0) & (bi < self._bmax.size)
+            if self._bmax.size:
+                bi = np.clip(bi, 0, self._bmax.size - 1)
+                rng_ = np.fmin(rng_, np.where(ok, self._bmax[bi] - self._bmin[bi], np.inf))
+        rng_[~np.isfinite(rng_)] = np.nan
         vals = np.stack([start[sel], start[sel], delim[sel], tari[sel], rtcal[sel], trcal[sel], pw[sel],
                          high[sel], low[sel]], axis=1)
         b = evidence_bound(vals, nbits[sel], rng_, self._range_q, self._delim_free, self._tari_span)
@@ -2151,6 +2155,8 @@ def _spans(lo: np.ndarray, hi: np.ndarray, most):
 
 #: probability that the noise std exceeds the bound :func:`evidence_bound` takes from a block's range
 EVIDENCE_RANGE_P = 1e-9
+#: level blocks before the delimiter's block whose smallest range gives that bound
+EVIDENCE_BLOCKS = 3
 
 
 def search_nats(nsym, tari, pw, delim_freedom: float, nbits=None, rtcal=None, has_tr=None,
