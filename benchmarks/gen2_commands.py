@@ -394,7 +394,7 @@ class _TapBlock(Gen2CommandBlock):
             return None
         item = (r, "low-rate" if row[11] == 1.0 else "trigger")
         if r.crc_ok is None and r.name in _NO_CRC and not row[12] >= thr:
-            self.rejected_evidence += 1
+            self.rejected["evidence"] += 1
             self.dropped.append(item)
             return None
         self.seen.append(item)
@@ -451,7 +451,7 @@ def false_command_tables(seed=1, quick=False):
     noise-only stream (no carrier); then false records among noisy (8-12 dB) command streams
     (the table's mix, Tari 6.25 and 25 us, depth 0.8, both models where PW is short). Each
     false record is named with its command and the decoder path it came from; "dropped" counts
-    the no-CRC frames the command block rejected by their evidence (``rejected_evidence``).
+    the no-CRC frames the command block rejected by their evidence (``rejected["evidence"]``).
     Seconds per cell: 20 (6 at 10 MS/s); ``quick``: 2 (1 at 10 MS/s) and fewer commands."""
     secs_lo, secs_hi = (2.0, 1.0) if quick else (20.0, 6.0)
     n_cmds = 60 if quick else 300

@@ -54,7 +54,7 @@ def test_ibk23_every_query_and_ack(ibk_records):
     counts = Counter(r.name for r in recs)
     assert counts == {"Query": 108, "ACK": 108}
     # nothing else was decoded and dropped: no frame failed the validity checks
-    assert rejected == {"unknown": 0, "margin": 0, "updn": 0}
+    assert rejected == {"unknown": 0, "margin": 0, "updn": 0, "evidence": 0}
     d = np.array([r.field("delimiter_s") for r in recs])
     assert 10e-6 < d.min() and d.max() < 16e-6
     queries = [r for r in recs if r.name == "Query"]

@@ -61,7 +61,7 @@ The margin rule alone let ~11 false QueryReps per minute through on 0.4-0.5 MS/s
 6-12 dB (``benchmarks/gen2_commands.py --false``: 32 in 8.6 min of carrier/noise over all rates,
 0 with the evidence test); the test costs the weakest commands a few (10 of 4712 decoded in its noisy
 command streams, all at 0.5-1 MS/s, Tari 6.25 us, 8-12 dB). Drops are counted in
-``rejected_evidence`` (apart from ``rejected``, whose keys other code checks).
+``rejected["evidence"]``.
 
 Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (default
 0.5 s, kept 15 ms inside the reply block's history; the decoder's fixed cost is ~0.5 ms per
@@ -185,8 +185,8 @@ class Gen2CommandBlock(Block):
     ``rejected`` counts the decoded frames that were not emitted, by reason: "unknown" (no
     command layout matches the bit count/prefix and no valid CRC-16), "margin" (a command
     without CRC with a symbol too close to the data-0/data-1 decision pivot), "updn" (a
-    QueryAdjust with an UpDn code the standard does not define); ``rejected_evidence`` the
-    commands without CRC whose evidence is below ``min_evidence``.
+    QueryAdjust with an UpDn code the standard does not define), "evidence" (a command without
+    CRC whose evidence is below ``min_evidence``).
     """
 
     inputs = {"in": Stream(np.complex64)}
@@ -215,8 +215,7 @@ class Gen2CommandBlock(Block):
         self._anchor = None
         self._clock: Optional[_Clock] = None
         self._parse = _Parser()
-        self.rejected: Dict[str, int] = {"unknown": 0, "margin": 0, "updn": 0}
-        self.rejected_evidence = 0
+        self.rejected: Dict[str, int] = {"unknown": 0, "margin": 0, "updn": 0, "evidence": 0}
         self._pend = np.zeros(0, dtype=np.float32)
         self._pend_start: Optional[int] = None
 
@@ -359,7 +358,7 @@ class Gen2CommandBlock(Block):
                     self.rejected["margin"] += 1
                     return None
                 if evidence < self.min_evidence:           # NaN (not measurable): margin rule only
-                    self.rejected_evidence += 1
+                    self.rejected["evidence"] += 1
                     return None
                 if name == "QueryAdjust" and pfields[1][1] is None:
                     self.rejected["updn"] += 1
