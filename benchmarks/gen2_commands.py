@@ -311,42 +311,32 @@ def margin_study(seed=1, commands=300, noise_s=10.0, quick=False):
           "its frames (other frames keep %.2f)" % 0.2)
     hdr = " ".join(f"{t:>9.2f}" for t in MARGIN_STEPS)
     print(f"{'set':<38} {'frames':>6} {hdr}")
+    def sweep(seed_, snrs, n_cmds):
+        """(decoded, false, sent) per margin threshold over rates x depths x snrs x models."""
+        dec = np.zeros(len(MARGIN_STEPS), dtype=int)
+        fal = np.zeros(len(MARGIN_STEPS), dtype=int)
+        sent = 0
+        for rate in rates:
+            for depth in depths:
+                for snr in snrs:
+                    for model in models:
+                        rng = cell_rng(seed_, rate, tari, depth, snr, model)
+                        x, truth = make_capture(command_mix(n_cmds, rng), rate, timing_of[depth], snr, rng,
+                                                model=model)
+                        seen, D = _margin_run(x, rate)
+                        sent += len(truth)
+                        for k, t in enumerate(MARGIN_STEPS):
+                            ok, _fl, fa = score(_kept(seen, t), truth, D, rate)
+                            dec[k] += ok
+                            fal[k] += fa
+        return dec, fal, sent
+
     # 1. the table's cells (same streams as the table): decoded / sent
-    dec = np.zeros(len(MARGIN_STEPS), dtype=int)
-    fal = np.zeros(len(MARGIN_STEPS), dtype=int)
-    sent = 0
-    for rate in rates:
-        for depth in depths:
-            for snr in (20.0, 12.0, 8.0):
-                for model in models:
-                    rng = cell_rng(seed, rate, tari, depth, snr, model)
-                    cmds = command_mix(50, rng)
-                    x, truth = make_capture(cmds, rate, timing_of[depth], snr, rng, model=model)
-                    seen, D = _margin_run(x, rate)
-                    sent += len(truth)
-                    for k, t in enumerate(MARGIN_STEPS):
-                        ok, _fl, fa = score(_kept(seen, t), truth, D, rate)
-                        dec[k] += ok
-                        fal[k] += fa
+    dec, fal, sent = sweep(seed, (20.0, 12.0, 8.0), 50)
     print(f"{'table cells: decoded':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in dec))
     print(f"{'table cells: false':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in fal))
     # 2. noisy streams, other random draws: false records (and decoded, for scale)
-    dec[:] = 0
-    fal[:] = 0
-    sent = 0
-    for rate in rates:
-        for depth in depths:
-            for snr in (12.0, 10.0, 8.0):
-                for model in models:
-                    rng = cell_rng(seed + 1000, rate, tari, depth, snr, model)
-                    cmds = command_mix(commands, rng)
-                    x, truth = make_capture(cmds, rate, timing_of[depth], snr, rng, model=model)
-                    seen, D = _margin_run(x, rate)
-                    sent += len(truth)
-                    for k, t in enumerate(MARGIN_STEPS):
-                        ok, _fl, fa = score(_kept(seen, t), truth, D, rate)
-                        dec[k] += ok
-                        fal[k] += fa
+    dec, fal, sent = sweep(seed + 1000, (12.0, 10.0, 8.0), commands)
     print(f"{'8-12 dB streams: decoded':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in dec))
     print(f"{'8-12 dB streams: false':<38} {sent:6d} " + " ".join(f"{v:9d}" for v in fal))
     # 3. noise only and carrier only (every record is false)
