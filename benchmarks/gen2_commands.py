@@ -44,7 +44,7 @@ per minute of carrier-only stream at per-sample SNR 6-20 dB and of noise-only st
 0.5, 1, 2 and 10 MS/s (20 s per cell, 6 s at 10 MS/s: 8.6 min in all; --quick 2 s / 1 s), and
 false records among noisy (8-12 dB) command streams (300 commands per cell), each named with
 its command and decoder path, beside what the no-CRC margin rule alone emitted (the rule before
-the evidence test of ``dsp.gen2.pie.frame_evidence``). Measured (seed 1): 0 false records with
+the evidence test of ``dsp.gen2.pie_evidence.frame_evidence``). Measured (seed 1): 0 false records with
 the evidence test, 32 with the margin rule alone (QueryReps, 31 from the trigger path, all at
 0.4-2 MS/s); command streams: 0 false (1 with the margin rule alone), 4702/10800 decoded, 10
 fewer than the margin rule alone (0.5-1 MS/s, Tari 6.25 us, 8-12 dB: pulses of 1.5-3 samples

@@ -1,5 +1,5 @@
 """No false reader commands from noise: commands without a CRC (QueryRep, QueryAdjust, ACK, NAK)
-need their pulses' evidence against the frame's own measured noise (dsp.gen2.pie.frame_evidence)
+need their pulses' evidence against the frame's own measured noise (dsp.gen2.pie_evidence.frame_evidence)
 to clear a false-alarm bound, besides the margin rule; the weakest commands still decode."""
 
 import math
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from benchmarks.gen2_commands import cell_rng, command_mix, make_capture, score
-from dsp.gen2.pie import PieTiming, _t_log_sf, frame_evidence, range_quantile, search_nats
+from dsp.gen2.pie import PieTiming
+from dsp.gen2.pie_evidence import _t_log_sf, frame_evidence, range_quantile, search_nats
 from sdr_reader.gen2.command_block import _NO_CRC, FALSE_ALARM_S, Gen2CommandBlock
 from sdr_reader.runtime import Chunk
 from sdr_reader.timebase import TimeAnchor
@@ -105,8 +106,8 @@ def test_weakest_table_commands_still_decode(rate, tari, depth, snr, model, want
 
 def test_evidence_of_a_known_frame_against_its_noise():
     """A QueryRep envelope at 20 dB has overwhelming evidence, the same placement on carrier
-    noise none, and the value is the t tail less the placement count (cross-check)."""
-    rate = 1e6
+    noise none, and the value is the t tail less the placement count (cross-check); positions
+    in envelope samples (1 MS/s: 1 us each)."""
     rng = np.random.default_rng(0)
     n = 2000
     carrier = 1.0 + 0.05 * rng.standard_normal(n)

@@ -52,7 +52,7 @@ one recovers some commands at 20 dB but lets noise through, see
 is dropped; commands with a CRC that fails are emitted with
 ``crc_ok`` False (flagged). ``Gen2CommandBlock.rejected`` counts the drops by reason.
 
-Commands without a CRC also need their frame's ``evidence`` (:func:`dsp.gen2.pie.frame_evidence`:
+Commands without a CRC also need their frame's ``evidence`` (:func:`dsp.gen2.pie_evidence.frame_evidence`:
 the pulses' matched-filter statistic against the frame's own measured noise, less the union
 bound over the placements a noise frame could take) >= ln(envelope rate x ``false_alarm_s``)
 (default FALSE_ALARM_S: one hour), which bounds the expected false commands from a carrier or
@@ -98,7 +98,7 @@ MIN_NO_CRC_MARGIN = 0.2
 # is also bounded by the frame's noise level
 MIN_NO_CRC_MARGIN_LOWRATE = 0.2
 # stream time per expected false command without CRC (s) by the union bound of
-# dsp.gen2.pie.frame_evidence: such a frame needs evidence >= ln(envelope rate x FALSE_ALARM_S)
+# dsp.gen2.pie_evidence.frame_evidence: such a frame needs evidence >= ln(envelope rate x FALSE_ALARM_S)
 FALSE_ALARM_S = 3600.0
 # envelope held before each decoder call (s): the decoder's fixed cost is per call, so chunks
 # are gathered; a record leaves at most this long (plus the decoder's look-ahead of a few
