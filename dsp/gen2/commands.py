@@ -38,6 +38,8 @@ BitsLike = Union[str, Sequence[int], np.ndarray]
 
 ENCODING_BY_M = {1: "FM0", 2: "M2", 4: "M4", 8: "M8"}
 M_BY_CODE = (1, 2, 4, 8)
+#: the shortest reader command (QueryRep) has 4 bits
+MIN_COMMAND_BITS = 4
 UPDN_CODES = {+1: 0b110, 0: 0b000, -1: 0b011}
 UPDN_BY_CODE = {v: k for k, v in UPDN_CODES.items()}
 SELECT_TARGETS = ("S0", "S1", "S2", "S3", "SL", "RFU5", "RFU6", "RFU7")
