@@ -50,9 +50,8 @@ in units of their separation, or of 20 x the noise variance when that is larger;
 and they carry ``lowrate`` True. At 1 MS/s and above nothing of this runs.
 
 The low-rate candidates of one ``push`` are decoded together (:mod:`dsp.gen2.pie_lowrate`'s
-``_LowrateBatch``, used unless
-``LR_BATCH`` is False): the head stage by stage over all frames, then one ML symbol decision per
-step for every frame still decoding (a step costs a few dozen array operations whatever the
+``_LowrateBatch``, used unless ``LR_BATCH`` is False): the head stage by stage over all frames,
+then one ML symbol decision per step for every frame still decoding (a step costs a few dozen array operations whatever the
 number of frames). Each frame reads only its own samples, so its result is the one-frame
 decoder's (``_lowrate``, kept as the reference): the same decisions, numbers equal to ~1e-12.
 Two details make that exact: the edge-smoothing fit is computed in the one-frame arithmetic
