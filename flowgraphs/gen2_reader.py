@@ -3,7 +3,8 @@
 Graph (one thread, see ``sdr_reader.runtime``)::
 
     source --> Gen2CommandBlock ("commands") --+--> Gen2ReplyBlock --> on_record (Gen2Read, warnings)
-       |                                       +--> on_record (Gen2Command, with --commands)
+       |              |                        +--> on_record (Gen2Command, with --commands)
+       |              +-- "health" --> on_record (WarningRecord no_commands / commands_out_of_spec)
        +-----> Gen2ReplyBlock.in (IQ at the input rate)
        +-----> CarrierMonitor --> on_record (StreamHealth "clipping", WarningRecord no_carrier / carrier_dropout)
 
@@ -291,7 +292,7 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     history = drain = batch = None          # None: the blocks' defaults (FILE_LATENCY_S)
     if latency is not None:
         history, drain, batch = latency_settings(latency)
-    cmd = Gen2CommandBlock(freq_hz=freq, batch_s=batch)
+    cmd = Gen2CommandBlock(freq_hz=freq, batch_s=batch, warn_no_commands=True)
     # the command block's records trail their samples by up to its batch_s: Flowgraph.start
     # checks that against the reply block's history (Block.latency_s / history_s)
     rep = Gen2ReplyBlock(history_s=history, drain_s=drain,
@@ -309,6 +310,7 @@ def build(source, args, on_record: Callable[[Any], None]) -> Flowgraph:
     sink = FunctionSink(on_record, Messages(object))
     fg.connect(rep, sink)
     fg.connect(mon, sink)
+    fg.connect(cmd, sink, "health")
     if getattr(args, "commands", False):
         fg.connect(cmd, FunctionSink(on_record, Messages(object)))
     return fg

@@ -454,6 +454,33 @@ def test_latency_option_bounds_read_delay_and_keeps_the_reads():
     assert _reply_block_of(fg).history + _reply_block_of(fg).drain_s == pytest.approx(0.5)
 
 
+def _warnings(recs, *codes):
+    return [r for r in recs if r.TYPE == "warning" and r.code in codes]
+
+
+def test_a_wrong_sample_rate_gets_one_out_of_spec_warning_not_silence():
+    """The 2 MS/s capture labelled 7.77 MS/s: its commands look 3.9x too short for Gen2, so
+    none decodes; one commands_out_of_spec warning names the rate at which a 25 us Tari (the
+    capture's) fits, within 5 %. At the right rate: no such warning."""
+    x = _one_tag_rounds(40)
+    assert not _warnings(_run(ArraySource(x, 2e6)), "no_commands", "commands_out_of_spec")
+    recs = _run(ArraySource(x, 7.77e6))
+    assert not [r for r in recs if r.TYPE == "gen2"]
+    (w,) = _warnings(recs, "no_commands", "commands_out_of_spec")
+    assert w.code == "commands_out_of_spec"
+    est = float(w.message.split("a 25 us Tari ")[1].split()[0])
+    assert est == pytest.approx(2e6, rel=0.05)
+
+
+def test_carrier_without_commands_gets_one_no_commands_warning_after_a_second():
+    rng = np.random.default_rng(5)
+    n = int(1.3 * 2e6)
+    x = (0.5 + 0.005 * (rng.standard_normal(n) + 1j * rng.standard_normal(n))).astype(np.complex64)
+    (w,) = _warnings(_run(ArraySource(x, 2e6)), "no_commands", "commands_out_of_spec")
+    assert w.code == "no_commands" and 1.0 <= w.time_s <= 1.0 + gen2_reader.FILE_LATENCY_S
+    assert not _warnings(_run(ArraySource(x[:40000], 2e6)), "no_commands")      # 20 ms: too short to say
+
+
 def test_link_from_query_takes_the_first_value_of_each_key():
     """DR, M and TRext: the first occurrence of each field wins (as ``Record.field``); a Query
     without M gives no link; BLF = DR / TRcal."""

@@ -112,6 +112,8 @@ DELIM_SPEC = (0.6, 1.6)
 # decodes it (the trigger misses or merges pulses that short)
 LOW_PW_TRIGGER = 0.8 * LOW_PW
 GEN2_MIN_PW_S = 2e-6
+# command heads outside Gen2's absolute timing remembered by PieDecoder.off_spec
+OFF_SPEC_KEEP = 64
 
 
 # =========================================================================== encoder
@@ -394,6 +396,11 @@ class PieDecoder:
         self._tari_span = (self.tari_hi - self.tari_lo) if self.check_absolute else None
         self.evidence_target = math.log(self.rate * 3600.0) if evidence_target is None else float(evidence_target)
         self._pre_keep = max(3.3 * self.tari_hi if check_absolute else 4.0 * self.B, self._ev_pre) + EVIDENCE_GUARD + 8
+        #: command heads whose relative timing is PIE but whose Tari or delimiter is outside
+        #: Gen2's (check_absolute): {fall position: (Tari, delimiter)} in envelope samples, the
+        #: first OFF_SPEC_KEEP since the decoder was made (kept across reset and flush: a reader
+        #: at another rate, or a capture with a wrong sample rate)
+        self.off_spec: dict = {}
         self.reset(start_index)
 
     # ------------------------------------------------------------------ state
@@ -1244,8 +1251,13 @@ class PieDecoder:
         ok = (f2 - f0 <= self.max_head_wait) & (tari > 0) & (2.0 * tari <= rtcal) & (rtcal <= 3.8 * tari)
         ok &= (0.2 * tari <= delim) & (delim <= 3.0 * tari)
         if self.check_absolute:
-            ok &= (0.8 * self.tari_lo <= tari) & (tari <= 1.2 * self.tari_hi)
+            rel_ok = ok
+            ok = ok & (0.8 * self.tari_lo <= tari) & (tari <= 1.2 * self.tari_hi)
             ok &= (self.delim_lo <= delim) & (delim <= self.delim_hi)
+            off = np.nonzero(rel_ok & ~ok)[0]
+            if off.size and len(self.off_spec) < OFF_SPEC_KEEP:
+                for k in off[:OFF_SPEC_KEEP].tolist():
+                    self.off_spec.setdefault(float(f0[k]), (float(tari[k]), float(delim[k])))
         wmin = 0.2 * (w[1:m + 1] + w[2:m + 2])
         st = np.where(ok, _SLOW, _REJECT).astype(np.int8)
         # carrier high for >= RTcal before the delimiter: decidable here when the previous

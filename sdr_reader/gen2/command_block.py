@@ -63,6 +63,14 @@ The margin rule alone let ~11 false QueryReps per minute through on 0.4-0.5 MS/s
 command streams, all at 0.5-1 MS/s, Tari 6.25 us, 8-12 dB). Drops are counted in
 ``rejected["evidence"]``.
 
+Stream health (``warn_no_commands``, on in the gen2 flowgraph): when 1 s of stream (or all of
+a shorter one, from 50 ms) decodes without a single command, one ``WarningRecord`` on the
+"health" port. Its code is ``commands_out_of_spec`` when the decoder saw PIE command heads
+whose Tari or delimiter is outside Gen2's (:attr:`dsp.gen2.pie.PieDecoder.off_spec`: a reader
+outside the standard, or a capture whose sample rate is wrong; the message gives the rate
+at which they would fit), else ``no_commands``. Without it a wrong rate would give no records
+at all.
+
 Latency: the envelope is handed to the decoder in batches of at least ``batch_s`` (default
 0.5 s, kept 15 ms inside the reply block's history; the decoder's fixed cost is ~0.5 ms per
 call, so 0.1 s batches cost ~3.2 ms per 0.22 s of dense 2 MS/s traffic and 0.5 s ~2.5 ms), so
@@ -85,7 +93,7 @@ from dsp.gen2 import commands as _cmd
 from dsp.gen2 import timing as _timing
 from dsp.gen2.pie import PieCommand, PieDecoder
 
-from ..records import make_record
+from ..records import WarningRecord, make_record
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command
 
@@ -107,6 +115,15 @@ FALSE_ALARM_S = 3600.0
 BATCH_S = 0.5
 BATCH_MARGIN_S = 0.015
 
+
+#: with warn_no_commands: stream decoded without any command before the warning (s), and the
+#: shortest stream that gets the warning at its end
+NO_COMMANDS_S = 1.0
+NO_COMMANDS_MIN_S = 0.05
+#: out-of-spec command heads (PieDecoder.off_spec) needed for commands_out_of_spec, and the
+#: largest interquartile range of their Tari as a fraction of its median
+OFF_SPEC_MIN = 8
+OFF_SPEC_SPREAD = 0.15
 
 #: the decoder's look-ahead past a command's end before it is reported (s)
 LOOKAHEAD_S = 1e-3
@@ -190,14 +207,18 @@ class Gen2CommandBlock(Block):
     """
 
     inputs = {"in": Stream(np.complex64)}
-    outputs = {"out": Messages(Gen2Command)}
+    outputs = {"out": Messages(Gen2Command), "health": Messages(WarningRecord)}
 
     def __init__(self, env_rate_hz: float = 1e6, freq_hz: Optional[float] = None,
                  channel: Optional[int] = None, reply_margin_s: float = 20e-6, batch_s: Optional[float] = None,
                  min_margin: float = MIN_NO_CRC_MARGIN, min_margin_lowrate: float = MIN_NO_CRC_MARGIN_LOWRATE,
-                 false_alarm_s: float = FALSE_ALARM_S,
+                 false_alarm_s: float = FALSE_ALARM_S, warn_no_commands: bool = False,
                  **decoder_options):
         super().__init__()
+        self.warn_no_commands = bool(warn_no_commands)
+        self._n_emitted = 0
+        self._decoded_n = 0                    # input samples handed to the decoder so far
+        self._warned = False
         self.batch_s = default_batch_s() if batch_s is None else float(batch_s)
         self._held: List[np.ndarray] = []      # envelope not yet pushed to the decoder
         self._held_n = 0
@@ -244,6 +265,8 @@ class Gen2CommandBlock(Block):
 
     def finish(self) -> None:
         self._end_segment()
+        if self._decoded_n >= NO_COMMANDS_MIN_S * float(self.rate or 0):
+            self._check_commands(final=True)
         self.reset()
 
     def _end_segment(self) -> None:
@@ -254,9 +277,11 @@ class Gen2CommandBlock(Block):
     def _push_held(self) -> None:
         if self._held:
             env = self._held                     # the decoder joins the pieces to its tail at once
+            self._decoded_n += self._held_n * self.D
             self._held = []
             self._held_n = 0
             self._emit_all(self._dec.push_frames(env))
+            self._check_commands(final=False)
 
     def process(self, port: str, chunk: Chunk) -> None:
         expected = None if self._pend_start is None else self._pend_start + self._pend.size
@@ -334,7 +359,42 @@ class Gen2CommandBlock(Block):
         for row, bits in frames:
             r = rec(row, bits)
             if r is not None:
+                self._n_emitted += 1
                 self.emit("out", r)
+
+    def _check_commands(self, final: bool) -> None:
+        """With ``warn_no_commands``: once NO_COMMANDS_S of stream (or, at the end, all of a
+        shorter one) has been decoded without a single command, one ``WarningRecord`` on
+        "health": ``commands_out_of_spec`` when at least OFF_SPEC_MIN command heads had PIE's
+        relative timing but a Tari or delimiter outside Gen2's, clustered (a reader outside
+        the standard, or a capture whose sample rate is wrong: the message gives the rates at
+        which their median delimiter would be Gen2's 12.5 us and their Tari 25 us), else
+        ``no_commands``."""
+        if (not self.warn_no_commands or self._warned or self._n_emitted
+                or (not final and self._decoded_n < NO_COMMANDS_S * float(self.rate))):
+            return
+        self._warned = True
+        rate = float(self.rate)
+        secs = self._decoded_n / rate
+        sample = int(self._pend_start or 0)
+        env_rate = rate / self.D
+        heads = np.array(list(self._dec.off_spec.values()) if self._dec is not None else [], dtype=np.float64)
+        code = "no_commands"
+        msg = (f"no reader command decoded in the first {secs:.2f} s of stream: no Gen2 reads without the "
+               "reader's commands (a capture without them, a reader outside Gen2 timing, or a wrong sample rate)")
+        if len(heads) >= OFF_SPEC_MIN:
+            tari, delim = np.median(heads, axis=0) / env_rate
+            q1, q3 = np.percentile(heads[:, 0], [25, 75])
+            if (q3 - q1) <= OFF_SPEC_SPREAD * np.median(heads[:, 0]):
+                code = "commands_out_of_spec"
+                msg = (f"no reader command decoded in the first {secs:.2f} s, but {len(heads)} PIE command heads "
+                       f"with Tari {tari * 1e6:.3g} us and delimiter {delim * 1e6:.3g} us, outside Gen2 (Tari "
+                       f"6.25-25 us, delimiter 12.5 us): is the sample rate right ({rate:.6g} S/s)? Gen2's "
+                       f"12.5 us delimiter would mean about {rate * delim / 12.5e-6:.3g} S/s, a 25 us Tari "
+                       f"{rate * tari / 25e-6:.3g} S/s")
+        anchor = self._anchor
+        self.emit("health", WarningRecord(sample=sample, time_s=anchor.seconds(sample) if anchor else 0.0,
+                                          utc=anchor.utc_at(sample) if anchor else None, code=code, message=msg))
 
     def _in_pos(self, env_pos: float) -> float:
         return env_pos * self.D + (self.D - 1) / 2.0
