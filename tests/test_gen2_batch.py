@@ -16,8 +16,7 @@ from dsp.gen2.reply import (LinkParams, NoiseStats, Primitive, _epc_frame_bits, 
 from dsp.gen2.viterbi import _acs_fm0, viterbi_decode, viterbi_decode_batch
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, reply_window, simulate_inventory
 from flowgraphs import gen2_reader
-from sdr_reader.runtime import Chunk, Source
-from sdr_reader.timebase import TimeAnchor
+from tests.sources import ArraySource
 
 RATE = 2e6
 
@@ -392,23 +391,12 @@ def test_batch_fine_fit_is_the_per_window_fit():
         assert rv[j] == pytest.approx(f.residual_var, rel=1e-4)
 
 
-class _ArraySource(Source):
-    def __init__(self, x, rate, chunk=65536):
-        self.x, self.rate, self.chunk = x, rate, chunk
-        self.center_freq = None
-
-    def chunks(self):
-        anchor = TimeAnchor(0, self.rate)
-        for i in range(0, len(self.x), self.chunk):
-            yield Chunk(self.x[i:i + self.chunk], i, anchor)
-
-
 def _reads(x, no_batch):
     p = argparse.ArgumentParser()
     gen2_reader.add_arguments(p)
     args = p.parse_args(["--gen2-no-batch"] if no_batch else [])
     out = []
-    gen2_reader.build(_ArraySource(x, RATE), args, out.append).run()
+    gen2_reader.build(ArraySource(x, RATE, center_freq=None), args, out.append).run()
     return [r for r in out if r.TYPE == "gen2"]
 
 

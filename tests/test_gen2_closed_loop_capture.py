@@ -18,8 +18,7 @@ from dsp.gen2 import commands as C
 from dsp.gen2 import timing as T
 from flowgraphs import gen2_reader
 from sdr_reader import cli
-from sdr_reader.runtime import Chunk, Source
-from sdr_reader.timebase import TimeAnchor
+from tests.sources import ArraySource
 
 SELECTED = ["E2001111222233334444AAAA", "E2005555666677778888BBBB"]
 OTHERS = ["3000AAAABBBBCCCCDDDDEEEE", "300012345678123456781234"]
@@ -107,22 +106,12 @@ def test_select_sl_session1_reads_exactly_the_selected_tags(tmp_path):
     assert sorted(w["rn16"] for w in singles) == sorted(r["rn16"] for r in reads if r["kind"] == "rn16" and r["rn16"])
 
 
-class _ArraySource(Source):
-    def __init__(self, x, rate):
-        self.x, self.rate, self.center_freq = x, rate, 866.9e6
-
-    def chunks(self):
-        anchor = TimeAnchor(0, self.rate)
-        for i in range(0, len(self.x), 50000):
-            yield Chunk(self.x[i:i + 50000], i, anchor)
-
-
 def _decode(x, rate):
     p = argparse.ArgumentParser()
     gen2_reader.add_arguments(p)
     args = p.parse_args(["--commands"])
     out = []
-    gen2_reader.build(_ArraySource(x, rate), args, out.append).run()
+    gen2_reader.build(ArraySource(x, rate, chunk=50000), args, out.append).run()
     return out
 
 

@@ -11,8 +11,9 @@ from drivers.capture import open_capture
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, simulate_inventory
 from drivers.sigmf import write_sigmf
 from flowgraphs import gen2_reader
-from sdr_reader.runtime import Chunk, Source
+from sdr_reader.runtime import Chunk
 from sdr_reader.timebase import TimeAnchor
+from tests.sources import ArraySource
 
 DEMO = Path(__file__).resolve().parents[1] / "captures" / "gen2_demo"
 
@@ -24,22 +25,6 @@ def _args(**kw):
     for k, v in kw.items():
         setattr(a, k, v)
     return a
-
-
-class ArraySource(Source):
-    def __init__(self, x, rate, chunk=65536):
-        self.x, self.rate, self.chunk = x, rate, chunk
-        self.center_freq = 866.9e6
-
-    def chunks(self):
-        anchor = TimeAnchor(0, self.rate)
-        sizes = self.chunk if callable(self.chunk) else (lambda i: self.chunk)
-        i, k = 0, 0
-        while i < len(self.x):
-            n = max(sizes(k), 1)
-            yield Chunk(self.x[i:i + n], i, anchor)
-            i += n
-            k += 1
 
 
 def _run(source, **kw):

@@ -9,8 +9,7 @@ from dsp.crc import crc16_gen2, int_to_bits
 from dsp.gen2.reply import LinkParams, decode_reply, read_frame_bits
 from drivers.simulator.gen2_capture import Gen2SimConfig, default_tags, reply_window, simulate_inventory
 from flowgraphs import gen2_reader
-from sdr_reader.runtime import Chunk, Source
-from sdr_reader.timebase import TimeAnchor
+from tests.sources import ArraySource
 
 
 def _frame(header, body_bits, handle):
@@ -49,16 +48,6 @@ def test_read_reply_with_a_bad_crc_is_never_valid():
         decode_reply(x, 2e6, LinkParams("FM0", False, 40e3), kind="read", read_words=0)
 
 
-class _Array(Source):
-    def __init__(self, x, rate):
-        self.x, self.rate, self.center_freq = x, rate, 866.9e6
-
-    def chunks(self):
-        anchor = TimeAnchor(0, self.rate)
-        for i in range(0, len(self.x), 65536):
-            yield Chunk(self.x[i:i + 65536], i, anchor)
-
-
 def test_reader_access_decodes_every_handle_and_read_reply():
     rng = np.random.default_rng(4)
     cfg = Gen2SimConfig(q=1, ebn0_db=15, read_words=4)
@@ -70,7 +59,7 @@ def test_reader_access_decodes_every_handle_and_read_reply():
     args = p.parse_args([])
     args.commands = True
     recs = []
-    gen2_reader.build(_Array(x, cfg.rate), args, recs.append).run()
+    gen2_reader.build(ArraySource(x, cfg.rate), args, recs.append).run()
     cmds = [r for r in recs if r.TYPE == "gen2_command"]
     n_read_cmds = sum(1 for c in cmds if c.name == "Read" and c.crc_ok and c.field("WordCount") == 4)
     want = [(r["data"], r["error_code"], r["rn16"]) for r in truth["replies"] if r["kind"] == "read"]
