@@ -92,16 +92,17 @@ MIN_LATENCY_S = 0.06
 def latency_settings(latency_s: float) -> Tuple[float, float, float]:
     """(history_s, drain_s, command batch_s) bounding a read's delay after its window's end by
     ``latency_s`` stream seconds, in the proportions of the defaults (history : drain = 6 : 5;
-    the command decoder's batch ``BATCH_MARGIN_S`` inside the history). Shorter latency means
-    smaller batches, hence more CPU per stream second (``benchmarks/gen2_speed.py
-    --latency``). ValueError below ``MIN_LATENCY_S``."""
-    from .command_block import BATCH_MARGIN_S
+    the command decoder's batch from ``command_block.default_batch_s`` of that history, so the
+    default latency gives the default settings). Shorter latency means smaller batches, hence
+    more CPU per stream second (``benchmarks/gen2_speed.py --latency``). ValueError below
+    ``MIN_LATENCY_S``."""
+    from .command_block import default_batch_s
     latency_s = float(latency_s)
     if not latency_s >= MIN_LATENCY_S:
         raise ValueError(f"latency must be at least {MIN_LATENCY_S:g} s (got {latency_s:g})")
     history = latency_s * 6.0 / 11.0
     drain = latency_s - history
-    return history, drain, history - BATCH_MARGIN_S
+    return history, drain, default_batch_s(history)
 
 
 def _dilate(flags: np.ndarray, g: int) -> np.ndarray:
