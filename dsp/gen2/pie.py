@@ -1254,9 +1254,8 @@ class PieDecoder:
             rel_ok = ok
             ok = ok & (0.8 * self.tari_lo <= tari) & (tari <= 1.2 * self.tari_hi)
             ok &= (self.delim_lo <= delim) & (delim <= self.delim_hi)
-            off = np.nonzero(rel_ok & ~ok)[0]
-            if off.size and len(self.off_spec) < OFF_SPEC_KEEP:
-                for k in off[:OFF_SPEC_KEEP].tolist():
+            if len(self.off_spec) < OFF_SPEC_KEEP:
+                for k in np.nonzero(rel_ok & ~ok)[0][:OFF_SPEC_KEEP].tolist():
                     self.off_spec.setdefault(float(f0[k]), (float(tari[k]), float(delim[k])))
         wmin = 0.2 * (w[1:m + 1] + w[2:m + 2])
         st = np.where(ok, _SLOW, _REJECT).astype(np.int8)
