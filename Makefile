@@ -19,15 +19,23 @@ PYTHON_MIN := $(shell for p in python3.9 /usr/bin/python3.9 $$HOME/.pyenv/versio
 endif
 VENV_MIN   ?= .venv-min
 
-.PHONY: demo test test-min bench setup clean
+.PHONY: demo test test-min bench setup native clean
 
-$(VENV)/.installed: pyproject.toml
+# the optional compiled kernels (dsp/native/src/*.c, built by setup.py; see dsp/native)
+NATIVE_SRC = setup.py $(wildcard dsp/native/src/*.c)
+
+$(VENV)/.installed: pyproject.toml $(NATIVE_SRC)
 	$(PYTHON) -m venv --system-site-packages $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
 	touch $@
 
 setup: $(VENV)/.installed
+
+# rebuild the compiled kernels in place after editing dsp/native/src/*.c (an editable install
+# builds them once; dsp.native ignores a library older than its source)
+native: setup
+	$(PY) setup.py --quiet build_ext --inplace
 
 SDR = $(VENV)/bin/sdr-reader
 
@@ -46,7 +54,7 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q -p no:cacheprovider tests
 
-$(VENV_MIN)/.installed: pyproject.toml
+$(VENV_MIN)/.installed: pyproject.toml $(NATIVE_SRC)
 	$(PYTHON_MIN) -m venv $(VENV_MIN)
 	$(VENV_MIN)/bin/python -m pip install --quiet "numpy==1.21.6" "scipy==1.8.1"
 	$(VENV_MIN)/bin/python -m pip install --quiet -e ".[test]"
@@ -62,4 +70,5 @@ bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b --quick"; $(PY) $$b --quick || exit $$?; done
 
 clean:
+	rm -f dsp/native/_*.so
 	rm -rf $(VENV) $(VENV_MIN) $(OUT) .pytest_cache

@@ -60,6 +60,7 @@ from .channel_fit import LN2
 from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _edge_weights,
                     _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
+from ..native import primitive as native_primitive
 
 #: gathered points per coarse-search pass (several windows at once; temporaries stay in cache)
 COARSE_POINTS_MAX = 60000
@@ -140,6 +141,8 @@ class BatchPrimitive:
         self.ns = ns
         self.rows = np.concatenate(([0], np.cumsum(ns + 1)[:-1])).astype(np.int64) if W else ns
         self.c = np.zeros(int((ns + 1).sum()) + 1, dtype=np.complex64)
+        if native_primitive.build(xs, d, lo, ns, self.rows, self.c):
+            return
         for w, x in enumerate(xs):
             n = int(ns[w])
             if n == 0:
@@ -152,6 +155,9 @@ class BatchPrimitive:
     def value(self, u: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
         """Primitive at positions ``u`` (W', ...) of the windows ``rows`` (default all), complex64
         (``VALUE_POINTS_MAX`` points at a time: the temporaries stay in cache)."""
+        out = native_primitive.value(self.c, self.rows, self.ns, self.lo, self.decim, u, rows)
+        if out is not None:
+            return out
         u = np.asarray(u)
         W = u.shape[0]
         if u.size <= VALUE_POINTS_MAX or W < 2:
@@ -1058,6 +1064,55 @@ def _hex_fast(bits: np.ndarray) -> str:
     return np.packbits(np.asarray(bits, dtype=np.uint8)).tobytes().hex().upper()
 
 
+def fine_block_sums(xs, prim: BatchPrimitive, rows: np.ndarray, start: np.ndarray, ell: np.ndarray,
+                    i0: np.ndarray, nbk: np.ndarray, Dk: int, N: int, cum: np.ndarray):
+    """Block data of the sample-level fit of R frames with one block length ``Dk`` (input
+    samples): frame r (window ``rows[r]`` of ``xs`` and of the primitive ``prim``, reply start
+    ``start[r]`` and chip length ``ell[r]`` in input samples) has ``nbk[r]`` (<= N) blocks of
+    ``Dk`` samples from input sample ``i0[r]`` (= floor(start), >= 0); ``cum`` (R, K + 1) is
+    the cumulative sum of its K chip levels (0 first).
+
+    Returns ``wv`` (R, N) float64: the model waveform's mean chip level per block (the
+    piecewise-linear chip primitive, ``np.interp`` over the integer chip grid, differenced at
+    the block edges ``(i0 + n Dk - start) / ell`` chips, divided by the block length in chips),
+    0 past ``nbk[r]``; ``segs`` (R, N) complex64: the input's block sums (0 past ``nbk[r]``;
+    with ``prim.decim == 1`` differences of the primitive's cumulative sum, else direct sums of
+    ``xs``); and the five per-frame sums of the single-tap fit: ``sw`` = sum wv, ``sww`` = sum
+    wv^2, ``sx`` = sum segs (complex128), ``sxw`` = sum segs wv, ``sxx`` = sum |segs|^2."""
+    R = len(rows)
+    valid = np.arange(N)[None, :] < nbk[:, None]
+    sc = (Dk / ell)                                          # block length in chips
+    p0 = -(start - i0) / ell                                 # first block edge, chips
+    edges = np.arange(N + 1, dtype=np.float64)
+    kgrid = np.arange(cum.shape[1], dtype=np.float64)
+    wp = np.empty((R, N + 1))
+    # block sums (not means: 1/Dk is applied to the fitted values) of the input
+    segs = np.zeros((R, N), dtype=np.complex64)
+    for r in range(R):
+        wp[r] = np.interp(edges * sc[r] + p0[r], kgrid, cum[r])
+        w = rows[r]
+        if prim.decim == 1:
+            # differences of the primitive's cumulative sum at the block edges (exact)
+            a0 = int(prim.rows[w] + min(max(i0[r] - prim.lo[w], 0), prim.ns[w]))
+            nbr = int(min(nbk[r], (prim.rows[w] + prim.ns[w] - a0) // Dk))
+            cs = prim.c[a0:a0 + nbr * Dk + 1:Dk]
+            np.subtract(cs[1:], cs[:-1], out=segs[r, :nbr])
+        else:
+            nbr = int(nbk[r])
+            segs[r, :nbr] = np.asarray(xs[w][i0[r]:i0[r] + nbr * Dk], dtype=np.complex64).reshape(nbr, Dk).sum(axis=1)
+    wv = np.diff(wp, axis=1)
+    wv *= (1.0 / sc)[:, None]                                # mean chip level per block
+    wv[~valid] = 0.0
+    # accumulated in double precision
+    sw = wv.sum(axis=1)
+    sww = np.einsum("rn,rn->r", wv, wv)
+    sx = segs.sum(axis=1, dtype=np.complex128)
+    sxw = np.einsum("rn,rn->r", segs.real, wv) + 1j * np.einsum("rn,rn->r", segs.imag, wv)
+    sxx = np.einsum("rn,rn->r", segs.real, segs.real, dtype=np.float64) + \
+        np.einsum("rn,rn->r", segs.imag, segs.imag, dtype=np.float64)
+    return wv, segs, sw, sww, sx, sxw, sxx
+
+
 class _FineFit:
     """``reply._sample_level_fit`` for every frame of ``g`` at once, in two steps: the single-tap
     LS fit of (h, d) on block means (closed-form sums, cheap) for all frames, and the short-FIR
@@ -1087,48 +1142,15 @@ class _FineFit:
         self.half = half
         cum = np.concatenate((np.zeros((W, 1)), np.cumsum(chips, axis=1)), axis=1)
         self.groups = []
-        prim = g.prim
         for key in sorted(set(zip(D[nb >= 4].tolist(), half[nb >= 4].tolist()))):
             Dk, L = key
             sel = np.nonzero((D == Dk) & (half == L) & (nb >= 4))[0]
             nbk = nb[sel]
             N = int(nbk.max())
             valid = np.arange(N)[None, :] < nbk[:, None]
-            # block-averaged model waveform (tag_encoding.chips_to_waveform, "average" mode):
-            # differences of the chip waveform's primitive (piecewise linear: np.interp) at the
-            # block edges, in chips from the frame start
-            sc = (Dk / ell[sel])                                     # block length in chips
-            p0 = -(g.start[sel] - i0[sel]) / ell[sel]                # first block edge, chips
-            edges = np.arange(N + 1, dtype=np.float64)
-            kgrid = np.arange(K + 1, dtype=np.float64)
-            wp = np.empty((len(sel), N + 1))
-            # block sums (not means: 1/Dk is applied to the fitted values) of the input
-            segs = np.zeros((len(sel), N), dtype=np.complex64)
-            for r, j in enumerate(sel):
-                wp[r] = np.interp(edges * sc[r] + p0[r], kgrid, cum[j])
-                w = g.rows[j]
-                if prim.decim == 1:
-                    # differences of the primitive's cumulative sum at the block edges (exact)
-                    a0 = int(prim.rows[w] + min(max(i0[j] - prim.lo[w], 0), prim.ns[w]))
-                    nbr = int(min(nbk[r], (prim.rows[w] + prim.ns[w] - a0) // Dk))
-                    cs = prim.c[a0:a0 + nbr * Dk + 1:Dk]
-                    np.subtract(cs[1:], cs[:-1], out=segs[r, :nbr])
-                else:
-                    nbr = int(nbk[r])
-                    segs[r, :nbr] = np.asarray(xs[w][i0[j]:i0[j] + nbr * Dk], dtype=np.complex64).reshape(nbr, Dk).sum(axis=1)
-            wv = np.diff(wp, axis=1)
-            wv *= (1.0 / sc)[:, None]                                # mean chip level per block
-            wv[~valid] = 0.0
+            wv, segs, sw, sww, sx, sxw, sxx = fine_block_sums(xs, g.prim, g.rows[sel], g.start[sel], ell[sel],
+                                                              i0[sel], nbk, Dk, N, cum[sel])
             nv = nbk.astype(np.float64)
-            # single-tap LS fit (channel_fit.fit_channel with ell = 1) from five sums, on block
-            # sums (h, d and the residual rescaled to block means afterwards), accumulated in
-            # double precision
-            sw = wv.sum(axis=1)
-            sww = np.einsum("rn,rn->r", wv, wv)
-            sx = segs.sum(axis=1, dtype=np.complex128)
-            sxw = np.einsum("rn,rn->r", segs.real, wv) + 1j * np.einsum("rn,rn->r", segs.imag, wv)
-            sxx = np.einsum("rn,rn->r", segs.real, segs.real, dtype=np.float64) + \
-                np.einsum("rn,rn->r", segs.imag, segs.imag, dtype=np.float64)
             cm = sw / nv
             sm = sx / nv
             den = sww - sw * cm
