@@ -22,6 +22,8 @@ from typing import List, Tuple
 
 import numpy as np
 
+from dsp.native import viterbi as native_viterbi
+
 # state tables: for each state, for bit 0 and bit 1: (next_state, coefA, coefB)
 _FM0_STATES = (1, -1)
 
@@ -232,8 +234,12 @@ def viterbi_decode_batch(a: np.ndarray, b: np.ndarray, encoding: str,
     ``a``, ``b``: (W, n) half-symbol statistics of W frames of n bits each. Returns
     ``(bits (W, n) uint8, levels (W, 2n) int8)``, the same paths as ``viterbi_decode`` on
     each row (same tie rules). The loop runs over bits with the (windows x states) metrics
-    as numpy arrays.
+    as numpy arrays. The compiled kernel (:mod:`dsp.native.viterbi`, identical paths) runs
+    instead when it is built.
     """
+    got = native_viterbi.decode_batch(a, b, encoding, last_bit_one)
+    if got is not None:
+        return got
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     W, n = a.shape

@@ -1,0 +1,72 @@
+"""Compiled :func:`dsp.gen2.viterbi.viterbi_decode_batch` (``src/viterbi.c``), identical paths.
+
+:func:`decode_batch` takes the numpy kernel's arguments: ``a``, ``b`` (W, n) float64 half-symbol
+statistics (``a[w, j]`` the first half-symbol of bit j of frame w, ``b`` the second; bit index 0
+is the first data bit after the preamble), ``encoding`` "FM0" or a Miller name (anything else
+than "FM0" is Miller, as in the numpy kernel) and ``last_bit_one`` (the final dummy data-1
+forced). It returns ``(bits uint8 (W, n), levels int8 (W, 2n))``, levels +1/-1 per half-symbol
+in time order, bit for bit the numpy kernel's output: the C code makes the same float64 sums
+and the same comparisons in the same order (ties go the same way; NaN statistics too).
+
+It returns None (the caller runs the numpy code) when the library is unavailable, or when the
+input is not what the C kernel takes: not two 2-D arrays of one shape, no frames or no bits
+(the numpy code handles or rejects those itself, with its own messages).
+"""
+
+import ctypes
+from typing import Optional, Tuple
+
+import numpy as np
+
+from . import array, c_int, c_int64, library
+
+ABI = 1
+
+_SIGNATURES = {
+    "viterbi_decode_batch": (c_int, [array(np.float64), array(np.float64), c_int64, c_int64, c_int, c_int,
+                                     array(np.uint8), c_int64, array(np.uint8), array(np.int8)]),
+    "viterbi_tables": (None, [array(np.int64), array(np.int64)]),
+}
+
+
+def _lib() -> Optional[ctypes.CDLL]:
+    return library("viterbi", ABI, _SIGNATURES)
+
+
+def available() -> bool:
+    return _lib() is not None
+
+
+def tables() -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """The C kernel's trellis tables ``(fm0 (2, 2, 3), miller (4, 2, 3))`` int64, indexed
+    ``[state, bit] -> (next_state, coefA, coefB)`` like ``dsp.gen2.viterbi._TAB_ARR``; None
+    without the library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    fm0 = np.zeros((2, 2, 3), dtype=np.int64)
+    miller = np.zeros((4, 2, 3), dtype=np.int64)
+    lib.viterbi_tables(fm0, miller)
+    return fm0, miller
+
+
+def decode_batch(a, b, encoding: str, last_bit_one: bool = True) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """ML paths of W frames (see the module docstring); None to fall back to numpy."""
+    lib = _lib()
+    if lib is None:
+        return None
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    if a.ndim != 2 or a.shape != b.shape:
+        return None
+    W, n = a.shape
+    if W == 0 or n == 0:
+        return None
+    bits = np.empty((W, n), dtype=np.uint8)
+    levels = np.empty((W, 2 * n), dtype=np.int8)
+    scratch = np.empty(4 * n + 1, dtype=np.uint8)
+    rc = lib.viterbi_decode_batch(a, b, W, n, 0 if encoding == "FM0" else 1, 1 if last_bit_one else 0,
+                                  scratch, scratch.size, bits, levels)
+    if rc != 0:
+        return None
+    return bits, levels
