@@ -1,0 +1,113 @@
+"""Compiled block data of the Gen2 reply fine fit (``src/finefit.c``), the numpy kernel's values.
+
+:func:`fine_block_sums` takes ``dsp.gen2.batch.fine_block_sums``'s arguments and returns its
+seven arrays, or None when the library is unavailable (switched off, not built, stale) or the
+inputs are outside what the kernel handles (then the caller runs its numpy code, which also
+gives the error numpy would for malformed input).
+
+Units and conventions (those of the numpy kernel): positions in input samples from each
+window's first sample, chip positions in chips from the reply start; block ``n`` of frame ``r``
+covers input samples ``i0[r] + n Dk .. i0[r] + (n + 1) Dk - 1`` (0-based). The model's chip
+primitive is ``np.interp`` over the integer chip grid ``0 .. K`` (clamped to ``cum[r, 0]`` /
+``cum[r, K]`` outside it, numpy's formula ``slope (x - j) + cum[j]`` inside), so ``wv`` agrees
+with numpy to float64 rounding of the sums' order only; ``segs`` is bit-identical (float32
+differences of the primitive with ``decim == 1``, numpy's pairwise float32 sums of the window
+otherwise). ``sw``, ``sww``, ``sx``, ``sxw``, ``sxx`` are float64 sequential sums (numpy's
+pairwise / einsum order differs in the last bits).
+"""
+
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+
+from . import addresses, array, c_int64, library
+
+ABI = 1
+
+_I64 = array(np.int64)
+_F64 = array(np.float64)
+_SIGNATURES = {
+    "finefit_block_sums": (c_int64, [
+        c_int64, c_int64, c_int64, c_int64,                  # R, N, Dk, K
+        _I64, _F64, _F64, _I64, _I64, _F64,                  # rows, start, ell, i0, nbk, cum
+        c_int64, array(np.complex64), c_int64, _I64, _I64, _I64, c_int64,   # decim, c, nc, prows, pns, plo, W
+        array(np.int64, nullable=True), array(np.int64, nullable=True),     # addr, lens (decim > 1)
+        _F64, array(np.complex64), _F64, _F64, array(np.complex128), array(np.complex128), _F64,
+    ]),
+}
+
+
+def _lib():
+    return library("finefit", ABI, _SIGNATURES)
+
+
+def available() -> bool:
+    """True when the compiled kernel is loaded and enabled."""
+    return _lib() is not None
+
+
+def _int64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.ndarray, ell: np.ndarray,
+                    i0: np.ndarray, nbk: np.ndarray, Dk: int, N: int, cum: np.ndarray) -> Optional[Tuple]:
+    """``dsp.gen2.batch.fine_block_sums`` (same arguments: windows ``xs``, their
+    ``BatchPrimitive`` ``prim``, per frame window ``rows``, reply ``start`` and chip length
+    ``ell`` (float64, input samples), first block sample ``i0``, block count ``nbk`` (<= N),
+    block length ``Dk`` (input samples), ``N`` blocks, chip-level cumulative sums ``cum``
+    (R, K + 1)), compiled: returns (``wv`` (R, N) float64, ``segs`` (R, N) complex64, ``sw``,
+    ``sww`` (R,) float64, ``sx``, ``sxw`` (R,) complex128, ``sxx`` (R,) float64), or None (see
+    the module docstring)."""
+    lib = _lib()
+    if lib is None:
+        return None
+    start = np.asarray(start)
+    ell = np.asarray(ell)
+    cum = np.asarray(cum)
+    # float32 positions or complex levels take other numpy promotions: leave them to numpy
+    if start.dtype != np.float64 or ell.dtype != np.float64 or cum.dtype.kind not in "fiub":
+        return None
+    R = len(rows)
+    N = int(N)
+    Dk = int(Dk)
+    if cum.ndim != 2 or cum.shape[0] != R or cum.shape[1] < 1 or Dk < 1 or N < 0:
+        return None
+    rows = _int64(rows)
+    i0 = _int64(i0)
+    nbk = _int64(nbk)
+    if not (rows.shape == start.shape == ell.shape == i0.shape == nbk.shape == (R,)):
+        return None
+    start = np.ascontiguousarray(start)
+    ell = np.ascontiguousarray(ell)
+    cum = np.ascontiguousarray(cum, dtype=np.float64)
+    decim = int(prim.decim)
+    keep = lens = addr = None
+    if decim > 1:
+        if R and (rows.min() < 0 or rows.max() >= len(xs)):
+            return None
+        keep = [np.ascontiguousarray(xs[w], dtype=np.complex64) for w in rows.tolist()]
+        if any(x.ndim != 1 for x in keep):
+            return None
+        addr = addresses(keep) if R else np.zeros(1, dtype=np.int64)
+        lens = np.array([len(x) for x in keep], dtype=np.int64) if R else np.zeros(1, dtype=np.int64)
+    pc = np.ascontiguousarray(prim.c, dtype=np.complex64)
+    prows = _int64(prim.rows)
+    pns = _int64(prim.ns)
+    plo = _int64(prim.lo)
+    if not (prows.shape == pns.shape == plo.shape) or prows.ndim != 1:
+        return None
+    wv = np.empty((R, N), dtype=np.float64)
+    segs = np.empty((R, N), dtype=np.complex64)
+    sw = np.empty(R, dtype=np.float64)
+    sww = np.empty(R, dtype=np.float64)
+    sx = np.empty(R, dtype=np.complex128)
+    sxw = np.empty(R, dtype=np.complex128)
+    sxx = np.empty(R, dtype=np.float64)
+    bad = lib.finefit_block_sums(R, N, Dk, cum.shape[1] - 1, rows, start, ell, i0, nbk, cum, decim,
+                                 pc, len(pc), prows, pns, plo, len(prows), addr, lens,
+                                 wv, segs, sw, sww, sx, sxw, sxx)
+    del keep
+    if bad:
+        return None
+    return wv, segs, sw, sww, sx, sxw, sxx
