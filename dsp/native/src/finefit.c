@@ -48,10 +48,10 @@ static double interp_unit_grid(double x, const double *f, int64_t K)
     return v;
 }
 
-/* numpy's pairwise sum of m >= 1 complex64 values a (interleaved float32): fewer than 4
- * sequentially; up to 64 in four interleaved partial sums combined as (p0 + p1) + (p2 + p3),
- * then the remainder sequentially; more: split at (m - m % 8) / 2 and recurse. */
-static void pairwise_c64(const float *a, int64_t m, float *rr, float *ri)
+/* numpy's pairwise sum of 1 <= m <= 64 complex64 values a (interleaved float32): fewer than 4
+ * sequentially; else four interleaved partial sums combined as (p0 + p1) + (p2 + p3), then
+ * the remainder sequentially. */
+static inline void pairwise_c64_small(const float *a, int64_t m, float *rr, float *ri)
 {
     if (m < 4) {
         float sr = -0.0f, si = -0.0f;
@@ -61,37 +61,45 @@ static void pairwise_c64(const float *a, int64_t m, float *rr, float *ri)
         }
         *rr = sr;
         *ri = si;
-    } else if (m <= 64) {
-        float p[8];
-        int64_t k;
-        for (k = 0; k < 8; k++)
-            p[k] = a[k];
-        for (k = 4; k < m - (m % 4); k += 4) {
-            p[0] += a[2 * k];
-            p[1] += a[2 * k + 1];
-            p[2] += a[2 * k + 2];
-            p[3] += a[2 * k + 3];
-            p[4] += a[2 * k + 4];
-            p[5] += a[2 * k + 5];
-            p[6] += a[2 * k + 6];
-            p[7] += a[2 * k + 7];
-        }
-        float sr = (p[0] + p[2]) + (p[4] + p[6]);
-        float si = (p[1] + p[3]) + (p[5] + p[7]);
-        for (; k < m; k++) {
-            sr += a[2 * k];
-            si += a[2 * k + 1];
-        }
-        *rr = sr;
-        *ri = si;
-    } else {
-        int64_t m2 = (m - m % 8) / 2;
-        float ar, ai, br, bi;
-        pairwise_c64(a, m2, &ar, &ai);
-        pairwise_c64(a + 2 * m2, m - m2, &br, &bi);
-        *rr = ar + br;
-        *ri = ai + bi;
+        return;
     }
+    float p0 = a[0], p1 = a[1], p2 = a[2], p3 = a[3], p4 = a[4], p5 = a[5], p6 = a[6], p7 = a[7];
+    int64_t k;
+    for (k = 4; k < m - (m % 4); k += 4) {
+        const float *b = a + 2 * k;
+        p0 += b[0];
+        p1 += b[1];
+        p2 += b[2];
+        p3 += b[3];
+        p4 += b[4];
+        p5 += b[5];
+        p6 += b[6];
+        p7 += b[7];
+    }
+    float sr = (p0 + p2) + (p4 + p6);
+    float si = (p1 + p3) + (p5 + p7);
+    for (; k < m; k++) {
+        sr += a[2 * k];
+        si += a[2 * k + 1];
+    }
+    *rr = sr;
+    *ri = si;
+}
+
+/* numpy's pairwise sum of m >= 1 complex64 values: more than 64 split at (m - m % 8) / 2
+ * (numpy's split of 2 m floats at a multiple of 8 floats) and summed recursively. */
+static void pairwise_c64(const float *a, int64_t m, float *rr, float *ri)
+{
+    if (m <= 64) {
+        pairwise_c64_small(a, m, rr, ri);
+        return;
+    }
+    int64_t m2 = (m - m % 8) / 2;
+    float ar, ai, br, bi;
+    pairwise_c64(a, m2, &ar, &ai);
+    pairwise_c64(a + 2 * m2, m - m2, &br, &bi);
+    *rr = ar + br;
+    *ri = ai + bi;
 }
 
 /* Checks every frame's indices before anything is written; returns 0, or 1 + the first bad
@@ -143,25 +151,8 @@ int64_t finefit_block_sums(int64_t R, int64_t N, int64_t Dk, int64_t K, const in
         double *wr = wv + r * N;
         float *sr = segs + 2 * r * N;
         int64_t nb = nbk[r];
-        /* model: mean chip level per block, from the chip primitive at the block edges */
-        double sc = (double)Dk / ell[r];                   /* block length in chips */
-        double p0 = -(start[r] - (double)i0[r]) / ell[r];  /* first block edge, chips */
-        double inv = 1.0 / sc;
-        double prev = interp_unit_grid(0.0 * sc + p0, f, K);
-        double a_w = 0.0, a_ww = 0.0;
-        int64_t n;
-        for (n = 0; n < nb; n++) {
-            double cur = interp_unit_grid((double)(n + 1) * sc + p0, f, K);
-            double v = (cur - prev) * inv;
-            wr[n] = v;
-            a_w += v;
-            a_ww += v * v;
-            prev = cur;
-        }
-        for (; n < N; n++)
-            wr[n] = 0.0;
-        /* input: block sums */
-        int64_t nbr;
+        /* input: block sums (0 past the primitive's span and past nbk) */
+        int64_t nbr, n;
         if (decim == 1) {
             int64_t w = rows[r];
             int64_t off = i0[r] - plo[w];
@@ -184,24 +175,70 @@ int64_t finefit_block_sums(int64_t R, int64_t N, int64_t Dk, int64_t K, const in
             const float *x = (const float *)(intptr_t)addr[r] + 2 * i0[r];
             for (n = 0; n < nbr; n++) {
                 float br, bi;
-                pairwise_c64(x + 2 * n * Dk, Dk, &br, &bi);
+                if (Dk <= 64)
+                    pairwise_c64_small(x + 2 * n * Dk, Dk, &br, &bi);
+                else
+                    pairwise_c64(x + 2 * n * Dk, Dk, &br, &bi);
                 sr[2 * n] = 0.0f + br;           /* numpy's reduction starts from +0 */
                 sr[2 * n + 1] = 0.0f + bi;
             }
         }
         for (n = nbr; n < N; n++)
             sr[2 * n] = sr[2 * n + 1] = 0.0f;
-        /* the five sums, float64, over the frame's blocks */
-        double xr = 0.0, xi = 0.0, xwr = 0.0, xwi = 0.0, xxr = 0.0, xxi = 0.0;
-        for (n = 0; n < nb; n++) {
-            double re = (double)sr[2 * n], im = (double)sr[2 * n + 1], v = wr[n];
-            xr += re;
-            xi += im;
-            xwr += re * v;
-            xwi += im * v;
-            xxr += re * re;
-            xxi += im * im;
+        /* model: mean chip level per block, from the chip primitive at the block edges; and
+         * the five float64 sums over the frame's blocks, in two interleaved partial sums (even
+         * and odd blocks: independent dependency chains) */
+        double sc = (double)Dk / ell[r];                   /* block length in chips */
+        double p0 = -(start[r] - (double)i0[r]) / ell[r];  /* first block edge, chips */
+        double inv = 1.0 / sc;
+        double prev = interp_unit_grid(0.0 * sc + p0, f, K);
+        double w0 = 0.0, ww0 = 0.0, xr0 = 0.0, xi0 = 0.0, xwr0 = 0.0, xwi0 = 0.0, xxr0 = 0.0, xxi0 = 0.0;
+        double w1 = 0.0, ww1 = 0.0, xr1 = 0.0, xi1 = 0.0, xwr1 = 0.0, xwi1 = 0.0, xxr1 = 0.0, xxi1 = 0.0;
+        for (n = 0; n + 1 < nb; n += 2) {
+            double c0 = interp_unit_grid((double)(n + 1) * sc + p0, f, K);
+            double c1 = interp_unit_grid((double)(n + 2) * sc + p0, f, K);
+            double v0 = (c0 - prev) * inv, v1 = (c1 - c0) * inv;
+            double re0 = (double)sr[2 * n], im0 = (double)sr[2 * n + 1];
+            double re1 = (double)sr[2 * n + 2], im1 = (double)sr[2 * n + 3];
+            wr[n] = v0;
+            wr[n + 1] = v1;
+            w0 += v0;
+            w1 += v1;
+            ww0 += v0 * v0;
+            ww1 += v1 * v1;
+            xr0 += re0;
+            xr1 += re1;
+            xi0 += im0;
+            xi1 += im1;
+            xwr0 += re0 * v0;
+            xwr1 += re1 * v1;
+            xwi0 += im0 * v0;
+            xwi1 += im1 * v1;
+            xxr0 += re0 * re0;
+            xxr1 += re1 * re1;
+            xxi0 += im0 * im0;
+            xxi1 += im1 * im1;
+            prev = c1;
         }
+        if (n < nb) {
+            double c0 = interp_unit_grid((double)(n + 1) * sc + p0, f, K);
+            double v0 = (c0 - prev) * inv;
+            double re0 = (double)sr[2 * n], im0 = (double)sr[2 * n + 1];
+            wr[n] = v0;
+            w0 += v0;
+            ww0 += v0 * v0;
+            xr0 += re0;
+            xi0 += im0;
+            xwr0 += re0 * v0;
+            xwi0 += im0 * v0;
+            xxr0 += re0 * re0;
+            xxi0 += im0 * im0;
+            n++;
+        }
+        for (; n < N; n++)
+            wr[n] = 0.0;
+        double a_w = w0 + w1, a_ww = ww0 + ww1, xr = xr0 + xr1, xi = xi0 + xi1;
+        double xwr = xwr0 + xwr1, xwi = xwi0 + xwi1, xxr = xxr0 + xxr1, xxi = xxi0 + xxi1;
         sw[r] = a_w;
         sww[r] = a_ww;
         sx[2 * r] = xr;
