@@ -22,10 +22,14 @@ from . import array, c_int, c_int64, library
 
 ABI = 1
 
+# decode_batch runs several times per reply batch, often on a few short frames: its arrays go
+# as raw addresses (ndpointer's checks cost about as much as the decoding of a small batch);
+# the wrapper makes every one of them C-contiguous of the right dtype and size itself.
+_VP = ctypes.c_void_p
 _SIGNATURES = {
-    "viterbi_decode_batch": (c_int, [array(np.float64), array(np.float64), c_int64, c_int64, c_int, c_int,
-                                     array(np.uint8), c_int64, array(np.uint8), array(np.int8)]),
+    "viterbi_decode_batch": (c_int, [_VP, _VP, c_int64, c_int64, c_int, c_int, _VP, c_int64, _VP, _VP]),
     "viterbi_tables": (None, [array(np.int64), array(np.int64)]),
+    "viterbi_scratch_len": (c_int64, [c_int64]),
 }
 
 
@@ -64,9 +68,10 @@ def decode_batch(a, b, encoding: str, last_bit_one: bool = True) -> Optional[Tup
         return None
     bits = np.empty((W, n), dtype=np.uint8)
     levels = np.empty((W, 2 * n), dtype=np.int8)
-    scratch = np.empty(4 * n + 1, dtype=np.uint8)
-    rc = lib.viterbi_decode_batch(a, b, W, n, 0 if encoding == "FM0" else 1, 1 if last_bit_one else 0,
-                                  scratch, scratch.size, bits, levels)
+    scratch = np.empty(lib.viterbi_scratch_len(n), dtype=np.uint8)
+    rc = lib.viterbi_decode_batch(a.ctypes.data, b.ctypes.data, W, n, 0 if encoding == "FM0" else 1,
+                                  1 if last_bit_one else 0, scratch.ctypes.data, scratch.size,
+                                  bits.ctypes.data, levels.ctypes.data)
     if rc != 0:
         return None
     return bits, levels

@@ -80,37 +80,53 @@ static void fm0_row(const double *a, const double *b, int64_t n, int last_bit_on
     } else {
         st[n] = (b[n - 1] >= 0.0) ? 0 : 1;
     }
+    /* FM0_TAB in closed form (fm0_tab_ok checks it): from state s the first half-symbol is
+     * the inverse of s's level, the second is the level of the next state (state 0 = +1) */
     for (int64_t j = 0; j < n; j++) {
-        int prev = st[j];
-        int bit = st[j + 1] != st[j];
-        bits[j] = (uint8_t)bit;
-        levels[2 * j] = (int8_t)FM0_TAB[prev][bit][1];
-        levels[2 * j + 1] = (int8_t)FM0_TAB[prev][bit][2];
+        int s0 = st[j], s1 = st[j + 1];
+        bits[j] = (uint8_t)(s0 ^ s1);
+        levels[2 * j] = (int8_t)(2 * s0 - 1);
+        levels[2 * j + 1] = (int8_t)(1 - 2 * s1);
     }
 }
 
-/* Transitions into each Miller state, in the numpy kernel's order (from-state ascending, bit 0
- * before bit 1): into[t][0] is the first listed ("a") predecessor, into[t][1] the second ("b"). */
-typedef struct {
-    int from, bit;
-    double ca, cb;
-} Edge;
+/* FM0_TAB agrees with fm0_row's closed form: bit k from state s leads to s ^ k, halves
+ * (2s - 1, 1 - 2 (s ^ k)). */
+static int fm0_tab_ok(void)
+{
+    for (int s = 0; s < 2; s++)
+        for (int k = 0; k < 2; k++)
+            if (FM0_TAB[s][k][0] != (s ^ k) || FM0_TAB[s][k][1] != 2 * s - 1
+                || FM0_TAB[s][k][2] != 1 - 2 * (s ^ k))
+                return 0;
+    return 1;
+}
 
-static void miller_into(Edge into[4][2])
+/* Transitions into each Miller state, in the numpy kernel's order (from-state ascending, bit 0
+ * before bit 1): [t][0] is the first listed ("a") predecessor, [t][1] the second ("b"); each
+ * entry (from, bit, coefA, coefB). Written out so the ACS below is straight-line code;
+ * miller_into_ok checks it against MILLER_TAB (the decoder refuses to run on a mismatch). */
+static const int MILLER_INTO[4][2][4] = {
+    {{1, 0, 1, 1}, {2, 0, 1, 1}},
+    {{2, 1, -1, 1}, {3, 1, -1, 1}},
+    {{0, 0, -1, -1}, {3, 0, -1, -1}},
+    {{0, 1, 1, -1}, {1, 1, 1, -1}},
+};
+
+static int miller_into_ok(void)
 {
     int count[4] = {0, 0, 0, 0};
     for (int s = 0; s < 4; s++) {
         for (int k = 0; k < 2; k++) {
             int t = MILLER_TAB[s][k][0];
-            if (count[t] < 2) {
-                Edge *e = &into[t][count[t]++];
-                e->from = s;
-                e->bit = k;
-                e->ca = (double)MILLER_TAB[s][k][1];
-                e->cb = (double)MILLER_TAB[s][k][2];
-            }
+            if (t < 0 || t > 3 || count[t] > 1)
+                return 0;
+            const int *e = MILLER_INTO[t][count[t]++];
+            if (e[0] != s || e[1] != k || e[2] != MILLER_TAB[s][k][1] || e[3] != MILLER_TAB[s][k][2])
+                return 0;
         }
     }
+    return count[0] == 2 && count[1] == 2 && count[2] == 2 && count[3] == 2;
 }
 
 /* numpy's argmax of 4 float64: the first NaN if any, else the first maximum. */
@@ -131,67 +147,111 @@ static int argmax4(const double *m)
     return idx;
 }
 
-/* One Miller row: ACS with predecessors pred[4*j + t] (scratch, 4n bytes), traceback, output. */
-static void miller_row(const double *a, const double *b, int64_t n, int last_bit_one,
-                       const Edge into[4][2], uint8_t *pred, uint8_t *bits, int8_t *levels)
+/* x when take else y, by bit masks (no branch: the decisions of noisy frames are random, a
+ * mispredicted branch per state and bit costs more than the whole add-compare). */
+static inline double select_double(int take, double x, double y)
+{
+    uint64_t ux, uy, mask = (uint64_t)0 - (uint64_t)(take != 0);
+    double r;
+    memcpy(&ux, &x, sizeof ux);
+    memcpy(&uy, &y, sizeof uy);
+    ux = (ux & mask) | (uy & ~mask);
+    memcpy(&r, &ux, sizeof r);
+    return r;
+}
+
+/* Add-compare-select into state T at bit j: candidates through MILLER_INTO[T][0] ("a") and
+ * [T][1] ("b"), branch metric aj * coefA + bj * coefB each, data-0 candidates replaced by
+ * -1e300 on the forced last bit; "b" only when strictly better (xb > xa: false on NaN). */
+#define ACS(T)                                                                               \
+    do {                                                                                     \
+        const int *ea = MILLER_INTO[T][0], *eb = MILLER_INTO[T][1];                          \
+        double xa = m[ea[0]] + (aj * (double)ea[2] + bj * (double)ea[3]);                    \
+        double xb = m[eb[0]] + (aj * (double)eb[2] + bj * (double)eb[3]);                    \
+        if (forced) {                                                                        \
+            xa = ea[1] == 0 ? neg : xa;                                                      \
+            xb = eb[1] == 0 ? neg : xb;                                                      \
+        }                                                                                    \
+        int tb = xb > xa;                                                                    \
+        nm[T] = select_double(tb, xb, xa);                                                   \
+        p[T] = (uint8_t)(ea[0] ^ ((ea[0] ^ eb[0]) & -tb));                                   \
+    } while (0)
+
+/* Rows decoded together by miller_rows: their recursions are independent, so interleaving them
+ * bit by bit lets the processor overlap them (one row alone is a chain of dependent selects). */
+#define MILLER_BLOCK 8
+
+/* R <= MILLER_BLOCK Miller rows (row r at a + r*n, b + r*n): ACS with predecessors
+ * pred[(j*R + r)*4 + t] (scratch, 4*n*R bytes), traceback, output rows r of bits/levels. */
+static void miller_rows(const double *a, const double *b, int64_t R, int64_t n, int last_bit_one,
+                        uint8_t *pred, uint8_t *bits, int8_t *levels)
 {
     const double neg = -1e300;
-    double m[4] = {neg, neg, neg, neg};
-    double nm[4];
-    m[MILLER_INITIAL] = 0.0;
-    for (int64_t j = 0; j < n; j++) {
-        int forced = last_bit_one && j == n - 1;
-        double aj = a[j], bj = b[j];
-        for (int t = 0; t < 4; t++) {
-            const Edge *ea = &into[t][0];
-            const Edge *eb = &into[t][1];
-            double ga = aj * ea->ca + bj * ea->cb;
-            double gb = aj * eb->ca + bj * eb->cb;
-            double xa = m[ea->from] + ga;
-            double xb = m[eb->from] + gb;
-            if (forced) {
-                if (ea->bit == 0) xa = neg;
-                if (eb->bit == 0) xb = neg;
-            }
-            if (xb > xa) {
-                nm[t] = xb;
-                pred[4 * j + t] = (uint8_t)eb->from;
-            } else {
-                nm[t] = xa;
-                pred[4 * j + t] = (uint8_t)ea->from;
-            }
-        }
-        memcpy(m, nm, sizeof m);
+    double mm[MILLER_BLOCK][4];
+    for (int64_t r = 0; r < R; r++) {
+        mm[r][0] = mm[r][1] = mm[r][2] = mm[r][3] = neg;
+        mm[r][MILLER_INITIAL] = 0.0;
     }
-    int s = argmax4(m);
-    /* traceback: the step j from state prev to state s; the bit is the table's bit-1 entry test */
-    for (int64_t j = n - 1; j >= 0; j--) {
-        int prev = pred[4 * j + s];
-        int bit = MILLER_TAB[prev][1][0] == s;
-        bits[j] = (uint8_t)bit;
-        levels[2 * j] = (int8_t)MILLER_TAB[prev][bit][1];
-        levels[2 * j + 1] = (int8_t)MILLER_TAB[prev][bit][2];
-        s = prev;
+    for (int64_t j = 0; j < n; j++) {
+        const int forced = last_bit_one && j == n - 1;
+        for (int64_t r = 0; r < R; r++) {
+            const double aj = a[r * n + j], bj = b[r * n + j];
+            double *m = mm[r];
+            double nm[4];
+            uint8_t *p = pred + (j * R + r) * 4;
+            ACS(0);
+            ACS(1);
+            ACS(2);
+            ACS(3);
+            m[0] = nm[0];
+            m[1] = nm[1];
+            m[2] = nm[2];
+            m[3] = nm[3];
+        }
+    }
+    for (int64_t r = 0; r < R; r++) {
+        int s = argmax4(mm[r]);
+        uint8_t *br = bits + r * n;
+        int8_t *lr = levels + 2 * r * n;
+        /* traceback: step j goes from state prev to state s; the bit is the table's bit-1 test */
+        for (int64_t j = n - 1; j >= 0; j--) {
+            int prev = pred[(j * R + r) * 4 + s];
+            int bit = MILLER_TAB[prev][1][0] == s;
+            br[j] = (uint8_t)bit;
+            lr[2 * j] = (int8_t)MILLER_TAB[prev][bit][1];
+            lr[2 * j + 1] = (int8_t)MILLER_TAB[prev][bit][2];
+            s = prev;
+        }
     }
 }
 
+/* Scratch bytes viterbi_decode_batch needs for frames of n bits. */
+int64_t viterbi_scratch_len(int64_t n)
+{
+    return n < 1 ? 1 : 4 * n * MILLER_BLOCK + 1;
+}
+
 /* Decode W frames of n bits (n >= 1). miller: 0 FM0, 1 Miller (M2/M4/M8 share the trellis).
- * scratch: at least 4*n + 1 bytes. Returns 0, or -1 on bad sizes (nothing written). */
+ * scratch: at least viterbi_scratch_len(n) bytes. Returns 0, -1 on bad sizes, -2 when the closed forms
+ * or the Miller transition list disagree with the tables (nothing written in either case). */
 int viterbi_decode_batch(const double *a, const double *b, int64_t W, int64_t n, int miller,
                          int last_bit_one, uint8_t *scratch, int64_t scratch_len,
                          uint8_t *bits, int8_t *levels)
 {
-    if (W < 0 || n < 1 || scratch_len < 4 * n + 1)
+    if (W < 0 || n < 1 || scratch_len < viterbi_scratch_len(n))
         return -1;
     if (!miller) {
+        if (!fm0_tab_ok())
+            return -2;
         for (int64_t w = 0; w < W; w++)
             fm0_row(a + w * n, b + w * n, n, last_bit_one, scratch, bits + w * n, levels + 2 * w * n);
         return 0;
     }
-    Edge into[4][2];
-    miller_into(into);
-    for (int64_t w = 0; w < W; w++)
-        miller_row(a + w * n, b + w * n, n, last_bit_one, (const Edge(*)[2])into, scratch,
-                   bits + w * n, levels + 2 * w * n);
+    if (!miller_into_ok())
+        return -2;
+    for (int64_t w = 0; w < W; w += MILLER_BLOCK) {
+        int64_t R = W - w < MILLER_BLOCK ? W - w : MILLER_BLOCK;
+        miller_rows(a + w * n, b + w * n, R, n, last_bit_one, scratch, bits + w * n, levels + 2 * w * n);
+    }
     return 0;
 }
