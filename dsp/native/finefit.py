@@ -32,7 +32,7 @@ _SIGNATURES = {
         _I64, _F64, _F64, _I64, _I64, _F64,                  # rows, start, ell, i0, nbk, cum
         c_int64, array(np.complex64), c_int64, _I64, _I64, _I64, c_int64,   # decim, c, nc, prows, pns, plo, W
         array(np.int64, nullable=True), array(np.int64, nullable=True),     # addr, lens (decim > 1)
-        _F64, array(np.complex64), _F64, _F64, array(np.complex128), array(np.complex128), _F64,
+        _F64, array(np.complex64), _F64, array(np.complex128),   # wv, segs, sums (sw, sww, sxx), csums (sx, sxw)
     ]),
 }
 
@@ -99,15 +99,12 @@ def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.
         return None
     wv = np.empty((R, N), dtype=np.float64)
     segs = np.empty((R, N), dtype=np.complex64)
-    sw = np.empty(R, dtype=np.float64)
-    sww = np.empty(R, dtype=np.float64)
-    sx = np.empty(R, dtype=np.complex128)
-    sxw = np.empty(R, dtype=np.complex128)
-    sxx = np.empty(R, dtype=np.float64)
+    sums = np.empty((3, R), dtype=np.float64)                 # sw, sww, sxx (one argument each)
+    csums = np.empty((2, R), dtype=np.complex128)             # sx, sxw
     bad = lib.finefit_block_sums(R, N, Dk, cum.shape[1] - 1, rows, start, ell, i0, nbk, cum, decim,
                                  pc, len(pc), prows, pns, plo, len(prows), addr, lens,
-                                 wv, segs, sw, sww, sx, sxw, sxx)
+                                 wv, segs, sums, csums)
     del keep
     if bad:
         return None
-    return wv, segs, sw, sww, sx, sxw, sxx
+    return wv, segs, sums[0], sums[1], csums[0], csums[1], sums[2]

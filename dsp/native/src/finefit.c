@@ -132,17 +132,18 @@ static int64_t check(int64_t R, int64_t N, int64_t Dk, const int64_t *rows, cons
  * decim == 1: block sums are differences of the primitive's cumulative sum c (nc complex64;
  * window w's row starts at prows[w], holds pns[w] + 1 entries and begins at input sample
  * plo[w]; W windows). decim > 1: direct sums of the frame's window addr[r] (complex64, lens[r]
- * samples). Outputs: wv, segs (R x N float64 / complex64), sw, sww, sxx (R float64), sx, sxw
- * (R complex128). Returns 0, or 1 + the first frame whose indices are out of range (nothing
+ * samples). Outputs: wv, segs (R x N float64 / complex64); sums (3 x R float64: rows sw, sww,
+ * sxx); csums (2 x R complex128: rows sx, sxw). Returns 0, or 1 + the first frame whose indices are out of range (nothing
  * written). */
 int64_t finefit_block_sums(int64_t R, int64_t N, int64_t Dk, int64_t K, const int64_t *rows,
                            const double *start, const double *ell, const int64_t *i0,
                            const int64_t *nbk, const double *cum, int64_t decim, const float *c,
                            int64_t nc, const int64_t *prows, const int64_t *pns, const int64_t *plo,
                            int64_t W, const int64_t *addr, const int64_t *lens, double *wv,
-                           float *segs, double *sw, double *sww, double *sx, double *sxw,
-                           double *sxx)
+                           float *segs, double *sums, double *csums)
 {
+    double *sw = sums, *sww = sums + R, *sxx = sums + 2 * R;
+    double *sx = csums, *sxw = csums + 2 * R;
     int64_t bad = check(R, N, Dk, rows, i0, nbk, decim, nc, prows, pns, W, lens);
     if (bad)
         return bad;
