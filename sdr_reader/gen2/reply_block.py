@@ -148,7 +148,8 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 
 class _Window:
-    __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result", "words")
+    __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result", "words",
+                 "figures")
 
     def __init__(self, cmd, kind, link, consts, start, end, words=0):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
@@ -158,6 +159,8 @@ class _Window:
         self.mask_from = None      # window offset where an overlapping command begins
         # once decoded: (ReplyDecode / error text / None, dc, cut, warning (code, text) or None)
         self.result = None
+        # (phase_rad, rssi_dbfs, snr_db) of result's ReplyDecode when computed with its batch
+        self.figures = None
 
 
 class _SampleStore:
@@ -231,6 +234,35 @@ def _h_figures(h: complex, noise_var: float):
     else:
         snr = float(10 * np.log10(ah ** 2 / noise_var)) if ah > 0 else _NAN
     return ph, rssi, snr
+
+
+def _h_figures_many(hs: Sequence[complex], noise_vars: Sequence[float]) -> List[tuple]:
+    """:func:`_h_figures` of several replies, the same floats from one ``np.arctan2`` and one
+    ``np.log10`` call over all of them (numpy's element-wise results do not depend on the
+    array's length or position; magnitudes and squares stay Python ``abs`` / ``** 2`` as in
+    ``_h_figures``)."""
+    n = len(hs)
+    ahs = [abs(h) for h in hs]
+    fin = [math.isfinite(a) for a in ahs]
+    # arguments of the two log10 per reply: |h|^2 and |h|^2 / noise variance (1.0 where unused)
+    sq = [a ** 2 if f else 0.0 for a, f in zip(ahs, fin)]
+    pw = [p if p > 0 else 1.0 for p in sq]
+    snr_ok = [f and a > 0 and nv is not None and math.isfinite(nv) and nv > 0
+              for a, f, nv in zip(ahs, fin, noise_vars)]
+    q = [a ** 2 / nv if ok else 1.0 for a, nv, ok in zip(ahs, noise_vars, snr_ok)]
+    at = np.arctan2([h.imag if f else 0.0 for h, f in zip(hs, fin)],
+                    [h.real if f else 1.0 for h, f in zip(hs, fin)]).tolist()
+    lg = (10 * np.log10(np.array(pw + q, dtype=np.float64))).tolist()
+    out = []
+    for k in range(n):
+        if not fin[k]:
+            out.append((_NAN, _NAN, _NAN))
+            continue
+        ph = at[k] % _TWO_PI
+        if ph >= _TWO_PI:
+            ph = 0.0
+        out.append((ph, lg[k] if sq[k] > 0 else _NAN, lg[n + k] if snr_ok[k] else _NAN))
+    return out
 
 
 def _seconds(anchor, sample: int) -> float:
@@ -533,6 +565,18 @@ class Gen2ReplyBlock(Block):
             if r is None:
                 r = self._decode_one(v, xd, ref, sr)
             v.result = (r, complex(dc), v.result[2], None)
+        self._batch_figures(ws)
+
+    @staticmethod
+    def _batch_figures(ws: List[_Window]) -> None:
+        """Phase, RSSI and SNR of every decoded window of a batch (``_Window.figures``), from
+        one vectorized :func:`_h_figures_many` call instead of three numpy scalar calls per
+        record."""
+        done = [v for v in ws if isinstance(v.result[0], ReplyDecode)]
+        if done:
+            figs = _h_figures_many([v.result[0].h for v in done], [v.result[0].noise_var for v in done])
+            for v, f in zip(done, figs):
+                v.figures = f
 
     def _decode_one(self, v: _Window, xd: np.ndarray, noise_ref: NoiseStats, search, mask=None):
         """``decode_reply`` of one window (its error text when it cannot be decoded)."""
@@ -682,7 +726,10 @@ class Gen2ReplyBlock(Block):
         the constructed record, without the frozen ``__init__``)."""
         sample = int(w.start + math.floor(r.start + 0.5))
         anchor = self._anchor
-        phase, rssi, snr = _h_figures(r.h, r.noise_var)
+        if w.figures is not None and w.result is not None and w.result[0] is r:
+            phase, rssi, snr = w.figures
+        else:
+            phase, rssi, snr = _h_figures(r.h, r.noise_var)
         gain = self.gain_db
         link = w.link
         return make_record(Gen2Read, {
