@@ -16,25 +16,34 @@ otherwise). ``sw``, ``sww``, ``sx``, ``sxw``, ``sxx`` are float64 sequential sum
 pairwise / einsum order differs in the last bits).
 """
 
+import ctypes
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import addresses, array, c_int64, library
+from . import addresses, c_int64, library
 
 ABI = 1
 
-_I64 = array(np.int64)
-_F64 = array(np.float64)
+# Arrays go by raw address (c_void_p): every one is made C-contiguous and aligned, of the
+# kernel's dtype, by the wrapper itself (_c, or allocated here), so ndpointer's per-argument
+# checks (~1.5 us each, as much as the kernel on a small batch) are not needed.
+_P = ctypes.c_void_p
 _SIGNATURES = {
     "finefit_block_sums": (c_int64, [
         c_int64, c_int64, c_int64, c_int64,                  # R, N, Dk, K
-        _I64, _F64, _F64, _I64, _I64, _F64,                  # rows, start, ell, i0, nbk, cum
-        c_int64, array(np.complex64), c_int64, _I64, _I64, _I64, c_int64,   # decim, c, nc, prows, pns, plo, W
-        array(np.int64, nullable=True), array(np.int64, nullable=True),     # addr, lens (decim > 1)
-        _F64, array(np.complex64), _F64, array(np.complex128),   # wv, segs, sums (sw, sww, sxx), csums (sx, sxw)
+        _P, _P, _P, _P, _P, _P,                              # rows, start, ell, i0, nbk, cum
+        c_int64, _P, c_int64, _P, _P, _P, c_int64,           # decim, c, nc, prows, pns, plo, W
+        _P, _P,                                              # addr, lens (decim > 1; else NULL)
+        _P, _P, _P, _P,                                      # wv, segs, sums (sw, sww, sxx), csums (sx, sxw)
     ]),
 }
+
+
+def _c(a, dtype) -> np.ndarray:
+    """``a`` as a C-contiguous, aligned array of ``dtype`` (no copy when it already is)."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return a if a.flags.aligned else a.copy()
 
 
 def _lib():
@@ -47,7 +56,7 @@ def available() -> bool:
 
 
 def _int64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.int64)
+    return _c(a, np.int64)
 
 
 def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.ndarray, ell: np.ndarray,
@@ -78,20 +87,20 @@ def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.
     nbk = _int64(nbk)
     if not (rows.shape == start.shape == ell.shape == i0.shape == nbk.shape == (R,)):
         return None
-    start = np.ascontiguousarray(start)
-    ell = np.ascontiguousarray(ell)
-    cum = np.ascontiguousarray(cum, dtype=np.float64)
+    start = _c(start, np.float64)
+    ell = _c(ell, np.float64)
+    cum = _c(cum, np.float64)
     decim = int(prim.decim)
     keep = lens = addr = None
     if decim > 1:
         if R and (rows.min() < 0 or rows.max() >= len(xs)):
             return None
-        keep = [np.ascontiguousarray(xs[w], dtype=np.complex64) for w in rows.tolist()]
+        keep = [_c(xs[w], np.complex64) for w in rows.tolist()]
         if any(x.ndim != 1 for x in keep):
             return None
         addr = addresses(keep) if R else np.zeros(1, dtype=np.int64)
         lens = np.array([len(x) for x in keep], dtype=np.int64) if R else np.zeros(1, dtype=np.int64)
-    pc = np.ascontiguousarray(prim.c, dtype=np.complex64)
+    pc = _c(prim.c, np.complex64)
     prows = _int64(prim.rows)
     pns = _int64(prim.ns)
     plo = _int64(prim.lo)
@@ -101,9 +110,12 @@ def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.
     segs = np.empty((R, N), dtype=np.complex64)
     sums = np.empty((3, R), dtype=np.float64)                 # sw, sww, sxx (one argument each)
     csums = np.empty((2, R), dtype=np.complex128)             # sx, sxw
-    bad = lib.finefit_block_sums(R, N, Dk, cum.shape[1] - 1, rows, start, ell, i0, nbk, cum, decim,
-                                 pc, len(pc), prows, pns, plo, len(prows), addr, lens,
-                                 wv, segs, sums, csums)
+    bad = lib.finefit_block_sums(R, N, Dk, cum.shape[1] - 1, rows.ctypes.data, start.ctypes.data,
+                                 ell.ctypes.data, i0.ctypes.data, nbk.ctypes.data, cum.ctypes.data, decim,
+                                 pc.ctypes.data, len(pc), prows.ctypes.data, pns.ctypes.data, plo.ctypes.data,
+                                 len(prows), None if addr is None else addr.ctypes.data,
+                                 None if lens is None else lens.ctypes.data,
+                                 wv.ctypes.data, segs.ctypes.data, sums.ctypes.data, csums.ctypes.data)
     del keep
     if bad:
         return None
