@@ -180,3 +180,39 @@ def realistic_batch(rng, decim, n_frames=120, K=12 + 2 * 128, ell=25.0, Dk=4):
     chips = rng.choice([-1.0, 1.0], size=(R, K))
     cum = np.concatenate((np.zeros((R, 1)), np.cumsum(chips, axis=1)), axis=1)
     return xs, prim, np.arange(R), start, ells, i0, nbk, Dk, N, cum
+
+
+def _ab_table(repeat: int = 5, inner: int = 20) -> None:
+    """Stage A/B (not a test): numpy vs C fine_block_sums on the realistic batch, best of
+    ``repeat`` (ms per call; noisy on a shared machine). ``python -m tests.test_native_finefit``"""
+    import time
+
+    from dsp import native
+
+    def best(f):
+        t = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                f()
+            t.append((time.perf_counter() - t0) / inner)
+        return min(t)
+
+    print(f"fine_block_sums A/B (EPC frames K = 268 chips, ell 25, Dk 4), best of {repeat}; "
+          f"compiled kernel available: {finefit.available()}")
+    print(f"{'frames':>7}{'decim':>6}{'numpy ms':>10}{'C ms':>8}{'speedup':>9}")
+    for decim in (1, 2):
+        for R in (30, 120):
+            a = realistic_batch(np.random.default_rng(R), decim, n_frames=R)
+            prev = native.set_enabled(False)
+            tn = best(lambda: batch.fine_block_sums(*a))
+            native.set_enabled(prev)
+            if not finefit.available():
+                print(f"{R:>7}{decim:>6}{tn * 1e3:>10.3f}{'-':>8}{'-':>9}")
+                continue
+            tc = best(lambda: finefit.fine_block_sums(*a))
+            print(f"{R:>7}{decim:>6}{tn * 1e3:>10.3f}{tc * 1e3:>8.3f}{tn / tc:>8.1f}x")
+
+
+if __name__ == "__main__":
+    _ab_table()
