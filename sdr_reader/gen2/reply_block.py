@@ -431,17 +431,20 @@ class Gen2ReplyBlock(Block):
             lc = self._lc = (link, self._gap_consts(link), {})
         n = lc[2].get((kind, words))
         if n is None:
-            n = lc[2][(kind, words)] = self._span(link, kind, words)
+            n = lc[2][(kind, words)] = self._span(link, kind, words, lc[1][1])
         start = int(cmd.end_sample)
         self._pending.append(_Window(cmd, kind, link, lc[1], start, start + n, words))
 
-    def _span(self, link: LinkParams, kind: str, words: int = 0) -> int:
-        """Window length in samples when no command follows: T1max + the longest reply."""
+    def _span(self, link: LinkParams, kind: str, words: int = 0, t_hi: Optional[float] = None) -> int:
+        """Window length in samples when no command follows: T1max + the longest reply.
+        ``t_hi``: the link's ``t1_search_range_s`` upper end when already known (its
+        ``_gap_consts``), else computed here."""
         if kind == "read":
             n_bits = max(1 + 16 * words + 32, READ_ERROR_BITS)
         else:
             n_bits = {"rn16": 16, "rn16crc": 32}.get(kind, 16 + 32 + 16 * self.max_epc_words + 16)
-        _, t_hi = t1_search_range_s(link)
+        if t_hi is None:
+            t_hi = t1_search_range_s(link)[1]
         span = t_hi + te.reply_duration_s(link.encoding, n_bits, link.blf_hz * (1 - self.blf_range),
                                           link.trext) + 20e-6
         return int(np.ceil(span * self.rate))
