@@ -28,7 +28,6 @@ ABI = 1
 LN2 = float(np.log(2.0))          # as dsp.gen2.channel_fit.LN2
 
 _SIGNATURES = {
-    "noise_all_finite": (c_int, [array(None), c_int64, c_int]),
     "noise_stats_rows": (c_int, [array(None), c_int64, c_int64, c_int, array(np.float64), array(np.int64),
                                  c_double, array(np.float64), array(np.float64)]),
 }
@@ -60,12 +59,10 @@ def noise_stats_rows(x: np.ndarray, ell0s) -> Optional[Tuple[np.ndarray, np.ndar
     x = np.ascontiguousarray(x)
     f64 = int(x.dtype == np.complex128)
     flat = x.view(np.float64 if f64 else np.float32)
-    if not lib.noise_all_finite(flat, flat.size, f64):
-        return None
     with np.errstate(invalid="ignore"):
         L0 = np.floor(ell).astype(np.int64)      # numpy's cast (NaN/inf: out of range -> NaN)
     var = np.empty(R)
     bv = np.empty(R)
     if lib.noise_stats_rows(flat, R, n, f64, ell, L0, LN2, var, bv) != 0:
-        return None                                # scratch allocation failed
+        return None                                # a NaN/inf sample, or no scratch memory
     return var, bv

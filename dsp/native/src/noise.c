@@ -17,8 +17,8 @@
  * count (times 1/n), so the block sums are numpy's to the bit on this numpy's reduction
  * order. Build with -ffp-contract=off (no fused multiply-adds).
  *
- * Inputs must be finite (the wrapper checks with noise_all_finite; numpy's NaN ordering is
- * not reproduced here). Whatever the values, indices stay within the arrays.
+ * Samples must be finite: a row holding NaN or inf makes noise_stats_rows return -2 (the
+ * wrapper then leaves the call to numpy, whose NaN ordering is not reproduced here).
  */
 #include <math.h>
 #include <stdint.h>
@@ -260,24 +260,29 @@ DEFINE_PAIRWISE(pairwise_f64, double)
 
 /* ----------------------------------------------------------------------- entry points */
 
-/* 1 when every one of the n floats (f64 == 0) or doubles (f64 != 0) at a is finite, else 0. */
-int noise_all_finite(const void *a, int64_t n, int f64)
+/* 1 when every one of the n floats (f64 == 0) or doubles (f64 != 0) at a is finite, else 0:
+ * an exponent field of all ones (inf, NaN) carries into the top bit when its lowest bit is
+ * added; integer ops only, so the loop vectorizes. */
+static int all_finite(const void *a, int64_t n, int f64)
 {
-    int ok = 1;
     if (f64) {
-        const double *d = (const double *)a;
-        for (int64_t i = 0; i < n; i++) ok &= isfinite(d[i]) ? 1 : 0;
+        const uint64_t *d = (const uint64_t *)a, e = 0x7ff0000000000000ULL, one = 0x0010000000000000ULL;
+        uint64_t bad = 0;
+        for (int64_t i = 0; i < n; i++) bad |= (d[i] & e) + one;
+        return (bad >> 63) == 0;
     } else {
-        const float *f = (const float *)a;
-        for (int64_t i = 0; i < n; i++) ok &= isfinite(f[i]) ? 1 : 0;
+        const uint32_t *f = (const uint32_t *)a, e = 0x7f800000U, one = 0x00800000U;
+        uint32_t bad = 0;
+        for (int64_t i = 0; i < n; i++) bad |= (f[i] & e) + one;
+        return (bad >> 31) == 0;
     }
-    return ok;
 }
 
 /* var[r], bv[r] of the R rows of n >= 1 complex samples at x (complex64 when f64 == 0,
  * complex128 otherwise); ell[r] the chip length in samples, L0[r] = floor(ell[r]) (as numpy
- * casts it). bv[r] = NaN where L0[r] < 1 or n < 4 (L0[r] + 1). Returns 0, or -1 when the
- * scratch memory cannot be allocated (outputs untouched). */
+ * casts it). bv[r] = NaN where L0[r] < 1 or n < 4 (L0[r] + 1). Returns 0; -1 when the
+ * scratch memory cannot be allocated, -2 when a sample is NaN or infinite (outputs then
+ * partly written: the caller runs numpy). */
 int noise_stats_rows(const void *x, int64_t R, int64_t n, int f64, const double *ell,
                      const int64_t *L0, double ln2, double *var, double *bv)
 {
@@ -291,6 +296,10 @@ int noise_stats_rows(const void *x, int64_t R, int64_t n, int f64, const double 
     double inv_n = 1.0 / (double)n;
     for (int64_t r = 0; r < R; r++) {
         double mr, mi;
+        if (!all_finite((const char *)x + (size_t)(2 * n * r) * (f64 ? 8 : 4), 2 * n, f64)) {
+            free(mem);
+            return -2;
+        }
         if (f64) {
             const double *xr = (const double *)x + 2 * n * r;
             var[r] = robust_var_f64(xr, n, s, s + n, ln2);
