@@ -1,6 +1,7 @@
 """The compiled batched Viterbi decoder (dsp/native/src/viterbi.c) against the numpy kernel
 (dsp.gen2.viterbi.viterbi_decode_batch with the native kernels off): the same bits and
-levels, exactly (dtype, shape and every value), for FM0 and Miller, with and without the
+levels, exactly (dtype, shape and every value), and for the one-frame viterbi_decode the same
+path metric too, for FM0 and Miller, with and without the
 forced final data-1, over many frame counts and lengths, noisy statistics at several SNRs,
 exact ties (integer statistics: many equal path metrics), zeros, extreme magnitudes and NaN."""
 
@@ -122,6 +123,40 @@ def test_nan_and_inf_identical(enc):
                 _assert_same(a, b, enc, last)
 
 
+def _assert_same_scalar(a, b, enc, last):
+    """viterbi_decode (one frame; Miller goes to the kernel) against its numpy code."""
+    with numpy_only():
+        ref = viterbi.viterbi_decode(a, b, enc, last_bit_one=last)
+    got = viterbi.viterbi_decode(a, b, enc, last_bit_one=last)
+    for g, r in zip(got[:2], ref[:2]):
+        assert g.dtype == r.dtype and g.shape == r.shape and np.array_equal(g, r), (enc, last, a.shape)
+    assert type(got[2]) is float
+    assert got[2] == ref[2] or (np.isnan(got[2]) and np.isnan(ref[2]))
+
+
+@pytest.mark.parametrize("enc", ENCODINGS)
+def test_single_frame_decoder_identical_with_metric(enc):
+    """viterbi_decode: same bits, levels and path metric (exactly: the same float64 sums)."""
+    require(native_viterbi.available)
+    rng = np.random.default_rng(13)
+    for n in (1, 2, 3, 8, 17, 64, 129, 300):
+        for last in (True, False):
+            _assert_same_scalar(rng.normal(size=n), rng.normal(size=n), enc, last)
+            ia = rng.integers(-1, 2, size=n).astype(np.float64)
+            _assert_same_scalar(ia, rng.integers(-1, 2, size=n).astype(np.float64), enc, last)
+            _assert_same_scalar(ia, -ia, enc, last)
+            _assert_same_scalar(np.zeros(n), np.zeros(n), enc, last)
+            with np.errstate(all="ignore"):
+                x = 1e300 * rng.normal(size=n)
+                _assert_same_scalar(x, x[::-1].copy(), enc, last)
+    if enc != "FM0":
+        bits, levels, best = native_viterbi.decode_miller(np.ones(4), -np.ones(4))
+        assert bits.dtype == np.uint8 and levels.shape == (8,) and isinstance(best, float)
+        assert native_viterbi.decode_miller(np.zeros((2, 3)), np.zeros((2, 3))) is None
+        assert native_viterbi.decode_miller(np.zeros(0), np.zeros(0)) is None
+        assert native_viterbi.decode_miller(np.float64(1.0), np.float64(1.0)) is None
+
+
 def test_input_layouts_identical():
     """Non-contiguous views, float32 and integer inputs: converted like numpy's asarray."""
     require(native_viterbi.available)
@@ -152,3 +187,4 @@ def test_switched_off_gives_none():
         assert native_viterbi.available() is False
         assert native_viterbi.decode_batch(np.zeros((2, 3)), np.zeros((2, 3)), "FM0") is None
         assert native_viterbi.tables() is None
+        assert native_viterbi.decode_miller(np.zeros(3), np.zeros(3)) is None

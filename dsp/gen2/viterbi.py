@@ -69,8 +69,14 @@ def viterbi_decode(a: np.ndarray, b: np.ndarray, encoding: str,
     Cost: FM0's survivor path has a closed form (:func:`fm0_ml_states`, a few numpy calls,
     no loop); for Miller the branch metrics ``+-a +- b`` are formed once with numpy, the
     add-compare-select recursion is a hand-unrolled loop over bits on Python floats (about
-    0.8 us per bit) and the traceback and level expansion are vectorized lookups.
+    0.8 us per bit) and the traceback and level expansion are vectorized lookups; the
+    compiled kernel (:func:`dsp.native.viterbi.decode_miller`, identical results) runs instead
+    for Miller when it is built.
     """
+    if encoding != "FM0":
+        got = native_viterbi.decode_miller(a, b, last_bit_one)     # compiled, identical results
+        if got is not None:
+            return got
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     n = a.size

@@ -27,7 +27,7 @@
 #define SRC_HASH 0ULL
 #endif
 
-#define VITERBI_ABI 1
+#define VITERBI_ABI 2
 
 int viterbi_abi(void) { return VITERBI_ABI; }
 unsigned long long viterbi_src_hash(void) { return SRC_HASH; }
@@ -182,9 +182,10 @@ static inline double select_double(int take, double x, double y)
 #define MILLER_BLOCK 8
 
 /* R <= MILLER_BLOCK Miller rows (row r at a + r*n, b + r*n): ACS with predecessors
- * pred[(j*R + r)*4 + t] (scratch, 4*n*R bytes), traceback, output rows r of bits/levels. */
+ * pred[(j*R + r)*4 + t] (scratch, 4*n*R bytes), traceback, output rows r of bits/levels and
+ * (best not NULL) the survivor's path metric best[r]. */
 static void miller_rows(const double *a, const double *b, int64_t R, int64_t n, int last_bit_one,
-                        uint8_t *pred, uint8_t *bits, int8_t *levels)
+                        uint8_t *pred, uint8_t *bits, int8_t *levels, double *best)
 {
     const double neg = -1e300;
     double mm[MILLER_BLOCK][4];
@@ -211,6 +212,8 @@ static void miller_rows(const double *a, const double *b, int64_t R, int64_t n, 
     }
     for (int64_t r = 0; r < R; r++) {
         int s = argmax4(mm[r]);
+        if (best)
+            best[r] = mm[r][s];
         uint8_t *br = bits + r * n;
         int8_t *lr = levels + 2 * r * n;
         /* traceback: step j goes from state prev to state s; the bit is the table's bit-1 test */
@@ -232,11 +235,13 @@ int64_t viterbi_scratch_len(int64_t n)
 }
 
 /* Decode W frames of n bits (n >= 1). miller: 0 FM0, 1 Miller (M2/M4/M8 share the trellis).
- * scratch: at least viterbi_scratch_len(n) bytes. Returns 0, -1 on bad sizes, -2 when the closed forms
+ * scratch: at least viterbi_scratch_len(n) bytes. best: NULL, or W doubles receiving each Miller
+ * frame's final path metric (the scalar decoder's; FM0 leaves it untouched: its numpy metric
+ * is a pairwise sum this kernel does not reproduce). Returns 0, -1 on bad sizes, -2 when the closed forms
  * or the Miller transition list disagree with the tables (nothing written in either case). */
 int viterbi_decode_batch(const double *a, const double *b, int64_t W, int64_t n, int miller,
                          int last_bit_one, uint8_t *scratch, int64_t scratch_len,
-                         uint8_t *bits, int8_t *levels)
+                         uint8_t *bits, int8_t *levels, double *best)
 {
     if (W < 0 || n < 1 || scratch_len < viterbi_scratch_len(n))
         return -1;
@@ -251,7 +256,8 @@ int viterbi_decode_batch(const double *a, const double *b, int64_t W, int64_t n,
         return -2;
     for (int64_t w = 0; w < W; w += MILLER_BLOCK) {
         int64_t R = W - w < MILLER_BLOCK ? W - w : MILLER_BLOCK;
-        miller_rows(a + w * n, b + w * n, R, n, last_bit_one, scratch, bits + w * n, levels + 2 * w * n);
+        miller_rows(a + w * n, b + w * n, R, n, last_bit_one, scratch, bits + w * n, levels + 2 * w * n,
+                    best ? best + w : NULL);
     }
     return 0;
 }
