@@ -11,8 +11,8 @@
  *               n < 4 (floor(ell0) + 1).
  *
  * Medians are numpy's: the middle order statistic for an odd count, the mean of the two
- * middle ones computed in float64 for an even count. Order statistics come from an in-place
- * selection (quickselect, heapsort fallback) on a scratch copy, O(n) per median. The row
+ * middle ones computed in float64 for an even count. Order statistics come from sample-
+ * bracketed selection into scratch buffers (see DEFINE_MEDIAN), expected O(n) per median. The row
  * mean is numpy's pairwise complex128 sum divided the way numpy divides a complex by a real
  * count (times 1/n), so the block sums are numpy's to the bit on this numpy's reduction
  * order. Build with -ffp-contract=off (no fused multiply-adds).
