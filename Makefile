@@ -35,7 +35,7 @@ setup: $(VENV)/.installed
 # rebuild the compiled kernels in place after editing dsp/native/src/*.c (an editable install
 # builds them once; dsp.native ignores a library older than its source)
 native: setup
-	$(PY) setup.py --quiet build_ext --inplace
+	$(PY) setup.py --quiet build_ext --inplace --force
 
 SDR = $(VENV)/bin/sdr-reader
 

@@ -27,6 +27,7 @@ shared by several jobs) the speed figures are noisy: compare rows of one run.
     python benchmarks/gen2_speed.py --compare  # also the per-window decoder ("1by1" rows)
     python benchmarks/gen2_speed.py --latency 0.1,0.25   # also at these read latencies ("L0.1" rows)
     python benchmarks/gen2_speed.py --floor    # also without the reply kernels' cost ("no kernel" rows)
+    python benchmarks/gen2_speed.py --numpy    # also with the compiled kernels off ("numpy" rows)
 
 The reply decoder is the batched path (``dsp.gen2.batch``) unless the row says "1by1".
 """
@@ -50,6 +51,7 @@ from drivers.capture import open_capture  # noqa: E402
 from drivers.sigmf import write_sigmf  # noqa: E402
 from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, default_tags, simulate_inventory  # noqa: E402
 from flowgraphs import gen2_reader  # noqa: E402
+from dsp import native  # noqa: E402
 from sdr_reader.gen2 import reply_block  # noqa: E402
 
 CASES = {
@@ -85,6 +87,21 @@ class _Args:
     gen2_carrier_min = None
     gen2_no_batch = False
     gen2_latency = None
+
+
+def native_status() -> str:
+    """Which compiled kernels (dsp.native) this run uses."""
+    import importlib
+    have = []
+    for n in sorted(p.stem for p in native.SRC.glob("*.c")):
+        try:
+            if importlib.import_module(f"dsp.native.{n}").available():
+                have.append(n)
+        except (ImportError, RuntimeError):
+            pass
+    if not native.enabled():
+        return "off (SDR_READER_NATIVE=0)"
+    return ", ".join(have) if have else "none built (numpy kernels)"
 
 
 class _StageTimer:
@@ -225,6 +242,9 @@ def main(argv=None):
     p.add_argument("--floor", action="store_true",
                    help="also run each capture with the reply kernels' results replayed ('no kernel' rows: "
                         "the CPU of everything else, which a faster kernel cannot reduce)")
+    p.add_argument("--numpy", action="store_true",
+                   help="also run each capture with the compiled kernels (dsp.native) switched off "
+                        "('numpy' rows: a machine without a C compiler)")
     p.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child_rss:
@@ -238,7 +258,8 @@ def main(argv=None):
     cases = a.cases.split(",")
     per_022 = []
     with tempfile.TemporaryDirectory() as d:
-        print("Gen2 process speed, 2 MS/s cf32 SigMF from disk, one thread (noisy under contention)")
+        print("Gen2 process speed, 2 MS/s cf32 SigMF from disk, one thread (noisy under contention); "
+              f"compiled kernels: {native_status()}")
         print(f"{'capture':<24}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
               f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'rblock':>7}{'noise':>7}{'kernel':>7}{'monitor':>8}"
               f"{'ms/window':>10}")
@@ -248,10 +269,12 @@ def main(argv=None):
                 dur, truth = make(base, secs, case)
                 runs = [(False, None, "")] + ([(True, None, " 1by1")] if a.compare else []) + \
                     [(False, float(v), f" L{float(v):g}") for v in (a.latency.split(",") if a.latency else [])] + \
-                    ([(False, None, " no kernel")] if a.floor else [])
+                    ([(False, None, " no kernel")] if a.floor else []) + \
+                    ([(False, None, " numpy")] if a.numpy else [])
                 replay = KernelReplay()
                 for no_batch, latency, suffix in runs:
                     timer = _StageTimer()
+                    prev_native = native.set_enabled(native.enabled() and suffix != " numpy")
                     if suffix == " no kernel":
                         replay.replay()
                     elif not no_batch and latency is None:
@@ -260,6 +283,7 @@ def main(argv=None):
                         cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch, latency)
                     finally:
                         replay.restore()
+                        native.set_enabled(prev_native)
                     tt = dict(timer.totals)
                     tt["rblock"] = tt.get("replies", 0.0) + tt.get("noise", 0.0)
                     read = max(cpu - sum(v for k, v in timer.totals.items()), 0.0)
@@ -290,7 +314,8 @@ def main(argv=None):
             print(f"  {dur:6.2f} s capture: {peak_rss_mb(base + '.sigmf-meta'):7.1f} MB")
         print("(stage columns: exclusive CPU s; read = file source and graph overhead; rblock includes noise; "
               "ms/window: reply block + kernels per Query/QueryRep/ACK window; 'L0.1': --gen2-latency 0.1, "
-              "else the file default of 1.1 s; 'no kernel': the kernels' results replayed)")
+              "else the file default of 1.1 s; 'no kernel': the kernels' results replayed; 'numpy': "
+              "compiled kernels off)")
 
 
 if __name__ == "__main__":

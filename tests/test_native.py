@@ -10,7 +10,7 @@ from dsp.gen2.batch import BatchPrimitive
 from dsp.native import primitive as native_primitive
 from tests.native_util import numpy_only, require
 
-KERNELS = ("primitive",)
+KERNELS = ("finefit", "noise", "primitive", "search", "viterbi")
 
 
 @pytest.mark.skipif(os.environ.get("SDR_READER_EXPECT_NATIVE") != "1",
@@ -88,3 +88,74 @@ def test_primitive_nan_position_gives_nan():
     p = BatchPrimitive([np.ones(10, np.complex64)], 1)
     v = p.value(np.array([[np.nan, 3.0]]))
     assert np.isnan(v[0, 0].real) and v[0, 1] == 3.0
+
+
+# ----------------------------------------------------------------------------- search, refits
+def _reply_windows(seed, n=24, enc="FM0", blf=40e3):
+    """Reply windows (2 MS/s) at 4-20 dB with BLF errors, every fourth one noise only."""
+    from dsp.gen2.reply import LinkParams, noise_stats, t1_search_range_s
+    from drivers.simulator.gen2_capture import reply_window
+    rng = np.random.default_rng(seed)
+    link = LinkParams(enc, False, blf)
+    xs, refs = [], []
+    lo = t1_search_range_s(link)[0] * 2e6
+    for i in range(n):
+        bits = rng.integers(0, 2, 16)
+        x, _ = reply_window(2e6, enc, bits, 0.01 * np.exp(1j * rng.uniform(0, 6.3)), rng.uniform(4, 20),
+                            blf * (1 + rng.uniform(-0.04, 0.04)), rng.uniform(200e-6, 300e-6), rng,
+                            noise_only=(i % 4 == 3))
+        xs.append(x)
+        refs.append(noise_stats(x[:int(lo) - 1], 2e6 / (2 * blf)))
+    return xs, link, refs
+
+
+@pytest.mark.parametrize("enc,seed", [("FM0", 1), ("FM0", 2), ("M4", 3)])
+def test_search_matches_numpy(enc, seed):
+    from dsp.gen2 import batch
+    from dsp.gen2.reply import t1_search_range_s
+    from dsp.native import search as native_search
+    require(native_search.available)
+    xs, link, refs = _reply_windows(seed, enc=enc, blf=40e3 if enc == "FM0" else 160e3)
+    W = len(xs)
+    ell0 = np.full(W, 2e6 / (2 * link.blf_hz))
+    s2, s2c = batch.noise_estimates_rows(refs, ell0)
+    lo, hi = (np.full(W, v * 2e6) for v in t1_search_range_s(link))
+    args = (batch.window_limits(xs, 1), xs, 2e6, link, np.full(W, link.blf_hz), lo, hi, s2c, 1e-3, 0.22)
+    with numpy_only():
+        ref = batch.batch_search(*args)
+    got = batch.batch_search(*args)
+    np.testing.assert_array_equal(got[0], ref[0])                   # thresholds
+    np.testing.assert_array_equal(got[4], ref[4])                   # status
+    for a, b in zip(got[1:4], ref[1:4]):                             # best, start, blf
+        np.testing.assert_allclose(a, b, rtol=1e-5, equal_nan=True)
+    assert (ref[4] == 1).sum() >= W // 4 and (ref[4] == 0).sum() >= W // 8    # both outcomes covered
+
+
+@pytest.mark.parametrize("rounds,delta0,cached", [(2, 1 / 3, False), (1, 1 / 6, True), (3, 1 / 3, True)])
+def test_refine_timing_matches_numpy(rounds, delta0, cached):
+    from dsp.gen2 import batch
+    require(native_primitive.available)
+    xs, link, refs = _reply_windows(4, n=32)
+    W = len(xs)
+    start = np.array([500.0 + 7.3 * k for k in range(W)])
+    blf = 40e3 * (1 + np.linspace(-0.03, 0.03, W))
+    prim = BatchPrimitive(xs, 1)
+    rng = np.random.default_rng(5)
+
+    def frames():
+        f = batch._Frames(prim, np.arange(W)[::-1].copy(), link, 2e6, start, blf, np.ones(W))
+        f.levels = np.where(rng.random((W, 34)) < 0.5, -1, 1).astype(np.int8)
+        if cached:
+            f.chip_z(f.chips_all().shape[1])
+        return f
+
+    state = rng.bit_generator.state
+    with numpy_only():
+        ref = frames()
+        ref.refine_timing(rounds, delta0)
+    rng.bit_generator.state = state
+    got = frames()
+    got.refine_timing(rounds, delta0)
+    np.testing.assert_allclose(got.start, ref.start, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.blf, ref.blf, rtol=1e-12)
+    assert np.abs(ref.start - start).max() > 0.01                  # the refit did move the timing

@@ -40,11 +40,11 @@ result objects):
 A window's fast result is kept only when it is a *confident* frame: detected, complete,
 converged, eye above its threshold (an RN16, which has no CRC: above twice it, the rule by
 which ``decode_reply`` accepts its first candidate), CRC-passing (EPC, RN16+CRC); flagged
-collided, it is kept as a collided result without payload (``decode_reply``'s rule) only with
-a clearly open eye (``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing
-looks collided too). Every other detected window (eye test failed, CRC
-failure, XPC present, truncated frame, not converged, masked windows, Miller-8) is decoded
-again by ``decode_reply``. A window whose statistic stays below the threshold gets
+collided, it is kept as a collided result without payload (``decode_reply``'s rule): an RN16
+always (``COLLIDED_RN16_RETRY``), an EPC or RN16+CRC only with a clearly open eye
+(``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing looks collided
+too). Every other detected window (eye test failed, CRC failure, XPC present, truncated
+frame, not converged, masked windows, Miller-8) is decoded again by ``decode_reply``. A window whose statistic stays below the threshold gets
 "no_reply" (same threshold as ``decode_reply``).
 
 Positions are fractional input-sample indices from each window's first sample.
@@ -60,7 +60,10 @@ from .channel_fit import LN2
 from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _edge_weights,
                     _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
+from ..native import finefit as native_finefit
+from ..native import noise as native_noise
 from ..native import primitive as native_primitive
+from ..native import search as native_search
 
 #: gathered points per coarse-search pass (several windows at once; temporaries stay in cache)
 COARSE_POINTS_MAX = 60000
@@ -84,6 +87,12 @@ COLLIDED_EYE = 3.0
 #: ... or exceeds this fraction of the eye the detection statistic predicts (aligned frames
 #: reach about 1; one decoded a third of a chip off about 0.6)
 COLLIDED_EYE_REL = 0.9
+#: an RN16 frame flagged collided is kept as collided whatever its eye when False: retrying
+#: decode_reply's other candidates (~8 ms a window) turned 2 of 2000 two-tag RN16 windows into
+#: a single read and changed none of 2000 single-tag windows at 3-12 dB
+#: (benchmarks/gen2_collided_rn16.py); EPC and RN16+CRC frames keep the retry (a CRC-passing
+#: frame is worth it, and such collisions are rare)
+COLLIDED_RN16_RETRY = False
 #: bits decoded before the first timing refit (``decode_reply``'s shortest first segment)
 FIRST_SEGMENT_BITS = 8
 #: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
@@ -261,6 +270,9 @@ def noise_stats_rows(x: np.ndarray, ell0s) -> Tuple[np.ndarray, np.ndarray]:
     records (complex128 as ``channel_fit.block_sum_noise_var``), held as real and imaginary
     halves of one float64 array. Done ``NOISE_ROWS_MAX`` rows at a time (row-wise results; the
     temporaries stay in cache)."""
+    got = native_noise.noise_stats_rows(x, ell0s)
+    if got is not None:
+        return got
     x = np.asarray(x)
     R, n = x.shape
     ell = np.broadcast_to(np.asarray(ell0s, dtype=np.float64), (R,))
@@ -425,26 +437,42 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     Tc = int(np.ceil(span / D)) + 2
     a = np.floor(c_lo).astype(np.int64) - H * D                       # segment start per window
     L = (Tc + 2 * H + 1) * D
+    cs = COARSE_BLF_STEPS
+    fsel = np.arange(((len(rels) - 1) % cs) // 2, len(rels), cs)
+    # taps at the nearest input sample, centres every D samples: (BLF, edge) -> one strided slice
+    k_fe = np.rint(ells_ref[fsel, None] * rel_e[None, :]).astype(np.int64) + H * D   # (Fc, E)
+    K = COARSE_PEAKS
+    # distinct peaks: more than one coarse BLF step (the template's statistic is nearly flat
+    # over a few BLF steps: one ridge, not two replies) or about a chip of centres apart
+    sup_f, sup_t = 1, max(1, int(np.ceil(ell_ref / D)))
+    # local grids: each stage spans +-1 step of the previous one (the coarse peak may sit one
+    # coarse BLF step off along the ridge), 5 BLFs at half that step, down to one sample and
+    # step_f / 4
+    half5 = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+    stp = max(1, int(np.ceil(D / 4.0)))
+    stages = [(np.arange(-D, D + 1, stp), step_f * cs * half5)]
+    fstep = cs / 2.0
+    while stp > 1 or fstep > 0.25:
+        nxt = max(1, int(np.ceil(stp / 4.0)))
+        stages.append((np.arange(-stp, stp + 1, nxt), step_f * fstep * half5))
+        stp, fstep = nxt, fstep / 2.0
+    got = native_search.locate(xs, a, L, D, H, Tc, u_lo, u_hi, s2c, blf_nom, REFINE_FRACTION[enc] * threshold,
+                               rate, half, ec, rel_e, w, k_fe, ells_ref[fsel], rels[fsel], K, sup_f, sup_t,
+                               stages, step_f)
+    if got is not None:
+        return got
     seg = _stack_segments(xs, a, L)
     c1 = np.zeros((W, L + 1), dtype=np.complex64)
     np.cumsum(seg, axis=1, out=c1[:, 1:])
     # ---- 1. coarse: every COARSE_BLF_STEPS-th BLF (centred on the nominal), centres every D
     # samples, nearest taps
-    cs = COARSE_BLF_STEPS
-    fsel = np.arange(((len(rels) - 1) % cs) // 2, len(rels), cs)
-    # taps at the nearest input sample, centres every D samples: (BLF, edge) -> one strided slice
-    k_fe = np.rint(ells_ref[fsel, None] * rel_e[None, :]).astype(np.int64) + H * D   # (Fc, E)
     view = sliding_window_view(c1, (Tc - 1) * D + 1, axis=1)[:, :, ::D]           # (W, ., Tc)
-    K = COARSE_PEAKS
     ctop = np.full((W, K), -np.inf)
     fbest = np.zeros((W, K), dtype=np.int64)
     jbest = np.zeros((W, K), dtype=np.int64)
     step_w = max(1, COARSE_POINTS_MAX // max(len(fsel) * len(idx) * Tc, 1))
     ell_c = ells_ref[fsel]
     centre = a[:, None] + (H + np.arange(Tc))[None, :] * D            # (W, Tc) segment centres, samples
-    # distinct peaks: more than one coarse BLF step (the template's statistic is nearly flat
-    # over a few BLF steps: one ridge, not two replies) or about a chip of centres apart
-    sup_f, sup_t = 1, max(1, int(np.ceil(ell_ref / D)))
     for w0 in range(0, W, step_w):
         sl = slice(w0, w0 + step_w)
         g = view[sl][:, k_fe.ravel(), :].reshape(-1, len(fsel), len(idx), Tc)
@@ -480,16 +508,6 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     flat = c1.reshape(-1)
     base = ref * (L + 1)
     bn = blf_nom[ref]
-    # each stage spans +-1 step of the previous one (the coarse peak may sit one coarse BLF
-    # step off along the ridge), 5 BLFs at half that step, down to one sample and step_f / 4
-    half5 = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
-    stp = max(1, int(np.ceil(D / 4.0)))
-    stages = [(np.arange(-D, D + 1, stp), step_f * cs * half5)]
-    fstep = cs / 2.0
-    while stp > 1 or fstep > 0.25:
-        nxt = max(1, int(np.ceil(stp / 4.0)))
-        stages.append((np.arange(-stp, stp + 1, nxt), step_f * fstep * half5))
-        stp, fstep = nxt, fstep / 2.0
     for dts, drs in stages:
         rr = rel[:, None] + drs[None, :]                              # (R, nf)
         el = rate / (2.0 * bn[:, None] * (1.0 + rr))                  # (R, nf)
@@ -657,6 +675,17 @@ class _Frames:
         kf = k // 2
         if kf < 2 or k - kf < 2:
             return
+        # the first pass's on-time row is the primitive at the chip edges of the current timing,
+        # which the chip integrals of this timing (the decode before a refit) already hold
+        mid = None
+        if self._cache_valid() and self._e.shape[1] >= k + 1:
+            mid = self._e[:, np.concatenate((np.arange(kf + 1), np.arange(kf, k + 1)))]
+        p = self.prim
+        got = native_primitive.refine_timing(p.c, p.rows, p.ns, p.lo, p.decim, self.rows, c, self.start, self.blf,
+                                             self.rate, rounds, delta0, mid)
+        if got is not None:
+            self.start, self.blf = got
+            return
         cf = c[:, :kf] - c[:, :kf].mean(axis=1, keepdims=True)
         cb = c[:, kf:] - c[:, kf:].mean(axis=1, keepdims=True)
         wf = np.concatenate((-cf[:, :1], cf[:, :-1] - cf[:, 1:], cf[:, -1:]), axis=1).astype(np.complex64)
@@ -669,11 +698,6 @@ class _Frames:
         centre = self.start + ell * k / 2.0
         delta = ell * delta0
         offs = np.array([-1.0, 0.0, 1.0])
-        # the first pass's on-time row is the primitive at the chip edges of the current timing,
-        # which the chip integrals of this timing (the decode before a refit) already hold
-        mid = None
-        if self._cache_valid() and self._e.shape[1] >= k + 1:
-            mid = self._e[:, np.concatenate((np.arange(kf + 1), np.arange(kf, k + 1)))]
         for rnd in range(rounds):
             if rnd == 0 and mid is not None:
                 u = centre[:, None, None] + ell[:, None, None] * r[None, None, :] + \
@@ -1079,6 +1103,9 @@ def fine_block_sums(xs, prim: BatchPrimitive, rows: np.ndarray, start: np.ndarra
     with ``prim.decim == 1`` differences of the primitive's cumulative sum, else direct sums of
     ``xs``); and the five per-frame sums of the single-tap fit: ``sw`` = sum wv, ``sww`` = sum
     wv^2, ``sx`` = sum segs (complex128), ``sxw`` = sum segs wv, ``sxx`` = sum |segs|^2."""
+    got = native_finefit.fine_block_sums(xs, prim, rows, start, ell, i0, nbk, Dk, N, cum)
+    if got is not None:
+        return got
     R = len(rows)
     valid = np.arange(N)[None, :] < nbk[:, None]
     sc = (Dk / ell)                                          # block length in chips
@@ -1263,7 +1290,8 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
         # mean-removed template chips); else decode_reply tries its other candidates
         c = g.tmpl_chips - g.tmpl_chips.mean()
         eye_exp = np.sqrt(2.0 * g.m * np.maximum(best[g.rows], 0.0) / float((c * c).sum()))
-        keep &= ~col | (eye >= COLLIDED_EYE * eye_thr) | (eye >= COLLIDED_EYE_REL * eye_exp)
+        keep &= ~col | (eye >= COLLIDED_EYE * eye_thr) | (eye >= COLLIDED_EYE_REL * eye_exp) | \
+            (kind == "rn16" and not COLLIDED_RN16_RETRY)
     proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
                         eye_threshold=eye_thr).__dict__
     for j in np.nonzero(keep)[0]:

@@ -130,6 +130,24 @@ def array(dtype, ndim: Optional[int] = None, nullable: bool = False):
     return _Nullable
 
 
+#: ctypes argument type of an array passed by address (see :func:`ptr`): numpy's ndpointer
+#: checks cost ~40-70 us per call, as much as a kernel on a small batch, so wrappers convert
+#: with :func:`c_array` and pass :func:`ptr` instead
+VOIDP = ctypes.c_void_p
+
+
+def c_array(a, dtype) -> np.ndarray:
+    """``a`` as a C-contiguous array of ``dtype`` (no copy when it already is one)."""
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+def ptr(a: Optional[np.ndarray]) -> Optional[int]:
+    """Data address of a C-contiguous array made by :func:`c_array` (or None for NULL). The
+    caller must hold the array in a variable until the call returns: ``ptr(f(x))`` of a
+    temporary dangles as soon as ``ptr`` returns."""
+    return None if a is None else a.__array_interface__["data"][0]
+
+
 def addresses(arrays) -> np.ndarray:
     """int64 array of the data addresses of ``arrays`` (each already contiguous, of the
     dtype the kernel expects: the caller keeps them alive for the call)."""

@@ -1,24 +1,27 @@
-"""Compiled ``dsp.gen2.batch.BatchPrimitive`` kernels (``src/primitive.c``), same values.
+"""Compiled ``dsp.gen2.batch.BatchPrimitive`` / ``_Frames`` kernels (``src/primitive.c``), same values.
 
 :func:`build` fills the back-to-back cumulative sums of the windows, :func:`value` evaluates
-the primitive at fractional positions. Both return None when the library is unavailable (the
-caller runs its numpy code); arguments are BatchPrimitive's attributes.
+the primitive at fractional positions, :func:`refine_timing` is ``_Frames.refine_timing``.
+Each returns None / False when the library is unavailable (the caller runs its numpy code);
+arguments are BatchPrimitive's attributes (``c`` complex64, ``rows``/``ns``/``lo`` int64).
+Arrays go to C by address (:func:`dsp.native.ptr`), each first made C-contiguous of the
+kernel's dtype.
 """
 
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import addresses, array, c_int64, library
+from . import VOIDP, addresses, c_array, c_double, c_int, c_int64, library, ptr
 
-ABI = 1
+ABI = 3
 
 _SIGNATURES = {
-    "primitive_build": (None, [array(np.int64), c_int64, c_int64, array(np.int64), array(np.int64),
-                               array(np.int64), array(np.complex64)]),
-    "primitive_value": (None, [array(np.complex64), array(np.int64), array(np.int64), array(np.int64),
-                               c_int64, array(np.float64), c_int64, c_int64, array(np.int64, nullable=True),
-                               array(np.complex64)]),
+    "primitive_build": (c_int, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, VOIDP, VOIDP, VOIDP, c_int64]),
+    "primitive_value": (c_int, [VOIDP, c_int64, VOIDP, VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, c_int64,
+                                VOIDP, VOIDP]),
+    "primitive_refine_timing": (c_int, [VOIDP, c_int64, VOIDP, VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64,
+                                        c_int64, VOIDP, VOIDP, VOIDP, c_double, c_int64, c_double, VOIDP]),
 }
 
 
@@ -30,6 +33,16 @@ def available() -> bool:
     return _lib() is not None
 
 
+def _layout(c, rows, ns, lo):
+    """The primitive's arrays as the kernels take them (the kernels check the row spans)."""
+    return c_array(c, np.complex64), c_array(rows, np.int64), c_array(ns, np.int64), c_array(lo, np.int64)
+
+
+def _check(rc: int, what: str) -> None:
+    if rc != 0:
+        raise ValueError(f"{what}: a row names no window or runs past the primitive")
+
+
 def build(xs: Sequence[np.ndarray], decim: int, lo: np.ndarray, ns: np.ndarray, rows: np.ndarray,
           c: np.ndarray) -> bool:
     """Fill ``c`` (complex64, zeros, ``sum(ns + 1) + 1`` entries) with each window's
@@ -38,9 +51,14 @@ def build(xs: Sequence[np.ndarray], decim: int, lo: np.ndarray, ns: np.ndarray, 
     lib = _lib()
     if lib is None:
         return False
-    xs = [np.ascontiguousarray(x, dtype=np.complex64) for x in xs]
-    lib.primitive_build(addresses(xs), len(xs), int(decim), np.ascontiguousarray(lo, dtype=np.int64),
-                        np.ascontiguousarray(ns, dtype=np.int64), np.ascontiguousarray(rows, dtype=np.int64), c)
+    if c.dtype != np.complex64 or not c.flags.c_contiguous:
+        raise ValueError("build: c must be a contiguous complex64 array")
+    xs = [c_array(x, np.complex64) for x in xs]
+    lens = np.array([len(x) for x in xs], dtype=np.int64)
+    lo, ns, rows = (c_array(a, np.int64) for a in (lo, ns, rows))
+    addr = addresses(xs)            # held in a local: ptr() of a temporary would dangle
+    _check(lib.primitive_build(ptr(addr), ptr(lens), len(xs), max(int(decim), 1), ptr(lo), ptr(ns),
+                               ptr(rows), ptr(c), len(c)), "build")
     return True
 
 
@@ -51,12 +69,46 @@ def value(c: np.ndarray, rows: np.ndarray, ns: np.ndarray, lo: np.ndarray, decim
     lib = _lib()
     if lib is None:
         return None
-    u = np.ascontiguousarray(u, dtype=np.float64)
-    R = u.shape[0]
+    c, rows, ns, lo = _layout(c, rows, ns, lo)
+    u = c_array(u, np.float64)
+    R = u.shape[0] if u.ndim else 0
     P = u.size // R if R else 0
     out = np.empty(u.shape, dtype=np.complex64)
     if R == 0 or P == 0:
         return out
-    s = None if sel is None else np.ascontiguousarray(sel, dtype=np.int64)
-    lib.primitive_value(c, rows, ns, lo, int(decim), u, R, P, s, out)
+    s = None if sel is None else c_array(sel, np.int64)
+    if s is not None and len(s) != R:
+        raise ValueError(f"value: {len(s)} window indices for {R} position rows")
+    _check(lib.primitive_value(ptr(c), len(c), ptr(rows), ptr(ns), ptr(lo), len(rows), max(int(decim), 1), ptr(u),
+                               R, P, ptr(s), ptr(out)), "value")
     return out
+
+
+def refine_timing(c: np.ndarray, rows: np.ndarray, ns: np.ndarray, lo: np.ndarray, decim: int,
+                  sel: Optional[np.ndarray], chips: np.ndarray, start: np.ndarray, blf: np.ndarray, rate: float,
+                  rounds: int, delta0: float, mid: Optional[np.ndarray]) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """``_Frames.refine_timing`` of the frames (window ``sel[q]`` of the primitive, chips
+    (W, k) float64, ``start`` input samples, ``blf`` Hz; ``mid`` the cached primitive at the
+    first pass's on-time edges, (W, k + 2) complex64, or None): the new (start, blf) arrays,
+    or None without the library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    c, rows, ns, lo = _layout(c, rows, ns, lo)
+    chips = c_array(chips, np.float64)
+    W, k = chips.shape
+    st = np.array(start, dtype=np.float64)
+    bl = np.array(blf, dtype=np.float64)
+    if st.shape != (W,) or bl.shape != (W,):
+        raise ValueError("refine_timing: start/blf must have one entry per frame")
+    if mid is not None:
+        mid = c_array(mid, np.complex64)
+        if mid.shape != (W, k + 2):
+            raise ValueError(f"mid: shape {mid.shape}, expected {(W, k + 2)}")
+    s = None if sel is None else c_array(sel, np.int64)
+    if s is not None and len(s) != W:
+        raise ValueError(f"refine_timing: {len(s)} window indices for {W} frames")
+    _check(lib.primitive_refine_timing(ptr(c), len(c), ptr(rows), ptr(ns), ptr(lo), len(rows), max(int(decim), 1),
+                                       ptr(s), W, k, ptr(chips), ptr(st), ptr(bl), float(rate), int(rounds),
+                                       float(delta0), ptr(mid)), "refine_timing")
+    return st, bl

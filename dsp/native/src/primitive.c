@@ -7,25 +7,45 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #ifndef SRC_HASH
 #define SRC_HASH 0ULL
 #endif
 
-#define PRIMITIVE_ABI 1
+#define PRIMITIVE_ABI 3
 
 int primitive_abi(void) { return PRIMITIVE_ABI; }
 unsigned long long primitive_src_hash(void) { return SRC_HASH; }
+
+/* 0 when every row q < R names a window (sel[q], or q) below W whose span lies inside the
+ * nc entries of c, else -1 */
+static int check_rows(int64_t nc, const int64_t *rows, const int64_t *ns, int64_t W, const int64_t *sel,
+                      int64_t R)
+{
+    for (int64_t q = 0; q < R; q++) {
+        int64_t w = sel ? sel[q] : q;
+        if (w < 0 || w >= W || rows[w] < 0 || ns[w] < 0 || rows[w] + ns[w] + 2 > nc)
+            return -1;
+    }
+    return 0;
+}
 
 /* Cumulative sums of W windows back to back (BatchPrimitive.__init__).
  *
  * Window w (complex64, addr[w]) contributes ns[w] decimated samples from input sample lo[w]:
  * y[k] = sum of x[lo + k*decim .. lo + (k+1)*decim - 1] (sequential float32 sums), and
  * c[rows[w] + 1 + k] = y[0] + ... + y[k] (sequential float32: numpy's cumsum). c[rows[w]] is
- * left as it is (the caller's zeros). */
-void primitive_build(const int64_t *addr, int64_t W, int64_t decim, const int64_t *lo,
-                     const int64_t *ns, const int64_t *rows, float *c)
+ * left as it is (the caller's zeros). Returns 0, or -1 (nothing written) when a window's span
+ * runs past its length lens[w] or a row past c's nc entries. */
+int primitive_build(const int64_t *addr, const int64_t *lens, int64_t W, int64_t decim, const int64_t *lo,
+                    const int64_t *ns, const int64_t *rows, float *c, int64_t nc)
 {
+    if (decim < 1 || check_rows(nc, rows, ns, W, NULL, W))
+        return -1;
+    for (int64_t w = 0; w < W; w++)
+        if (lo[w] < 0 || lo[w] + ns[w] * decim > lens[w])
+            return -1;
     for (int64_t w = 0; w < W; w++) {
         const float *x = (const float *)(intptr_t)addr[w] + 2 * lo[w];
         float *o = c + 2 * (rows[w] + 1);
@@ -53,41 +73,158 @@ void primitive_build(const int64_t *addr, int64_t W, int64_t decim, const int64_
             }
         }
     }
+    return 0;
+}
+
+/* the primitive of window (r, n, lo) at position u (see primitive_value); out: one complex64 */
+static inline void value_at(const float *c, int64_t r, int64_t n, int64_t lo, int64_t decim, double u,
+                            float *out)
+{
+    double v;
+    if (decim > 1) {
+        v = (u - (double)lo) / (double)decim;
+        if (v > (double)n) v = (double)n;
+        if (v < 0.0) v = 0.0;
+        v += (double)r;
+    } else {
+        v = u + (double)(r - lo);
+        if (v > (double)(r + n)) v = (double)(r + n);
+        if (v < (double)r) v = (double)r;
+    }
+    if (isnan(u)) {
+        out[0] = out[1] = NAN;
+        return;
+    }
+    int64_t i = (int64_t)v;
+    float f = (float)(v - (double)i);
+    const float *c0 = c + 2 * i;
+    out[0] = (c0[2] - c0[0]) * f + c0[0];
+    out[1] = (c0[3] - c0[1]) * f + c0[1];
 }
 
 /* Primitive at positions u (BatchPrimitive._value): R rows of P positions; row q belongs to
- * window sel[q] (sel NULL: row q is window q). Linear interpolation between the cumulative
- * sums, clipped to the window's covered span; NaN positions give NaN. out: R*P complex64. */
-void primitive_value(const float *c, const int64_t *rows, const int64_t *ns, const int64_t *lo,
-                     int64_t decim, const double *u, int64_t R, int64_t P, const int64_t *sel,
-                     float *out)
+ * window sel[q] (sel NULL: row q is window q) of the W windows laid out in the nc entries of
+ * c. Linear interpolation between the cumulative sums, clipped to the window's covered span;
+ * NaN positions give NaN. out: R*P complex64. Returns 0, or -1 (nothing written) when a row
+ * names no window or a window's span exceeds c. */
+int primitive_value(const float *c, int64_t nc, const int64_t *rows, const int64_t *ns, const int64_t *lo,
+                    int64_t W, int64_t decim, const double *u, int64_t R, int64_t P, const int64_t *sel,
+                    float *out)
 {
+    if (check_rows(nc, rows, ns, W, sel, R))
+        return -1;
     for (int64_t q = 0; q < R; q++) {
         int64_t w = sel ? sel[q] : q;
-        double r = (double)rows[w], n = (double)ns[w], l = (double)lo[w];
         const double *uq = u + q * P;
         float *oq = out + 2 * q * P;
-        for (int64_t p = 0; p < P; p++) {
-            double v;
-            if (decim > 1) {
-                v = (uq[p] - l) / (double)decim;
-                if (v > n) v = n;
-                if (v < 0.0) v = 0.0;
-                v += r;
-            } else {
-                v = uq[p] + (double)(rows[w] - lo[w]);
-                if (v > r + n) v = r + n;
-                if (v < r) v = r;
-            }
-            if (isnan(uq[p])) {
-                oq[2 * p] = oq[2 * p + 1] = NAN;
-                continue;
-            }
-            int64_t i = (int64_t)v;
-            float f = (float)(v - (double)i);
-            const float *c0 = c + 2 * i;
-            oq[2 * p] = (c0[2] - c0[0]) * f + c0[0];
-            oq[2 * p + 1] = (c0[3] - c0[1]) * f + c0[1];
-        }
+        for (int64_t p = 0; p < P; p++)
+            value_at(c, rows[w], ns[w], lo[w], decim, uq[p], oq + 2 * p);
     }
+    return 0;
+}
+
+/* Early/late timing and BLF refit of W frames (dsp.gen2.batch._Frames.refine_timing).
+ *
+ * Frame q (window sel[q] of the primitive) has k chips chips[q*k ..] (template and decided
+ * levels), reply start start[q] (input samples) and BLF blf[q] (Hz, chip length
+ * rate / (2 blf)). Each of ``rounds`` passes correlates the zero-mean chips of the front and
+ * back halves (kf = k / 2 chips and k - kf) with the primitive at their chip edges, on time
+ * and +-delta (delta0 chip lengths, halved each pass), fits a parabola to each half's three
+ * correlations (projected on its on-time phase) and moves the centre by the front offset and
+ * the chip length by the front/back difference (scale clipped to +-10 %). mid (nullable,
+ * (W, k + 2) complex64): the primitive at the on-time edges of the first pass (the caller's
+ * cached chip edges). start and blf are updated in place. Returns 0, or -1 (nothing changed)
+ * when a frame names no window, a window's span exceeds c's nc entries, or a scratch buffer
+ * cannot be allocated.
+ */
+int primitive_refine_timing(const float *c, int64_t nc, const int64_t *rows, const int64_t *ns,
+                            const int64_t *lo, int64_t n_windows, int64_t decim, const int64_t *sel, int64_t W,
+                            int64_t k, const double *chips, double *start, double *blf, double rate,
+                            int64_t rounds, double delta0, const float *mid)
+{
+    int64_t kf = k / 2, E = k + 2, ne = kf + 1;
+    if (check_rows(nc, rows, ns, n_windows, sel, W))
+        return -1;
+    if (kf < 2 || k - kf < 2)
+        return 0;
+    float *wt = (float *)malloc(sizeof(float) * (size_t)E);
+    double *r = (double *)malloc(sizeof(double) * (size_t)E);
+    if (!wt || !r) {
+        free(wt); free(r);
+        return -1;
+    }
+    for (int64_t e = 0; e < E; e++)
+        r[e] = (double)(e < ne ? e : kf + (e - ne)) - (double)k / 2.0;
+    double r_f = (double)kf / 2.0 - (double)k / 2.0;
+    double r_b = (double)kf + (double)(k - kf) / 2.0 - (double)k / 2.0;
+    for (int64_t q = 0; q < W; q++) {
+        const double *cq = chips + q * k;
+        int64_t w = sel ? sel[q] : q;
+        /* edge weights of the zero-mean halves: -c0, c_j - c_{j+1}, c_last (float32) */
+        for (int h = 0; h < 2; h++) {
+            int64_t a0 = h ? kf : 0, n = h ? k - kf : kf;
+            float *o = wt + (h ? ne : 0);
+            double m = 0.0;
+            for (int64_t j = 0; j < n; j++)
+                m += cq[a0 + j];
+            m /= (double)n;
+            o[0] = (float)(-(cq[a0] - m));
+            for (int64_t j = 0; j + 1 < n; j++)
+                o[j + 1] = (float)((cq[a0 + j] - m) - (cq[a0 + j + 1] - m));
+            o[n] = (float)(cq[a0 + n - 1] - m);
+        }
+        double ell = rate / (2.0 * blf[q]);
+        double centre = start[q] + ell * (double)k / 2.0;
+        double delta = ell * delta0;
+        for (int64_t rnd = 0; rnd < rounds; rnd++) {
+            double C[3][2][2];              /* [offset][half][re, im] */
+            for (int i = 0; i < 3; i++) {
+                float acc[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
+                double off = (double)(i - 1);
+                for (int64_t e = 0; e < E; e++) {
+                    float v[2];
+                    if (rnd == 0 && mid && i == 1) {
+                        v[0] = mid[2 * (q * E + e)];
+                        v[1] = mid[2 * (q * E + e) + 1];
+                    } else {
+                        double u = centre + ell * r[e] + delta * off;
+                        value_at(c, rows[w], ns[w], lo[w], decim, u, v);
+                    }
+                    int h = e >= ne;
+                    acc[h][0] += v[0] * wt[e];
+                    acc[h][1] += v[1] * wt[e];
+                }
+                for (int h = 0; h < 2; h++) {
+                    C[i][h][0] = (double)acc[h][0];
+                    C[i][h][1] = (double)acc[h][1];
+                }
+            }
+            double tau[2];
+            for (int h = 0; h < 2; h++) {
+                double mag = hypot(C[1][h][0], C[1][h][1]);
+                if (mag < 1e-300) mag = 1e-300;
+                double rr = C[1][h][0] / mag, ri = C[1][h][1] / mag;
+                double cm[3];
+                for (int i = 0; i < 3; i++)
+                    cm[i] = C[i][h][0] * rr - C[i][h][1] * (-ri);
+                double cmin = cm[0] < cm[2] ? cm[0] : cm[2];
+                if (isnan(cm[0]) || isnan(cm[2])) cmin = NAN;
+                double den = 2.0 * (cm[1] - cmin);
+                double t = den > 0 ? delta * (cm[2] - cm[0]) / den : 0.0;
+                if (t < -delta) t = -delta;
+                if (t > delta) t = delta;
+                tau[h] = t;
+            }
+            double sc = 1.0 + (tau[1] - tau[0]) / (ell * (r_b - r_f));
+            if (sc < 0.9) sc = 0.9;
+            if (sc > 1.1) sc = 1.1;
+            centre = centre + tau[0] - (sc - 1.0) * ell * r_f;
+            ell = ell * sc;
+            delta = delta / 2.0;
+        }
+        blf[q] = rate / (2.0 * ell);
+        start[q] = centre - ell * (double)k / 2.0;
+    }
+    free(wt); free(r);
+    return 0;
 }
