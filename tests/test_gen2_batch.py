@@ -313,8 +313,9 @@ def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
         n_fast += 1
         # the coarse-to-fine search reaches decode_reply's peak of the same exact statistic
         # (a noisy surface: either search may land on a point a few % higher; it refines
-        # several coarse peaks, so it may find a higher one)
-        assert f.detect_stat >= 0.93 * r.detect_stat
+        # several coarse peaks, so it may find a higher one; a Miller peak one chip off, a
+        # chip slip the decoder then corrects, scores up to ~10 % lower)
+        assert f.detect_stat >= (0.93 if enc == "FM0" else 0.9) * r.detect_stat
         ratios.append(f.detect_stat / r.detect_stat)
         assert f.valid and (f.epc or f.rn16) == w       # only confident, correct frames are kept
         assert abs(np.angle(f.h * np.conj(r.h))) < 0.05

@@ -26,8 +26,9 @@ result objects):
    doubling segments (a frame leaves once its timing has settled); Viterbi over the whole
    frame, then up to ``FINAL_ROUNDS`` timing + channel refits, each frame stopping once a
    refit barely moves its timing or leaves its bits unchanged (``decode_reply``'s rule). A
-   frame that has not converged goes to ``decode_reply``, and so does a Miller frame locked
-   one chip off (``reply._Frame.chip_slip``). The chip integrals of one timing are shared by
+   frame that has not converged goes to ``decode_reply``; a Miller frame locked one chip off
+   (``reply._Frame.chip_slip``) is moved and decoded again as ``decode_reply`` does
+   (:func:`_fix_chip_slip`). The chip integrals of one timing are shared by
    the channel refit, the Viterbi statistics and the eye. The Viterbi pass is
    :func:`dsp.gen2.viterbi.viterbi_decode_batch`.
 4. The final least-squares fit of (h, d) on block means (:class:`_FineFit`:
@@ -853,11 +854,14 @@ def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, p
                                                        u_lo, u_hi, s2c, pfa, blf_range)
     for kind in _KINDS:
         sel = np.nonzero((status == 0) & (kinds == kind))[0]
-        if sel.size == 0:
-            continue
         proto = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext).__dict__
         for j, b_, t_, n_ in zip(sel.tolist(), best[sel].tolist(), threshold[sel].tolist(), s2[sel].tolist()):
             res[j] = _reply_decode(proto, detect_stat=b_, detect_threshold=t_, noise_var=n_)
+        # no template start fits in the window: decode_reply's "truncated" without a candidate
+        sel = np.nonzero((status == 2) & (kinds == kind))[0]
+        proto = ReplyDecode(status="truncated", kind=kind, encoding=link.encoding, trext=link.trext).__dict__
+        for j, n_ in zip(sel.tolist(), s2[sel].tolist()):
+            res[j] = _reply_decode(proto, detect_stat=float("nan"), detect_threshold=float("inf"), noise_var=n_)
     det = np.nonzero(status == 1)[0]
     if det.size == 0:
         return res
@@ -918,10 +922,37 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
             g.refit_channel()
             _grow(g, n_total + 1, 32)
         g.decode(n_total + 1, final=True)
-        conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"), n_crc=0 if kind == "rn16" else n_total)
-        # not converged, or (Miller) locked one chip off: left to decode_reply
-        _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
-                conv & (g.chip_slip() == 0))
+        n_crc = 0 if kind == "rn16" else n_total
+        conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"), n_crc=n_crc)
+        _fix_chip_slip(g, n_total + 1, n_crc)
+        # not converged: left to decode_reply
+        _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words, conv)
+
+
+def _fix_chip_slip(g: "_Frames", n_bits: int, n_crc: int) -> None:
+    """``decode_reply``'s chip-slip step for every frame (Miller) locked one chip off
+    (:meth:`_Frames.chip_slip`): move the start by the slip, refit the channel, decode again
+    (keeping the previous bits, with their levels at the new alignment, when only they pass
+    the CRC of the first ``n_crc`` > 0 bits) and refit the timing."""
+    slip = g.chip_slip()
+    sel = np.nonzero(slip != 0)[0]
+    if sel.size == 0:
+        return
+    sub = g.subset(sel)
+    old_bits = sub.bits.copy()
+    sub.start = sub.start + slip[sel] * sub.ell()
+    sub.refit_channel()
+    sub.decode(n_bits, final=True)
+    if n_crc:
+        back = np.nonzero(~crc16_ok_rows(sub.bits[:, :n_crc]) & crc16_ok_rows(old_bits[:, :n_crc]))[0]
+        for j in back:
+            sub.bits[j] = old_bits[j]
+            sub.levels[j] = te.data_levels(g.enc, old_bits[j])
+        if back.size:
+            sub._chips = None
+    sub.refine_timing()
+    sub.refit_channel()
+    g.put(sel, sub)
 
 
 def noise_estimates_rows(noise_refs: Sequence[NoiseStats], ell0: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -1244,7 +1275,7 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     """Final fine fit, validity and payload per window; keeps only confident frames: eye above
     its threshold (an RN16: twice it), complete, CRC-passing (EPC, RN16+CRC). Such a frame that
     the collision test flags is kept as a collided result (no payload, like ``decode_reply``'s);
-    every other frame (and every frame not ``settled``: not converged or a chip slip) is left to
+    every other frame (and every frame not ``settled``: not converged) is left to
     ``decode_reply`` (whose other candidates and gentler segment growth may still decode it).
 
     The tests run on all frames at once (eye, frame length, CRC, collision); the collision test
