@@ -53,6 +53,7 @@ from . import tag_encoding as te
 from .channel_fit import (ChannelFit, block_sum_noise_var, fir_fit_residual_var, fit_channel, phase_rad,
                           robust_noise_var, rssi_dbfs, snr_db)
 from .viterbi import viterbi_decode
+from ..native import primitive as native_primitive
 
 #: (DR, BLF upper bound Hz, FT) rows of the Gen2 tag BLF tolerance table (phy-reference.md s.2)
 _FT_TABLE_DR8 = ((107e3, 0.04), (160e3, 0.07), (256e3, 0.10), (320e3, 0.12), (465e3, 0.19))
@@ -188,11 +189,24 @@ class Primitive:
         self.limit = float(n * d)
 
     def value(self, u: np.ndarray) -> np.ndarray:
+        got = native_primitive.value128(self.c, self.y, self.n, self.decim, u)
+        if got is not None:
+            return got
         v = np.asarray(u, dtype=np.float64) / self.decim      # a new array: clipped in place
         np.maximum(v, 0.0, out=v)
         np.minimum(v, float(self.n), out=v)
         i = v.astype(np.int64)
         return self.c[i] + (v - i) * self.y[i]
+
+    def template_corr(self, taus: np.ndarray, ells: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(F, T) ``sum_e w[e] value(taus[t] + ells[f] idx[e])``: a template's zero-sum edge
+        weights ``w`` at edges ``idx`` (chips) correlated over starts ``taus`` and chip lengths
+        ``ells`` (input samples)."""
+        got = native_primitive.template_corr128(self.c, self.y, self.n, self.decim, taus, ells, idx, w)
+        if got is not None:
+            return got
+        u = np.asarray(taus)[None, :, None] + np.asarray(ells)[:, None, None] * np.asarray(idx)[None, None, :]
+        return _wsum(self.value(u), w)
 
     def chip_integrals(self, start: float, ell: float, k0: int, k: int) -> np.ndarray:
         """Integrals over chips k0 .. k0+k-1 of length ``ell`` samples starting at ``start``."""
@@ -629,8 +643,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     chunk = max(1, int(2_000_000 // max(len(taus) * len(idx), 1)))
     for f0 in range(0, len(blfs), chunk):
         el = ells[f0:f0 + chunk]
-        u = taus[None, :, None] + el[:, None, None] * idx[None, None, :]
-        corr = _wsum(prim.value(u), w)
+        corr = prim.template_corr(taus, el, idx, w)
         stat[f0:f0 + chunk] = np.abs(corr) ** 2 / (ec * s2c * el[:, None])
     threshold = float(np.log(stat.size / pfa))
     work = stat.copy()
@@ -650,8 +663,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
         fi, ti = p
         bl2 = blfs[fi] * (1.0 + dfs)
         el2 = rate / (2.0 * bl2)
-        u = (taus[ti] + dts)[None, :, None] + el2[:, None, None] * idx[None, None, :]
-        s = np.abs(_wsum(prim.value(u), w)) ** 2 / (ec * s2c * el2[:, None])
+        s = np.abs(prim.template_corr(taus[ti] + dts, el2, idx, w)) ** 2 / (ec * s2c * el2[:, None])
         a, b = np.unravel_index(int(np.argmax(s)), s.shape)
         return float(s[a, b]), float(taus[ti] + dts[b]), float(bl2[a])
 

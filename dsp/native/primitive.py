@@ -14,7 +14,7 @@ import numpy as np
 
 from . import VOIDP, addresses, c_array, c_double, c_int, c_int64, library, ptr
 
-ABI = 3
+ABI = 4
 
 _SIGNATURES = {
     "primitive_build": (c_int, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, VOIDP, VOIDP, VOIDP, c_int64]),
@@ -22,6 +22,9 @@ _SIGNATURES = {
                                 VOIDP, VOIDP]),
     "primitive_refine_timing": (c_int, [VOIDP, c_int64, VOIDP, VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64,
                                         c_int64, VOIDP, VOIDP, VOIDP, c_double, c_int64, c_double, VOIDP]),
+    "primitive_value128": (None, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP]),
+    "primitive_template_corr128": (None, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP, c_int64, VOIDP,
+                                          VOIDP, c_int64, VOIDP]),
 }
 
 
@@ -112,3 +115,41 @@ def refine_timing(c: np.ndarray, rows: np.ndarray, ns: np.ndarray, lo: np.ndarra
                                        ptr(s), W, k, ptr(chips), ptr(st), ptr(bl), float(rate), int(rounds),
                                        float(delta0), ptr(mid)), "refine_timing")
     return st, bl
+
+
+def _window128(c, y, n: int):
+    c, y = c_array(c, np.complex128), c_array(y, np.complex128)
+    if len(c) < n + 1 or len(y) < n + 1:
+        raise ValueError("reply primitive: c and y need n + 1 entries")
+    return c, y
+
+
+def value128(c: np.ndarray, y: np.ndarray, n: int, decim: int, u) -> Optional[np.ndarray]:
+    """``dsp.gen2.reply.Primitive.value`` (cumulative sums ``c`` and block sums ``y``,
+    complex128, ``n + 1`` entries each; positions ``u`` in input samples): complex128 of
+    ``u``'s shape, or None without the library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    c, y = _window128(c, y, n)
+    u = c_array(u, np.float64)
+    out = np.empty(u.shape, dtype=np.complex128)
+    lib.primitive_value128(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(u), u.size, ptr(out))
+    return out
+
+
+def template_corr128(c: np.ndarray, y: np.ndarray, n: int, decim: int, taus, ells, idx, w) -> Optional[np.ndarray]:
+    """``sum_e w[e] value(taus[t] + ells[f] idx[e])`` of a ``reply.Primitive`` as an (F, T)
+    complex128 array (the template correlation of ``reply._search``), or None without the
+    library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    c, y = _window128(c, y, n)
+    taus, ells, idx, w = (c_array(a, np.float64) for a in (taus, ells, idx, w))
+    if len(idx) != len(w):
+        raise ValueError("template_corr128: one weight per edge")
+    out = np.empty((len(ells), len(taus)), dtype=np.complex128)
+    lib.primitive_template_corr128(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(taus), len(taus), ptr(ells),
+                                   len(ells), ptr(idx), ptr(w), len(idx), ptr(out))
+    return out

@@ -13,7 +13,7 @@
 #define SRC_HASH 0ULL
 #endif
 
-#define PRIMITIVE_ABI 3
+#define PRIMITIVE_ABI 4
 
 int primitive_abi(void) { return PRIMITIVE_ABI; }
 unsigned long long primitive_src_hash(void) { return SRC_HASH; }
@@ -227,4 +227,52 @@ int primitive_refine_timing(const float *c, int64_t nc, const int64_t *rows, con
     }
     free(wt); free(r);
     return 0;
+}
+
+/* dsp.gen2.reply.Primitive.value of one window (complex128 cumulative sums c[0..n] and
+ * block sums y[0..n], decimation decim) at position u: c[i] + (v - i) y[i], v = u / decim
+ * clipped to [0, n], i = floor(v). out: one complex128. */
+static inline void value128_at(const double *c, const double *y, int64_t n, double decim, double u, double *out)
+{
+    double v = u / decim;
+    if (v < 0.0) v = 0.0;
+    if (v > (double)n) v = (double)n;
+    if (isnan(u)) {
+        out[0] = out[1] = NAN;
+        return;
+    }
+    int64_t i = (int64_t)v;
+    double f = v - (double)i;
+    out[0] = c[2 * i] + f * y[2 * i];
+    out[1] = c[2 * i + 1] + f * y[2 * i + 1];
+}
+
+/* reply.Primitive.value at the P positions u: out (P complex128). */
+void primitive_value128(const double *c, const double *y, int64_t n, int64_t decim, const double *u, int64_t P,
+                        double *out)
+{
+    for (int64_t p = 0; p < P; p++)
+        value128_at(c, y, n, (double)decim, u[p], out + 2 * p);
+}
+
+/* The template correlation of reply._search: corr[f, t] = sum_e w[e] P(taus[t] + ells[f] idx[e])
+ * over F chip lengths ells, T starts taus and E edges (idx chips, weights w), P the window's
+ * reply.Primitive (complex128 c, y with n + 1 entries each). out: F*T complex128. */
+void primitive_template_corr128(const double *c, const double *y, int64_t n, int64_t decim, const double *taus,
+                                int64_t T, const double *ells, int64_t F, const double *idx, const double *w,
+                                int64_t E, double *out)
+{
+    for (int64_t f = 0; f < F; f++) {
+        for (int64_t t = 0; t < T; t++) {
+            double cr = 0.0, ci = 0.0;
+            for (int64_t e = 0; e < E; e++) {
+                double v[2];
+                value128_at(c, y, n, (double)decim, taus[t] + ells[f] * idx[e], v);
+                cr += v[0] * w[e];
+                ci += v[1] * w[e];
+            }
+            out[2 * (f * T + t)] = cr;
+            out[2 * (f * T + t) + 1] = ci;
+        }
+    }
 }
