@@ -263,6 +263,11 @@ def main(argv=None):
         print(f"{'capture':<24}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
               f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'rblock':>7}{'noise':>7}{'kernel':>7}{'monitor':>8}"
               f"{'ms/window':>10}")
+        # one short run first: the first run in a process pays one-off costs (lazy imports,
+        # numpy's first calls) that are no part of the reader's throughput
+        warm = os.path.join(d, "warmup")
+        make(warm, 0.05, cases[0])
+        run_full(warm + ".sigmf-meta")
         for secs in lengths:
             for case in cases:
                 base = os.path.join(d, f"{case}_{secs}")

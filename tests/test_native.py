@@ -159,3 +159,58 @@ def test_refine_timing_matches_numpy(rounds, delta0, cached):
     np.testing.assert_allclose(got.start, ref.start, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.blf, ref.blf, rtol=1e-12)
     assert np.abs(ref.start - start).max() > 0.01                  # the refit did move the timing
+
+
+# ----------------------------------------------------------------------------- decode_reply's kernels
+def _frame_pair(enc, seed):
+    """The same reply._Frame twice (a window with a reply at 8 dB), for a numpy/C comparison."""
+    from dsp.gen2 import reply
+    from dsp.gen2.reply import LinkParams, Primitive
+    from drivers.simulator.gen2_capture import reply_window
+    rng = np.random.default_rng(seed)
+    blf = 40e3 if enc == "FM0" else 160e3
+    link = LinkParams(enc, False, blf)
+    x, truth = reply_window(2e6, enc, rng.integers(0, 2, 16), 0.01 * np.exp(0.4j), 8.0, blf * 1.02, 250e-6, rng)
+    prim = Primitive(x, 1)
+
+    def frame():
+        fr = reply._Frame(prim, link, 2e6, truth["reply_start"] + 1.7, blf * 0.99, 1e-4)
+        fr.levels = np.where(rng.random(2 * 17) < 0.5, -1, 1).astype(np.int8)
+        return fr
+    return frame, rng
+
+
+@pytest.mark.parametrize("enc", ["FM0", "M4"])
+def test_decode_reply_frame_kernels_match_numpy(enc):
+    require(native_primitive.available)
+    frame, rng = _frame_pair(enc, 11)
+    state = rng.bit_generator.state
+    with numpy_only():
+        ref = frame()
+        ref.refit_channel()
+        fit0 = ref.fit
+        ref.refine_timing()
+        ref.refit_channel()
+        a_ref, b_ref = ref.half_stats(16)
+        u = np.array([[-3.0, 10.5, 400.25, 1e9]])
+        v_ref = ref.prim.value(u)
+        corr_ref = ref.prim.template_corr(np.arange(400.0, 480.0, 2.0), np.array([24.0, 25.0, 26.1]),
+                                          np.array([0.0, 3.0, 7.0]), np.array([1.0, -2.0, 1.0]))
+    rng.bit_generator.state = state
+    got = frame()
+    got.refit_channel()
+    np.testing.assert_allclose([got.fit.h, got.fit.d], [fit0.h, fit0.d], rtol=1e-11)
+    assert got.fit.residual_var == pytest.approx(fit0.residual_var, rel=1e-9)
+    got.refine_timing()
+    assert got.start == pytest.approx(ref.start, abs=1e-9) and got.blf == pytest.approx(ref.blf, rel=1e-12)
+    got.refit_channel()
+    assert got.fit.residual_var == pytest.approx(ref.fit.residual_var, rel=1e-9)
+    assert abs(got.fit.h - ref.fit.h) <= 1e-9 * abs(ref.fit.h)
+    a, b = got.half_stats(16)
+    np.testing.assert_allclose(a, a_ref, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(b, b_ref, rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(got.prim.value(u), v_ref)
+    assert np.isnan(got.prim.value(np.array([np.nan]))[0])        # (the numpy kernel cannot index NaN)
+    corr = got.prim.template_corr(np.arange(400.0, 480.0, 2.0), np.array([24.0, 25.0, 26.1]),
+                                  np.array([0.0, 3.0, 7.0]), np.array([1.0, -2.0, 1.0]))
+    np.testing.assert_allclose(corr, corr_ref, rtol=1e-12, atol=1e-18)

@@ -273,6 +273,12 @@ class _Frame:
     # -- estimation
     def refit_channel(self) -> None:
         c = self.chips_all()
+        p = self.prim
+        if not p.masked:
+            got = native_primitive.frame_refit(p.c, p.y, p.n, p.decim, self.start, self.ell(), c)
+            if got is not None:
+                self.fit = ChannelFit(h=got[0], d=got[1], residual_var=got[2], n_chips=len(c), ell=self.ell())
+                return
         z = self.prim.chip_integrals(self.start, self.ell(), 0, len(c))
         self.fit = fit_channel(z, c, self.prim.lengths(self.start, self.ell(), 0, len(c)))
 
@@ -294,6 +300,12 @@ class _Frame:
         kf = k // 2
         if kf < 2 or k - kf < 2:
             return
+        p = self.prim
+        if not p.masked:
+            got = native_primitive.frame_refine(p.c, p.y, p.n, p.decim, c, self.start, self.blf, self.rate, rounds)
+            if got is not None:
+                self.start, self.blf = got
+                return
         # each half mean-removed on its own: its weights sum to zero, so neither the DC nor
         # the primitive's absolute value enters (a correlation of chips, not of edges)
         idx_f, w_f = _edge_weights(c[:kf] - c[:kf].mean())
@@ -353,6 +365,12 @@ class _Frame:
         """Viterbi inputs (a, b) for the first ``n_bits`` data bits."""
         ell = self.ell()
         m = self.m
+        p = self.prim
+        if not p.masked:
+            got = native_primitive.frame_half_stats(p.c, p.y, p.n, p.decim, self.start, ell, self.kt, m, n_bits,
+                                                    self.q, self.fit.d, self.fit.h)
+            if got is not None:
+                return got
         z = self.prim.chip_integrals(self.start, ell, self.kt, 2 * m * n_bits)
         z = z - self.prim.lengths(self.start, ell, self.kt, 2 * m * n_bits) * self.fit.d
         hs = (z.reshape(-1, m) * self.q).sum(axis=1)

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import VOIDP, addresses, c_array, c_double, c_int, c_int64, library, ptr
 
-ABI = 4
+ABI = 5
 
 _SIGNATURES = {
     "primitive_build": (c_int, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, VOIDP, VOIDP, VOIDP, c_int64]),
@@ -25,6 +25,10 @@ _SIGNATURES = {
     "primitive_value128": (None, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP]),
     "primitive_template_corr128": (None, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP, c_int64, VOIDP,
                                           VOIDP, c_int64, VOIDP]),
+    "frame128_refit": (c_int, [VOIDP, VOIDP, c_int64, c_int64, c_double, c_double, VOIDP, c_int64, VOIDP]),
+    "frame128_refine": (c_int, [VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP, VOIDP, c_double, c_int64]),
+    "frame128_half_stats": (c_int, [VOIDP, VOIDP, c_int64, c_int64, c_double, c_double, c_int64, c_int64, c_int64,
+                                    VOIDP, c_double, c_double, c_double, c_double, VOIDP, VOIDP]),
 }
 
 
@@ -153,3 +157,59 @@ def template_corr128(c: np.ndarray, y: np.ndarray, n: int, decim: int, taus, ell
     lib.primitive_template_corr128(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(taus), len(taus), ptr(ells),
                                    len(ells), ptr(idx), ptr(w), len(idx), ptr(out))
     return out
+
+
+# ---- one reply candidate (dsp.gen2.reply._Frame) on an unmasked reply.Primitive
+def frame_refit(c, y, n: int, decim: int, start: float, ell: float, chips) -> Optional[Tuple[complex, complex, float]]:
+    """``_Frame.refit_channel``'s fit (``channel_fit.fit_channel`` with a scalar ``ell``) of
+    the chips ``chips`` from ``start``: (h, d, residual_var per chip integral), or None
+    without the library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    c, y = _window128(c, y, n)
+    chips = c_array(chips, np.float64)
+    out = np.empty(5)
+    rc = lib.frame128_refit(ptr(c), ptr(y), int(n), max(int(decim), 1), float(start), float(ell), ptr(chips),
+                            len(chips), ptr(out))
+    if rc == -1:
+        raise ValueError("fit_channel needs >= 2 chips and one statistic per chip")
+    if rc != 0:
+        return None
+    return complex(out[0], out[1]), complex(out[2], out[3]), float(out[4])
+
+
+def frame_refine(c, y, n: int, decim: int, chips, start: float, blf: float, rate: float,
+                 rounds: int) -> Optional[Tuple[float, float]]:
+    """``_Frame.refine_timing`` of one candidate: the new (start, blf), or None without the
+    library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    c, y = _window128(c, y, n)
+    chips = c_array(chips, np.float64)
+    st = np.array([start], dtype=np.float64)
+    bl = np.array([blf], dtype=np.float64)
+    if lib.frame128_refine(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(chips), len(chips), ptr(st), ptr(bl),
+                           float(rate), int(rounds)) != 0:
+        return None
+    return float(st[0]), float(bl[0])
+
+
+def frame_half_stats(c, y, n: int, decim: int, start: float, ell: float, kt: int, m: int, n_bits: int, q,
+                     d: complex, h: complex) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """``_Frame.half_stats``: the Viterbi inputs (a, b) of the first ``n_bits`` data bits, or
+    None without the library."""
+    lib = _lib()
+    if lib is None:
+        return None
+    c, y = _window128(c, y, n)
+    q = c_array(q, np.float64)
+    if len(q) != m:
+        raise ValueError("half_stats: one pattern value per chip of a half-symbol")
+    a = np.empty(n_bits)
+    b = np.empty(n_bits)
+    if lib.frame128_half_stats(ptr(c), ptr(y), int(n), max(int(decim), 1), float(start), float(ell), int(kt), int(m),
+                               int(n_bits), ptr(q), d.real, d.imag, h.real, h.imag, ptr(a), ptr(b)) != 0:
+        return None
+    return a, b
