@@ -290,7 +290,8 @@ def _windows(enc, kind, ebn0, n, seed, trext=False, noise_every=5):
 
 @pytest.mark.parametrize("enc,kind,ebn0,n", [("FM0", "epc", 7.0, 30), ("FM0", "epc", 10.0, 30),
                                              ("FM0", "epc", 14.0, 20), ("FM0", "rn16", 12.0, 30),
-                                             ("M4", "epc", 12.0, 6)])
+                                             ("M4", "epc", 12.0, 6), ("M8", "epc", 10.0, 6),
+                                             ("M8", "rn16", 10.0, 12)])
 def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
     link, xs, refs, want = _windows(enc, kind, ebn0, n, seed=int(ebn0 * 10) + n)
     t_lo, t_hi = t1_search_range_s(link)

@@ -45,8 +45,8 @@ collided, it is kept as a collided result without payload (``decode_reply``'s ru
 always (``COLLIDED_RN16_RETRY``), an EPC or RN16+CRC only with a clearly open eye
 (``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing looks collided
 too). Every other detected window (eye test failed, CRC failure, XPC present, truncated
-frame, not converged, masked windows, Miller-8) is decoded again by ``decode_reply``. A window whose statistic stays below the threshold gets
-"no_reply" (same threshold as ``decode_reply``).
+frame, not converged, masked windows) is decoded again by ``decode_reply``. A window whose
+statistic stays below the threshold gets "no_reply" (same threshold as ``decode_reply``).
 
 Positions are fractional input-sample indices from each window's first sample.
 """
@@ -824,7 +824,7 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind,
     usable = np.isfinite(s2c) & (s2c > 0)
     groups = {}
     for j in range(W):
-        if usable[j] and links[j].encoding != "M8":
+        if usable[j]:
             key = (links[j].encoding, links[j].trext, max(int(ell0[j] // SAMPLES_PER_CHIP_TARGET), 1))
             groups.setdefault(key, []).append(j)
     for (enc, trext, decim), idx in groups.items():
