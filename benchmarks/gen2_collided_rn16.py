@@ -15,7 +15,7 @@ to a wrong RN16 (no CRC: the reader's ACK then goes unanswered), collided, or no
 the windows whose outcome the retry changes; CPU seconds of each way.
 
     python benchmarks/gen2_collided_rn16.py            # 2000 windows per set
-    python benchmarks/gen2_collided_rn16.py --windows 400
+    python benchmarks/gen2_collided_rn16.py --quick    # 300 windows per set
 """
 
 import argparse
@@ -84,9 +84,11 @@ def outcome(r, tr) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--windows", type=int, default=2000)
+    p.add_argument("--windows", type=int, default=None, help="windows per set (default 2000)")
+    p.add_argument("--quick", action="store_true", help="300 windows per set")
     p.add_argument("--seed", type=int, default=7)
     a = p.parse_args(argv)
+    a.windows = a.windows or (300 if a.quick else 2000)
     cols = ("right", "B", "WRONG", "collided", "not decoded")
     print(f"RN16 windows, FM0, 2 MS/s, BLF 40 kHz, {a.windows} per set; decoded to:")
     print(f"{'set':<10}{'retry':<7}" + "".join(f"{c:>12}" for c in cols) + f"{'changed':>9}{'CPU s':>8}")
