@@ -4,7 +4,8 @@ Each kernel is one C99 file ``dsp/native/src/NAME.c`` (no Python API, no numpy h
 by ``setup.py`` into the extension-suffixed shared library ``dsp/native/_NAME*.so`` when the
 package is installed (``pip install [-e] .``, ``make native``). A library exports
 ``NAME_abi()`` (the interface version its Python wrapper expects) and ``NAME_src_hash()`` (the
-first 60 bits of the SHA-256 of the source it was built from).
+first 60 bits of the SHA-256 of the source it was built from, followed by the shared headers
+``src/*.h``).
 
 :func:`library` returns the loaded library, or None (the caller then runs its numpy path) when:
 
@@ -61,10 +62,14 @@ def _find(name: str) -> Optional[Path]:
 
 
 def _source_hash(name: str) -> Optional[int]:
+    """setup.py's stamp for ``NAME.c``: SHA-256 of the file and of every ``src/*.h`` (sorted)."""
     src = SRC / f"{name}.c"
     if not src.is_file():
         return None                       # an installed wheel ships the library only
-    return int(hashlib.sha256(src.read_bytes()).hexdigest()[:15], 16)
+    h = hashlib.sha256(src.read_bytes())
+    for hdr in sorted(SRC.glob("*.h")):
+        h.update(hdr.read_bytes())
+    return int(h.hexdigest()[:15], 16)
 
 
 def _unusable(name: str, why: str) -> None:
