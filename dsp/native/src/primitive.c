@@ -9,6 +9,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+#include "frame_timing.h"
+
 #ifndef SRC_HASH
 #define SRC_HASH 0ULL
 #endif
@@ -76,32 +78,6 @@ int primitive_build(const int64_t *addr, const int64_t *lens, int64_t W, int64_t
     return 0;
 }
 
-/* the primitive of window (r, n, lo) at position u (see primitive_value); out: one complex64 */
-static inline void value_at(const float *c, int64_t r, int64_t n, int64_t lo, int64_t decim, double u,
-                            float *out)
-{
-    double v;
-    if (decim > 1) {
-        v = (u - (double)lo) / (double)decim;
-        if (v > (double)n) v = (double)n;
-        if (v < 0.0) v = 0.0;
-        v += (double)r;
-    } else {
-        v = u + (double)(r - lo);
-        if (v > (double)(r + n)) v = (double)(r + n);
-        if (v < (double)r) v = (double)r;
-    }
-    if (isnan(u)) {
-        out[0] = out[1] = NAN;
-        return;
-    }
-    int64_t i = (int64_t)v;
-    float f = (float)(v - (double)i);
-    const float *c0 = c + 2 * i;
-    out[0] = (c0[2] - c0[0]) * f + c0[0];
-    out[1] = (c0[3] - c0[1]) * f + c0[1];
-}
-
 /* Primitive at positions u (BatchPrimitive._value): R rows of P positions; row q belongs to
  * window sel[q] (sel NULL: row q is window q) of the W windows laid out in the nc entries of
  * c. Linear interpolation between the cumulative sums, clipped to the window's covered span;
@@ -142,7 +118,7 @@ int primitive_refine_timing(const float *c, int64_t nc, const int64_t *rows, con
                             int64_t k, const double *chips, double *start, double *blf, double rate,
                             int64_t rounds, double delta0, const float *mid)
 {
-    int64_t kf = k / 2, E = k + 2, ne = kf + 1;
+    int64_t kf = k / 2, E = REFINE_EDGES(k);
     if (check_rows(nc, rows, ns, n_windows, sel, W))
         return -1;
     if (kf < 2 || k - kf < 2)
@@ -153,77 +129,10 @@ int primitive_refine_timing(const float *c, int64_t nc, const int64_t *rows, con
         free(wt); free(r);
         return -1;
     }
-    for (int64_t e = 0; e < E; e++)
-        r[e] = (double)(e < ne ? e : kf + (e - ne)) - (double)k / 2.0;
-    double r_f = (double)kf / 2.0 - (double)k / 2.0;
-    double r_b = (double)kf + (double)(k - kf) / 2.0 - (double)k / 2.0;
     for (int64_t q = 0; q < W; q++) {
-        const double *cq = chips + q * k;
         int64_t w = sel ? sel[q] : q;
-        /* edge weights of the zero-mean halves: -c0, c_j - c_{j+1}, c_last (float32) */
-        for (int h = 0; h < 2; h++) {
-            int64_t a0 = h ? kf : 0, n = h ? k - kf : kf;
-            float *o = wt + (h ? ne : 0);
-            double m = 0.0;
-            for (int64_t j = 0; j < n; j++)
-                m += cq[a0 + j];
-            m /= (double)n;
-            o[0] = (float)(-(cq[a0] - m));
-            for (int64_t j = 0; j + 1 < n; j++)
-                o[j + 1] = (float)((cq[a0 + j] - m) - (cq[a0 + j + 1] - m));
-            o[n] = (float)(cq[a0 + n - 1] - m);
-        }
-        double ell = rate / (2.0 * blf[q]);
-        double centre = start[q] + ell * (double)k / 2.0;
-        double delta = ell * delta0;
-        for (int64_t rnd = 0; rnd < rounds; rnd++) {
-            double C[3][2][2];              /* [offset][half][re, im] */
-            for (int i = 0; i < 3; i++) {
-                float acc[2][2] = {{0.0f, 0.0f}, {0.0f, 0.0f}};
-                double off = (double)(i - 1);
-                for (int64_t e = 0; e < E; e++) {
-                    float v[2];
-                    if (rnd == 0 && mid && i == 1) {
-                        v[0] = mid[2 * (q * E + e)];
-                        v[1] = mid[2 * (q * E + e) + 1];
-                    } else {
-                        double u = centre + ell * r[e] + delta * off;
-                        value_at(c, rows[w], ns[w], lo[w], decim, u, v);
-                    }
-                    int h = e >= ne;
-                    acc[h][0] += v[0] * wt[e];
-                    acc[h][1] += v[1] * wt[e];
-                }
-                for (int h = 0; h < 2; h++) {
-                    C[i][h][0] = (double)acc[h][0];
-                    C[i][h][1] = (double)acc[h][1];
-                }
-            }
-            double tau[2];
-            for (int h = 0; h < 2; h++) {
-                double mag = hypot(C[1][h][0], C[1][h][1]);
-                if (mag < 1e-300) mag = 1e-300;
-                double rr = C[1][h][0] / mag, ri = C[1][h][1] / mag;
-                double cm[3];
-                for (int i = 0; i < 3; i++)
-                    cm[i] = C[i][h][0] * rr - C[i][h][1] * (-ri);
-                double cmin = cm[0] < cm[2] ? cm[0] : cm[2];
-                if (isnan(cm[0]) || isnan(cm[2])) cmin = NAN;
-                double den = 2.0 * (cm[1] - cmin);
-                double t = den > 0 ? delta * (cm[2] - cm[0]) / den : 0.0;
-                if (t < -delta) t = -delta;
-                if (t > delta) t = delta;
-                tau[h] = t;
-            }
-            double sc = 1.0 + (tau[1] - tau[0]) / (ell * (r_b - r_f));
-            if (sc < 0.9) sc = 0.9;
-            if (sc > 1.1) sc = 1.1;
-            centre = centre + tau[0] - (sc - 1.0) * ell * r_f;
-            ell = ell * sc;
-            delta = delta / 2.0;
-        }
-        blf[q] = rate / (2.0 * ell);
-        start[q] = centre - ell * (double)k / 2.0;
+        refine_one(c, rows[w], ns[w], lo[w], decim, k, chips + q * k, start + q, blf + q, rate, rounds, delta0,
+                   mid ? mid + 2 * q * E : NULL, wt, r);
     }
     free(wt); free(r);
     return 0;
