@@ -65,3 +65,15 @@ def test_bad_option_value_exit_2(tmp_path, capsys):
     code = cli.main(["simulate", "channel", "--out", str(tmp_path / "x"), "--rate", "-5"])
     assert code == 2
     assert "--rate" in capsys.readouterr().err
+
+
+def test_simulate_gen2_warns_when_the_reader_timing_is_outside_gen2(tmp_path, capsys):
+    """BLF 160 kHz with DR 8 and Tari 25 us: TRcal 50 us < 1.1 RTcal (82.5 us); the capture is
+    still written (off-spec captures test decoders), with a warning naming the limit."""
+    base = tmp_path / "g2"
+    assert cli.main(["simulate", "gen2", "--out", str(base), "--blf", "160e3", "--rounds", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "TRcal 0.667 RTcal outside 1.1-3.0" in err and (tmp_path / "g2.sigmf-meta").exists()
+    assert cli.main(["simulate", "gen2", "--out", str(base), "--blf", "160e3", "--tari", "12.5e-6",
+                     "--rounds", "1"]) == 0
+    assert "outside Gen2" not in capsys.readouterr().err

@@ -25,6 +25,7 @@ from drivers.simulator import channel as ch
 from drivers.simulator.gen2_capture import (Gen2SimConfig, default_tags, simulate_closed_loop,
                                             simulate_inventory)
 from dsp.gen2 import commands as C
+from dsp.gen2.pie import PieTiming
 from ..errors import InputError
 from .simulate import add_output_arguments
 
@@ -217,6 +218,10 @@ def run(args, ui) -> int:
 
     rng = np.random.default_rng(args.seed)
     cfg = _config(args)
+    for p in PieTiming.with_blf(cfg.tari_s, cfg.dr, cfg.blf_hz, data1_tari=cfg.data1_tari,
+                                depth=cfg.depth).problems():
+        ui.warn(f"reader timing outside Gen2: {p} (tags may not answer and decoders may not take such "
+                "commands; see --tari, --dr, --blf, --depth)")
     loop = _loop(args)
     tags = _tags(args, rng)
     if args.inventory:
