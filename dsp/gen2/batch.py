@@ -62,6 +62,7 @@ from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseSta
                     _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 from ..native import finefit as native_finefit
+from ..native import frames as native_frames
 from ..native import noise as native_noise
 from ..native import primitive as native_primitive
 from ..native import search as native_search
@@ -110,6 +111,11 @@ CONVERGED_CHIPS = 0.02
 #: primitive evaluations: points per pass (the float64/int64 temporaries of ~25k points stay
 #: in L2; measured 11.6 ns per point in passes of 26k points, 13.0 in one pass of 96k)
 VALUE_POINTS_MAX = 24576
+#: EPC frames: the first segment of reply._Frame.grow's doubling schedule (bits)
+GROW_FIRST_SEGMENT = 32
+#: run the frame pipeline (first refit .. chip slip) in the compiled kernel when it is built
+#: (dsp.native.frames; False: the numpy _Frames path, the reference it reproduces)
+NATIVE_FRAMES = True
 #: noise statistics: records measured per pass (temporaries of 64 x ~330 complex stay in
 #: cache: 15 us per record instead of 23 us for 240 at once)
 NOISE_ROWS_MAX = 64
@@ -881,6 +887,9 @@ def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, p
     hi[det] = np.where(k_det == "epc", np.array([len(xs[j]) for j in det], dtype=np.int64), hi_short)
     lo = np.where(hi > 0, lo, 0)
     prim = BatchPrimitive(xs, decim, lo, hi)
+    if NATIVE_FRAMES and _fast_native(res, prim, det, xs, rate, link, k_det, start, blf, s2, s2c, n_noise, best,
+                                      threshold, max_epc_words):
+        return res
     fr = _Frames(prim, det, link, rate, start[det], blf[det], s2c[det])
     fr.refit_channel()
     # a short first segment, then a timing refit: the template alone pins the BLF only to a
@@ -920,13 +929,43 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
         if kind == "epc":       # the PC is known: refit timing on it, then grow to the frame
             g.refine_timing()
             g.refit_channel()
-            _grow(g, n_total + 1, 32)
+            _grow(g, n_total + 1, GROW_FIRST_SEGMENT)
         g.decode(n_total + 1, final=True)
         n_crc = 0 if kind == "rn16" else n_total
         conv = _final_rounds(g, n_total + 1, settled=(kind == "epc"), n_crc=n_crc)
         _fix_chip_slip(g, n_total + 1, n_crc)
         # not converged: left to decode_reply
         _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words, conv)
+
+
+def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_det, start, blf, s2, s2c, n_noise,
+                 best, threshold, max_epc_words) -> bool:
+    """``_fast``'s frame pipeline after the primitive (first refit through ``_fix_chip_slip``,
+    every kind) in the compiled kernel (:func:`dsp.native.frames.run`, the same schedule and
+    decisions), then :func:`_finish` on its converged frames, grouped by kind and frame length;
+    frames it does not take (window too short, XPC, not converged) stay None (left to
+    ``decode_reply``), as on the numpy path. False (nothing done) without the library."""
+    _, tmpl_chips, _ = _template(link)
+    m = te.miller_m(link.encoding)
+    got = native_frames.run(prim, det, k_det, start[det], blf[det], rate, m,
+                            te.half_symbol_pattern(link.encoding).astype(np.float64), tmpl_chips,
+                            (FIRST_SEGMENT_BITS, FINAL_ROUNDS, GROW_FIRST_SEGMENT, GROW_SETTLED_CHIPS,
+                             CONVERGED_CHIPS), max_epc_words)
+    if got is None:
+        return False
+    fr = _Frames(prim, det, link, rate, got.start, got.blf, s2c[det])
+    fr.h, fr.d = got.h, got.d
+    conv = got.outcome == native_frames.CONVERGED
+    for kind in _KINDS:
+        mine = conv & (k_det == kind)
+        for n_total in sorted(set(got.n_total[mine].tolist())):
+            sel = np.nonzero(mine & (got.n_total == n_total))[0]
+            g = fr.subset(sel)
+            g.bits = got.bits[sel, :n_total + 1]
+            g.levels = got.levels[sel, :2 * (n_total + 1)]
+            _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
+                    np.ones(len(sel), dtype=bool))
+    return True
 
 
 def _fix_chip_slip(g: "_Frames", n_bits: int, n_crc: int) -> None:
