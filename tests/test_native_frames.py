@@ -1,0 +1,171 @@
+"""The compiled frame pipeline (dsp.native.frames, hooked in dsp.gen2.batch._fast) against the
+numpy ``_Frames`` path: the same kept windows, bits, status and flags, the same fit values.
+
+Two references: the numpy frame pipeline with the other compiled kernels on
+(``batch.NATIVE_FRAMES = False``: the same inputs to the frame stage, so the values agree to
+the last bits) and every kernel off (``numpy_only``: the search and primitive differ in
+rounding too, so the values agree to ~1e-6 and the decisions are the same).
+"""
+
+import argparse
+
+import numpy as np
+import pytest
+
+from dsp.crc import crc16_gen2, int_to_bits
+from dsp.gen2 import batch
+from dsp.gen2.reply import LinkParams, noise_stats, t1_search_range_s
+from dsp.native import frames as native_frames
+from drivers.simulator.gen2_capture import Gen2SimConfig, TagModel, reply_window, simulate_inventory
+from flowgraphs import gen2_reader
+from tests.native_util import numpy_only, require
+from tests.sources import ArraySource
+
+RATE = 2e6
+FLAGS = ("status", "kind", "collided", "crc_ok", "rn16", "epc", "pc")
+
+
+def _windows(enc, kind, ebn0, n, seed, trext=False, collide_every=0):
+    """n reply windows of one kind: every 5th noise only, random payloads (RN16+CRC: a valid CRC), phases, BLF errors
+    up to +-4 % and T1; with ``collide_every`` a second tag's reply (another payload, BLF,
+    T1 and phase, 0.5-1 x the amplitude) added to every such window."""
+    rng = np.random.default_rng(seed)
+    link = LinkParams(enc, trext, 40e3)
+    t_lo, _ = t1_search_range_s(link)
+
+    def payload():
+        if kind == "epc":
+            return TagModel(epc="%024X" % int(rng.integers(0, 2 ** 62))).epc_reply_bits()
+        rn = rng.integers(0, 2, 16).astype(np.uint8)
+        return rn if kind == "rn16" else np.concatenate((rn, int_to_bits(crc16_gen2(rn), 16)))
+
+    xs, refs = [], []
+    for i in range(n):
+        x, _ = reply_window(RATE, enc, payload(), 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi)), ebn0,
+                            40e3 * (1 + rng.uniform(-0.04, 0.04)), rng.uniform(240e-6, 280e-6), rng,
+                            trext=trext, dc=0.002 + 0.001j, noise_only=i % 5 == 4)
+        if collide_every and i % collide_every == 0:
+            y, _ = reply_window(RATE, enc, payload(), 0.01 * rng.uniform(0.5, 1.0) * np.exp(1j * rng.uniform(0, 6.3)),
+                                80.0, 40e3 * (1 + rng.uniform(-0.04, 0.04)), rng.uniform(240e-6, 280e-6), rng,
+                                trext=trext, n_samples=len(x))
+            x = (x + y).astype(np.complex64)
+        xs.append(x)
+        refs.append(noise_stats(x[:int(t_lo * RATE) - 1], RATE / (2 * 40e3)))
+    return link, xs, refs
+
+
+def _decode(link, xs, refs, kind, native_frames_on):
+    prev = batch.NATIVE_FRAMES
+    batch.NATIVE_FRAMES = native_frames_on
+    try:
+        return batch.decode_replies(xs, RATE, link, kind, refs, search_s=t1_search_range_s(link), fallback=False)
+    finally:
+        batch.NATIVE_FRAMES = prev
+
+
+def _same(got, ref, rel):
+    """The same windows kept, identical decisions; fit values within ``rel``."""
+    assert [r is None for r in got] == [r is None for r in ref]
+    n_ok = 0
+    for g, r in zip(got, ref):
+        if g is None:
+            continue
+        assert tuple(getattr(g, f) for f in FLAGS) == tuple(getattr(r, f) for f in FLAGS)
+        if g.status != "ok":
+            continue
+        n_ok += 1
+        assert np.array_equal(g.bits, r.bits)
+        ell = RATE / (2 * r.blf_hz)
+        assert abs(g.start - r.start) <= rel * ell and abs(g.blf_hz / r.blf_hz - 1) <= rel
+        assert abs(g.h - r.h) <= rel * abs(r.h) and abs(g.d - r.d) <= rel * abs(r.h)
+        assert g.eye == pytest.approx(r.eye, rel=rel) and g.eye_threshold == r.eye_threshold
+        assert g.residual_ratio == pytest.approx(r.residual_ratio, rel=100 * rel)
+        assert g.n_samples == pytest.approx(r.n_samples, rel=rel)
+    return n_ok
+
+
+CASES = [("FM0", "epc", 6.0, 24, False, 0), ("FM0", "epc", 9.0, 24, False, 3), ("FM0", "epc", 20.0, 10, True, 0),
+         ("FM0", "rn16", 12.0, 24, False, 3), ("FM0", "rn16crc", 10.0, 16, True, 0),
+         ("M2", "epc", 10.0, 10, False, 0), ("M2", "rn16", 8.0, 16, True, 4),
+         ("M4", "epc", 12.0, 8, True, 0), ("M4", "rn16crc", 9.0, 12, False, 3),
+         ("M8", "epc", 14.0, 6, False, 0), ("M8", "rn16", 10.0, 12, False, 3)]
+
+
+@pytest.mark.parametrize("enc,kind,ebn0,n,trext,collide", CASES)
+def test_native_frames_make_the_numpy_decisions(enc, kind, ebn0, n, trext, collide):
+    require(native_frames.available)
+    link, xs, refs = _windows(enc, kind, ebn0, n, seed=int(ebn0 * 7) + n + len(enc), trext=trext,
+                              collide_every=collide)
+    got = _decode(link, xs, refs, kind, True)
+    # the numpy frame pipeline on the same search / primitive: last-bit differences only
+    n_ok = _same(got, _decode(link, xs, refs, kind, False), 1e-9)
+    # every kernel off: the search and primitive round differently too
+    with numpy_only():
+        _same(got, _decode(link, xs, refs, kind, False), 1e-5)
+    assert n_ok >= 1            # the case decodes something (not only "left to decode_reply")
+
+
+def test_collided_frames_are_kept_the_same_way():
+    """Two-tag windows: the collided flags (and the kept collided results) are the numpy path's."""
+    require(native_frames.available)
+    link, xs, refs = _windows("FM0", "rn16", 14.0, 20, seed=5, collide_every=1)
+    got = _decode(link, xs, refs, "rn16", True)
+    _same(got, _decode(link, xs, refs, "rn16", False), 1e-9)
+    assert any(r is not None and r.collided for r in got)
+
+
+def test_mixed_kinds_in_one_call():
+    require(native_frames.available)
+    link, xs, refs = _windows("FM0", "epc", 10.0, 12, seed=11)
+    _, xr, rr = _windows("FM0", "rn16", 12.0, 12, seed=12)
+    kinds = ["epc"] * 12 + ["rn16"] * 12
+    a = _decode(link, xs + xr, refs + rr, kinds, True)
+    b = _decode(link, xs + xr, refs + rr, kinds, False)
+    assert _same(a, b, 1e-9) >= 8
+
+
+def _records(x, native_frames_on):
+    prev = batch.NATIVE_FRAMES
+    batch.NATIVE_FRAMES = native_frames_on
+    try:
+        p = argparse.ArgumentParser()
+        gen2_reader.add_arguments(p)
+        out = []
+        gen2_reader.build(ArraySource(x, RATE, center_freq=None), p.parse_args([]), out.append).run()
+        return [r.to_dict() for r in out]
+    finally:
+        batch.NATIVE_FRAMES = prev
+
+
+def test_whole_reader_gives_the_same_records():
+    require(native_frames.available)
+    cfg = Gen2SimConfig(q=1, ebn0_db=10)
+    tags = [TagModel(epc="E2801160600002040A1B2C3D", h=0.01 * np.exp(1j), blf_error=0.03),
+            TagModel(epc="300833B2DDD9014000000000", h=0.008 * np.exp(2j), blf_error=-0.02)]
+    x, truth = simulate_inventory(cfg, tags, 3, np.random.default_rng(21))
+    a, b = _records(x, True), _records(x, False)
+    assert len(a) == len(b) and len(a) > 10
+    for ra, rb in zip(a, b):
+        assert ra.keys() == rb.keys()
+        for k in ra:
+            va, vb = ra[k], rb[k]
+            if isinstance(va, float) and isinstance(vb, float):
+                assert va == pytest.approx(vb, rel=1e-9, abs=1e-12), k
+            else:
+                assert va == vb, k
+    assert sum(1 for r in a if r.get("epc")) == sum(1 for w in truth["replies"] if w["kind"] == "epc")
+
+
+def test_kernel_refuses_frames_outside_the_primitive():
+    require(native_frames.available)
+    link, xs, refs = _windows("FM0", "rn16", 12.0, 2, seed=3)
+    prim = batch.BatchPrimitive(xs, 1)
+    _, chips, _ = batch._template(link)
+    args = (np.array([1.0]), np.array([40e3]), RATE, 1, np.ones(1), chips, (8, 3, 32, 0.1, 0.02), 31)
+    with pytest.raises(ValueError):
+        native_frames.run(prim, np.array([5]), ["rn16"], *args)
+    with pytest.raises(ValueError):
+        native_frames.run(prim, np.array([0]), ["rn16"], args[0], args[1], RATE, 1, np.ones(2), *args[5:])
+    # a start far outside the window: clipped positions, the frame is simply not decoded
+    got = native_frames.run(prim, np.array([0]), ["rn16"], np.array([1e9]), np.array([40e3]), *args[2:])
+    assert got.outcome[0] == native_frames.SHORT
