@@ -260,12 +260,19 @@ class _Frame:
         self.fit: Optional[ChannelFit] = None
         self.levels = np.zeros(0, dtype=np.int8)   # decided data half-symbol levels
         self.bits = np.zeros(0, dtype=np.uint8)
+        self._chips_of = None                       # the levels array self._chips was made of
+        self._chips = None
 
     def ell(self, blf: Optional[float] = None) -> float:
         return self.rate / (2.0 * (blf if blf is not None else self.blf))
 
     def chips_all(self) -> np.ndarray:
-        return np.concatenate((self.tmpl_chips, te.levels_to_chips(self.enc, self.levels).astype(np.float64)))
+        """Template and decided chips (float64); kept while ``levels`` is the same array (the
+        decoder replaces it, never edits it in place)."""
+        if self._chips_of is not self.levels:
+            self._chips = np.concatenate((self.tmpl_chips, te.levels_to_chips(self.enc, self.levels)))
+            self._chips_of = self.levels
+        return self._chips
 
     def end_pos(self, n_chips: int) -> float:
         return self.start + self.ell() * n_chips

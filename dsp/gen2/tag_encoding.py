@@ -139,9 +139,14 @@ def reply_levels(encoding: str, bits: Sequence[int], trext: bool = False,
     return lv.astype(np.int8), len(pil)
 
 
+_PATTERNS = {}
+
+
 def levels_to_chips(encoding: str, levels: Sequence[int]) -> np.ndarray:
-    """Expand half-symbol levels to chips (``kron(levels, q)``)."""
-    q = half_symbol_pattern(encoding)
+    """Expand half-symbol levels to chips (``kron(levels, q)``, int8)."""
+    q = _PATTERNS.get(encoding)
+    if q is None:
+        q = _PATTERNS[encoding] = half_symbol_pattern(encoding)
     return (np.asarray(levels, dtype=np.int8)[:, None] * q[None, :]).ravel()
 
 
