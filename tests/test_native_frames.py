@@ -160,12 +160,47 @@ def test_kernel_refuses_frames_outside_the_primitive():
     require(native_frames.available)
     link, xs, refs = _windows("FM0", "rn16", 12.0, 2, seed=3)
     prim = batch.BatchPrimitive(xs, 1)
-    _, chips, _ = batch._template(link)
-    args = (np.array([1.0]), np.array([40e3]), RATE, 1, np.ones(1), chips, (8, 3, 32, 0.1, 0.02), 31)
+    levels, chips, _ = batch._template(link)
+    sched = (8, 3, 32, 0.1, 0.02)
+
+    def run(sel, start=1.0, q=np.ones(1)):
+        return native_frames.run(prim, np.array([sel]), ["rn16"], np.array([start]), np.array([40e3]),
+                                 np.array([1e-4]), RATE, 1, q, levels, chips, sched, 31)
+
     with pytest.raises(ValueError):
-        native_frames.run(prim, np.array([5]), ["rn16"], *args)
+        run(5)                       # no such window
     with pytest.raises(ValueError):
-        native_frames.run(prim, np.array([0]), ["rn16"], args[0], args[1], RATE, 1, np.ones(2), *args[5:])
+        run(0, q=np.ones(2))         # pattern of the wrong length
     # a start far outside the window: clipped positions, the frame is simply not decoded
-    got = native_frames.run(prim, np.array([0]), ["rn16"], np.array([1e9]), np.array([40e3]), *args[2:])
-    assert got.outcome[0] == native_frames.SHORT
+    got = run(0, start=1e9)
+    assert got.outcome[0] == native_frames.SHORT and np.isnan(got.eye[0])
+
+
+def _ab_table(repeat: int = 5) -> None:
+    """Stage A/B (not a test): ``decode_replies(..., fallback=False)`` (presence search,
+    primitive, frames, finish) with the numpy vs the compiled frame pipeline, every other kernel
+    compiled, the same windows; best of ``repeat`` (ms per call; noisy on a shared machine).
+    ``python -m tests.test_native_frames``"""
+    import time
+
+    def best(f):
+        t = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            f()
+            t.append(time.perf_counter() - t0)
+        return min(t)
+
+    print(f"_fast A/B (numpy _Frames vs compiled frames), best of {repeat}; "
+          f"compiled frames available: {native_frames.available()}")
+    print(f"{'windows':<24}{'numpy ms':>10}{'C ms':>8}{'speedup':>9}")
+    for enc, kind, ebn0, n in [("FM0", "epc", 10.0, 60), ("FM0", "rn16", 12.0, 60), ("FM0", "rn16crc", 12.0, 40),
+                               ("M2", "epc", 12.0, 20), ("M4", "epc", 12.0, 20), ("M8", "rn16", 12.0, 20)]:
+        link, xs, refs = _windows(enc, kind, ebn0, n, seed=n)
+        tn = best(lambda: _decode(link, xs, refs, kind, False))
+        tc = best(lambda: _decode(link, xs, refs, kind, True)) if native_frames.available() else float("nan")
+        print(f"{f'{n} {enc} {kind} {ebn0:g} dB':<24}{tn * 1e3:>10.2f}{tc * 1e3:>8.2f}{tn / tc:>8.1f}x")
+
+
+if __name__ == "__main__":
+    _ab_table()

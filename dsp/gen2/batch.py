@@ -945,10 +945,10 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
     decisions), then :func:`_finish` on its converged frames, grouped by kind and frame length;
     frames it does not take (window too short, XPC, not converged) stay None (left to
     ``decode_reply``), as on the numpy path. False (nothing done) without the library."""
-    _, tmpl_chips, _ = _template(link)
+    tmpl_levels, tmpl_chips, _ = _template(link)
     m = te.miller_m(link.encoding)
-    got = native_frames.run(prim, det, k_det, start[det], blf[det], rate, m,
-                            te.half_symbol_pattern(link.encoding).astype(np.float64), tmpl_chips,
+    got = native_frames.run(prim, det, k_det, start[det], blf[det], s2c[det], rate, m,
+                            te.half_symbol_pattern(link.encoding).astype(np.float64), tmpl_levels, tmpl_chips,
                             (FIRST_SEGMENT_BITS, FINAL_ROUNDS, GROW_FIRST_SEGMENT, GROW_SETTLED_CHIPS,
                              CONVERGED_CHIPS), max_epc_words)
     if got is None:
@@ -964,7 +964,7 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
             g.bits = got.bits[sel, :n_total + 1]
             g.levels = got.levels[sel, :2 * (n_total + 1)]
             _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
-                    np.ones(len(sel), dtype=bool))
+                    np.ones(len(sel), dtype=bool), eye=got.eye[sel])
     return True
 
 
@@ -1310,7 +1310,7 @@ def batch_fine_fit(xs, rate: float, g: "_Frames"):
 
 
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
-            settled: np.ndarray):
+            settled: np.ndarray, eye: Optional[np.ndarray] = None):
     """Final fine fit, validity and payload per window; keeps only confident frames: eye above
     its threshold (an RN16: twice it), complete, CRC-passing (EPC, RN16+CRC). Such a frame that
     the collision test flags is kept as a collided result (no payload, like ``decode_reply``'s);
@@ -1320,8 +1320,10 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     The tests run on all frames at once (eye, frame length, CRC, collision); the collision test
     first uses an upper bound of the short-FIR residual (:meth:`_FineFit.fir_upper`) and computes
     the FIR fit only for the frames that bound does not clear. Only the kept frames are built
-    into ``ReplyDecode`` objects."""
-    eye = g.eye()
+    into ``ReplyDecode`` objects. ``eye``: the frames' :meth:`_Frames.eye` when the caller
+    has it (the compiled frame pipeline computes it)."""
+    if eye is None:
+        eye = g.eye()
     ell = g.ell()
     n_half = len(g.tmpl_levels) + g.levels.shape[1]
     eye_thr = float(_eye_threshold(n_half))

@@ -5,8 +5,9 @@
 BLF) and runs, frame by frame, what ``_fast`` / ``_fast_kind`` do with ``_Frames`` before
 ``_finish``: first channel fit, first segment decode, timing + channel refit; EPC: the PC
 (frame length; XPC frames stop), its timing refit and the doubling segments; the whole-frame
-Viterbi, the final rounds and the Miller chip-slip correction. The eye, fine fit, CRC,
-collision and keep rules (``_finish``) stay in numpy, on the converged frames this returns.
+Viterbi, the final rounds and the Miller chip-slip correction, and a converged frame's eye
+(``_Frames.eye``). The fine fit, CRC, collision and keep rules (``_finish``) stay in numpy, on
+the converged frames this returns.
 
 Conventions: positions (``start``) are float64 input-sample indices from each window's first
 sample, ``blf`` in Hz (chip length ``rate / (2 blf)`` samples), ``h``/``d`` complex128 with
@@ -23,12 +24,12 @@ import numpy as np
 
 from . import VOIDP, c_array, c_double, c_int, c_int64, library, ptr
 
-ABI = 1
+ABI = 2
 
 _SIGNATURES = {
     "frames_run": (c_int, [VOIDP, c_int64, VOIDP, VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP, VOIDP,
-                           VOIDP, VOIDP, c_double, c_int64, VOIDP, VOIDP, c_int64, VOIDP, c_int64, VOIDP, VOIDP,
-                           VOIDP, VOIDP, VOIDP]),
+                           VOIDP, VOIDP, c_double, c_int64, VOIDP, VOIDP, VOIDP, c_int64, VOIDP, VOIDP, c_int64,
+                           VOIDP, VOIDP, VOIDP, VOIDP, VOIDP, VOIDP]),
 }
 
 #: per-frame outcome codes (``src/frames.c``)
@@ -40,6 +41,7 @@ KIND_CODES = {"rn16": 0, "epc": 1, "rn16crc": 2}
 class FrameResults(NamedTuple):
     """Per frame: ``outcome`` (int32, the codes above), ``n_total`` (payload bits incl. CRC,
     int64; valid when decoded), final ``start``/``blf`` (float64), ``h``/``d`` (complex128),
+    ``eye`` (float64, NaN unless converged),
     ``bits`` (F, max_bits) uint8 (the first ``n_total + 1``, the dummy 1 included, are the
     decision) and ``levels`` (F, 2 max_bits) int8."""
     outcome: np.ndarray
@@ -48,6 +50,7 @@ class FrameResults(NamedTuple):
     blf: np.ndarray
     h: np.ndarray
     d: np.ndarray
+    eye: np.ndarray
     bits: np.ndarray
     levels: np.ndarray
 
@@ -66,12 +69,14 @@ def max_frame_bits(max_epc_words: int) -> int:
     return max(33, 16 + 16 * max(int(max_epc_words), 0) + 16 + 1)
 
 
-def run(prim, sel: np.ndarray, kinds: Sequence[str], start: np.ndarray, blf: np.ndarray, rate: float, m: int,
-        q: np.ndarray, tmpl_chips: np.ndarray, schedule: Sequence[float], max_epc_words: int) -> Optional[FrameResults]:
+def run(prim, sel: np.ndarray, kinds: Sequence[str], start: np.ndarray, blf: np.ndarray, s2c: np.ndarray,
+        rate: float, m: int, q: np.ndarray, tmpl_levels: np.ndarray, tmpl_chips: np.ndarray,
+        schedule: Sequence[float], max_epc_words: int) -> Optional[FrameResults]:
     """Decode the frames (see the module docstring). ``prim``: the ``BatchPrimitive`` (its
     ``c``, ``rows``, ``ns``, ``lo``, ``decim``, ``limit``); ``sel[i]`` frame i's window,
-    ``kinds[i]`` its kind; ``m`` chips per half-symbol, ``q`` the half-symbol chip pattern,
-    ``tmpl_chips`` the pilot + preamble chips; ``schedule`` = (FIRST_SEGMENT_BITS,
+    ``kinds[i]`` its kind, ``s2c[i]`` its chip-integral noise variance (per sample of chip
+    length, for the eye); ``m`` chips per half-symbol, ``q`` the half-symbol chip pattern,
+    ``tmpl_levels`` / ``tmpl_chips`` the pilot + preamble half-symbol levels / chips; ``schedule`` = (FIRST_SEGMENT_BITS,
     FINAL_ROUNDS, first grow segment, GROW_SETTLED_CHIPS, CONVERGED_CHIPS). None without the
     library; ValueError when the kernel refuses its input."""
     lib = _lib()
@@ -85,26 +90,30 @@ def run(prim, sel: np.ndarray, kinds: Sequence[str], start: np.ndarray, blf: np.
     kind = np.array([KIND_CODES[k] for k in kinds], dtype=np.int32)
     st = np.array(start, dtype=np.float64)
     bl = np.array(blf, dtype=np.float64)
-    if kind.shape != (F,) or st.shape != (F,) or bl.shape != (F,):
-        raise ValueError("frames.run: one kind, start and BLF per frame")
+    s2c = c_array(s2c, np.float64)
+    if kind.shape != (F,) or st.shape != (F,) or bl.shape != (F,) or s2c.shape != (F,):
+        raise ValueError("frames.run: one kind, start, BLF and noise variance per frame")
     q = c_array(q, np.float64)
+    tlev = c_array(tmpl_levels, np.float64)
     tchips = c_array(tmpl_chips, np.float64)
-    if len(q) != int(m):
-        raise ValueError("frames.run: one pattern value per chip of a half-symbol")
+    if len(q) != int(m) or len(tchips) != len(tlev) * int(m):
+        raise ValueError("frames.run: one pattern value per chip of a half-symbol, m template chips per level")
     params = np.array(list(schedule) + [max_epc_words], dtype=np.float64)
     nb = max_frame_bits(max_epc_words)
     outcome = np.empty(F, dtype=np.int32)
     n_total = np.zeros(F, dtype=np.int64)
     hd = np.zeros((F, 4), dtype=np.float64)
+    eye = np.empty(F, dtype=np.float64)
     bits = np.zeros((F, nb), dtype=np.uint8)
     levels = np.zeros((F, 2 * nb), dtype=np.int8)
     rc = lib.frames_run(ptr(c), len(c), ptr(rows), ptr(ns), ptr(lo), len(rows), max(int(prim.decim), 1), ptr(limit),
                         F, ptr(sel), ptr(kind), ptr(st), ptr(bl), float(rate), int(m), ptr(q), ptr(tchips),
-                        len(tchips), ptr(params), nb, ptr(outcome), ptr(n_total), ptr(hd), ptr(bits), ptr(levels))
+                        ptr(tlev), len(tchips), ptr(s2c), ptr(params), nb, ptr(outcome), ptr(n_total), ptr(hd),
+                        ptr(eye), ptr(bits), ptr(levels))
     if rc == -1:
         raise ValueError("frames.run: bad sizes, or a frame names no window of the primitive")
     if rc != 0:
         return None
     h = hd[:, 0] + 1j * hd[:, 1]
     d = hd[:, 2] + 1j * hd[:, 3]
-    return FrameResults(outcome, n_total, st, bl, h, d, bits, levels)
+    return FrameResults(outcome, n_total, st, bl, h, d, eye, bits, levels)

@@ -10,8 +10,9 @@
  * followed by a Viterbi pass unless it moved the timing by less than converged_chips, stopping
  * when the bits stand; a re-decode that breaks a CRC-16 the previous bits passed keeps them),
  * and a Miller frame locked one chip off is moved and decoded again
- * (dsp.gen2.batch._fix_chip_slip). What is left (eye, fine fit, CRC / collision / keep rules)
- * is dsp.gen2.batch._finish's, in numpy, on the frames this kernel returns converged.
+ * (dsp.gen2.batch._fix_chip_slip); a converged frame's eye (_Frames.eye) at its final timing.
+ * What is left (fine fit, CRC / collision / keep rules) is dsp.gen2.batch._finish's, in numpy,
+ * on the frames this kernel returns converged.
  *
  * Precision is the numpy code's: the primitive and chip integrals complex64 (differences of
  * the primitive at the chip edges start + ell j), the channel fit float64 / complex128 sums in
@@ -36,7 +37,7 @@
 #define SRC_HASH 0ULL
 #endif
 
-#define FRAMES_ABI 1
+#define FRAMES_ABI 2
 
 int frames_abi(void) { return FRAMES_ABI; }
 unsigned long long frames_src_hash(void) { return SRC_HASH; }
@@ -415,6 +416,39 @@ static void fix_chip_slip(Frame *f, int64_t nbits, int64_t n_crc)
     refit_channel(f);
 }
 
+/* _Frames.eye: mean decision-directed half-symbol level (template and data) in noise std,
+ * s2c the chip-integral noise variance per sample of chip length; tlev: the template's
+ * half-symbol levels (kt / m of them). 0 when h = 0. */
+static double eye(Frame *f, const double *tlev, double s2c)
+{
+    int64_t m = f->m, nt = f->kt / m, nh = nt + 2 * f->nb;
+    ensure_edges(f, nh * m);
+    double ell = ell_of(f);
+    double edr = ell * f->dr, edi = ell * f->di;
+    double ah = hypot(f->hr, f->hi);
+    if (!(ah > 0))
+        return 0.0;
+    double inv = 1.0 / ah;                    /* conj(h) / |h|: numpy's complex / real */
+    double ur = f->hr * inv, ui = -f->hi * inv;
+    double tmp[16];
+    const float *e = f->e;
+    for (int64_t i = 0; i < nh; i++) {
+        for (int64_t j = 0; j < m; j++) {
+            int64_t k = i * m + j;
+            double zr = (double)(e[2 * k + 2] - e[2 * k]) - edr;
+            double zi = (double)(e[2 * k + 3] - e[2 * k + 1]) - edi;
+            tmp[2 * j] = zr * f->q[j];
+            tmp[2 * j + 1] = zi * f->q[j];
+        }
+        double hsr, hsi;
+        pw_sum_c128(tmp, 2 * m, &hsr, &hsi);
+        double lv = (double)(i < nt ? tlev[i] : f->levels[i - nt]);
+        f->t1[i] = lv * (hsr * ur - hsi * ui);
+    }
+    double sig_h = sqrt((double)m * s2c * ell / 2.0);
+    return pw_sum(f->t1, nh) / (double)nh / sig_h;
+}
+
 /* whether the window holds the frame's first nbits (needed_end <= limit) */
 static int fits(const Frame *f, int64_t nbits)
 {
@@ -486,19 +520,22 @@ static size_t scratch_bytes(int64_t Kmax, int64_t max_bits)
  * BatchPrimitive.limit). Frame i: window sel[i], kind[i] (0 rn16, 1 epc, 2 rn16crc), start[i]
  * and blf[i] (the search's peak; updated in place to the final timing). Link: rate (Hz), m
  * (chips per half-symbol: 1 FM0, else Miller), q (m float64), tchips (kt float64 template
- * chips). params: P_COUNT float64 (schedule constants, see the enum). Outputs per frame:
- * outcome[i] (OUT_*), n_total[i] (payload bits incl. CRC, when decoded), hd[4 i ..] (h re, im,
- * d re, im), bits[i max_bits ..] (n_total + 1 bits incl. the dummy 1) and levels[2 i max_bits ..].
+ * chips), tlev (kt / m float64 template half-symbol levels); s2c[i] the frame's chip-integral
+ * noise variance (per sample of chip length). params: P_COUNT float64 (schedule constants, see
+ * the enum). Outputs per frame: outcome[i] (OUT_*), n_total[i] (payload bits incl. CRC, when
+ * decoded), hd[4 i ..] (h re, im, d re, im), eye_out[i] (converged frames, else NaN),
+ * bits[i max_bits ..] (n_total + 1 bits incl. the dummy 1) and levels[2 i max_bits ..].
  * Returns 0, -1 on bad sizes or a frame naming no window / a span past c (nothing decided),
  * -2 without scratch memory or when the trellis tables disagree with the closed forms.
  */
 int frames_run(const float *c, int64_t nc, const int64_t *rows, const int64_t *ns, const int64_t *lo,
                int64_t n_windows, int64_t decim, const double *limit, int64_t F, const int64_t *sel,
                const int32_t *kind, double *start, double *blf, double rate, int64_t m, const double *q,
-               const double *tchips, int64_t kt, const double *params, int64_t max_bits, int32_t *outcome,
-               int64_t *n_total, double *hd, uint8_t *bits, int8_t *levels)
+               const double *tchips, const double *tlev, int64_t kt, const double *s2c, const double *params,
+               int64_t max_bits, int32_t *outcome, int64_t *n_total, double *hd, double *eye_out, uint8_t *bits,
+               int8_t *levels)
 {
-    if (decim < 1 || m < 1 || m > 8 || kt < 4 || max_bits < 33 || F < 0
+    if (decim < 1 || m < 1 || m > 8 || kt < 4 || kt % m || max_bits < 33 || F < 0
         || params[P_FIRST_SEGMENT_BITS] < 1 || params[P_FIRST_SEGMENT_BITS] > 16 || params[P_GROW_SEG0] < 1)
         return -1;
     for (int64_t i = 0; i < F; i++) {
@@ -552,6 +589,7 @@ int frames_run(const float *c, int64_t nc, const int64_t *rows, const int64_t *n
         set_timing(&f, start[i], blf[i]);
         n_total[i] = 0;
         outcome[i] = run_frame(&f, kind[i], params, max_bits, n_total + i);
+        eye_out[i] = outcome[i] == OUT_CONVERGED ? eye(&f, tlev, s2c[i]) : NAN;
         start[i] = f.start;
         blf[i] = f.blf;
         hd[4 * i] = f.hr;
