@@ -964,7 +964,7 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
             g.bits = got.bits[sel, :n_total + 1]
             g.levels = got.levels[sel, :2 * (n_total + 1)]
             _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
-                    np.ones(len(sel), dtype=bool), eye=got.eye[sel])
+                    np.ones(len(sel), dtype=bool), got.eye[sel])
     return True
 
 
