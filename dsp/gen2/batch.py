@@ -1366,24 +1366,43 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
             (kind == "rn16" and not COLLIDED_RN16_RETRY)
     proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
                         eye_threshold=eye_thr).__dict__
-    for j in np.nonzero(keep)[0]:
-        w = g.rows[j]
-        start = float(g.start[j])
-        b = bits[j].copy()
+    idx = np.nonzero(keep)[0]
+    if idx.size == 0:
+        return
+    # per-frame values as Python scalars in one conversion per field (the same values as
+    # float()/complex() of each element); payload hex from one packbits of the kept rows
+    # (n_total is a multiple of 8 bits: 16, 32, or 32 + 16 EPC words)
+    w_l = g.rows[idx].tolist()
+    start_l, ell_l, blf_l = g.start[idx].tolist(), ell[idx].tolist(), g.blf[idx].tolist()
+    h_l, d_l = ff.h[idx].tolist(), ff.d[idx].tolist()
+    eye_l, ratio_l, col_l, ns_l = eye[idx].tolist(), ratio[idx].tolist(), col[idx].tolist(), n_samples[idx].tolist()
+    kept_bits = bits[idx]                               # a copy: each record's bits are one of its rows
+    nbytes = n_total // 8
+    hexs = _hex_rows(kept_bits) if n_total % 8 == 0 else None
+    for i, w in enumerate(w_l):
+        start = start_l[i]
+        b = kept_bits[i]
         r = _reply_decode(proto, detect_stat=float(best[w]), detect_threshold=float(threshold[w]),
-                          start=start + float(ell[j]) * g.n_pilot_chips, reply_start=start,
-                          end=start + float(ell[j]) * n_chips, blf_hz=float(g.blf[j]), h=complex(ff.h[j]),
-                          d=complex(ff.d[j]), noise_var=float(s2[w]), eye=float(eye[j]),
-                          residual_ratio=float(ratio[j]), collided=bool(col[j]), bits=b,
-                          n_samples=float(n_samples[j]))
+                          start=start + ell_l[i] * g.n_pilot_chips, reply_start=start,
+                          end=start + ell_l[i] * n_chips, blf_hz=blf_l[i], h=h_l[i], d=d_l[i],
+                          noise_var=float(s2[w]), eye=eye_l[i], residual_ratio=ratio_l[i], collided=col_l[i],
+                          bits=b, n_samples=ns_l[i])
+        hx = hexs[i] if hexs is not None else _hex(b)
         # a collided frame carries no payload (decode_reply's rule)
         if kind == "rn16":
-            r.rn16 = None if col[j] else _hex_fast(b)
+            r.rn16 = None if col_l[i] else hx
         elif kind == "rn16crc":
             r.crc_ok = True
-            r.rn16 = None if col[j] else _hex_fast(b[:16])
+            r.rn16 = None if col_l[i] else hx[:4]
         else:
-            r.pc = _hex_fast(b[:16])
+            r.pc = hx[:4]
             r.crc_ok = True
-            r.epc = None if col[j] else _hex_fast(b[16:n_total - 16])
+            r.epc = None if col_l[i] else hx[4:2 * nbytes - 4]
         res[w] = r
+
+
+def _hex_rows(bits: np.ndarray) -> List[str]:
+    """``_hex_fast`` of every row of ``bits`` (R, n) with n % 8 == 0: uppercase hex, 2 digits a byte."""
+    n = bits.shape[1] // 4
+    text = np.packbits(np.asarray(bits, dtype=np.uint8), axis=1).tobytes().hex().upper()
+    return [text[i * n:(i + 1) * n] for i in range(bits.shape[0])]
