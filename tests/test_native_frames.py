@@ -84,10 +84,10 @@ def _same(got, ref, rel):
     return n_ok
 
 
-CASES = [("FM0", "epc", 6.0, 24, False, 0), ("FM0", "epc", 9.0, 24, False, 3), ("FM0", "epc", 20.0, 10, True, 0),
+CASES = [("FM0", "epc", 5.0, 40, False, 0), ("FM0", "epc", 6.0, 24, False, 0), ("FM0", "epc", 9.0, 24, False, 3), ("FM0", "epc", 20.0, 10, True, 0),
          ("FM0", "rn16", 12.0, 24, False, 3), ("FM0", "rn16crc", 10.0, 16, True, 0),
          ("M2", "epc", 10.0, 10, False, 0), ("M2", "rn16", 8.0, 16, True, 4),
-         ("M4", "epc", 12.0, 8, True, 0), ("M4", "rn16crc", 9.0, 12, False, 3),
+         ("M4", "epc", 7.0, 12, False, 0), ("M4", "epc", 12.0, 8, True, 0), ("M4", "rn16crc", 9.0, 12, False, 3),
          ("M8", "epc", 14.0, 6, False, 0), ("M8", "rn16", 10.0, 12, False, 3)]
 
 
@@ -103,6 +103,20 @@ def test_native_frames_make_the_numpy_decisions(enc, kind, ebn0, n, trext, colli
     with numpy_only():
         _same(got, _decode(link, xs, refs, kind, False), 1e-5)
     assert n_ok >= 1            # the case decodes something (not only "left to decode_reply")
+
+
+@pytest.mark.parametrize("enc,kind,ebn0,n", [("FM0", "epc", 7.0, 20), ("M2", "rn16crc", 8.0, 12), ("M4", "epc", 9.0, 8)])
+def test_stressed_schedule_is_followed(monkeypatch, enc, kind, ebn0, n):
+    """The schedule constants reach the kernel: with a convergence test that almost never
+    passes (so every frame runs its final rounds until its bits stand, with the CRC keep-back),
+    a shorter first segment and a tighter grow rule, the decisions are still the numpy path's."""
+    require(native_frames.available)
+    monkeypatch.setattr(batch, "CONVERGED_CHIPS", 1e-6)
+    monkeypatch.setattr(batch, "GROW_SETTLED_CHIPS", 0.005)
+    monkeypatch.setattr(batch, "FIRST_SEGMENT_BITS", 6)
+    monkeypatch.setattr(batch, "FINAL_ROUNDS", 4)
+    link, xs, refs = _windows(enc, kind, ebn0, n, seed=n + 1)
+    assert _same(_decode(link, xs, refs, kind, True), _decode(link, xs, refs, kind, False), 1e-9) >= 1
 
 
 def test_collided_frames_are_kept_the_same_way():
