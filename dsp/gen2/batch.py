@@ -30,7 +30,9 @@ result objects):
    (``reply._Frame.chip_slip``) is moved and decoded again as ``decode_reply`` does
    (:func:`_fix_chip_slip`). The chip integrals of one timing are shared by
    the channel refit, the Viterbi statistics and the eye. The Viterbi pass is
-   :func:`dsp.gen2.viterbi.viterbi_decode_batch`.
+   :func:`dsp.gen2.viterbi.viterbi_decode_batch`. When the compiled kernel is built this whole
+   step runs frame by frame in C (:func:`dsp.native.frames.run`, ``NATIVE_FRAMES``; the same
+   schedule and decisions, the numpy ``_Frames`` code being the fallback and the reference).
 4. The final least-squares fit of (h, d) on block means (:class:`_FineFit`:
    ``reply._sample_level_fit`` for all frames at once; its short-FIR residual only where an
    upper bound of it does not already clear the collision test), the collision test and the
@@ -941,8 +943,8 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
 def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_det, start, blf, s2, s2c, n_noise,
                  best, threshold, max_epc_words) -> bool:
     """``_fast``'s frame pipeline after the primitive (first refit through ``_fix_chip_slip``,
-    every kind) in the compiled kernel (:func:`dsp.native.frames.run`, the same schedule and
-    decisions), then :func:`_finish` on its converged frames, grouped by kind and frame length;
+    every kind, and the converged frames' eye) in the compiled kernel (:func:`dsp.native.frames.run`,
+    the same schedule and decisions), then :func:`_finish` on its converged frames, grouped by kind and frame length;
     frames it does not take (window too short, XPC, not converged) stay None (left to
     ``decode_reply``), as on the numpy path. False (nothing done) without the library."""
     tmpl_levels, tmpl_chips, _ = _template(link)
