@@ -9,7 +9,10 @@
  * last bits). Build with -ffp-contract=off: no fused multiply-adds.
  */
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
+
+#include "finefit_core.h"
 
 #ifndef SRC_HASH
 #define SRC_HASH 0ULL
@@ -19,88 +22,6 @@
 
 int finefit_abi(void) { return FINEFIT_ABI; }
 unsigned long long finefit_src_hash(void) { return SRC_HASH; }
-
-/* np.interp(x, [0, 1, ..., K], f) for one position: x below 0 gives f[0], above K gives f[K],
- * a grid point gives its value, in between slope * (x - j) + f[j] with j = floor(x) and
- * slope = (f[j + 1] - f[j]) / 1.0 (numpy's formula; when it is NaN, numpy's retry from the
- * right end). NaN x gives NaN, except with a one-point grid (K == 0), where numpy gives f[0]. */
-static double interp_unit_grid(double x, const double *f, int64_t K)
-{
-    if (K == 0)
-        return f[0];
-    if (isnan(x))
-        return x;
-    if (x < 0.0)
-        return f[0];
-    if (x >= (double)K)
-        return f[K];
-    int64_t j = (int64_t)x;               /* floor: 0 <= x < K */
-    double xj = (double)j;
-    if (xj == x)
-        return f[j];
-    double slope = (f[j + 1] - f[j]) / 1.0;
-    double v = slope * (x - xj) + f[j];
-    if (isnan(v)) {
-        v = slope * (x - (double)(j + 1)) + f[j + 1];
-        if (isnan(v) && f[j] == f[j + 1])
-            v = f[j];
-    }
-    return v;
-}
-
-/* numpy's pairwise sum of 1 <= m <= 64 complex64 values a (interleaved float32): fewer than 4
- * sequentially; else four interleaved partial sums combined as (p0 + p1) + (p2 + p3), then
- * the remainder sequentially. */
-static inline void pairwise_c64_small(const float *a, int64_t m, float *rr, float *ri)
-{
-    if (m < 4) {
-        float sr = -0.0f, si = -0.0f;
-        for (int64_t k = 0; k < m; k++) {
-            sr += a[2 * k];
-            si += a[2 * k + 1];
-        }
-        *rr = sr;
-        *ri = si;
-        return;
-    }
-    float p0 = a[0], p1 = a[1], p2 = a[2], p3 = a[3], p4 = a[4], p5 = a[5], p6 = a[6], p7 = a[7];
-    int64_t k;
-    for (k = 4; k < m - (m % 4); k += 4) {
-        const float *b = a + 2 * k;
-        p0 += b[0];
-        p1 += b[1];
-        p2 += b[2];
-        p3 += b[3];
-        p4 += b[4];
-        p5 += b[5];
-        p6 += b[6];
-        p7 += b[7];
-    }
-    float sr = (p0 + p2) + (p4 + p6);
-    float si = (p1 + p3) + (p5 + p7);
-    for (; k < m; k++) {
-        sr += a[2 * k];
-        si += a[2 * k + 1];
-    }
-    *rr = sr;
-    *ri = si;
-}
-
-/* numpy's pairwise sum of m >= 1 complex64 values: more than 64 split at (m - m % 8) / 2
- * (numpy's split of 2 m floats at a multiple of 8 floats) and summed recursively. */
-static void pairwise_c64(const float *a, int64_t m, float *rr, float *ri)
-{
-    if (m <= 64) {
-        pairwise_c64_small(a, m, rr, ri);
-        return;
-    }
-    int64_t m2 = (m - m % 8) / 2;
-    float ar, ai, br, bi;
-    pairwise_c64(a, m2, &ar, &ai);
-    pairwise_c64(a + 2 * m2, m - m2, &br, &bi);
-    *rr = ar + br;
-    *ri = ai + bi;
-}
 
 /* Checks every frame's indices before anything is written; returns 0, or 1 + the first bad
  * frame (the wrapper then leaves the frames to the numpy kernel). */
@@ -148,105 +69,24 @@ int64_t finefit_block_sums(int64_t R, int64_t N, int64_t Dk, int64_t K, const in
     if (bad)
         return bad;
     for (int64_t r = 0; r < R; r++) {
-        const double *f = cum + r * (K + 1);
         double *wr = wv + r * N;
         float *sr = segs + 2 * r * N;
-        int64_t nb = nbk[r];
-        /* input: block sums (0 past the primitive's span and past nbk) */
-        int64_t nbr, n;
-        if (decim == 1) {
-            int64_t w = rows[r];
-            int64_t off = i0[r] - plo[w];
-            if (off < 0)
-                off = 0;
-            if (off > pns[w])
-                off = pns[w];
-            int64_t a0 = prows[w] + off;
-            nbr = (prows[w] + pns[w] - a0) / Dk;
-            if (nbr > nb)
-                nbr = nb;
-            const float *cs = c + 2 * a0;
-            for (n = 0; n < nbr; n++) {
-                const float *e0 = cs + 2 * n * Dk, *e1 = e0 + 2 * Dk;
-                sr[2 * n] = e1[0] - e0[0];
-                sr[2 * n + 1] = e1[1] - e0[1];
-            }
-        } else {
-            nbr = nb;
-            const float *x = (const float *)(intptr_t)addr[r] + 2 * i0[r];
-            for (n = 0; n < nbr; n++) {
-                float br, bi;
-                if (Dk <= 64)
-                    pairwise_c64_small(x + 2 * n * Dk, Dk, &br, &bi);
-                else
-                    pairwise_c64(x + 2 * n * Dk, Dk, &br, &bi);
-                sr[2 * n] = 0.0f + br;           /* numpy's reduction starts from +0 */
-                sr[2 * n + 1] = 0.0f + bi;
-            }
-        }
-        for (n = nbr; n < N; n++)
-            sr[2 * n] = sr[2 * n + 1] = 0.0f;
-        /* model: mean chip level per block, from the chip primitive at the block edges; and
-         * the five float64 sums over the frame's blocks, in two interleaved partial sums (even
-         * and odd blocks: independent dependency chains) */
-        double sc = (double)Dk / ell[r];                   /* block length in chips */
-        double p0 = -(start[r] - (double)i0[r]) / ell[r];  /* first block edge, chips */
-        double inv = 1.0 / sc;
-        double prev = interp_unit_grid(0.0 * sc + p0, f, K);
-        double w0 = 0.0, ww0 = 0.0, xr0 = 0.0, xi0 = 0.0, xwr0 = 0.0, xwi0 = 0.0, xxr0 = 0.0, xxi0 = 0.0;
-        double w1 = 0.0, ww1 = 0.0, xr1 = 0.0, xi1 = 0.0, xwr1 = 0.0, xwi1 = 0.0, xxr1 = 0.0, xxi1 = 0.0;
-        for (n = 0; n + 1 < nb; n += 2) {
-            double c0 = interp_unit_grid((double)(n + 1) * sc + p0, f, K);
-            double c1 = interp_unit_grid((double)(n + 2) * sc + p0, f, K);
-            double v0 = (c0 - prev) * inv, v1 = (c1 - c0) * inv;
-            double re0 = (double)sr[2 * n], im0 = (double)sr[2 * n + 1];
-            double re1 = (double)sr[2 * n + 2], im1 = (double)sr[2 * n + 3];
-            wr[n] = v0;
-            wr[n + 1] = v1;
-            w0 += v0;
-            w1 += v1;
-            ww0 += v0 * v0;
-            ww1 += v1 * v1;
-            xr0 += re0;
-            xr1 += re1;
-            xi0 += im0;
-            xi1 += im1;
-            xwr0 += re0 * v0;
-            xwr1 += re1 * v1;
-            xwi0 += im0 * v0;
-            xwi1 += im1 * v1;
-            xxr0 += re0 * re0;
-            xxr1 += re1 * re1;
-            xxi0 += im0 * im0;
-            xxi1 += im1 * im1;
-            prev = c1;
-        }
-        if (n < nb) {
-            double c0 = interp_unit_grid((double)(n + 1) * sc + p0, f, K);
-            double v0 = (c0 - prev) * inv;
-            double re0 = (double)sr[2 * n], im0 = (double)sr[2 * n + 1];
-            wr[n] = v0;
-            w0 += v0;
-            ww0 += v0 * v0;
-            xr0 += re0;
-            xi0 += im0;
-            xwr0 += re0 * v0;
-            xwi0 += im0 * v0;
-            xxr0 += re0 * re0;
-            xxi0 += im0 * im0;
-            n++;
-        }
-        for (; n < N; n++)
+        int64_t w = rows[r];
+        const float *x = decim == 1 ? NULL : (const float *)(intptr_t)addr[r];
+        FineSums s;
+        finefit_frame(cum + r * (K + 1), K, start[r], ell[r], i0[r], nbk[r], Dk, decim, c,
+                      decim == 1 ? prows[w] : 0, decim == 1 ? pns[w] : 0, decim == 1 ? plo[w] : 0, x, wr, sr, &s);
+        for (int64_t n = nbk[r]; n < N; n++) {
             wr[n] = 0.0;
-        double a_w = w0 + w1, a_ww = ww0 + ww1, xr = xr0 + xr1, xi = xi0 + xi1;
-        double xwr = xwr0 + xwr1, xwi = xwi0 + xwi1, xxr = xxr0 + xxr1, xxi = xxi0 + xxi1;
-        sw[r] = a_w;
-        sww[r] = a_ww;
-        sx[2 * r] = xr;
-        sx[2 * r + 1] = xi;
-        sxw[2 * r] = xwr;
-        sxw[2 * r + 1] = xwi;
-        sxx[r] = xxr + xxi;
+            sr[2 * n] = sr[2 * n + 1] = 0.0f;
+        }
+        sw[r] = s.sw;
+        sww[r] = s.sww;
+        sx[2 * r] = s.sxr;
+        sx[2 * r + 1] = s.sxi;
+        sxw[2 * r] = s.sxwr;
+        sxw[2 * r + 1] = s.sxwi;
+        sxx[r] = s.sxx;
     }
     return 0;
 }
