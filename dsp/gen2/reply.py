@@ -187,11 +187,14 @@ class Primitive:
         self.y = np.concatenate((y, [0j]))
         self.c = np.concatenate(([0j], np.cumsum(y)))
         self.limit = float(n * d)
+        # the compiled kernels' view of an unmasked window (None: numpy only)
+        self.native = None if self.masked else native_primitive.window128(self.c, self.y, self.n, self.decim)
 
     def value(self, u: np.ndarray) -> np.ndarray:
-        got = native_primitive.value128(self.c, self.y, self.n, self.decim, u)
-        if got is not None:
-            return got
+        if self.native is not None:
+            got = native_primitive.value128(self.native, u)
+            if got is not None:
+                return got
         v = np.asarray(u, dtype=np.float64) / self.decim      # a new array: clipped in place
         np.maximum(v, 0.0, out=v)
         np.minimum(v, float(self.n), out=v)
@@ -202,9 +205,10 @@ class Primitive:
         """(F, T) ``sum_e w[e] value(taus[t] + ells[f] idx[e])``: a template's zero-sum edge
         weights ``w`` at edges ``idx`` (chips) correlated over starts ``taus`` and chip lengths
         ``ells`` (input samples)."""
-        got = native_primitive.template_corr128(self.c, self.y, self.n, self.decim, taus, ells, idx, w)
-        if got is not None:
-            return got
+        if self.native is not None:
+            got = native_primitive.template_corr128(self.native, taus, ells, idx, w)
+            if got is not None:
+                return got
         u = np.asarray(taus)[None, :, None] + np.asarray(ells)[:, None, None] * np.asarray(idx)[None, None, :]
         return _wsum(self.value(u), w)
 
@@ -280,9 +284,9 @@ class _Frame:
     # -- estimation
     def refit_channel(self) -> None:
         c = self.chips_all()
-        p = self.prim
-        if not p.masked:
-            got = native_primitive.frame_refit(p.c, p.y, p.n, p.decim, self.start, self.ell(), c)
+        win = self.prim.native
+        if win is not None:
+            got = native_primitive.frame_refit(win, self.start, self.ell(), c)
             if got is not None:
                 self.fit = ChannelFit(h=got[0], d=got[1], residual_var=got[2], n_chips=len(c), ell=self.ell())
                 return
@@ -307,9 +311,9 @@ class _Frame:
         kf = k // 2
         if kf < 2 or k - kf < 2:
             return
-        p = self.prim
-        if not p.masked:
-            got = native_primitive.frame_refine(p.c, p.y, p.n, p.decim, c, self.start, self.blf, self.rate, rounds)
+        win = self.prim.native
+        if win is not None:
+            got = native_primitive.frame_refine(win, c, self.start, self.blf, self.rate, rounds)
             if got is not None:
                 self.start, self.blf = got
                 return
@@ -372,10 +376,10 @@ class _Frame:
         """Viterbi inputs (a, b) for the first ``n_bits`` data bits."""
         ell = self.ell()
         m = self.m
-        p = self.prim
-        if not p.masked:
-            got = native_primitive.frame_half_stats(p.c, p.y, p.n, p.decim, self.start, ell, self.kt, m, n_bits,
-                                                    self.q, self.fit.d, self.fit.h)
+        win = self.prim.native
+        if win is not None:
+            got = native_primitive.frame_half_stats(win, self.start, ell, self.kt, m, n_bits, self.q, self.fit.d,
+                                                    self.fit.h)
             if got is not None:
                 return got
         z = self.prim.chip_integrals(self.start, ell, self.kt, 2 * m * n_bits)

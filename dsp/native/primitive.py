@@ -121,95 +121,103 @@ def refine_timing(c: np.ndarray, rows: np.ndarray, ns: np.ndarray, lo: np.ndarra
     return st, bl
 
 
-def _window128(c, y, n: int):
-    c, y = c_array(c, np.complex128), c_array(y, np.complex128)
-    if len(c) < n + 1 or len(y) < n + 1:
-        raise ValueError("reply primitive: c and y need n + 1 entries")
-    return c, y
+class Window128:
+    """A ``dsp.gen2.reply.Primitive``'s arrays as the kernels take them, converted and
+    addressed once per window (each kernel call then costs a few microseconds of Python):
+    ``c`` cumulative sums and ``y`` block sums (complex128, ``n + 1`` entries each), ``decim``
+    its boxcar decimation."""
+
+    __slots__ = ("c", "y", "n", "decim", "pc", "py")
+
+    def __init__(self, c: np.ndarray, y: np.ndarray, n: int, decim: int):
+        self.c, self.y = c_array(c, np.complex128), c_array(y, np.complex128)
+        if len(self.c) < n + 1 or len(self.y) < n + 1:
+            raise ValueError("reply primitive: c and y need n + 1 entries")
+        self.n, self.decim = int(n), max(int(decim), 1)
+        self.pc, self.py = ptr(self.c), ptr(self.y)
 
 
-def value128(c: np.ndarray, y: np.ndarray, n: int, decim: int, u) -> Optional[np.ndarray]:
-    """``dsp.gen2.reply.Primitive.value`` (cumulative sums ``c`` and block sums ``y``,
-    complex128, ``n + 1`` entries each; positions ``u`` in input samples): complex128 of
+def window128(c: np.ndarray, y: np.ndarray, n: int, decim: int) -> Optional[Window128]:
+    """The :class:`Window128` of a reply primitive, or None without the library."""
+    return None if _lib() is None else Window128(c, y, n, decim)
+
+
+def value128(win: Window128, u) -> Optional[np.ndarray]:
+    """``dsp.gen2.reply.Primitive.value`` at positions ``u`` (input samples): complex128 of
     ``u``'s shape, or None without the library."""
     lib = _lib()
     if lib is None:
         return None
-    c, y = _window128(c, y, n)
     u = c_array(u, np.float64)
     out = np.empty(u.shape, dtype=np.complex128)
-    lib.primitive_value128(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(u), u.size, ptr(out))
+    lib.primitive_value128(win.pc, win.py, win.n, win.decim, ptr(u), u.size, ptr(out))
     return out
 
 
-def template_corr128(c: np.ndarray, y: np.ndarray, n: int, decim: int, taus, ells, idx, w) -> Optional[np.ndarray]:
-    """``sum_e w[e] value(taus[t] + ells[f] idx[e])`` of a ``reply.Primitive`` as an (F, T)
-    complex128 array (the template correlation of ``reply._search``), or None without the
-    library."""
+def template_corr128(win: Window128, taus, ells, idx, w) -> Optional[np.ndarray]:
+    """``sum_e w[e] value(taus[t] + ells[f] idx[e])`` as an (F, T) complex128 array (the
+    template correlation of ``reply._search``), or None without the library."""
     lib = _lib()
     if lib is None:
         return None
-    c, y = _window128(c, y, n)
     taus, ells, idx, w = (c_array(a, np.float64) for a in (taus, ells, idx, w))
     if len(idx) != len(w):
         raise ValueError("template_corr128: one weight per edge")
     out = np.empty((len(ells), len(taus)), dtype=np.complex128)
-    lib.primitive_template_corr128(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(taus), len(taus), ptr(ells),
-                                   len(ells), ptr(idx), ptr(w), len(idx), ptr(out))
+    lib.primitive_template_corr128(win.pc, win.py, win.n, win.decim, ptr(taus), len(taus), ptr(ells), len(ells),
+                                   ptr(idx), ptr(w), len(idx), ptr(out))
     return out
 
 
 # ---- one reply candidate (dsp.gen2.reply._Frame) on an unmasked reply.Primitive
-def frame_refit(c, y, n: int, decim: int, start: float, ell: float, chips) -> Optional[Tuple[complex, complex, float]]:
+def frame_refit(win: Window128, start: float, ell: float, chips: np.ndarray) -> Optional[Tuple[complex, complex, float]]:
     """``_Frame.refit_channel``'s fit (``channel_fit.fit_channel`` with a scalar ``ell``) of
-    the chips ``chips`` from ``start``: (h, d, residual_var per chip integral), or None
-    without the library."""
+    the chips ``chips`` (float64) from ``start``: (h, d, residual_var per chip integral), or
+    None without the library."""
     lib = _lib()
     if lib is None:
         return None
-    c, y = _window128(c, y, n)
     chips = c_array(chips, np.float64)
     out = np.empty(5)
-    rc = lib.frame128_refit(ptr(c), ptr(y), int(n), max(int(decim), 1), float(start), float(ell), ptr(chips),
-                            len(chips), ptr(out))
+    rc = lib.frame128_refit(win.pc, win.py, win.n, win.decim, start, ell, ptr(chips), len(chips), ptr(out))
     if rc == -1:
         raise ValueError("fit_channel needs >= 2 chips and one statistic per chip")
     if rc != 0:
         return None
-    return complex(out[0], out[1]), complex(out[2], out[3]), float(out[4])
+    hr, hi, dr, di, rv = out.tolist()
+    return complex(hr, hi), complex(dr, di), rv
 
 
-def frame_refine(c, y, n: int, decim: int, chips, start: float, blf: float, rate: float,
+def frame_refine(win: Window128, chips: np.ndarray, start: float, blf: float, rate: float,
                  rounds: int) -> Optional[Tuple[float, float]]:
     """``_Frame.refine_timing`` of one candidate: the new (start, blf), or None without the
     library."""
     lib = _lib()
     if lib is None:
         return None
-    c, y = _window128(c, y, n)
     chips = c_array(chips, np.float64)
-    st = np.array([start], dtype=np.float64)
-    bl = np.array([blf], dtype=np.float64)
-    if lib.frame128_refine(ptr(c), ptr(y), int(n), max(int(decim), 1), ptr(chips), len(chips), ptr(st), ptr(bl),
-                           float(rate), int(rounds)) != 0:
+    sb = np.array([start, blf], dtype=np.float64)
+    p = ptr(sb)
+    if lib.frame128_refine(win.pc, win.py, win.n, win.decim, ptr(chips), len(chips), p, p + 8, rate,
+                           int(rounds)) != 0:
         return None
-    return float(st[0]), float(bl[0])
+    st, bl = sb.tolist()
+    return st, bl
 
 
-def frame_half_stats(c, y, n: int, decim: int, start: float, ell: float, kt: int, m: int, n_bits: int, q,
+def frame_half_stats(win: Window128, start: float, ell: float, kt: int, m: int, n_bits: int, q: np.ndarray,
                      d: complex, h: complex) -> Optional[Tuple[np.ndarray, np.ndarray]]:
     """``_Frame.half_stats``: the Viterbi inputs (a, b) of the first ``n_bits`` data bits, or
     None without the library."""
     lib = _lib()
     if lib is None:
         return None
-    c, y = _window128(c, y, n)
     q = c_array(q, np.float64)
     if len(q) != m:
         raise ValueError("half_stats: one pattern value per chip of a half-symbol")
-    a = np.empty(n_bits)
-    b = np.empty(n_bits)
-    if lib.frame128_half_stats(ptr(c), ptr(y), int(n), max(int(decim), 1), float(start), float(ell), int(kt), int(m),
-                               int(n_bits), ptr(q), d.real, d.imag, h.real, h.imag, ptr(a), ptr(b)) != 0:
+    ab = np.empty((2, n_bits))
+    p = ptr(ab)
+    if lib.frame128_half_stats(win.pc, win.py, win.n, win.decim, start, ell, int(kt), int(m), int(n_bits), ptr(q),
+                               d.real, d.imag, h.real, h.imag, p, p + 8 * n_bits) != 0:
         return None
-    return a, b
+    return ab[0], ab[1]
