@@ -92,6 +92,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from ..native import pie as _native
 from .commands import MIN_COMMAND_BITS, BitsLike, as_bits
 from .pie_lowrate import (_LR_BETAS, _LR_NH, _LR_OFF1, _LR_OFFS, _LR_QUIET, _LR_SEL1, _LR_SEL2, _LR_ZERO, LOW_PW,
                           _LowrateBatch, _More, _NEED_MORE, _pulse_cells)
@@ -549,13 +550,19 @@ class PieDecoder:
         lo = max(nb * self.B, self._s0)
         hi = min(upto_block * self.B, partial_end if partial_end is not None else upto_block * self.B)
         seg = self._buf[lo - self._buf0:hi - self._buf0]
-        # block boundaries inside seg
-        edges = np.arange(nb + 1, upto_block) * self.B - lo
-        starts = np.concatenate([[0], edges]).astype(np.int64)
         if seg.size == 0:
             return
-        bmax = np.fmax.reduceat(seg, starts)          # fmax/fmin: NaN samples are ignored
-        bmin = np.fmin.reduceat(seg, starts)
+        got = None
+        if lo == nb * self.B and (upto_block - nb - 1) * self.B < seg.size:   # whole blocks from lo
+            got = _native.block_minmax(seg, self.B, upto_block - nb)
+        if got is not None:
+            bmax, bmin = got
+        else:
+            # block boundaries inside seg
+            edges = np.arange(nb + 1, upto_block) * self.B - lo
+            starts = np.concatenate([[0], edges]).astype(np.int64)
+            bmax = np.fmax.reduceat(seg, starts)          # fmax/fmin: NaN samples are ignored
+            bmin = np.fmin.reduceat(seg, starts)
         self._bmax = np.concatenate([self._bmax, bmax])
         self._bmin = np.concatenate([self._bmin, bmin])
         self._next_block = upto_block
@@ -625,68 +632,29 @@ class PieDecoder:
         # --- trigger over whole blocks: the valid blocks, the block after each valid run (forced
         # high: an invalid block ends any low pulse) and, with a pulse open, the first block
         tb0 = a // B
-        nt = vt.size
         sel_b = vt.copy()
         sel_b[1:] |= vt[:-1]
         if state == -1:
             sel_b[0] = True
-        rows = np.flatnonzero(sel_b)
-        if rows.size == 0:
-            return
-        nr = rows.size
-        # the trigger blocks as rows of B samples (NaN outside [a, b): no event there)
+        # trigger sample q (block q // B) is x[q + xoff]; present for q in [qlo, qhi) (NaN elsewhere)
+        xoff = tb0 * B - a0
         pre = a - tb0 * B
-        xr = x[L - pre:] if pre <= L else None
-        if xr is None or xr.size != nt * B:
-            xr = np.full(nt * B, np.nan, dtype=np.float32)
-            seg_ = x[L:]
-            xr[pre:pre + seg_.size] = seg_
-        X = xr.reshape(nt, B)[rows]
-        rb = tb0 + rows - b0
-        ev = (X > rise_b[rb][:, None]).view(np.int8) - (X < fall_b[rb][:, None]).view(np.int8)
-        forced = ~vt[rows]
-        if forced.any():
-            ev[forced] = (X[forced] == X[forced]).view(np.int8)
-        e = np.empty(nr * B + 1, dtype=np.int8)
-        e[0] = state
-        e[1:] = ev.ravel()
-        c = np.flatnonzero(e[1:] != e[:-1]) + 1
-        cv = e[c]
-        nzc = cv != 0
-        c, cv = c[nzc], cv[nzc]
-        if c.size == 0:
-            return
-        prevv = np.empty_like(cv)
-        prevv[0] = state
-        prevv[1:] = cv[:-1]
-        chg = cv != prevv
-        self._state = state = int(cv[-1])
-        f = c[chg] - 1
-        kinds = cv[chg]
-        if f.size == 0:
-            return
-        trans = ((tb0 + rows[f // B]) * B + f % B - a0).astype(np.int64)   # relative to a0
-        # --- edge positions: last crossing of the edge level m at or before each trigger index
+        qhi = b - tb0 * B
+        qlo = 0 if (pre <= L and qhi == vt.size * B) else pre
         W = min(self.EDGE_SEARCH, B)
-        pos = (trans + a0).astype(float)   # absolute positions (integer part exact: chunk-independent)
-        falling = kinds == -1
-        m_k = edge_b[(trans + a0) // B - b0]     # one edge level per edge: the level at its trigger sample
-        active = np.arange(trans.size)
-        for o in range(W + 1):            # step back one sample at a time; most edges resolve at o <= 2
-            if active.size == 0:
-                break
-            j = trans[active] - o
-            inside = j >= 1
-            jc = np.maximum(j, 1)
-            mm = m_k[active]
-            y1, y0 = x[jc], x[jc - 1]
-            fa = falling[active]
-            hit = np.where(fa, (y0 >= mm) & (y1 < mm), (y0 < mm) & (y1 >= mm)) & inside
-            if hit.any():
-                hh = active[hit]
-                y0h, y1h, mh = y0[hit].astype(float), y1[hit].astype(float), mm[hit]
-                pos[hh] = (j[hit] - 1 + a0) + np.minimum(np.maximum((y0h - mh) / (y0h - y1h), 0.0), 1.0)
-            active = active[~hit & inside]
+        got = _native.trigger(x, xoff, qlo, qhi, B, sel_b, vt, fall_b[ta:], rise_b[ta:], edge_b, ta, W, float(a0),
+                              state)
+        if got is not None:
+            q, kinds, pos, self._state = got
+            trans = q + xoff
+        else:
+            found = self._trigger_numpy(x, xoff, qlo, qhi, sel_b, vt, fall_b[ta:], rise_b[ta:], edge_b[ta:], W,
+                                        a0, state)
+            if found is None:
+                return
+            trans, kinds, pos = found
+        if trans.size == 0:
+            return
         # --- pair falls with rises (they alternate); a leading rise closes the carried pulse
         fall_k, fall_t = trans[kinds == -1], pos[kinds == -1]
         rise_k, rise_t = trans[kinds == 1], pos[kinds == 1]
@@ -727,20 +695,86 @@ class PieDecoder:
         h0, h1 = inner(hs0, hs1)
         l0, l1 = inner(ls0, ls1)
         idx = np.minimum(np.maximum(np.column_stack([h0, h1, l0, l1]).ravel(), 0), x.size)
-        if idx.size and idx.max() >= x.size:
-            xs_ = np.concatenate([x, np.zeros(1, x.dtype)])
-        else:
-            xs_ = x
-        sums = np.add.reduceat(xs_, idx).astype(np.float64)   # float32 sums (a casting reduceat is slow)
+        sums = _native.segment_sums(x, idx[0::2], idx[1::2])     # high, low segment of each pulse
+        if sums is None:
+            if idx.size and idx.max() >= x.size:
+                xs_ = np.concatenate([x, np.zeros(1, x.dtype)])
+            else:
+                xs_ = x
+            sums = np.add.reduceat(xs_, idx)[0::2].astype(np.float64)   # float32 sums (a casting reduceat is slow)
         nh, nl = h1 - h0, l1 - l0
         high = np.full(nh.size, np.nan)
-        np.divide(sums[0::4], nh, out=high, where=nh > 0)
+        np.divide(sums[0::2], nh, out=high, where=nh > 0)
         low = np.full(nl.size, np.nan)
-        np.divide(sums[2::4], nl, out=low, where=nl > 0)
+        np.divide(sums[1::2], nl, out=low, where=nl > 0)
         new = np.column_stack([tf, tr, low, high])
         if self.min_pulse > 0:            # noise glitches: narrower than any PIE low pulse (PW >= 2 us)
             new = new[(tr - tf) >= self.min_pulse]
         self._P = np.concatenate([self._P, new]) if self._P.size else new
+
+    def _trigger_numpy(self, x, xoff, qlo, qhi, sel_b, vt, fall_t, rise_t, edge_t, W, a0, state):
+        """numpy Schmitt trigger and edge search of :meth:`_run_trigger` (the fallback of
+        :func:`dsp.native.pie.trigger`, same values): the scanned blocks ``sel_b`` (per trigger
+        block, like ``vt``, ``fall_t``/``rise_t`` (float32) and ``edge_t``) as rows of B
+        samples, trigger sample q being ``x[q + xoff]`` for q in [qlo, qhi) (NaN elsewhere).
+        Returns (transitions as x indices, kinds -1/+1, edge positions as absolute indices)
+        and updates ``_state``; None when nothing changes state."""
+        B = self.B
+        nt = vt.size
+        rows = np.flatnonzero(sel_b)
+        if rows.size == 0:
+            return None
+        nr = rows.size
+        if qlo == 0 and qhi == nt * B:
+            xr = x[xoff:xoff + nt * B]
+        else:
+            xr = np.full(nt * B, np.nan, dtype=np.float32)
+            xr[qlo:qhi] = x[qlo + xoff:qhi + xoff]
+        X = xr.reshape(nt, B)[rows]
+        ev = (X > rise_t[rows][:, None]).view(np.int8) - (X < fall_t[rows][:, None]).view(np.int8)
+        forced = ~vt[rows]
+        if forced.any():
+            ev[forced] = (X[forced] == X[forced]).view(np.int8)
+        e = np.empty(nr * B + 1, dtype=np.int8)
+        e[0] = state
+        e[1:] = ev.ravel()
+        c = np.flatnonzero(e[1:] != e[:-1]) + 1
+        cv = e[c]
+        nzc = cv != 0
+        c, cv = c[nzc], cv[nzc]
+        if c.size == 0:
+            return None
+        prevv = np.empty_like(cv)
+        prevv[0] = state
+        prevv[1:] = cv[:-1]
+        chg = cv != prevv
+        self._state = int(cv[-1])
+        f = c[chg] - 1
+        kinds = cv[chg]
+        if f.size == 0:
+            return None
+        trans = (rows[f // B] * B + f % B + xoff).astype(np.int64)   # x indices
+        # --- edge positions: last crossing of the edge level m at or before each trigger index
+        pos = (trans + a0).astype(float)   # absolute positions (integer part exact: chunk-independent)
+        falling = kinds == -1
+        m_k = edge_t[(trans - xoff) // B]     # one edge level per edge: the level at its trigger sample
+        active = np.arange(trans.size)
+        for o in range(W + 1):            # step back one sample at a time; most edges resolve at o <= 2
+            if active.size == 0:
+                break
+            j = trans[active] - o
+            inside = j >= 1
+            jc = np.maximum(j, 1)
+            mm = m_k[active]
+            y1, y0 = x[jc], x[jc - 1]
+            fa = falling[active]
+            hit = np.where(fa, (y0 >= mm) & (y1 < mm), (y0 < mm) & (y1 >= mm)) & inside
+            if hit.any():
+                hh = active[hit]
+                y0h, y1h, mh = y0[hit].astype(float), y1[hit].astype(float), mm[hit]
+                pos[hh] = (j[hit] - 1 + a0) + np.minimum(np.maximum((y0h - mh) / (y0h - y1h), 0.0), 1.0)
+            active = active[~hit & inside]
+        return trans, kinds, pos
 
     def _trim(self) -> None:
         keep_from = min(self._scan - 5 * self.B - 2, self._next_block * self.B,
