@@ -179,7 +179,8 @@ def test_kernel_refuses_frames_outside_the_primitive():
 
     def run(sel, start=1.0, q=np.ones(1)):
         return native_frames.run(prim, np.array([sel]), ["rn16"], np.array([start]), np.array([40e3]),
-                                 np.array([1e-4]), RATE, 1, q, levels, chips, sched, 31)
+                                 np.array([1e-4]), RATE, 1, q, levels, chips, sched, 31, xs, np.array([1e-4]),
+                                 np.array([300.0]), (6.0, 0.2))
 
     with pytest.raises(ValueError):
         run(5)                       # no such window
@@ -188,6 +189,11 @@ def test_kernel_refuses_frames_outside_the_primitive():
     # a start far outside the window: clipped positions, the frame is simply not decoded
     got = run(0, start=1e9)
     assert got.outcome[0] == native_frames.SHORT and np.isnan(got.eye[0])
+    assert np.isnan(got.ratio[0]) and not (got.fit_ok[0] or got.crc_ok[0] or got.collided[0])
+    with pytest.raises(ValueError):
+        native_frames.run(prim, np.array([0]), ["rn16"], np.array([1.0]), np.array([40e3]), np.array([1e-4]), RATE,
+                          1, np.ones(1), levels, chips, sched, 31, xs[:1], np.array([1e-4]), np.array([300.0]),
+                          (6.0, 0.2))      # one window missing
 
 
 def _ab_table(repeat: int = 5) -> None:

@@ -53,7 +53,7 @@ statistic stays below the threshold gets "no_reply" (same threshold as ``decode_
 Positions are fractional input-sample indices from each window's first sample.
 """
 
-from typing import List, Optional, Sequence, Tuple
+from typing import List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -118,6 +118,9 @@ GROW_FIRST_SEGMENT = 32
 #: run the frame pipeline (first refit .. chip slip) in the compiled kernel when it is built
 #: (dsp.native.frames; False: the numpy _Frames path, the reference it reproduces)
 NATIVE_FRAMES = True
+#: with NATIVE_FRAMES, take _finish's checks (CRC, frame length, fine fit, collision test) from
+#: the same compiled pass (False: _finish computes them in numpy, the reference)
+NATIVE_FINISH = True
 #: noise statistics: records measured per pass (temporaries of 64 x ~330 complex stay in
 #: cache: 15 us per record instead of 23 us for 240 at once)
 NOISE_ROWS_MAX = 64
@@ -952,7 +955,8 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
     got = native_frames.run(prim, det, k_det, start[det], blf[det], s2c[det], rate, m,
                             te.half_symbol_pattern(link.encoding).astype(np.float64), tmpl_levels, tmpl_chips,
                             (FIRST_SEGMENT_BITS, FINAL_ROUNDS, GROW_FIRST_SEGMENT, GROW_SETTLED_CHIPS,
-                             CONVERGED_CHIPS), max_epc_words)
+                             CONVERGED_CHIPS), max_epc_words, xs, s2[det], n_noise[det],
+                            (FINE_BLOCKS_PER_CHIP, COLLISION_REL))
     if got is None:
         return False
     fr = _Frames(prim, det, link, rate, got.start, got.blf, s2c[det])
@@ -965,8 +969,12 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
             g = fr.subset(sel)
             g.bits = got.bits[sel, :n_total + 1]
             g.levels = got.levels[sel, :2 * (n_total + 1)]
+            checks = None
+            if NATIVE_FINISH:
+                checks = _Checks(got.fine_h[sel], got.fine_d[sel], got.ratio[sel], got.collided[sel],
+                                 got.fit_ok[sel] & got.crc_ok[sel] & got.len_ok[sel])
             _finish(res, g, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
-                    np.ones(len(sel), dtype=bool), got.eye[sel])
+                    np.ones(len(sel), dtype=bool), got.eye[sel], checks)
     return True
 
 
@@ -1311,17 +1319,63 @@ def batch_fine_fit(xs, rate: float, g: "_Frames"):
     return ff.h, ff.d, ff.fir(ff.ok), ff.ok
 
 
+class _Checks(NamedTuple):
+    """``_finish``'s per-frame test results: the fine fit's ``h``, ``d`` (complex, per input
+    sample), the collision test's residual ``ratio`` and ``collided`` flag (NaN / False where
+    not tested), and ``valid``: CRC and frame length pass and the fine fit spans >= 4 blocks."""
+    h: np.ndarray
+    d: np.ndarray
+    ratio: np.ndarray
+    collided: np.ndarray
+    valid: np.ndarray
+
+
+def _checks_numpy(xs, rate, g: _Frames, kind, n_total, s2, n_noise, max_epc_words, keep: np.ndarray) -> _Checks:
+    """:class:`_Checks` of the frames ``g`` in numpy, testing only the frames ``keep`` still
+    holds: CRC and frame length on all, the fine fit (:class:`_FineFit`) when one passes, and
+    the collision test on those that also have a fit: first on the FIR residual's upper bound
+    (:meth:`_FineFit.fir_upper`), the FIR fit itself only for the frames it does not clear."""
+    R = len(g.rows)
+    bits = g.bits[:, :n_total]
+    valid = np.ones(R, dtype=bool)
+    if kind == "epc":
+        valid &= (epc_frame_bits_rows(g.bits, max_epc_words)[0] == n_total) & crc16_ok_rows(bits)
+    elif kind == "rn16crc":
+        valid &= crc16_ok_rows(bits)
+    keep = keep & valid
+    if not keep.any():
+        nan = np.full(R, np.nan)
+        return _Checks(nan + 0j, nan + 0j, nan, np.zeros(R, dtype=bool), valid & keep)
+    ff = _FineFit(xs, rate, g)
+    keep &= ff.ok
+    valid &= ff.ok
+    n_samples = g.ell() * (g.kt + g.levels.shape[1] * g.m)
+    s2w = s2[g.rows]
+    nn = n_noise[g.rows]
+
+    def collided(rv_):
+        ratio = rv_ / s2w
+        return _collided_rows(ratio, ff.h, s2w, n_samples, nn), ratio
+
+    col, ratio = collided(np.where(keep, ff.fir_upper(), np.nan))
+    if col.any():
+        col2, ratio2 = collided(np.where(col & keep, ff.fir(col & keep), np.nan))
+        ratio = np.where(col, ratio2, ratio)
+        col = col2
+    return _Checks(ff.h, ff.d, ratio, col, valid)
+
+
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
-            settled: np.ndarray, eye: Optional[np.ndarray] = None):
+            settled: np.ndarray, eye: Optional[np.ndarray] = None, checks: Optional[_Checks] = None):
     """Final fine fit, validity and payload per window; keeps only confident frames: eye above
     its threshold (an RN16: twice it), complete, CRC-passing (EPC, RN16+CRC). Such a frame that
     the collision test flags is kept as a collided result (no payload, like ``decode_reply``'s);
     every other frame (and every frame not ``settled``: not converged) is left to
     ``decode_reply`` (whose other candidates and gentler segment growth may still decode it).
 
-    The tests run on all frames at once (eye, frame length, CRC, collision); the collision test
-    first uses an upper bound of the short-FIR residual (:meth:`_FineFit.fir_upper`) and computes
-    the FIR fit only for the frames that bound does not clear. Only the kept frames are built
+    The tests (frame length, CRC, fine fit, collision: :class:`_Checks`) are ``checks`` when
+    the caller has them (the compiled frame pipeline computes them), else
+    :func:`_checks_numpy` on the frames the eye test keeps. Only the kept frames are built
     into ``ReplyDecode`` objects. ``eye``: the frames' :meth:`_Frames.eye` when the caller
     has it (the compiled frame pipeline computes it)."""
     if eye is None:
@@ -1334,30 +1388,13 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     keep &= settled
     if kind == "rn16":
         keep &= eye > 2.0 * eye_thr
-    bits = g.bits[:, :n_total]
-    if kind == "epc":
-        keep &= (epc_frame_bits_rows(g.bits, max_epc_words)[0] == n_total) & crc16_ok_rows(bits)
-    elif kind == "rn16crc":
-        keep &= crc16_ok_rows(bits)
-    if not keep.any():
-        return
-    ff = _FineFit(xs, rate, g)
-    keep &= ff.ok
-    rv = ff.fir_upper()
-    n_samples = ell * n_chips
-    s2w = s2[g.rows]
-    nn = n_noise[g.rows]
-
-    def collided(rv_):
-        ratio = rv_ / s2w
-        return _collided_rows(ratio, ff.h, s2w, n_samples, nn), ratio
-
-    col, ratio = collided(np.where(keep, rv, np.nan))
-    if col.any():
-        rvf = ff.fir(col & keep)
-        col2, ratio2 = collided(np.where(col & keep, rvf, np.nan))
-        ratio = np.where(col, ratio2, ratio)
-        col = col2
+    if checks is None:
+        if not keep.any():
+            return
+        checks = _checks_numpy(xs, rate, g, kind, n_total, s2, n_noise, max_epc_words, keep)
+    keep &= checks.valid
+    col, ratio = checks.collided, checks.ratio
+    if (col & keep).any():
         # a frame decoded at a wrong timing also leaves a large residual: a collided result is
         # kept only with a clearly open eye, or an eye as open as the detection statistic S
         # predicts for a frame aligned with the template (sqrt(2 m S / sum c^2), c the
@@ -1371,12 +1408,14 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     idx = np.nonzero(keep)[0]
     if idx.size == 0:
         return
+    n_samples = ell * n_chips
+    bits = g.bits[:, :n_total]
     # per-frame values as Python scalars in one conversion per field (the same values as
     # float()/complex() of each element); payload hex from one packbits of the kept rows
     # (n_total is a multiple of 8 bits: 16, 32, or 32 + 16 EPC words)
     w_l = g.rows[idx].tolist()
     start_l, ell_l, blf_l = g.start[idx].tolist(), ell[idx].tolist(), g.blf[idx].tolist()
-    h_l, d_l = ff.h[idx].tolist(), ff.d[idx].tolist()
+    h_l, d_l = checks.h[idx].tolist(), checks.d[idx].tolist()
     eye_l, ratio_l, col_l, ns_l = eye[idx].tolist(), ratio[idx].tolist(), col[idx].tolist(), n_samples[idx].tolist()
     kept_bits = bits[idx]                               # a copy: each record's bits are one of its rows
     nbytes = n_total // 8

@@ -6,13 +6,19 @@ BLF) and runs, frame by frame, what ``_fast`` / ``_fast_kind`` do with ``_Frames
 ``_finish``: first channel fit, first segment decode, timing + channel refit; EPC: the PC
 (frame length; XPC frames stop), its timing refit and the doubling segments; the whole-frame
 Viterbi, the final rounds and the Miller chip-slip correction, and a converged frame's eye
-(``_Frames.eye``). The fine fit, CRC, collision and keep rules (``_finish``) stay in numpy, on
-the converged frames this returns.
+(``_Frames.eye``); then, on each converged frame, what ``_finish`` tests it on: the CRC-16 and
+EPC frame length of its decision, ``_FineFit``'s single-tap fit of (h, d) on block means, and
+the collision test (``_collided_rows``) on the FIR residual's upper bound
+(``_FineFit.fir_upper``) and, where the bound does not clear a frame whose fit, CRC and length
+are good, on the short-FIR residual itself (``_FineFit.fir``, solved in C). ``_finish`` then
+applies the eye and collided-frame keep rules and builds the records of the kept frames.
 
 Conventions: positions (``start``) are float64 input-sample indices from each window's first
 sample, ``blf`` in Hz (chip length ``rate / (2 blf)`` samples), ``h``/``d`` complex128 with
 chip integral ``= ell (d + h chip)``; bits index 0 is the first data bit after the preamble,
-levels +1/-1 per half-symbol in time order.
+levels +1/-1 per half-symbol in time order. The fine fit's ``fine_h``/``fine_d`` are per input
+sample (``_FineFit.h``/``.d``), ``rv1`` the single-tap residual variance per input sample and
+``ratio`` the collision test's residual / noise variance ratio.
 
 Returns None (the caller runs the numpy code) when the library is unavailable or switched off.
 """
@@ -22,20 +28,25 @@ from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from . import VOIDP, c_array, c_double, c_int, c_int64, library, ptr
+from . import VOIDP, addresses, c_array, c_double, c_int, c_int64, library, ptr
 
-ABI = 2
+ABI = 3
 
 _SIGNATURES = {
-    "frames_run": (c_int, [VOIDP, c_int64, VOIDP, VOIDP, VOIDP, c_int64, c_int64, VOIDP, c_int64, VOIDP, VOIDP,
-                           VOIDP, VOIDP, c_double, c_int64, VOIDP, VOIDP, VOIDP, c_int64, VOIDP, VOIDP, c_int64,
-                           VOIDP, VOIDP, VOIDP, VOIDP, VOIDP, VOIDP]),
+    "frames_run": (c_int, [VOIDP, c_int64, VOIDP, VOIDP, VOIDP, c_int64, c_int64, VOIDP,     # primitive
+                           c_int64, VOIDP, VOIDP, VOIDP, VOIDP,                               # F, sel, kind, start, blf
+                           c_double, c_int64, VOIDP, VOIDP, VOIDP, c_int64,                   # rate, m, q, tchips, tlev, kt
+                           VOIDP, VOIDP, c_int64,                                             # s2c, params, max_bits
+                           VOIDP, VOIDP, VOIDP, VOIDP,                                        # lens, addr, s2, n_noise
+                           VOIDP, VOIDP, VOIDP, VOIDP, VOIDP, VOIDP, VOIDP, VOIDP]),          # outputs
 }
 
 #: per-frame outcome codes (``src/frames.c``)
 CONVERGED, NOT_CONVERGED, SHORT, XPC = 0, 1, 2, 3
 #: reply kind codes, in ``dsp.gen2.batch._KINDS`` order
 KIND_CODES = {"rn16": 0, "epc": 1, "rn16crc": 2}
+#: bits of the kernel's per-frame finish flags (``src/frames.c`` FLAG_*)
+_FIT_OK, _CRC_OK, _LEN_OK, _COLLIDED, _FIR = 1, 2, 4, 8, 16
 
 
 class FrameResults(NamedTuple):
@@ -43,7 +54,11 @@ class FrameResults(NamedTuple):
     int64; valid when decoded), final ``start``/``blf`` (float64), ``h``/``d`` (complex128),
     ``eye`` (float64, NaN unless converged),
     ``bits`` (F, max_bits) uint8 (the first ``n_total + 1``, the dummy 1 included, are the
-    decision) and ``levels`` (F, 2 max_bits) int8."""
+    decision) and ``levels`` (F, 2 max_bits) int8; ``_finish``'s inputs of a converged frame
+    (NaN / False otherwise): ``fine_h``, ``fine_d`` (complex128, per input sample), ``rv1``,
+    ``ratio`` (float64), ``fit_ok`` (at least 4 fine-fit blocks), ``crc_ok`` (True for an
+    RN16), ``len_ok`` (True but for an EPC), ``collided`` and ``fir`` (the FIR residual was
+    computed: the bound did not clear the frame) bool."""
     outcome: np.ndarray
     n_total: np.ndarray
     start: np.ndarray
@@ -53,6 +68,15 @@ class FrameResults(NamedTuple):
     eye: np.ndarray
     bits: np.ndarray
     levels: np.ndarray
+    fine_h: np.ndarray
+    fine_d: np.ndarray
+    rv1: np.ndarray
+    ratio: np.ndarray
+    fit_ok: np.ndarray
+    crc_ok: np.ndarray
+    len_ok: np.ndarray
+    collided: np.ndarray
+    fir: np.ndarray
 
 
 def _lib() -> Optional[ctypes.CDLL]:
@@ -71,14 +95,18 @@ def max_frame_bits(max_epc_words: int) -> int:
 
 def run(prim, sel: np.ndarray, kinds: Sequence[str], start: np.ndarray, blf: np.ndarray, s2c: np.ndarray,
         rate: float, m: int, q: np.ndarray, tmpl_levels: np.ndarray, tmpl_chips: np.ndarray,
-        schedule: Sequence[float], max_epc_words: int) -> Optional[FrameResults]:
+        schedule: Sequence[float], max_epc_words: int, xs: Sequence[np.ndarray], s2: np.ndarray,
+        n_noise: np.ndarray, fine: Sequence[float]) -> Optional[FrameResults]:
     """Decode the frames (see the module docstring). ``prim``: the ``BatchPrimitive`` (its
     ``c``, ``rows``, ``ns``, ``lo``, ``decim``, ``limit``); ``sel[i]`` frame i's window,
     ``kinds[i]`` its kind, ``s2c[i]`` its chip-integral noise variance (per sample of chip
     length, for the eye); ``m`` chips per half-symbol, ``q`` the half-symbol chip pattern,
     ``tmpl_levels`` / ``tmpl_chips`` the pilot + preamble half-symbol levels / chips; ``schedule`` = (FIRST_SEGMENT_BITS,
-    FINAL_ROUNDS, first grow segment, GROW_SETTLED_CHIPS, CONVERGED_CHIPS). None without the
-    library; ValueError when the kernel refuses its input."""
+    FINAL_ROUNDS, first grow segment, GROW_SETTLED_CHIPS, CONVERGED_CHIPS). Fine fit: ``xs``
+    the windows (the primitive's, one per window; read directly when ``prim.decim > 1``),
+    ``s2[i]`` / ``n_noise[i]`` frame i's noise variance per input sample and noise-reference
+    length, ``fine`` = (FINE_BLOCKS_PER_CHIP, COLLISION_REL). None without the library;
+    ValueError when the kernel refuses its input."""
     lib = _lib()
     if lib is None:
         return None
@@ -98,7 +126,20 @@ def run(prim, sel: np.ndarray, kinds: Sequence[str], start: np.ndarray, blf: np.
     tchips = c_array(tmpl_chips, np.float64)
     if len(q) != int(m) or len(tchips) != len(tlev) * int(m):
         raise ValueError("frames.run: one pattern value per chip of a half-symbol, m template chips per level")
-    params = np.array(list(schedule) + [max_epc_words], dtype=np.float64)
+    if len(xs) != len(rows):
+        raise ValueError("frames.run: one window per row of the primitive")
+    decim = max(int(prim.decim), 1)
+    # keep every converted window alive until the call returns (the kernel reads them by address)
+    wins = [c_array(x, np.complex64) for x in xs] if decim > 1 else []
+    if any(x.ndim != 1 for x in wins):
+        raise ValueError("frames.run: windows must be 1-D")
+    addr = addresses(wins) if wins else None
+    lens = np.array([len(x) for x in xs], dtype=np.int64)
+    s2 = c_array(s2, np.float64)
+    n_noise = c_array(n_noise, np.float64)
+    if s2.shape != (F,) or n_noise.shape != (F,) or len(fine) != 2:
+        raise ValueError("frames.run: one noise variance and noise length per frame, two fine-fit constants")
+    params = np.array(list(schedule) + [max_epc_words] + list(fine), dtype=np.float64)
     nb = max_frame_bits(max_epc_words)
     outcome = np.empty(F, dtype=np.int32)
     n_total = np.zeros(F, dtype=np.int64)
@@ -106,14 +147,21 @@ def run(prim, sel: np.ndarray, kinds: Sequence[str], start: np.ndarray, blf: np.
     eye = np.empty(F, dtype=np.float64)
     bits = np.zeros((F, nb), dtype=np.uint8)
     levels = np.zeros((F, 2 * nb), dtype=np.int8)
-    rc = lib.frames_run(ptr(c), len(c), ptr(rows), ptr(ns), ptr(lo), len(rows), max(int(prim.decim), 1), ptr(limit),
+    fin = np.empty((F, 6), dtype=np.float64)          # fine h re, im, d re, im, rv1, ratio
+    flags = np.zeros(F, dtype=np.int32)
+    rc = lib.frames_run(ptr(c), len(c), ptr(rows), ptr(ns), ptr(lo), len(rows), decim, ptr(limit),
                         F, ptr(sel), ptr(kind), ptr(st), ptr(bl), float(rate), int(m), ptr(q), ptr(tchips),
-                        ptr(tlev), len(tchips), ptr(s2c), ptr(params), nb, ptr(outcome), ptr(n_total), ptr(hd),
-                        ptr(eye), ptr(bits), ptr(levels))
+                        ptr(tlev), len(tchips), ptr(s2c), ptr(params), nb, ptr(lens), ptr(addr), ptr(s2),
+                        ptr(n_noise), ptr(outcome), ptr(n_total), ptr(hd), ptr(eye), ptr(bits), ptr(levels),
+                        ptr(fin), ptr(flags))
+    del wins
     if rc == -1:
         raise ValueError("frames.run: bad sizes, or a frame names no window of the primitive")
     if rc != 0:
         return None
     h = hd[:, 0] + 1j * hd[:, 1]
     d = hd[:, 2] + 1j * hd[:, 3]
-    return FrameResults(outcome, n_total, st, bl, h, d, eye, bits, levels)
+    return FrameResults(outcome, n_total, st, bl, h, d, eye, bits, levels,
+                        fin[:, 0] + 1j * fin[:, 1], fin[:, 2] + 1j * fin[:, 3], fin[:, 4], fin[:, 5],
+                        (flags & _FIT_OK) != 0, (flags & _CRC_OK) != 0, (flags & _LEN_OK) != 0,
+                        (flags & _COLLIDED) != 0, (flags & _FIR) != 0)

@@ -10,9 +10,12 @@
  * followed by a Viterbi pass unless it moved the timing by less than converged_chips, stopping
  * when the bits stand; a re-decode that breaks a CRC-16 the previous bits passed keeps them),
  * and a Miller frame locked one chip off is moved and decoded again
- * (dsp.gen2.batch._fix_chip_slip); a converged frame's eye (_Frames.eye) at its final timing.
- * What is left (fine fit, CRC / collision / keep rules) is dsp.gen2.batch._finish's, in numpy,
- * on the frames this kernel returns converged.
+ * (dsp.gen2.batch._fix_chip_slip); a converged frame's eye (_Frames.eye) at its final timing
+ * and what dsp.gen2.batch._finish tests it on: CRC-16 and frame length, the sample-level fine
+ * fit of (h, d) on block means (_FineFit, the block data of finefit_core.h), the collision test
+ * on the FIR residual's upper bound and, where that does not clear the frame, on the short-FIR
+ * residual (a P <= 33 tap Toeplitz least-squares solve). _finish keeps the frames (eye rules,
+ * the collided-frame rule) and builds the records.
  *
  * Precision is the numpy code's: the primitive and chip integrals complex64 (differences of
  * the primitive at the chip edges start + ell j), the channel fit float64 / complex128 sums in
@@ -30,6 +33,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "finefit_core.h"
 #include "frame_timing.h"
 #include "viterbi_core.h"
 
@@ -37,7 +41,7 @@
 #define SRC_HASH 0ULL
 #endif
 
-#define FRAMES_ABI 2
+#define FRAMES_ABI 3
 
 int frames_abi(void) { return FRAMES_ABI; }
 unsigned long long frames_src_hash(void) { return SRC_HASH; }
@@ -56,7 +60,7 @@ enum {
 /* params[] layout (the schedule constants of dsp.gen2.batch) */
 enum {
     P_FIRST_SEGMENT_BITS, P_FINAL_ROUNDS, P_GROW_SEG0, P_GROW_SETTLED_CHIPS, P_CONVERGED_CHIPS,
-    P_MAX_EPC_WORDS, P_COUNT
+    P_MAX_EPC_WORDS, P_FINE_BLOCKS_PER_CHIP, P_COLLISION_REL, P_COUNT
 };
 
 /* ---------------------------------------------------------------- numpy's pairwise sums */
@@ -449,6 +453,293 @@ static double eye(Frame *f, const double *tlev, double s2c)
     return pw_sum(f->t1, nh) / (double)nh / sig_h;
 }
 
+/* ---------------------------------------------------------------- _finish's checks */
+
+/* fin[FIN_COUNT i ..]: the fine fit and the collision test's residual ratio of frame i */
+enum { FIN_HR, FIN_HI, FIN_DR, FIN_DI, FIN_RV1, FIN_RATIO, FIN_COUNT };
+
+/* flags[i]: _finish's keep inputs of frame i (bits) */
+enum {
+    FLAG_FIT_OK = 1,     /* the fine fit spans at least 4 blocks (_FineFit.ok) */
+    FLAG_CRC_OK = 2,     /* the payload's CRC-16 passes (always set for an RN16, which has none) */
+    FLAG_LEN_OK = 4,     /* the decided PC gives the decoded frame length (always set but for an EPC) */
+    FLAG_COLLIDED = 8,   /* the collision test flags the frame (bound, then the FIR residual) */
+    FLAG_FIR = 16        /* the FIR residual was computed (the bound did not clear the frame) */
+};
+
+/* np.maximum of two float64: NaN if either is NaN */
+static double np_maximum(double a, double b)
+{
+    if (isnan(a))
+        return a;
+    if (isnan(b))
+        return b;
+    return a >= b ? a : b;
+}
+
+/* numpy's floor_divide of float64 (npy_divmod's quotient; b != 0) */
+static double np_floor_divide(double a, double b)
+{
+    double mod = fmod(a, b);
+    double div = (a - mod) / b;
+    if (mod != 0.0 && ((b < 0) != (mod < 0)))
+        div -= 1.0;
+    if (div == 0.0)
+        return copysign(0.0, a / b);
+    double fl = floor(div);
+    if (div - fl > 0.5)
+        fl += 1.0;
+    return fl;
+}
+
+/* Python's floor division of integers (b > 0) */
+static int64_t floor_div_i64(int64_t a, int64_t b)
+{
+    int64_t q = a / b;
+    return (a % b != 0 && a < 0) ? q - 1 : q;
+}
+
+/* dsp.gen2.batch.epc_frame_bits_rows of one decided frame (nb > 16 bits): payload bits incl.
+ * CRC, from its PC's length field (at most max_words words) and XPC indicators */
+static int64_t epc_frame_bits(const uint8_t *bits, int64_t max_words)
+{
+    int64_t words = 0;
+    for (int i = 0; i < 5; i++)
+        words = 2 * words + bits[i];
+    if (words > max_words)
+        words = max_words;
+    int64_t n_x = bits[6] ? (bits[16] ? 2 : 1) : 0;
+    return 16 + 16 * n_x + 16 * words + 16;
+}
+
+/* reply._collided (dsp.gen2.batch._collided_rows) of one frame: residual ratio, |h|^2 of the
+ * fine fit, noise variance s2, frame and noise-reference lengths (samples) */
+static int collided(double ratio, double h_abs2, double s2, double n_frame, double n_noise, double rel)
+{
+    double excess = (ratio - 1.0) * s2;
+    double limit = 1.0 + 4.0 * sqrt(1.0 / np_maximum(n_frame, 1.0)) + (4.0 * 1.3) / sqrt(np_maximum(n_noise, 1.0));
+    return isfinite(ratio) && ratio > limit && excess > rel * h_abs2;
+}
+
+/* Scratch of the fine fit: the chip levels' cumulative sums (Kmax + 1) and per-block arrays
+ * for up to cap blocks (grown when a frame needs more). */
+typedef struct {
+    int64_t kmax, cap;
+    double *mem, *cum, *wv, *cc, *xc;
+    float *segs;
+} FineScratch;
+
+static int fine_reserve(FineScratch *s, int64_t nb)
+{
+    if (nb <= s->cap && s->mem)
+        return 1;
+    int64_t cap = nb > 2 * s->cap ? nb : 2 * s->cap;
+    double *mem = (double *)realloc(s->mem, sizeof(double) * (size_t)(s->kmax + 1 + 5 * cap));
+    if (!mem)
+        return 0;
+    s->mem = mem;
+    s->cap = cap;
+    s->cum = mem;
+    s->wv = s->cum + s->kmax + 1;
+    s->cc = s->wv + cap;
+    s->xc = s->cc + cap;                      /* 2 cap: complex */
+    s->segs = (float *)(s->xc + 2 * cap);      /* 2 cap floats: complex64 */
+    return 1;
+}
+
+/* Solves the P x P system G y = b (two right-hand sides, b and y n x 2 row-major) by Gaussian
+ * elimination with partial pivoting (the first largest |pivot|, as LAPACK's); G and b are
+ * overwritten. Returns 0 when a pivot is exactly 0 (numpy's LinAlgError). */
+static int solve_2rhs(double *G, double *b, int64_t P)
+{
+    for (int64_t k = 0; k < P; k++) {
+        int64_t p = k;
+        double best = fabs(G[k * P + k]);
+        for (int64_t i = k + 1; i < P; i++)
+            if (fabs(G[i * P + k]) > best) {
+                best = fabs(G[i * P + k]);
+                p = i;
+            }
+        if (best == 0.0)
+            return 0;
+        if (p != k) {
+            for (int64_t j = 0; j < P; j++) {
+                double t = G[k * P + j];
+                G[k * P + j] = G[p * P + j];
+                G[p * P + j] = t;
+            }
+            for (int j = 0; j < 2; j++) {
+                double t = b[2 * k + j];
+                b[2 * k + j] = b[2 * p + j];
+                b[2 * p + j] = t;
+            }
+        }
+        double inv = 1.0 / G[k * P + k];
+        for (int64_t i = k + 1; i < P; i++) {
+            double l = G[i * P + k] * inv;
+            if (l == 0.0)
+                continue;
+            for (int64_t j = k + 1; j < P; j++)
+                G[i * P + j] -= l * G[k * P + j];
+            b[2 * i] -= l * b[2 * k];
+            b[2 * i + 1] -= l * b[2 * k + 1];
+        }
+    }
+    for (int64_t k = P - 1; k >= 0; k--) {
+        double yr = b[2 * k], yi = b[2 * k + 1];
+        for (int64_t j = k + 1; j < P; j++) {
+            yr -= G[k * P + j] * b[2 * j];
+            yi -= G[k * P + j] * b[2 * j + 1];
+        }
+        b[2 * k] = yr / G[k * P + k];
+        b[2 * k + 1] = yi / G[k * P + k];
+    }
+    return 1;
+}
+
+#define FIR_HALF_MAX 16
+
+/* _FineFit.fir for one frame: the short-FIR (2 L + 1 taps, L <= FIR_HALF_MAX) residual variance
+ * per input sample of the block means (block sums segs times 1 / Dk) on the model's mean chip
+ * levels wv, both centred (cm = mean of wv, sm = mean block sum); rv1 (the single-tap residual)
+ * when the frame has too few blocks for the FIR (nb <= 2 L + 6) or its Gram matrix is singular. */
+static double fir_residual(FineScratch *s, int64_t nb, int64_t Dk, int64_t L, double cm, double smr, double smi,
+                           double rv1)
+{
+    int64_t P = 2 * L + 1;
+    double nv = (double)nb;
+    if (!(nv > (double)(P + 1 + 4)))
+        return rv1;
+    double inv = 1.0 / (double)Dk;            /* numpy's complex / int: times the reciprocal */
+    double mr = smr * inv, mi = smi * inv;
+    const double *wv = s->wv;
+    const float *sg = s->segs;
+    double *cc = s->cc, *xc = s->xc;
+    double xx = 0.0;
+    for (int64_t n = 0; n < nb; n++) {
+        cc[n] = wv[n] - cm;
+        xc[2 * n] = (double)sg[2 * n] * inv - mr;
+        xc[2 * n + 1] = (double)sg[2 * n + 1] * inv - mi;
+        xx += xc[2 * n] * xc[2 * n] + xc[2 * n + 1] * xc[2 * n + 1];
+    }
+    double rk[2 * FIR_HALF_MAX + 1], G[(2 * FIR_HALF_MAX + 1) * (2 * FIR_HALF_MAX + 1)];
+    double bk[2 * (2 * FIR_HALF_MAX + 1)], y[2 * (2 * FIR_HALF_MAX + 1)];
+    for (int64_t k = 0; k < P; k++) {          /* lag-k autocorrelation of cc */
+        double a = 0.0;
+        for (int64_t n = 0; n + k < nb; n++)
+            a += cc[n + k] * cc[n];
+        rk[k] = a;
+    }
+    for (int64_t k = -L; k <= L; k++) {        /* cross-correlation: sum xc[n + k] cc[n] */
+        double ar = 0.0, ai = 0.0;
+        int64_t n0 = k < 0 ? -k : 0, n1 = k < 0 ? nb : nb - k;
+        for (int64_t n = n0; n < n1; n++) {
+            ar += xc[2 * (n + k)] * cc[n];
+            ai += xc[2 * (n + k) + 1] * cc[n];
+        }
+        bk[2 * (k + L)] = ar;
+        bk[2 * (k + L) + 1] = ai;
+    }
+    double reg = 1e-12 * np_maximum(rk[0], 1e-300);
+    for (int64_t i = 0; i < P; i++)
+        for (int64_t j = 0; j < P; j++)
+            G[i * P + j] = rk[i > j ? i - j : j - i] + (i == j ? reg : 0.0);
+    memcpy(y, bk, sizeof(double) * (size_t)(2 * P));
+    if (!solve_2rhs(G, y, P))
+        return rv1;
+    double fit = 0.0;                          /* Re(sum conj(bk) coef) */
+    for (int64_t k = 0; k < P; k++)
+        fit += bk[2 * k] * y[2 * k] + bk[2 * k + 1] * y[2 * k + 1];
+    double rss = xx - fit;
+    return np_maximum(rss, 0.0) / np_maximum(nv - (double)(2 * L + 2), 1.0) * (double)Dk;
+}
+
+/* What dsp.gen2.batch._finish computes for one converged frame (its decision: nb = n_total + 1
+ * bits): the keep inputs (CRC, frame length), _FineFit's single-tap LS fit of (h, d) on block
+ * means (block length D = max(ell // blocks_per_chip, 1) input samples, from floor(start) to
+ * ceil(start + ell K), K the frame's chips; h, d per input sample, rv1 the residual variance
+ * per input sample), the collision test on the FIR residual's upper bound
+ * (_FineFit.fir_upper) and, where the bound does not clear the frame (and its fit, CRC and
+ * length are good), on the FIR residual itself. Window x (decim > 1; NULL with decim == 1,
+ * where the block sums come from the primitive) of xlen input samples; s2 its noise variance
+ * per sample, n_noise its noise reference's length. Writes out[FIN_COUNT] (NaN where not
+ * computed: a frame under 4 blocks) and returns its FLAG_* bits; -1 without memory. */
+static int finish(Frame *f, int kind, int64_t nt, int64_t max_words, const float *x, int64_t xlen, double s2,
+                  double n_noise, double blocks_per_chip, double collision_rel, FineScratch *fs, double *out)
+{
+    int flags = 0;
+    if (kind == KIND_RN16 || crc16_ok(f->bits, nt))
+        flags |= FLAG_CRC_OK;
+    if (kind != KIND_EPC || epc_frame_bits(f->bits, max_words) == nt)
+        flags |= FLAG_LEN_OK;
+    for (int k = 0; k < FIN_COUNT; k++)
+        out[k] = NAN;
+    int64_t K = n_chips(f);
+    double ell = ell_of(f);
+    double end = f->start + ell * (double)K;
+    if (!(fabs(f->start) < 1e15 && fabs(end) < 1e15))
+        return flags;
+    int64_t i0 = (int64_t)floor(f->start);
+    if (i0 < 0)
+        i0 = 0;
+    int64_t i1 = (int64_t)ceil(end);
+    if (i1 > xlen)
+        i1 = xlen;
+    int64_t Dk = (int64_t)np_floor_divide(ell, blocks_per_chip);
+    if (Dk < 1)
+        Dk = 1;
+    int64_t nb = floor_div_i64(i1 - i0, Dk);
+    int64_t L = (int64_t)fmin(ceil(ell / (double)Dk / 2.0), (double)FIR_HALF_MAX);
+    if (nb < 4)
+        return flags;
+    if (!fine_reserve(fs, nb))
+        return -1;
+    fill_chips(f);
+    double *cum = fs->cum;                    /* np.cumsum of the chips, 0 first */
+    cum[0] = 0.0;
+    for (int64_t j = 0; j < K; j++)
+        cum[j + 1] = cum[j] + f->chips[j];
+    FineSums s;
+    finefit_frame(cum, K, f->start, ell, i0, nb, Dk, f->decim, f->c, f->r0, f->n, f->lo, x, fs->wv, fs->segs, &s);
+    /* single-tap LS fit (numpy's complex / real: times the reciprocal) */
+    double nv = (double)nb, rn = 1.0 / nv;
+    double cm = s.sw / nv;
+    double smr = s.sxr * rn, smi = s.sxi * rn;
+    double den = s.sww - s.sw * cm;
+    double hr = 0.0, hi = 0.0;
+    if (den > 0) {
+        double rd = 1.0 / den;
+        hr = (s.sxwr - s.sxr * cm) * rd;
+        hi = (s.sxwi - s.sxi * cm) * rd;
+    }
+    double dr = smr - hr * cm, di = smi - hi * cm;
+    double am = hypot(smr, smi), ah = hypot(hr, hi);
+    double rss = s.sxx - nv * (am * am) - (ah * ah) * den;
+    double rD = 1.0 / (double)Dk;
+    out[FIN_HR] = hr * rD;
+    out[FIN_HI] = hi * rD;
+    out[FIN_DR] = dr * rD;
+    out[FIN_DI] = di * rD;
+    double rv1 = np_maximum(rss, 0.0) / np_maximum(nv - 2.0, 1.0) / (double)Dk;
+    out[FIN_RV1] = rv1;
+    flags |= FLAG_FIT_OK;
+    /* collision test: the FIR residual's upper bound first (_FineFit.fir_upper) */
+    double fh = hypot(out[FIN_HR], out[FIN_HI]), h2 = fh * fh;
+    double n_frame = ell * (double)K;
+    double upper = rv1 * np_maximum(nv - 2.0, 1.0) / np_maximum(nv - (double)(2 * L + 2), 1.0) * 1.01;
+    double ratio = upper / s2;
+    int col = collided(ratio, h2, s2, n_frame, n_noise, collision_rel);
+    if (col && (flags & FLAG_CRC_OK) && (flags & FLAG_LEN_OK)) {
+        flags |= FLAG_FIR;
+        ratio = fir_residual(fs, nb, Dk, L, cm, smr, smi, rv1) / s2;
+        col = collided(ratio, h2, s2, n_frame, n_noise, collision_rel);
+    }
+    out[FIN_RATIO] = ratio;
+    if (col)
+        flags |= FLAG_COLLIDED;
+    return flags;
+}
+
 /* whether the window holds the frame's first nbits (needed_end <= limit) */
 static int fits(const Frame *f, int64_t nbits)
 {
@@ -521,10 +812,15 @@ static size_t scratch_bytes(int64_t Kmax, int64_t max_bits)
  * and blf[i] (the search's peak; updated in place to the final timing). Link: rate (Hz), m
  * (chips per half-symbol: 1 FM0, else Miller), q (m float64), tchips (kt float64 template
  * chips), tlev (kt / m float64 template half-symbol levels); s2c[i] the frame's chip-integral
- * noise variance (per sample of chip length). params: P_COUNT float64 (schedule constants, see
- * the enum). Outputs per frame: outcome[i] (OUT_*), n_total[i] (payload bits incl. CRC, when
- * decoded), hd[4 i ..] (h re, im, d re, im), eye_out[i] (converged frames, else NaN),
- * bits[i max_bits ..] (n_total + 1 bits incl. the dummy 1) and levels[2 i max_bits ..].
+ * noise variance (per sample of chip length). Fine fit: lens (n_windows int64) the windows'
+ * lengths (input samples), addr (n_windows int64 addresses of the complex64 windows; read only
+ * with decim > 1, may be NULL with decim == 1), s2[i] the frame's noise variance per input
+ * sample and n_noise[i] its noise reference's length. params: P_COUNT float64 (schedule and
+ * fine-fit constants, see the enum). Outputs per frame: outcome[i] (OUT_*), n_total[i] (payload
+ * bits incl. CRC, when decoded), hd[4 i ..] (h re, im, d re, im of the chip-level fit),
+ * eye_out[i] (converged frames, else NaN), bits[i max_bits ..] (n_total + 1 bits incl. the
+ * dummy 1), levels[2 i max_bits ..], fin[FIN_COUNT i ..] (converged frames' fine fit and
+ * residual ratio, else NaN) and flags[i] (FLAG_* bits, 0 unless converged).
  * Returns 0, -1 on bad sizes or a frame naming no window / a span past c (nothing decided),
  * -2 without scratch memory or when the trellis tables disagree with the closed forms.
  */
@@ -532,16 +828,18 @@ int frames_run(const float *c, int64_t nc, const int64_t *rows, const int64_t *n
                int64_t n_windows, int64_t decim, const double *limit, int64_t F, const int64_t *sel,
                const int32_t *kind, double *start, double *blf, double rate, int64_t m, const double *q,
                const double *tchips, const double *tlev, int64_t kt, const double *s2c, const double *params,
-               int64_t max_bits, int32_t *outcome, int64_t *n_total, double *hd, double *eye_out, uint8_t *bits,
-               int8_t *levels)
+               int64_t max_bits, const int64_t *lens, const int64_t *addr, const double *s2,
+               const double *n_noise, int32_t *outcome, int64_t *n_total, double *hd, double *eye_out,
+               uint8_t *bits, int8_t *levels, double *fin, int32_t *flags)
 {
     if (decim < 1 || m < 1 || m > 8 || kt < 4 || kt % m || max_bits < 33 || F < 0
-        || params[P_FIRST_SEGMENT_BITS] < 1 || params[P_FIRST_SEGMENT_BITS] > 16 || params[P_GROW_SEG0] < 1)
+        || params[P_FIRST_SEGMENT_BITS] < 1 || params[P_FIRST_SEGMENT_BITS] > 16 || params[P_GROW_SEG0] < 1
+        || !(params[P_FINE_BLOCKS_PER_CHIP] > 0) || (decim > 1 && !addr))
         return -1;
     for (int64_t i = 0; i < F; i++) {
         int64_t w = sel[i];
         if (w < 0 || w >= n_windows || rows[w] < 0 || ns[w] < 0 || rows[w] + ns[w] + 2 > nc
-            || kind[i] < KIND_RN16 || kind[i] > KIND_RN16CRC)
+            || kind[i] < KIND_RN16 || kind[i] > KIND_RN16CRC || lens[w] < 0 || (decim > 1 && !addr[w]))
             return -1;
     }
     if (!fm0_tab_ok() || !miller_into_ok())
@@ -576,6 +874,10 @@ int frames_run(const float *c, int64_t nc, const int64_t *rows, const int64_t *n
     f.q = q;
     f.tchips = tchips;
     f.miller = m > 1;
+    FineScratch fs;
+    memset(&fs, 0, sizeof fs);
+    fs.kmax = Kmax;
+    int rc = 0;
     for (int64_t i = 0; i < F; i++) {
         int64_t w = sel[i];
         f.r0 = rows[w];
@@ -590,6 +892,19 @@ int frames_run(const float *c, int64_t nc, const int64_t *rows, const int64_t *n
         n_total[i] = 0;
         outcome[i] = run_frame(&f, kind[i], params, max_bits, n_total + i);
         eye_out[i] = outcome[i] == OUT_CONVERGED ? eye(&f, tlev, s2c[i]) : NAN;
+        flags[i] = 0;
+        for (int k = 0; k < FIN_COUNT; k++)
+            fin[FIN_COUNT * i + k] = NAN;
+        if (outcome[i] == OUT_CONVERGED) {
+            const float *x = decim > 1 ? (const float *)(intptr_t)addr[w] : NULL;
+            flags[i] = finish(&f, kind[i], n_total[i], (int64_t)params[P_MAX_EPC_WORDS], x, lens[w], s2[i],
+                              n_noise[i], params[P_FINE_BLOCKS_PER_CHIP], params[P_COLLISION_REL], &fs,
+                              fin + FIN_COUNT * i);
+            if (flags[i] < 0) {
+                rc = -2;
+                break;
+            }
+        }
         start[i] = f.start;
         blf[i] = f.blf;
         hd[4 * i] = f.hr;
@@ -597,6 +912,7 @@ int frames_run(const float *c, int64_t nc, const int64_t *rows, const int64_t *n
         hd[4 * i + 2] = f.dr;
         hd[4 * i + 3] = f.di;
     }
+    free(fs.mem);
     free(mem);
-    return 0;
+    return rc;
 }
