@@ -25,10 +25,11 @@ RATE = 2e6
 FLAGS = ("status", "kind", "collided", "crc_ok", "rn16", "epc", "pc")
 
 
-def _windows(enc, kind, ebn0, n, seed, trext=False, collide_every=0):
+def _windows(enc, kind, ebn0, n, seed, trext=False, collide_every=0, rate=RATE):
     """n reply windows of one kind: every 5th noise only, random payloads (RN16+CRC: a valid CRC), phases, BLF errors
     up to +-4 % and T1; with ``collide_every`` a second tag's reply (another payload, BLF,
-    T1 and phase, 0.5-1 x the amplitude) added to every such window."""
+    T1 and phase, 0.5-1 x the amplitude) added to every such window. ``rate``: input rate (Hz;
+    4 MS/s: 50 samples a chip, a decimated primitive)."""
     rng = np.random.default_rng(seed)
     link = LinkParams(enc, trext, 40e3)
     t_lo, _ = t1_search_range_s(link)
@@ -41,26 +42,28 @@ def _windows(enc, kind, ebn0, n, seed, trext=False, collide_every=0):
 
     xs, refs = [], []
     for i in range(n):
-        x, _ = reply_window(RATE, enc, payload(), 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi)), ebn0,
+        x, _ = reply_window(rate, enc, payload(), 0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi)), ebn0,
                             40e3 * (1 + rng.uniform(-0.04, 0.04)), rng.uniform(240e-6, 280e-6), rng,
                             trext=trext, dc=0.002 + 0.001j, noise_only=i % 5 == 4)
         if collide_every and i % collide_every == 0:
-            y, _ = reply_window(RATE, enc, payload(), 0.01 * rng.uniform(0.5, 1.0) * np.exp(1j * rng.uniform(0, 6.3)),
+            y, _ = reply_window(rate, enc, payload(), 0.01 * rng.uniform(0.5, 1.0) * np.exp(1j * rng.uniform(0, 6.3)),
                                 80.0, 40e3 * (1 + rng.uniform(-0.04, 0.04)), rng.uniform(240e-6, 280e-6), rng,
                                 trext=trext, n_samples=len(x))
             x = (x + y).astype(np.complex64)
         xs.append(x)
-        refs.append(noise_stats(x[:int(t_lo * RATE) - 1], RATE / (2 * 40e3)))
+        refs.append(noise_stats(x[:int(t_lo * rate) - 1], rate / (2 * 40e3)))
     return link, xs, refs
 
 
-def _decode(link, xs, refs, kind, native_frames_on):
-    prev = batch.NATIVE_FRAMES
-    batch.NATIVE_FRAMES = native_frames_on
+def _decode(link, xs, refs, kind, native_frames_on, native_finish=True, rate=RATE):
+    """``decode_replies`` without its fallback, the frame pipeline (and, ``native_finish``,
+    ``_finish``'s checks) compiled or numpy."""
+    prev = batch.NATIVE_FRAMES, batch.NATIVE_FINISH
+    batch.NATIVE_FRAMES, batch.NATIVE_FINISH = native_frames_on, native_finish
     try:
-        return batch.decode_replies(xs, RATE, link, kind, refs, search_s=t1_search_range_s(link), fallback=False)
+        return batch.decode_replies(xs, rate, link, kind, refs, search_s=t1_search_range_s(link), fallback=False)
     finally:
-        batch.NATIVE_FRAMES = prev
+        batch.NATIVE_FRAMES, batch.NATIVE_FINISH = prev
 
 
 def _same(got, ref, rel):
@@ -126,6 +129,93 @@ def test_collided_frames_are_kept_the_same_way():
     got = _decode(link, xs, refs, "rn16", True)
     _same(got, _decode(link, xs, refs, "rn16", False), 1e-9)
     assert any(r is not None and r.collided for r in got)
+    # the kernel's FIR residual decided them (the bound alone flags more frames than it)
+    fir = np.concatenate([r.fir for _, r in _kernel_calls(link, xs, refs, "rn16")])
+    assert fir.sum() >= sum(1 for r in got if r is not None and r.collided)
+
+
+FINISH_CASES = [("FM0", "epc", 6.0, 20, 0, RATE), ("FM0", "rn16", 10.0, 20, 2, RATE), ("M2", "rn16crc", 9.0, 12, 2, RATE),
+                 ("M4", "epc", 9.0, 8, 0, RATE), ("M8", "rn16", 10.0, 10, 2, RATE),
+                 ("FM0", "epc", 8.0, 10, 0, 4e6), ("FM0", "rn16", 10.0, 15, 1, 4e6), ("M4", "rn16crc", 9.0, 8, 2, 4e6)]
+
+
+@pytest.mark.parametrize("enc,kind,ebn0,n,collide,rate", FINISH_CASES)
+def test_compiled_finish_checks_are_the_numpy_ones(enc, kind, ebn0, n, collide, rate):
+    """The frame kernel's _finish checks against _finish's numpy checks on the same converged
+    frames (the compiled frame pipeline in both): identical decisions, values to rounding;
+    4 MS/s windows use a decimated primitive (the fine fit sums the windows themselves)."""
+    require(native_frames.available)
+    link, xs, refs = _windows(enc, kind, ebn0, n, seed=n + 3, collide_every=collide, rate=rate)
+    got = _decode(link, xs, refs, kind, True, rate=rate)
+    assert _same(got, _decode(link, xs, refs, kind, True, native_finish=False, rate=rate), 1e-12) >= 1
+
+
+def _kernel_calls(link, xs, refs, kind, rate=RATE):
+    """The frame kernel's calls (arguments, results) in one ``decode_replies``."""
+    calls = []
+    orig = native_frames.run
+
+    def spy(*a):
+        got = orig(*a)
+        calls.append((a, got))
+        return got
+
+    native_frames.run = spy
+    try:
+        _decode(link, xs, refs, kind, True, rate=rate)
+    finally:
+        native_frames.run = orig
+    return calls
+
+
+def _numpy_fine_fits(prim, det, a, got, xs, link, rate):
+    """``_FineFit`` (numpy) of the kernel's converged frames, per (kind, frame length) group:
+    [(frame indices, _FineFit)]."""
+    fr = batch._Frames(prim, det, link, rate, got.start, got.blf, a[5])
+    fr.h, fr.d = got.h, got.d
+    conv = got.outcome == native_frames.CONVERGED
+    out = []
+    for n_total in sorted(set(got.n_total[conv].tolist())):
+        for kind in batch._KINDS:
+            sel = np.nonzero(conv & (got.n_total == n_total) & (np.asarray(a[2]) == kind))[0]
+            if sel.size == 0:
+                continue
+            g = fr.subset(sel)
+            g.bits = got.bits[sel, :n_total + 1]
+            g.levels = got.levels[sel, :2 * (n_total + 1)]
+            out.append((sel, batch._FineFit(xs, rate, g)))
+    return out
+
+
+@pytest.mark.parametrize("enc,kind,ebn0,n,rate", [("FM0", "epc", 8.0, 15, RATE), ("M2", "rn16crc", 9.0, 10, RATE),
+                                                  ("M8", "rn16", 10.0, 10, RATE), ("FM0", "rn16", 10.0, 10, 4e6)])
+def test_kernel_fine_fit_and_fir_residual_are_the_numpy_ones(enc, kind, ebn0, n, rate):
+    """Per converged frame: the kernel's fine fit (h, d, single-tap residual, >= 4 blocks) is
+    ``_FineFit``'s, and its FIR residual (run on every frame by passing a noise variance so
+    small that no bound clears a frame) is ``_FineFit.fir``'s."""
+    require(native_frames.available)
+    link, xs, refs = _windows(enc, kind, ebn0, n, seed=n + 7, rate=rate)
+    calls = _kernel_calls(link, xs, refs, kind, rate)
+    assert calls
+    n_fir = 0
+    for a, got in calls:
+        prim, det = a[0], a[1]
+        tiny = np.asarray(a[14]) * 1e-6
+        strict = native_frames.run(*a[:14], tiny, *a[15:])
+        for sel, ff in _numpy_fine_fits(prim, det, a, got, xs, link, rate):
+            assert np.array_equal(got.fit_ok[sel], ff.ok)
+            ok = sel[ff.ok]
+            np.testing.assert_allclose(got.fine_h[ok], ff.h[ff.ok], rtol=1e-12)
+            np.testing.assert_allclose(np.abs(got.fine_d[ok] - ff.d[ff.ok]), 0, atol=1e-12 * np.abs(ff.h[ff.ok]).max())
+            np.testing.assert_allclose(got.rv1[ok], ff.rv1[ff.ok], rtol=1e-9)
+            # bits / levels and the fit are the same whatever s2 is; the FIR ran where CRC and length pass
+            assert np.array_equal(strict.fine_h[sel], got.fine_h[sel])
+            fir = strict.fir[sel]
+            assert np.array_equal(fir, ff.ok & strict.crc_ok[sel] & strict.len_ok[sel])
+            rvf = ff.fir(fir)
+            np.testing.assert_allclose(strict.ratio[sel][fir] * tiny[sel][fir], rvf[fir], rtol=1e-7)
+            n_fir += int(fir.sum())
+    assert n_fir >= 3
 
 
 def test_mixed_kinds_in_one_call():
