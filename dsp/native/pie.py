@@ -1,5 +1,6 @@
 """Compiled sample work of ``dsp.gen2.pie.PieDecoder`` (``src/pie.c``), same values bit for bit.
 
+:func:`envelope` is ``sdr_reader.gen2.command_block``'s |x| and group means,
 :func:`block_minmax` is ``_update_blocks``' per-block max/min, :func:`trigger` the Schmitt
 trigger and edge search of ``_run_trigger``, :func:`segment_sums` its level sums
 (``np.add.reduceat`` order). Each returns None when the library is unavailable (the caller
@@ -23,7 +24,11 @@ _SIGNATURES = {
                               VOIDP, VOIDP, c_int64, c_int64, c_int64, c_double, VOIDP, c_int64, VOIDP, VOIDP,
                               VOIDP]),
     "pie_segment_sums": (ctypes.c_int, [VOIDP, c_int64, VOIDP, VOIDP, c_int64, VOIDP]),
+    "pie_envelope": (ctypes.c_int, [VOIDP, c_int64, c_int64, ctypes.c_float, VOIDP]),
 }
+
+#: largest group the envelope kernel takes (samples per envelope sample)
+MAX_GROUP = 4096
 
 
 def _lib():
@@ -108,3 +113,59 @@ def segment_sums(x: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> Optional[np.n
     if lib.pie_segment_sums(ptr(x), x.size, ptr(s0), ptr(s1), s0.size, ptr(out)) != 0:
         raise ValueError("segment_sums: a segment runs past the envelope")
     return out.astype(np.float64)
+
+
+# |x| of complex64 as this numpy computes it, checked once per process (None: not yet)
+_abs_matches: Optional[bool] = None
+
+
+def _abs_probe() -> np.ndarray:
+    """complex64 values whose |x| tells numpy's complex abs apart from other formulas: random
+    mantissas at every exponent (incl. subnormals and values whose squares overflow), equal
+    and zero parts, signed zeros, infinities and NaN in either part."""
+    rng = np.random.default_rng(20261213)
+    n = 1 << 16
+    e = rng.integers(-149, 128, size=(n, 2))
+    parts = (rng.random((n, 2)) + 0.5) * np.exp2(e.astype(np.float64))
+    parts *= rng.choice([-1.0, 1.0], size=(n, 2))
+    # near-equal parts and parts of very different size
+    parts[: n // 8, 1] = parts[: n // 8, 0] * (1 + rng.normal(scale=1e-6, size=n // 8))
+    parts[n // 8: n // 4, 1] = parts[n // 8: n // 4, 0] * np.exp2(-rng.integers(1, 40, size=n // 8))
+    z = np.clip(parts, -3.4e38, 3.4e38).astype(np.float32)
+    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1.0, 1e-45, 3.4e38, 1.5e-38], dtype=np.float32)
+    sp = np.array([[a, b] for a in special for b in special], dtype=np.float32)
+    return np.ascontiguousarray(np.concatenate([z, sp])).view(np.complex64).ravel()
+
+
+def abs_matches_numpy() -> bool:
+    """True when the kernel's |x| equals ``np.abs`` bit for bit on :func:`_abs_probe` (NaN
+    for NaN): checked once per process (numpy's formula depends on its version and the
+    machine's SIMD; without a match the caller keeps numpy)."""
+    global _abs_matches
+    lib = _lib()
+    if lib is None:
+        return False
+    if _abs_matches is None:
+        z = _abs_probe()
+        got = np.empty(z.size, dtype=np.float32)
+        lib.pie_envelope(ptr(z), z.size, 1, 1.0, ptr(got))
+        ref = np.abs(z)
+        _abs_matches = bool(np.array_equal(got.view(np.uint32)[ref == ref], ref.view(np.uint32)[ref == ref])
+                            and np.array_equal(np.isnan(got), np.isnan(ref)))
+    return _abs_matches
+
+
+def envelope(z: np.ndarray, D: int) -> Optional[np.ndarray]:
+    """float32 envelope of complex64 samples ``z`` in groups of ``D``: ``len(z) // D`` means
+    of |z| (D = 1: |z| itself), the values of the command block's numpy code (``np.abs``, then
+    its group sums times ``float32(1 / D)``). None without the library, for D > MAX_GROUP, or
+    when this numpy's ``np.abs`` is not the kernel's (:func:`abs_matches_numpy`)."""
+    lib = _lib()
+    D = int(D)
+    if lib is None or not 1 <= D <= MAX_GROUP or not abs_matches_numpy():
+        return None
+    z = c_array(z, np.complex64).ravel()
+    out = np.empty(z.size // D, dtype=np.float32)
+    if out.size or D == 1:
+        lib.pie_envelope(ptr(z), z.size if D == 1 else out.size * D, D, float(np.float32(1.0 / D)), ptr(out))
+    return out

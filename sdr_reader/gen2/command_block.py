@@ -92,6 +92,7 @@ from dsp import crc as _crc
 from dsp.gen2 import commands as _cmd
 from dsp.gen2 import timing as _timing
 from dsp.gen2.pie import PieCommand, PieDecoder
+from dsp.native import pie as _native_pie
 
 from ..records import WarningRecord, make_record
 from ..runtime import Block, Chunk, Messages, Stream
@@ -297,25 +298,45 @@ class Gen2CommandBlock(Block):
             first = -(-start // D) * D                  # first group boundary at/after start
             if first >= start + len(chunk.data):
                 return                                  # no complete group can start yet
-            a = np.abs(chunk.data[first - start:]).astype(np.float32, copy=False)
-            start = first
+            iq = chunk.data[first - start:]
             self._pend_start = first
             env_rate = float(self.rate) / D
             self._dec = PieDecoder(env_rate, start_index=first // D, evidence_target=self.min_evidence,
                                    **self.decoder_options)
         else:
-            a = np.abs(chunk.data).astype(np.float32, copy=False)
-        if D == 1:
-            env = a
-            self._pend_start = start + a.size
-        else:
-            env = self._group_means(a)
+            iq = chunk.data
+        env = self._envelope(iq)
         # hold the envelope until batch_s of it is pending (the decoder's cost is mostly per call)
         if env.size:
             self._held.append(env)
             self._held_n += env.size
         if self._held_n * D >= self.batch_s * float(self.rate):
             self._push_held()
+
+    def _envelope(self, iq: np.ndarray) -> np.ndarray:
+        """The envelope samples complete with the IQ samples ``iq`` (which follow the pending
+        ones): |x| (float32, ``np.abs``) averaged over groups of D (:meth:`_group_means`). The
+        compiled kernel (:func:`dsp.native.pie.envelope`, the same float32 values bit for bit)
+        forms |x| and the group means of the whole groups in one pass; numpy otherwise."""
+        D = self.D
+        p = self._pend.size
+        k = (D - p) % D                                 # samples completing the pending group
+        if iq.size >= k:
+            body = iq[k:]
+            n = body.size - body.size % D
+            env = _native_pie.envelope(body[:n], D)
+            if env is not None:
+                if p:                                   # the group straddling the last chunk: numpy
+                    head = self._group_means(np.abs(iq[:k]).astype(np.float32, copy=False))
+                    env = np.concatenate([head, env]) if head.size else env
+                self._pend = np.abs(body[n:]).astype(np.float32, copy=False)
+                self._pend_start += n
+                return env
+        a = np.abs(iq).astype(np.float32, copy=False)
+        if D == 1:
+            self._pend_start += a.size
+            return a
+        return self._group_means(a)
 
     def _group_means(self, a: np.ndarray) -> np.ndarray:
         """Means of the complete groups of D envelope samples in (pending samples + ``a``).

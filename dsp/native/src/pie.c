@@ -229,3 +229,157 @@ int pie_segment_sums(const float *x, int64_t nx, const int64_t *s0, const int64_
             out[k] = x[s0[k]] + pairwise_f32(x + s0[k] + 1, s1[k] - s0[k] - 1);
     return 0;
 }
+
+/* ---------------------------------------------------------------- envelope |x| and group means
+ *
+ * |x| of complex64 as numpy >= 1.25 computes it on SIMD machines (OpCabs of its
+ * loops_unary_complex): re, im = |Re|, |Im|; an infinite part gives +inf, else a NaN part
+ * NaN; else with L = max, S = min: r = S / L (0 when L = 0), |x| = sqrt(fma(r, r, 1)) * L, all
+ * float32 with one rounding per operation (fma: a single rounding). The Python wrapper checks
+ * these values against numpy's own np.abs before it uses them (another numpy, e.g. one that
+ * calls hypotf, is not matched: the caller keeps numpy). */
+static inline float cabs_np(float a, float b)
+{
+    float re = fabsf(a), im = fabsf(b);
+    if (isinf(re) || isinf(im))
+        return INFINITY;
+    if (isnan(re) || isnan(im))
+        return NAN;
+    float L = re > im ? re : im, S = re > im ? im : re;
+    float r = L == 0.0f ? 0.0f : S / L;
+    return sqrtf(fmaf(r, r, 1.0f)) * L;
+}
+
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define PIE_HAVE_AVX2 1      /* x86-64 with GCC/Clang: AVX2 and AVX-512 paths, chosen at run time */
+/* cabs_np of 8 interleaved complex values (AVX2 + FMA: the same operations lane by lane) */
+__attribute__((target("avx2,fma"))) static void cabs8_avx2(const float *z, float *out)
+{
+    __m256 p = _mm256_loadu_ps(z), q = _mm256_loadu_ps(z + 8);
+    /* de-interleave: re/im of samples 0,1,4,5 | 2,3,6,7 per 128-bit lane, then reorder */
+    __m256 re = _mm256_shuffle_ps(p, q, _MM_SHUFFLE(2, 0, 2, 0));
+    __m256 im = _mm256_shuffle_ps(p, q, _MM_SHUFFLE(3, 1, 3, 1));
+    re = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(re), _MM_SHUFFLE(3, 1, 2, 0)));
+    im = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(im), _MM_SHUFFLE(3, 1, 2, 0)));
+    const __m256 sign = _mm256_set1_ps(-0.0f), inf = _mm256_set1_ps(INFINITY), one = _mm256_set1_ps(1.0f);
+    const __m256 zero = _mm256_setzero_ps();
+    re = _mm256_andnot_ps(sign, re);
+    im = _mm256_andnot_ps(sign, im);
+    __m256 any_inf = _mm256_or_ps(_mm256_cmp_ps(re, inf, _CMP_EQ_OQ), _mm256_cmp_ps(im, inf, _CMP_EQ_OQ));
+    __m256 any_nan = _mm256_cmp_ps(re, im, _CMP_UNORD_Q);
+    __m256 gt = _mm256_cmp_ps(re, im, _CMP_GT_OQ);
+    __m256 L = _mm256_blendv_ps(im, re, gt), S = _mm256_blendv_ps(re, im, gt);
+    __m256 r = _mm256_div_ps(S, L);
+    r = _mm256_blendv_ps(r, zero, _mm256_cmp_ps(L, zero, _CMP_EQ_OQ));
+    __m256 h = _mm256_mul_ps(_mm256_sqrt_ps(_mm256_fmadd_ps(r, r, one)), L);
+    h = _mm256_blendv_ps(h, _mm256_set1_ps(NAN), any_nan);
+    h = _mm256_blendv_ps(h, inf, any_inf);
+    _mm256_storeu_ps(out, h);
+}
+
+/* the same on 16 values (AVX-512F) */
+__attribute__((target("avx512f"))) static void cabs16_avx512(const float *z, float *out)
+{
+    __m512 p = _mm512_loadu_ps(z), q = _mm512_loadu_ps(z + 16);
+    const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    const __m512i odd = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+    __m512 re = _mm512_abs_ps(_mm512_permutex2var_ps(p, even, q));
+    __m512 im = _mm512_abs_ps(_mm512_permutex2var_ps(p, odd, q));
+    const __m512 inf = _mm512_set1_ps(INFINITY), zero = _mm512_setzero_ps();
+    __mmask16 any_inf = _mm512_cmp_ps_mask(re, inf, _CMP_EQ_OQ) | _mm512_cmp_ps_mask(im, inf, _CMP_EQ_OQ);
+    __mmask16 any_nan = _mm512_cmp_ps_mask(re, im, _CMP_UNORD_Q);
+    __mmask16 gt = _mm512_cmp_ps_mask(re, im, _CMP_GT_OQ);
+    __m512 L = _mm512_mask_blend_ps(gt, im, re), S = _mm512_mask_blend_ps(gt, re, im);
+    __m512 r = _mm512_div_ps(S, L);
+    r = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(L, zero, _CMP_EQ_OQ), r, zero);
+    __m512 h = _mm512_mul_ps(_mm512_sqrt_ps(_mm512_fmadd_ps(r, r, _mm512_set1_ps(1.0f))), L);
+    h = _mm512_mask_blend_ps(any_nan, h, _mm512_set1_ps(NAN));
+    h = _mm512_mask_blend_ps(any_inf, h, inf);
+    _mm512_storeu_ps(out, h);
+}
+
+/* D = 2 groups of 32 complex values: out[g] = (|z[2g]| + |z[2g+1]|) * scale, 16 groups (AVX-512F) */
+__attribute__((target("avx512f"))) static void pairs16_avx512(const float *z, float scale, float *out)
+{
+    float h[32];
+    cabs16_avx512(z, h);
+    cabs16_avx512(z + 32, h + 16);
+    const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    const __m512i odd = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+    __m512 a = _mm512_loadu_ps(h), b = _mm512_loadu_ps(h + 16);
+    __m512 s = _mm512_add_ps(_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b));
+    _mm512_storeu_ps(out, _mm512_mul_ps(s, _mm512_set1_ps(scale)));
+}
+
+/* 2: AVX-512F, 1: AVX2 + FMA, 0: scalar (a cpu property: the same answer for every caller) */
+static int simd_level(void)
+{
+    static int cached = -1;
+    if (cached < 0)
+        cached = __builtin_cpu_supports("avx512f") ? 2
+                 : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) ? 1 : 0;
+    return cached;
+}
+#endif
+
+/* cabs_np of the n complex64 values z (interleaved float pairs) into a */
+static void cabs_block(const float *z, int64_t n, float *a)
+{
+    int64_t i = 0;
+#ifdef PIE_HAVE_AVX2
+    int level = simd_level();
+    if (level == 2)
+        for (; i + 16 <= n; i += 16)
+            cabs16_avx512(z + 2 * i, a + i);
+    if (level >= 1)
+        for (; i + 8 <= n; i += 8)
+            cabs8_avx2(z + 2 * i, a + i);
+#endif
+    for (; i < n; i++)
+        a[i] = cabs_np(z[2 * i], z[2 * i + 1]);
+}
+
+/* Envelope of n complex64 samples z in groups of D: out[g] = the group's |z| summed as the
+ * command block's numpy code sums it (D < 4: ((a0 + a1) + a2), strided adds; D >= 4:
+ * np.add.reduceat, a0 + pairwise sum of the rest), times scale (float32(1 / D)); D = 1: |z|
+ * itself. n // D groups are written (a partial last group is ignored). Returns 0, or -1 for
+ * D < 1 or D > 4096. */
+int pie_envelope(const float *z, int64_t n, int64_t D, float scale, float *out)
+{
+    enum { CH = 4096 };
+    float a[CH];
+    if (D < 1)
+        return -1;
+    if (D == 1) {
+        cabs_block(z, n, out);
+        return 0;
+    }
+    if (D > CH)
+        return -1;                                /* the wrapper keeps numpy for such groups */
+    const int64_t per = CH / D;                   /* whole groups per scratch of |z| */
+    const int64_t ng = n / D;
+    int64_t g0 = 0;
+#ifdef PIE_HAVE_AVX2
+    if (D == 2 && simd_level() == 2)              /* 2 MS/s captures: whole pairs in registers */
+        for (; g0 + 16 <= ng; g0 += 16)
+            pairs16_avx512(z + 4 * g0, scale, out + g0);
+#endif
+    for (; g0 < ng; g0 += per) {
+        int64_t gn = ng - g0 < per ? ng - g0 : per;
+        cabs_block(z + 2 * g0 * D, gn * D, a);
+        for (int64_t g = 0; g < gn; g++) {
+            const float *v = a + g * D;
+            float s;
+            if (D < 4) {
+                s = v[0] + v[1];
+                if (D == 3)
+                    s += v[2];
+            } else {
+                s = v[0] + pairwise_f32(v + 1, D - 1);
+            }
+            out[g0 + g] = s * scale;
+        }
+    }
+    return 0;
+}
