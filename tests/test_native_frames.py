@@ -288,9 +288,10 @@ def test_kernel_refuses_frames_outside_the_primitive():
 
 def _ab_table(repeat: int = 5) -> None:
     """Stage A/B (not a test): ``decode_replies(..., fallback=False)`` (presence search,
-    primitive, frames, finish) with the numpy vs the compiled frame pipeline, every other kernel
-    compiled, the same windows; best of ``repeat`` (ms per call; noisy on a shared machine).
-    ``python -m tests.test_native_frames``"""
+    primitive, frames, finish) with the numpy frame pipeline and finish ("numpy"), the compiled
+    frame pipeline with _finish's checks in numpy ("C frames") and both compiled ("C all"), every
+    other kernel compiled, the same windows; best of ``repeat`` (ms per call; noisy on a shared
+    machine). ``python -m tests.test_native_frames``"""
     import time
 
     def best(f):
@@ -303,13 +304,16 @@ def _ab_table(repeat: int = 5) -> None:
 
     print(f"_fast A/B (numpy _Frames vs compiled frames), best of {repeat}; "
           f"compiled frames available: {native_frames.available()}")
-    print(f"{'windows':<24}{'numpy ms':>10}{'C ms':>8}{'speedup':>9}")
+    print(f"{'windows':<24}{'numpy ms':>10}{'C frames':>10}{'C all':>8}{'speedup':>9}")
     for enc, kind, ebn0, n in [("FM0", "epc", 10.0, 60), ("FM0", "rn16", 12.0, 60), ("FM0", "rn16crc", 12.0, 40),
                                ("M2", "epc", 12.0, 20), ("M4", "epc", 12.0, 20), ("M8", "rn16", 12.0, 20)]:
         link, xs, refs = _windows(enc, kind, ebn0, n, seed=n)
         tn = best(lambda: _decode(link, xs, refs, kind, False))
-        tc = best(lambda: _decode(link, xs, refs, kind, True)) if native_frames.available() else float("nan")
-        print(f"{f'{n} {enc} {kind} {ebn0:g} dB':<24}{tn * 1e3:>10.2f}{tc * 1e3:>8.2f}{tn / tc:>8.1f}x")
+        on = native_frames.available()
+        tf = best(lambda: _decode(link, xs, refs, kind, True, native_finish=False)) if on else float("nan")
+        tc = best(lambda: _decode(link, xs, refs, kind, True)) if on else float("nan")
+        print(f"{f'{n} {enc} {kind} {ebn0:g} dB':<24}{tn * 1e3:>10.2f}{tf * 1e3:>10.2f}{tc * 1e3:>8.2f}"
+              f"{tn / tc:>8.1f}x")
 
 
 if __name__ == "__main__":

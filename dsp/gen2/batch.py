@@ -38,7 +38,10 @@ result objects):
    upper bound of it does not already clear the collision test), the collision test and the
    eye test are those of ``decode_reply`` (``reply._collided``, ``reply._eye_threshold``), so
    a record means the same whichever path produced it. CRC-16 and frame-length checks run on
-   all frames at once (:func:`crc16_ok_rows`, :func:`epc_frame_bits_rows`).
+   all frames at once (:func:`crc16_ok_rows`, :func:`epc_frame_bits_rows`). With the compiled
+   frame pipeline these checks (fine fit, FIR residual, collision test, CRC, frame length) run
+   in the same compiled pass (``NATIVE_FINISH``; :func:`_checks_numpy` is the fallback and the
+   reference), and :func:`_finish` only applies the keep rules and builds the records.
 
 A window's fast result is kept only when it is a *confident* frame: detected, complete,
 converged, eye above its threshold (an RN16, which has no CRC: above twice it, the rule by
@@ -946,8 +949,9 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
 def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_det, start, blf, s2, s2c, n_noise,
                  best, threshold, max_epc_words) -> bool:
     """``_fast``'s frame pipeline after the primitive (first refit through ``_fix_chip_slip``,
-    every kind, and the converged frames' eye) in the compiled kernel (:func:`dsp.native.frames.run`,
-    the same schedule and decisions), then :func:`_finish` on its converged frames, grouped by kind and frame length;
+    every kind, the converged frames' eye and, with ``NATIVE_FINISH``, their :class:`_Checks`) in
+    the compiled kernel (:func:`dsp.native.frames.run`, the same schedule and decisions), then
+    :func:`_finish` on its converged frames, grouped by kind and frame length;
     frames it does not take (window too short, XPC, not converged) stay None (left to
     ``decode_reply``), as on the numpy path. False (nothing done) without the library."""
     tmpl_levels, tmpl_chips, _ = _template(link)

@@ -663,7 +663,11 @@ static double fir_residual(FineScratch *s, int64_t nb, int64_t Dk, int64_t L, do
  * length are good), on the FIR residual itself. Window x (decim > 1; NULL with decim == 1,
  * where the block sums come from the primitive) of xlen input samples; s2 its noise variance
  * per sample, n_noise its noise reference's length. Writes out[FIN_COUNT] (NaN where not
- * computed: a frame under 4 blocks) and returns its FLAG_* bits; -1 without memory. */
+ * computed: a frame under 4 blocks) and returns its FLAG_* bits; -1 without memory.
+ * Differences from numpy that change no kept frame: the FIR runs on every frame the bound does
+ * not clear (numpy: only those whose eye also passes), and a singular Gram matrix falls back to
+ * the single-tap residual for that frame alone (numpy's LinAlgError: for its whole group; with
+ * the 1e-12 diagonal load it does not occur for a frame with any signal). */
 static int finish(Frame *f, int kind, int64_t nt, int64_t max_words, const float *x, int64_t xlen, double s2,
                   double n_noise, double blocks_per_chip, double collision_rel, FineScratch *fs, double *out)
 {
