@@ -10,7 +10,8 @@ from dsp.gen2.batch import BatchPrimitive
 from dsp.native import primitive as native_primitive
 from tests.native_util import numpy_only, require
 
-KERNELS = ("finefit", "noise", "primitive", "search", "viterbi")
+#: every kernel in dsp/native/src (each has a wrapper module dsp.native.NAME with available())
+KERNELS = sorted(p.stem for p in native.SRC.glob("*.c"))
 
 
 @pytest.mark.skipif(os.environ.get("SDR_READER_EXPECT_NATIVE") != "1",

@@ -53,6 +53,7 @@ from . import tag_encoding as te
 from .channel_fit import (ChannelFit, block_sum_noise_var, fir_fit_residual_var, fit_channel, phase_rad,
                           robust_noise_var, rssi_dbfs, snr_db)
 from .viterbi import viterbi_decode
+from ..native import candidate as native_candidate
 from ..native import primitive as native_primitive
 
 #: (DR, BLF upper bound Hz, FT) rows of the Gen2 tag BLF tolerance table (phy-reference.md s.2)
@@ -727,14 +728,19 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
                       stat: float, start: float, blf: float, s2: float, s2c: float, n_noise: int,
                       max_epc_words: int, mask: Optional[np.ndarray] = None,
                       read_words: int = 0) -> ReplyDecode:
-    """Steps 3-5 for one timing/BLF hypothesis."""
+    """Steps 3-5 for one timing/BLF hypothesis (steps 3-4 by the compiled kernel when it
+    takes the window: unmasked, no Read, see :func:`_native_candidate`)."""
     out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                       noise_var=s2)
-    fr = _Frame(prim, link, rate, start, blf, s2c)
-    fr.refit_channel()
     # first decision-directed segment: the template's BLF error std falls as 1/sqrt(stat),
     # so the span decodable before a timing refit grows as sqrt(stat) (8 bits at stat 20)
     seg = int(8 * 2 ** np.floor(np.log2(max(1.0, np.sqrt(max(stat, 1.0) / 20.0)))))
+    if mask is None and prim.native is not None:
+        got = _native_candidate(x, rate, prim, link, kind, start, blf, s2c, seg, max_epc_words)
+        if got is not None:
+            return _candidate_result(out, *got, kind, s2, n_noise)
+    fr = _Frame(prim, link, rate, start, blf, s2c)
+    fr.refit_channel()
     n_x = 0
     n_total = {"rn16crc": 32, "read": 9}.get(kind, 16)   # read: header + error code first
     sized = kind in ("epc", "read")         # frame length known only from its first bits
@@ -793,9 +799,36 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
         fr.refine_timing()
     fr.refit_channel()
     fine = _sample_level_fit(x, rate, fr, mask)
-
-    # ---- step 5: validity
     eye, _ = fr.stats()
+    return _candidate_result(out, fr, fine, eye, n_total, n_x, kind, s2, n_noise)
+
+
+def _native_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str, start: float,
+                      blf: float, s2c: float, seg: int, max_epc_words: int):
+    """Steps 3-4 of :func:`_decode_candidate` by the compiled kernel (``dsp.native.candidate``:
+    the same schedule and formulas): ``(frame, sample-level fit or None, eye, n_total, n_x)``,
+    or None when the kernel leaves the hypothesis to the Python code (no library, a Read, the
+    window ends inside the frame, an XPC)."""
+    if kind not in native_candidate.KINDS:
+        return None
+    fr = _Frame(prim, link, rate, start, blf, s2c)
+    got = native_candidate.decode(prim.native, prim.limit, x, rate, kind, fr.m, fr.tmpl_chips, fr.tmpl_levels,
+                                  int(te.preamble_levels(fr.enc)[-1]), start, blf, seg, s2c, max_epc_words)
+    if got is None:
+        return None
+    fr.start, fr.blf, fr.bits, fr.levels = got.start, got.blf, got.bits, got.levels
+    n_chips = fr.kt + fr.m * len(fr.levels)
+    # the chip-level fit's residual is not used past the refits (the fine fit's is)
+    fr.fit = ChannelFit(h=got.h, d=got.d, residual_var=float("nan"), n_chips=n_chips, ell=fr.ell())
+    fine = None if got.fine_h is None else ChannelFit(h=got.fine_h, d=got.fine_d, residual_var=got.fine_rv,
+                                                      n_chips=got.n_blocks, ell=1.0)
+    return fr, fine, got.eye, got.n_total, got.n_x
+
+
+def _candidate_result(out: ReplyDecode, fr: _Frame, fine: Optional[ChannelFit], eye: float, n_total: int,
+                      n_x: int, kind: str, s2: float, n_noise: int) -> ReplyDecode:
+    """Step 5 of :func:`_decode_candidate`: validity (eye, collision, CRC) and payload of the
+    decoded frame ``fr`` (its sample-level fit ``fine``, its ``eye``)."""
     ratio = fine.residual_var / s2 if fine is not None else float("nan")
     if fine is not None:
         fr.fit = ChannelFit(h=fine.h, d=fine.d, residual_var=fine.residual_var * fr.ell(),
