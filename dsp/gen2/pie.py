@@ -21,11 +21,13 @@ data-0 at 80 % depth (whose mean sits far below the carrier) does not move the t
 and the result is identical for any chunking of the input. A Schmitt trigger (fall below
 ``low + 0.30 d``, rise above ``low + 0.45 d``, d = high - low, only where d >= ``min_depth``
 x high) finds low pulses, evaluated over whole blocks (valid blocks only) in a few array
-operations per call. The parser treats every pulse as a candidate delimiter and settles the
-structure of all candidates at once (head timing, optional TRcal, the run of data symbols up
-to the first fall-to-fall interval >= 0.9 RTcal); the few it cannot settle (a noise glitch to
-skip, a frame that may still grow) go through a pulse-by-pulse parser that gives the same
-structure. Tari is the mean data-0 symbol, each bit compares its symbol length with RTcal / 2
+operations per call (the block max/min, the trigger with its edge search and the pulses' level
+sums run compiled when :mod:`dsp.native.pie` is built: the same values bit for bit; the numpy
+code, e.g. :meth:`PieDecoder._trigger_numpy`, is the fallback). The parser treats every
+pulse as a candidate delimiter and settles the structure of all candidates at once (head
+timing, optional TRcal, the run of data symbols up to the first fall-to-fall interval >= 0.9
+RTcal); the few it cannot settle (a noise glitch to skip, a frame that may still grow) go
+through a pulse-by-pulse parser that gives the same structure. Tari is the mean data-0 symbol, each bit compares its symbol length with RTcal / 2
 (the pivot). A frame is reported only when it is self-consistent:
 
 * RTcal 2.2-3.3 Tari and mean data-1 within 0.25 Tari of RTcal - Tari (PIE: RTcal = data-0

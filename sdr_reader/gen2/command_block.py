@@ -2,7 +2,8 @@
 
 ``Gen2CommandBlock`` takes the complex64 RX stream at any rate, forms the envelope |x|
 (averaged over groups of ``D`` input samples aligned on absolute indices, where
-``D = max(1, floor(rate / env_rate_hz))``, so the PIE decoder runs at about 1-2 MS/s),
+``D = max(1, floor(rate / env_rate_hz))``, so the PIE decoder runs at about 1-2 MS/s; one
+compiled pass, :func:`dsp.native.pie.envelope`, when built and its |x| is numpy's bit for bit),
 runs :class:`dsp.gen2.pie.PieDecoder` (which carries its own tail, so a command spanning a
 chunk seam is decoded exactly once and the output does not depend on the chunking; its
 ``push_frames`` rows feed the records directly, no ``PieCommand`` per frame), parses the bits
