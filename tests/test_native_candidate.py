@@ -85,14 +85,30 @@ def test_candidate_kernel_on_collisions_and_pilots(monkeypatch):
     _assert_same(got, want)
 
 
+@pytest.mark.parametrize("enc,kind,keep", [("FM0", "epc", 600), ("FM0", "epc", 2600), ("FM0", "rn16", 900),
+                                           ("M4", "epc", 4000), ("M2", "rn16crc", 1500)])
+def test_windows_cut_inside_the_frame_are_truncated_as_python(enc, kind, keep, monkeypatch):
+    """A window that ends inside the reply (before its template ends, inside the PC, inside the
+    data): status "truncated", the whole bits that fit, the same eye and fit."""
+    require(native_candidate.available)
+    link, windows = _windows(enc, kind, 3, seed=keep, ebn0=(18.0, 20.0))
+    cut = [(x[:int(260e-6 * RATE) + keep], ref) for x, ref in windows[:2]]
+    got, want = _both(link, cut, kind, monkeypatch)
+    assert [w.status for w in want] == ["truncated"] * 2
+    for g, w in zip(got, want):
+        assert g.status == w.status
+        assert (g.bits is None) == (w.bits is None)
+        if w.bits is not None:
+            assert np.array_equal(g.bits, w.bits)
+        assert g.eye == pytest.approx(w.eye, rel=1e-7) and abs(g.h - w.h) <= 1e-7 * abs(w.h)
+        assert g.start == pytest.approx(w.start, abs=1e-7) and g.end == pytest.approx(w.end, abs=1e-6)
+
+
 def test_paths_left_to_python_give_none():
-    """A window cut inside the frame (truncated) and a Read are left to the Python code."""
+    """A Read is left to the Python code."""
     require(native_candidate.available)
     link, windows = _windows("FM0", "epc", 1, seed=5, ebn0=(20.0, 20.0))
     x, ref = windows[0]
-    cut = x[:int(260e-6 * RATE) + 600]
-    r = decode_reply(cut, RATE, link, kind="epc", noise_ref=ref)
-    assert r.status == "truncated"
-    prim = reply.Primitive(cut, 1)
-    assert reply._native_candidate(cut, RATE, prim, link, "read", 500.0, 40e3, 1e-6, 8, 31) is None
-    assert reply._native_candidate(cut, RATE, prim, link, "epc", 520.0, 40e3, 1e-6, 8, 31) is None
+    prim = reply.Primitive(x, 1)
+    assert reply._native_candidate(x, RATE, prim, link, "read", 500.0, 40e3, 1e-6, 8, 31) is None
+    assert reply._native_candidate(x, RATE, prim, link, "epc", 520.0, 40e3, 1e-6, 8, 31) is not None

@@ -738,7 +738,10 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
     if mask is None and prim.native is not None:
         got = _native_candidate(x, rate, prim, link, kind, start, blf, s2c, seg, max_epc_words)
         if got is not None:
-            return _candidate_result(out, *got, kind, s2, n_noise)
+            fr, fine, eye, n_total, n_x, truncated = got
+            if truncated:
+                return _truncated_result(out, fr, eye)
+            return _candidate_result(out, fr, fine, eye, n_total, n_x, kind, s2, n_noise)
     fr = _Frame(prim, link, rate, start, blf, s2c)
     fr.refit_channel()
     n_x = 0
@@ -806,9 +809,10 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
 def _native_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str, start: float,
                       blf: float, s2c: float, seg: int, max_epc_words: int):
     """Steps 3-4 of :func:`_decode_candidate` by the compiled kernel (``dsp.native.candidate``:
-    the same schedule and formulas): ``(frame, sample-level fit or None, eye, n_total, n_x)``,
-    or None when the kernel leaves the hypothesis to the Python code (no library, a Read, the
-    window ends inside the frame, an XPC)."""
+    the same schedule and formulas): ``(frame, sample-level fit or None, eye, n_total, n_x,
+    truncated)`` (truncated: the window ends inside the frame, ``frame.bits`` are the bits
+    that fit or None), or None when the kernel leaves the hypothesis to the Python code (no
+    library, a Read, an XPC)."""
     if kind not in native_candidate.KINDS:
         return None
     fr = _Frame(prim, link, rate, start, blf, s2c)
@@ -822,7 +826,10 @@ def _native_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
     fr.fit = ChannelFit(h=got.h, d=got.d, residual_var=float("nan"), n_chips=n_chips, ell=fr.ell())
     fine = None if got.fine_h is None else ChannelFit(h=got.fine_h, d=got.fine_d, residual_var=got.fine_rv,
                                                       n_chips=got.n_blocks, ell=1.0)
-    return fr, fine, got.eye, got.n_total, got.n_x
+    if got.truncated:
+        fr.levels = got.levels
+        fr.bits = got.bits if len(got.bits) else None
+    return fr, fine, got.eye, got.n_total, got.n_x, got.truncated
 
 
 def _candidate_result(out: ReplyDecode, fr: _Frame, fine: Optional[ChannelFit], eye: float, n_total: int,
@@ -888,16 +895,27 @@ def _truncated(out: ReplyDecode, fr: _Frame) -> ReplyDecode:
     prim = fr.prim
     per_bit = 2 * fr.m * fr.ell()
     n_avail = int(np.floor((prim.limit - 2.0 * prim.decim - fr.end_pos(fr.kt)) / per_bit))
+    bits_fit = False
     if n_avail >= 1:
         fr.grow(n_avail, final=False, seg=8)
         fr.refine_timing()
         fr.refit_channel()
         fr.decode(n_avail, final=False)
         fr.refit_channel()
+        bits_fit = True
+    eye = fr.stats()[0] if fr.fit is not None else None
+    if not bits_fit:
+        fr.bits = None
+    return _truncated_result(out, fr, eye)
+
+
+def _truncated_result(out: ReplyDecode, fr: _Frame, eye: Optional[float]) -> ReplyDecode:
+    """``out`` as status "truncated" (never valid) from the partial frame ``fr`` (``fr.bits``:
+    the whole bits that fit, None when none did) and its eye (None without a channel fit)."""
+    if fr.bits is not None:
         out.bits = fr.bits.copy()
     _fill_geometry(out, fr)
-    if fr.fit is not None:
-        eye, _ = fr.stats()
+    if eye is not None:
         out.eye = eye
         out.eye_threshold = float(_eye_threshold(len(fr.tmpl_levels) + len(fr.levels)))
     out.status = "truncated"

@@ -14,9 +14,9 @@ import numpy as np
 from . import VOIDP, c_array, c_double, c_int, c_int64, library, ptr
 from .primitive import Window128
 
-ABI = 1
+ABI = 2
 KINDS = {"rn16": 0, "epc": 1, "rn16crc": 2}
-OK, PYTHON, ERROR = 0, 1, -1
+OK, PYTHON, ERROR, TRUNCATED = 0, 1, -1, 2
 
 _SIGNATURES = {
     "candidate_decode": (c_int, [VOIDP, VOIDP, c_int64, c_int64, c_double, VOIDP, c_int64, c_double, c_int64,
@@ -39,7 +39,9 @@ class CandidateFrame(NamedTuple):
     the sample-level fit (``fine_h``, ``fine_d``, ``fine_rv`` residual variance per input
     sample; None when the frame spans fewer than 4 blocks), ``bits`` (``n_total`` + 1: the
     payload incl. CRC and the dummy 1), ``levels`` (int8 half-symbol levels), ``n_total``,
-    ``n_x`` (XPC words, 0), ``n_blocks`` (blocks of the sample-level fit)."""
+    ``n_x`` (XPC words, 0), ``n_blocks`` (blocks of the sample-level fit). ``truncated``:
+    the window ends inside the frame (``reply._truncated``): ``bits`` are the whole bits that
+    fit (empty when none did; ``levels`` are then what the frame held), no fine fit."""
     start: float
     blf: float
     h: complex
@@ -53,6 +55,7 @@ class CandidateFrame(NamedTuple):
     n_total: int
     n_x: int
     n_blocks: int
+    truncated: bool
 
 
 def decode(win: Window128, limit: float, x: np.ndarray, rate: float, kind: str, m: int, tmpl_chips: np.ndarray,
@@ -76,12 +79,14 @@ def decode(win: Window128, limit: float, x: np.ndarray, rate: float, kind: str, 
                               KINDS[kind], int(m), ptr(tc), len(tc), ptr(tl), len(tl), int(pre_last), float(start),
                               float(blf), int(seg0), float(s2c), int(max_epc_words), cap, ptr(fo), ptr(io),
                               ptr(bits), ptr(levels))
-    if rc != OK:
+    if rc not in (OK, TRUNCATED):
         return None
     n_total, n_x, n_lv, n_blocks = (int(v) for v in io)
+    n_bits = n_total if rc == TRUNCATED else n_lv // 2
     s, bl, hr, hi, dr, di, eye, fhr, fhi, fdr, fdi, frv = fo.tolist()
     fine = frv == frv                                  # not NaN: the sample-level fit ran
     return CandidateFrame(s, bl, complex(hr, hi), complex(dr, di), eye,
                           complex(fhr, fhi) if fine else None, complex(fdr, fdi) if fine else None,
-                          frv if fine else None, bits[:n_lv // 2].copy(), levels[:n_lv].copy(), n_total, n_x, n_blocks)
+                          frv if fine else None, bits[:n_bits].copy(), levels[:n_lv].copy(), n_total, n_x, n_blocks,
+                          rc == TRUNCATED)
 

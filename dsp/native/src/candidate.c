@@ -9,9 +9,9 @@
  * sequential where numpy's are pairwise (last-bit differences). Positions: input samples
  * from the window's first sample.
  *
- * Returns CAND_OK (outputs filled), CAND_PYTHON (a path this kernel leaves to the Python code:
- * the window ends inside the frame ("truncated"), an XPC, a frame longer than max_bits) or
- * CAND_ERROR (bad size, no memory).
+ * Returns CAND_OK (outputs filled), CAND_TRUNCATED (the window ends inside the frame: the bits
+ * that fit decoded as reply._truncated does), CAND_PYTHON (a path this kernel leaves to the
+ * Python code: an XPC, a frame longer than max_bits) or CAND_ERROR (bad size, no memory).
  */
 #include <math.h>
 #include <stdint.h>
@@ -25,10 +25,11 @@
 #define SRC_HASH 0ULL
 #endif
 
-#define CANDIDATE_ABI 1
+#define CANDIDATE_ABI 2
 #define CAND_OK 0
 #define CAND_PYTHON 1
 #define CAND_ERROR -1
+#define CAND_TRUNCATED 2
 
 #define KIND_RN16 0
 #define KIND_EPC 1
@@ -54,6 +55,7 @@ typedef struct {
     int8_t *levels;                 /* 2 n_bits half-symbol levels */
     double *chips;                  /* kt + 2 m n_bits chips */
     double *a, *b;                  /* Viterbi inputs */
+    int64_t cap;                    /* capacity of bits / a / b (bits), levels (2 cap) */
     uint8_t *scratch;               /* survivor states / predecessors */
 } frame_t;
 
@@ -414,6 +416,23 @@ static double eye_of(frame_t *f, const int8_t *tmpl_levels, int64_t n_tl, double
     return acc / (double)nl / sqrt((double)m * s2 * ell / 2.0);
 }
 
+/* reply._truncated: decode the whole data bits that fit in the window (doubling segments from
+ * 8, a timing and channel refit, a last decode and refit); returns the bits decoded (0: none
+ * fit, the frame keeps what it had), or < 0 on an error */
+static int64_t truncate_frame(frame_t *f)
+{
+    double per_bit = 2.0 * (double)f->m * ell_of(f);
+    double avail = floor((f->limit - 2.0 * (double)f->decim - (f->start + ell_of(f) * (double)f->kt)) / per_bit);
+    if (!(avail >= 1.0))
+        return 0;
+    int64_t n_avail = (int64_t)avail;
+    if (n_avail > f->cap)
+        return -1;
+    if (grow(f, n_avail, 0, 8) < 0 || refine(f) || refit(f) || decode(f, n_avail, 0) || refit(f))
+        return -1;
+    return n_avail;
+}
+
 /*
  * Inputs: the window's reply.Primitive (c, y, n, decim, limit) and samples x (complex64,
  * len_x); rate; kind (KIND_*); m; the template (tmpl_chips kt, tmpl_levels n_tl); pre_last
@@ -454,13 +473,14 @@ int candidate_decode(const double *c, const double *y, int64_t n, int64_t decim,
         return CAND_ERROR;
     }
     f.b = f.a + cap;
+    f.cap = cap;
     int rc = CAND_PYTHON;
     int64_t n_total = kind == KIND_RN16CRC ? 32 : 16, n_x = 0, seg;
     int sized = kind == KIND_EPC;
     if (refit(&f))
         goto done;
     if (limit < needed_end(&f, n_total))
-        goto done;                                          /* truncated: the Python path */
+        goto cut;
     seg = grow(&f, n_total, !sized, seg0);
     if (seg < 0)
         goto done;
@@ -468,13 +488,15 @@ int candidate_decode(const double *c, const double *y, int64_t n, int64_t decim,
         if (f.bits[6])
             goto done;                                      /* XPC: the Python path */
         n_total = epc_frame_bits(f.bits, f.n_bits, max_words, &n_x);
-        if (n_total + 1 > cap || limit < needed_end(&f, n_total + 1))
+        if (n_total + 1 > cap)
             goto done;
+        if (limit < needed_end(&f, n_total + 1))
+            goto cut;
         if (grow(&f, n_total, 1, seg) < 0)
             goto done;
     } else {
         if (limit < needed_end(&f, n_total + 1))
-            goto done;
+            goto cut;
         if (decode(&f, n_total + 1, 1))
             goto done;
     }
@@ -534,6 +556,19 @@ int candidate_decode(const double *c, const double *y, int64_t n, int64_t decim,
     }
     io[0] = n_total; io[1] = n_x; io[2] = 2 * f.n_bits; io[3] = n_blocks;
     rc = CAND_OK;
+    goto done;
+cut:
+    /* the window ends inside the frame: reply._truncated (start, blf, the chip fit, the eye
+     * over the levels the frame holds (io[2] of them), io[0] the bits that fit, 0: none) */
+    int64_t n_cut = truncate_frame(&f);
+    if (n_cut < 0)
+        goto done;
+    fo[0] = f.start; fo[1] = f.blf;
+    fo[2] = f.h[0]; fo[3] = f.h[1]; fo[4] = f.d[0]; fo[5] = f.d[1];
+    fo[6] = eye_of(&f, tmpl_levels, n_tl, s2c);
+    fo[7] = fo[8] = fo[9] = fo[10] = fo[11] = NAN;
+    io[0] = n_cut; io[1] = 0; io[2] = 2 * f.n_bits; io[3] = 0;
+    rc = CAND_TRUNCATED;
 done:
     free(f.chips); free(f.a); free(f.scratch); free(prev_bits);
     return rc;
