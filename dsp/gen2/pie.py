@@ -28,7 +28,8 @@ pulse as a candidate delimiter and settles the structure of all candidates at on
 timing, optional TRcal, the run of data symbols up to the first fall-to-fall interval >= 0.9
 RTcal); the few it cannot settle (a noise glitch to skip, a frame that may still grow) go
 through a pulse-by-pulse parser that gives the same structure. Tari is the mean data-0
-symbol, each bit compares its symbol length with RTcal / 2 (the pivot). A frame is reported only when it is self-consistent:
+symbol, each bit compares its symbol length with RTcal / 2 (the pivot). A frame is reported
+only when it is self-consistent:
 
 * RTcal 2.2-3.3 Tari and mean data-1 within 0.25 Tari of RTcal - Tari (PIE: RTcal = data-0
   + data-1); data-0 symbols within 0.7-1.35 Tari, data-1 within 1.2-2.5 Tari;
