@@ -188,8 +188,11 @@ class Primitive:
         self.y = np.concatenate((y, [0j]))
         self.c = np.concatenate(([0j], np.cumsum(y)))
         self.limit = float(n * d)
-        # the compiled kernels' view of an unmasked window (None: numpy only)
-        self.native = None if self.masked else native_primitive.window128(self.c, self.y, self.n, self.decim)
+        # the compiled kernels' view of the window (None: numpy only); value() and the template
+        # correlation hold for a masked window too (its c, y leave the masked samples out),
+        # the candidate's fits do not (they weigh chips by their usable lengths)
+        self.native = native_primitive.window128(self.c, self.y, self.n, self.decim)
+        self.native_fits = None if self.masked else self.native
 
     def value(self, u: np.ndarray) -> np.ndarray:
         if self.native is not None:
@@ -285,7 +288,7 @@ class _Frame:
     # -- estimation
     def refit_channel(self) -> None:
         c = self.chips_all()
-        win = self.prim.native
+        win = self.prim.native_fits
         if win is not None:
             got = native_primitive.frame_refit(win, self.start, self.ell(), c)
             if got is not None:
@@ -312,7 +315,7 @@ class _Frame:
         kf = k // 2
         if kf < 2 or k - kf < 2:
             return
-        win = self.prim.native
+        win = self.prim.native_fits
         if win is not None:
             got = native_primitive.frame_refine(win, c, self.start, self.blf, self.rate, rounds)
             if got is not None:
@@ -377,7 +380,7 @@ class _Frame:
         """Viterbi inputs (a, b) for the first ``n_bits`` data bits."""
         ell = self.ell()
         m = self.m
-        win = self.prim.native
+        win = self.prim.native_fits
         if win is not None:
             got = native_primitive.frame_half_stats(win, self.start, ell, self.kt, m, n_bits, self.q, self.fit.d,
                                                     self.fit.h)
@@ -735,7 +738,7 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
     # first decision-directed segment: the template's BLF error std falls as 1/sqrt(stat),
     # so the span decodable before a timing refit grows as sqrt(stat) (8 bits at stat 20)
     seg = int(8 * 2 ** np.floor(np.log2(max(1.0, np.sqrt(max(stat, 1.0) / 20.0)))))
-    if mask is None and prim.native is not None:
+    if mask is None and prim.native_fits is not None:
         got = _native_candidate(x, rate, prim, link, kind, start, blf, s2c, seg, max_epc_words)
         if got is not None:
             fr, fine, eye, n_total, n_x, truncated = got
@@ -816,7 +819,7 @@ def _native_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
     if kind not in native_candidate.KINDS:
         return None
     fr = _Frame(prim, link, rate, start, blf, s2c)
-    got = native_candidate.decode(prim.native, prim.limit, x, rate, kind, fr.m, fr.tmpl_chips, fr.tmpl_levels,
+    got = native_candidate.decode(prim.native_fits, prim.limit, x, rate, kind, fr.m, fr.tmpl_chips, fr.tmpl_levels,
                                   int(te.preamble_levels(fr.enc)[-1]), start, blf, seg, s2c, max_epc_words)
     if got is None:
         return None
