@@ -3,11 +3,12 @@
 Everything else is declared in pyproject.toml. Each kernel is a plain C99 file with no Python
 API (loaded through ctypes by :mod:`dsp.native`), built ``optional``: without a C compiler the
 install still succeeds and the reader runs its numpy kernels instead. The build stamps each
-library with a hash of its source (and the shared headers in ``src/``), so :mod:`dsp.native` ignores a library older than its source
-(an editable install whose C file changed since: rerun ``make native``).
+library with a hash of its source and the headers it includes (dsp/native/stamp.py), so
+:mod:`dsp.native` ignores a library older than its sources (an editable install whose C
+changed since: rerun ``make native``).
 """
 
-import hashlib
+import importlib.util
 from pathlib import Path
 
 from setuptools import Extension, setup
@@ -15,13 +16,15 @@ from setuptools import Extension, setup
 SRC = Path(__file__).resolve().parent / "dsp" / "native" / "src"
 
 
-def source_digest(path: Path) -> str:
-    """First 15 hex digits of the SHA-256 of a kernel's source and of every header in
-    ``src/`` (sorted by name; a kernel may include any of them): dsp.native.source_hash."""
-    h = hashlib.sha256(path.read_bytes())
-    for hdr in sorted(SRC.glob("*.h")):
-        h.update(hdr.read_bytes())
-    return h.hexdigest()[:15]
+def _stamp_module():
+    """dsp/native/stamp.py, loaded from its file (the package needs numpy, absent at build time)."""
+    spec = importlib.util.spec_from_file_location("_sdr_reader_stamp", SRC.parent / "stamp.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+STAMP = _stamp_module()
 
 
 def _extension(path: Path) -> Extension:
@@ -29,8 +32,8 @@ def _extension(path: Path) -> Extension:
     return Extension(
         f"dsp.native._{path.stem}",
         [str(path.relative_to(root))],
-        depends=[str(h.relative_to(root)) for h in sorted(SRC.glob("*.h"))],
-        define_macros=[("SRC_HASH", f"0x{source_digest(path)}ULL")],
+        depends=[str(h.relative_to(root)) for h in STAMP.sources(path)[1:]],
+        define_macros=[("SRC_HASH", f"0x{STAMP.digest(path)}ULL")],
         extra_compile_args=["-O2", "-std=c99", "-ffp-contract=off", "-fno-strict-aliasing"],
         optional=True,
     )

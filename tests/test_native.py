@@ -215,3 +215,20 @@ def test_decode_reply_frame_kernels_match_numpy(enc):
     corr = got.prim.template_corr(np.arange(400.0, 480.0, 2.0), np.array([24.0, 25.0, 26.1]),
                                   np.array([0.0, 3.0, 7.0]), np.array([1.0, -2.0, 1.0]))
     np.testing.assert_allclose(corr, corr_ref, rtol=1e-12, atol=1e-18)
+
+
+def test_stamp_covers_the_headers_a_kernel_includes(tmp_path):
+    """A kernel's stamp changes with its source and with every header it includes (also
+    through another header), not with a header it does not include."""
+    from dsp.native import stamp
+    (tmp_path / "k.c").write_text('#include <math.h>\n#include "a.h"\nint f(void) { return 1; }\n')
+    (tmp_path / "a.h").write_text('#include "b.h"\n')
+    (tmp_path / "b.h").write_text("/* b */\n")
+    (tmp_path / "other.h").write_text("/* other */\n")
+    k = tmp_path / "k.c"
+    assert [p.name for p in stamp.sources(k)] == ["k.c", "a.h", "b.h"]
+    d0 = stamp.digest(k)
+    (tmp_path / "other.h").write_text("/* other, edited */\n")
+    assert stamp.digest(k) == d0
+    (tmp_path / "b.h").write_text("/* b, edited */\n")
+    assert stamp.digest(k) != d0

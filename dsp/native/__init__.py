@@ -4,8 +4,7 @@ Each kernel is one C99 file ``dsp/native/src/NAME.c`` (no Python API, no numpy h
 by ``setup.py`` into the extension-suffixed shared library ``dsp/native/_NAME*.so`` when the
 package is installed (``pip install [-e] .``, ``make native``). A library exports
 ``NAME_abi()`` (the interface version its Python wrapper expects) and ``NAME_src_hash()`` (the
-first 60 bits of the SHA-256 of the source it was built from, followed by the shared headers
-``src/*.h``).
+stamp of the source it was built from and the headers it includes, :mod:`dsp.native.stamp`).
 
 :func:`library` returns the loaded library, or None (the caller then runs its numpy path) when:
 
@@ -20,7 +19,6 @@ kernel returns the numpy kernel's values (to float rounding) and has a test comp
 """
 
 import ctypes
-import hashlib
 import importlib.machinery
 import os
 import warnings
@@ -28,6 +26,8 @@ from pathlib import Path
 from typing import Dict, Optional
 
 import numpy as np
+
+from . import stamp
 
 HERE = Path(__file__).resolve().parent
 SRC = HERE / "src"
@@ -62,14 +62,11 @@ def _find(name: str) -> Optional[Path]:
 
 
 def _source_hash(name: str) -> Optional[int]:
-    """setup.py's stamp for ``NAME.c``: SHA-256 of the file and of every ``src/*.h`` (sorted)."""
+    """setup.py's stamp for ``NAME.c`` (:func:`dsp.native.stamp.digest`), None without the source."""
     src = SRC / f"{name}.c"
     if not src.is_file():
         return None                       # an installed wheel ships the library only
-    h = hashlib.sha256(src.read_bytes())
-    for hdr in sorted(SRC.glob("*.h")):
-        h.update(hdr.read_bytes())
-    return int(h.hexdigest()[:15], 16)
+    return int(stamp.digest(src), 16)
 
 
 def _unusable(name: str, why: str) -> None:
