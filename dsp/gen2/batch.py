@@ -95,10 +95,12 @@ COLLIDED_EYE = 3.0
 #: reach about 1; one decoded a third of a chip off about 0.6)
 COLLIDED_EYE_REL = 0.9
 #: an RN16 frame flagged collided is kept as collided whatever its eye when False: retrying
-#: decode_reply's other candidates (~8 ms a window) turned 2 of 2000 two-tag RN16 windows into
-#: a single read and changed none of 2000 single-tag windows at 3-12 dB
-#: (benchmarks/gen2_collided_rn16.py); EPC and RN16+CRC frames keep the retry (a CRC-passing
-#: frame is worth it, and such collisions are rare)
+#: decode_reply's other candidates turned 0-2 of 2000 two-tag RN16 windows into a single read
+#: and changed none of 2000 single-tag windows at 3-12 dB, for 15 % more CPU on the two-tag set
+#: (30 % before decode_reply's candidate was compiled; benchmarks/gen2_collided_rn16.py). Kept
+#: to RN16 frames whose eye passes twice the threshold: a wider rule (once it passes the
+#: threshold) lost 17 + 4 right RN16s of those 2000 + 2000. EPC and RN16+CRC frames keep the
+#: retry (a CRC-passing frame is worth it, and such collisions are rare)
 COLLIDED_RN16_RETRY = False
 #: bits decoded before the first timing refit (``decode_reply``'s shortest first segment)
 FIRST_SEGMENT_BITS = 8
