@@ -9,6 +9,9 @@ module's flowgraph, ``drivers.capture.open_capture``):
   back to back.
 * **4 tags, Q=2**: continuous inventory of 4 tags (Query/QueryRep slots, collisions, ACKs),
   the densest traffic a reader produces.
+* with ``--cases``: ``4tags_m4`` (the same inventory in Miller-4 at BLF 80 kHz, Eb/N0 12 dB)
+  and ``1tag_8db`` (the 1-tag rounds at Eb/N0 8 dB): weak or Miller replies, where more
+  windows need the per-window decoder.
 
 Figures: CPU seconds (``process_time``, one thread, BLAS threads pinned to 1), x real time,
 input MS/s, and the per-stage split measured *exclusively* inside the one run (time spent in
@@ -57,17 +60,23 @@ from sdr_reader.gen2 import reply_block  # noqa: E402
 CASES = {
     "1tag": "1 tag FM0 40k",
     "4tags": "4 tags Q=2",
+    "4tags_m4": "4 tags M4 80k 12 dB",
+    "1tag_8db": "1 tag FM0 40k 8 dB",
 }
 
 
 def make(path, seconds, case, seed=0):
     """Write the capture of ``case`` ("1tag" / "4tags") lasting about ``seconds``."""
     rng = np.random.default_rng(seed)
-    if case == "1tag":
-        cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True)
+    if case in ("1tag", "1tag_8db"):
+        cfg = Gen2SimConfig(q=0, ebn0_db=15 if case == "1tag" else 8, closing_rep=True)
         tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004,
                          blf_error=0.02, t1_jitter_s=2e-6)]
         per_round = 0.0084
+    elif case == "4tags_m4":
+        cfg = Gen2SimConfig(q=2, ebn0_db=12, m=4, blf_hz=80e3)
+        tags = default_tags(4, rng)
+        per_round = 0.023
     else:
         cfg = Gen2SimConfig(q=2, ebn0_db=15)
         tags = default_tags(4, rng)
