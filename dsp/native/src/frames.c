@@ -606,6 +606,8 @@ static int solve_2rhs(double *G, double *b, int64_t P)
 static double fir_residual(FineScratch *s, int64_t nb, int64_t Dk, int64_t L, double cm, double smr, double smi,
                            double rv1)
 {
+    if (L < 0 || L > FIR_HALF_MAX)
+        return rv1;                            /* the caller clamps L; the buffers below hold FIR_HALF_MAX */
     int64_t P = 2 * L + 1;
     double nv = (double)nb;
     if (!(nv > (double)(P + 1 + 4)))
