@@ -18,12 +18,10 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "kernel_id.h"
 #include "reply_frame.h"
 #include "viterbi_core.h"
-
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
+#include "crc16.h"
 
 #define CANDIDATE_ABI 2
 #define CAND_OK 0
@@ -35,8 +33,7 @@
 #define KIND_EPC 1
 #define KIND_RN16CRC 2
 
-int candidate_abi(void) { return CANDIDATE_ABI; }
-unsigned long long candidate_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(candidate, CANDIDATE_ABI)
 
 /* the decoding state of the candidate (reply._Frame) */
 typedef struct {
@@ -126,21 +123,6 @@ static int64_t grow(frame_t *f, int64_t n_bits, int final, int64_t seg)
         double moved = fabs(f->start - start0) / ell_of(f) + fabs(f->blf / blf0 - 1.0) * n_left;
         seg = moved < 0.03 ? n_bits : seg * 2;
     }
-}
-
-/* Gen2 CRC-16 (CCITT, preset 0xFFFF) over bits[0..n): residue 0x1D0F when it checks */
-static int crc16_ok(const uint8_t *bits, int64_t n)
-{
-    if (n < 16)
-        return 0;
-    unsigned reg = 0xFFFF;
-    for (int64_t i = 0; i < n; i++) {
-        unsigned fb = ((reg >> 15) & 1u) ^ (bits[i] & 1u);
-        reg = (reg << 1) & 0xFFFFu;
-        if (fb)
-            reg ^= 0x1021u;
-    }
-    return reg == 0x1D0F;
 }
 
 /* reply._epc_frame_bits: payload bits incl. the CRC, XPC words (n_x) */
@@ -354,37 +336,13 @@ static int sample_level_fit(const frame_t *f, const float *x, int64_t len_x, int
             wv[j - 1] = (prim - prev) * (rate_d * tc);
         prev = prim;
     }
-    /* channel_fit.fit_channel(seg, wv, 1.0) */
-    double cm = mean_d(wv, nb), den = 0.0, sr = 0.0, si = 0.0, zr = 0.0, zi = 0.0;
-    for (int64_t j = 0; j < nb; j++) {
-        double cc = wv[j] - cm;
-        den += cc * cc;
-        sr += cc * seg[2 * j];
-        si += cc * seg[2 * j + 1];
-        zr += seg[2 * j];
-        zi += seg[2 * j + 1];
-    }
-    double hr = 0.0, hi = 0.0, dr, di;
-    if (den <= 0) {
-        dr = zr / (double)nb;
-        di = zi / (double)nb;
-    } else {
-        hr = sr / den;
-        hi = si / den;
-        dr = zr / (double)nb - hr * cm;
-        di = zi / (double)nb - hi * cm;
-    }
-    double rss = 0.0;
-    for (int64_t j = 0; j < nb; j++) {
-        double rr = seg[2 * j] - (dr + hr * wv[j]), ri = seg[2 * j + 1] - (di + hi * wv[j]);
-        rss += rr * rr + ri * ri;
-    }
-    double rv1 = rss / (double)(nb - 2 > 1 ? nb - 2 : 1);
+    double fit[5];
+    fit_channel_ls(wv, seg, nb, mean_d(wv, nb), 1.0, fit);    /* channel_fit.fit_channel(seg, wv, 1.0) */
     double half = ceil(ell / (double)D / 2.0);
     int64_t L = (int64_t)(half < 16.0 ? half : 16.0);
     double rv = fir_residual(seg, wv, nb, L);
-    rv = isfinite(rv) ? rv * (double)D : rv1 * (double)D;
-    out[0] = hr; out[1] = hi; out[2] = dr; out[3] = di; out[4] = rv;
+    rv = isfinite(rv) ? rv * (double)D : fit[4] * (double)D;
+    out[0] = fit[0]; out[1] = fit[1]; out[2] = fit[2]; out[3] = fit[3]; out[4] = rv;
     free(seg);
     return 0;
 }

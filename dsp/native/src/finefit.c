@@ -12,16 +12,12 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "kernel_id.h"
 #include "finefit_core.h"
-
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
 
 #define FINEFIT_ABI 1
 
-int finefit_abi(void) { return FINEFIT_ABI; }
-unsigned long long finefit_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(finefit, FINEFIT_ABI)
 
 /* Checks every frame's indices before anything is written; returns 0, or 1 + the first bad
  * frame (the wrapper then leaves the frames to the numpy kernel). */

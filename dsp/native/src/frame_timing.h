@@ -13,6 +13,8 @@
 #include <math.h>
 #include <stdint.h>
 
+#include "early_late.h"
+
 /* the primitive of window (r, n, lo) at position u: linear interpolation between the
  * cumulative sums, clipped to the row's span; NaN for a NaN position. out: one complex64 */
 static inline void value_at(const float *c, int64_t r, int64_t n, int64_t lo, int64_t decim, double u,
@@ -97,28 +99,7 @@ static void refine_one(const float *c, int64_t r0, int64_t n, int64_t lo, int64_
                 C[i][h][1] = (double)acc[h][1];
             }
         }
-        double tau[2];
-        for (int h = 0; h < 2; h++) {
-            double mag = hypot(C[1][h][0], C[1][h][1]);
-            if (mag < 1e-300) mag = 1e-300;
-            double rr = C[1][h][0] / mag, ri = C[1][h][1] / mag;
-            double cm[3];
-            for (int i = 0; i < 3; i++)
-                cm[i] = C[i][h][0] * rr - C[i][h][1] * (-ri);
-            double cmin = cm[0] < cm[2] ? cm[0] : cm[2];
-            if (isnan(cm[0]) || isnan(cm[2])) cmin = NAN;
-            double den = 2.0 * (cm[1] - cmin);
-            double t = den > 0 ? delta * (cm[2] - cm[0]) / den : 0.0;
-            if (t < -delta) t = -delta;
-            if (t > delta) t = delta;
-            tau[h] = t;
-        }
-        double sc = 1.0 + (tau[1] - tau[0]) / (ell * (r_b - r_f));
-        if (sc < 0.9) sc = 0.9;
-        if (sc > 1.1) sc = 1.1;
-        centre = centre + tau[0] - (sc - 1.0) * ell * r_f;
-        ell = ell * sc;
-        delta = delta / 2.0;
+        early_late_update((const double (*)[2][2])C, r_f, r_b, &centre, &ell, &delta);
     }
     *blf = rate / (2.0 * ell);
     *start = centre - ell * (double)k / 2.0;

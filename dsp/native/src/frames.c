@@ -33,18 +33,16 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "kernel_id.h"
 #include "finefit_core.h"
 #include "frame_timing.h"
+#include "pairwise.h"
+#include "crc16.h"
 #include "viterbi_core.h"
-
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
 
 #define FRAMES_ABI 3
 
-int frames_abi(void) { return FRAMES_ABI; }
-unsigned long long frames_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(frames, FRAMES_ABI)
 
 /* reply kinds (dsp.gen2.batch._KINDS order) */
 enum { KIND_RN16 = 0, KIND_EPC = 1, KIND_RN16CRC = 2 };
@@ -63,78 +61,10 @@ enum {
     P_MAX_EPC_WORDS, P_FINE_BLOCKS_PER_CHIP, P_COLLISION_REL, P_COUNT
 };
 
-/* ---------------------------------------------------------------- numpy's pairwise sums */
-
-/* np.sum of n float64 (numpy's pairwise summation: blocks of up to 128 with 8 accumulators) */
-static double pw_sum(const double *a, int64_t n)
-{
-    if (n < 8) {
-        double s = -0.0;
-        for (int64_t i = 0; i < n; i++)
-            s += a[i];
-        return s;
-    }
-    if (n <= 128) {
-        double r[8];
-        int64_t i;
-        for (int j = 0; j < 8; j++)
-            r[j] = a[j];
-        for (i = 8; i < n - (n % 8); i += 8)
-            for (int j = 0; j < 8; j++)
-                r[j] += a[i + j];
-        double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        for (; i < n; i++)
-            s += a[i];
-        return s;
-    }
-    int64_t n2 = n / 2;
-    n2 -= n2 % 8;
-    return pw_sum(a, n2) + pw_sum(a + n2, n - n2);
-}
-
-/* np.sum of complex values, nf = 2 x count interleaved floats of type T (numpy's complex
- * pairwise summation: 4 complex accumulators per block of up to 64) */
-#define DEFINE_PW_COMPLEX(NAME, T)                                                          \
-    static void NAME(const T *x, int64_t nf, T *sr, T *si)                                  \
-    {                                                                                       \
-        if (nf < 8) {                                                                       \
-            T a = (T)-0.0, b = (T)-0.0;                                                     \
-            for (int64_t i = 0; i < nf; i += 2) {                                           \
-                a += x[i];                                                                  \
-                b += x[i + 1];                                                              \
-            }                                                                               \
-            *sr = a;                                                                        \
-            *si = b;                                                                        \
-            return;                                                                         \
-        }                                                                                   \
-        if (nf <= 128) {                                                                    \
-            T r[8];                                                                         \
-            int64_t i;                                                                      \
-            for (int j = 0; j < 8; j++)                                                     \
-                r[j] = x[j];                                                                \
-            for (i = 8; i < nf - (nf % 8); i += 8)                                          \
-                for (int j = 0; j < 8; j++)                                                 \
-                    r[j] += x[i + j];                                                       \
-            T a = (r[0] + r[2]) + (r[4] + r[6]), b = (r[1] + r[3]) + (r[5] + r[7]);         \
-            for (; i < nf; i += 2) {                                                        \
-                a += x[i];                                                                  \
-                b += x[i + 1];                                                              \
-            }                                                                               \
-            *sr = a;                                                                        \
-            *si = b;                                                                        \
-            return;                                                                         \
-        }                                                                                   \
-        int64_t n2 = nf / 2;                                                                \
-        n2 -= n2 % 8;                                                                       \
-        T ar, ai, br, bi;                                                                   \
-        NAME(x, n2, &ar, &ai);                                                              \
-        NAME(x + n2, nf - n2, &br, &bi);                                                    \
-        *sr = ar + br;                                                                      \
-        *si = ai + bi;                                                                      \
-    }
-
-DEFINE_PW_COMPLEX(pw_sum_c128, double)
-DEFINE_PW_COMPLEX(pw_sum_c64, float)
+/* numpy's pairwise sums (pairwise.h) */
+DEFINE_PAIRWISE_REAL(pw_sum, double)
+DEFINE_PAIRWISE_COMPLEX(pw_sum_c128, double, double)
+DEFINE_PAIRWISE_COMPLEX(pw_sum_c64, float, float)
 
 /* ---------------------------------------------------------------- one frame */
 
@@ -214,18 +144,36 @@ static void refit_channel(Frame *f)
         f->zf[2 * j + 1] = zi;
     }
     double den = pw_sum(f->t1, K), sr, si;
-    pw_sum_c128(f->t2, 2 * K, &sr, &si);
+    pw_sum_c128(f->t2, K, &sr, &si);
     double s = 1.0 / (ell * den);             /* numpy's complex / real: times the reciprocal */
     f->hr = sr * s;
     f->hi = si * s;
     float mr, mi;
-    pw_sum_c64(f->zf, 2 * K, &mr, &mi);        /* complex64 mean: sum, times 1 / K in float32 */
+    pw_sum_c64(f->zf, K, &mr, &mi);        /* complex64 mean: sum, times 1 / K in float32 */
     float sk = 1.0f / (float)K;
     mr *= sk;
     mi *= sk;
     double il = 1.0 / ell;
     f->dr = (double)mr * il - f->hr * cm;
     f->di = (double)mi * il - f->hi * cm;
+}
+
+/* One half-symbol statistic: the m chip integrals from chip k0 (edge differences of the
+ * primitive, complex64 widened), minus ell d, weighted by the template q and summed in
+ * numpy's pairwise order (complex128). Used by decode and eye. */
+static void half_symbol(const Frame *f, int64_t k0, double edr, double edi, double *hsr, double *hsi)
+{
+    int64_t m = f->m;
+    double tmp[16];
+    const float *e = f->e;
+    for (int64_t j = 0; j < m; j++) {
+        int64_t k = k0 + j;
+        double zr = (double)(e[2 * k + 2] - e[2 * k]) - edr;
+        double zi = (double)(e[2 * k + 3] - e[2 * k + 1]) - edi;
+        tmp[2 * j] = zr * f->q[j];
+        tmp[2 * j + 1] = zi * f->q[j];
+    }
+    pw_sum_c128(tmp, m, hsr, hsi);
 }
 
 /* _Frames.half_stats + viterbi_decode_batch: decide the first nbits data bits */
@@ -235,18 +183,9 @@ static void decode(Frame *f, int64_t nbits, int final)
     ensure_edges(f, kt + 2 * m * nbits);
     double ell = ell_of(f);
     double edr = ell * f->dr, edi = ell * f->di;
-    double tmp[16];
-    const float *e = f->e;
     for (int64_t i = 0; i < 2 * nbits; i++) {
-        for (int64_t j = 0; j < m; j++) {
-            int64_t k = kt + i * m + j;
-            double zr = (double)(e[2 * k + 2] - e[2 * k]) - edr;
-            double zi = (double)(e[2 * k + 3] - e[2 * k + 1]) - edi;
-            tmp[2 * j] = zr * f->q[j];
-            tmp[2 * j + 1] = zi * f->q[j];
-        }
         double hsr, hsi;
-        pw_sum_c128(tmp, 2 * m, &hsr, &hsi);
+        half_symbol(f, kt + i * m, edr, edi, &hsr, &hsi);
         double y = hsr * f->hr - hsi * (-f->hi);        /* Re(hs conj(h)) */
         if (i % 2)
             f->b[i / 2] = y;
@@ -286,21 +225,6 @@ static void refine_timing(Frame *f, int64_t rounds, double delta0)
 static double moved(const Frame *f, double start0, double blf0, int64_t nch)
 {
     return fabs(f->start - start0) / ell_of(f) + fabs(f->blf / blf0 - 1.0) * (double)nch;
-}
-
-/* crc.crc16_gen2_ok of the first n bits (residue 0x1D0F; False below 16 bits) */
-static int crc16_ok(const uint8_t *bits, int64_t n)
-{
-    if (n < 16)
-        return 0;
-    unsigned reg = 0xFFFF;
-    for (int64_t i = 0; i < n; i++) {
-        unsigned fb = ((reg >> 15) & 1u) ^ (bits[i] & 1u);
-        reg = (reg << 1) & 0xFFFFu;
-        if (fb)
-            reg ^= 0x1021u;
-    }
-    return reg == 0x1D0F;
 }
 
 /* the frame's bits after the n_total-bit payload: save / restore (with their levels) */
@@ -434,18 +358,9 @@ static double eye(Frame *f, const double *tlev, double s2c)
         return 0.0;
     double inv = 1.0 / ah;                    /* conj(h) / |h|: numpy's complex / real */
     double ur = f->hr * inv, ui = -f->hi * inv;
-    double tmp[16];
-    const float *e = f->e;
     for (int64_t i = 0; i < nh; i++) {
-        for (int64_t j = 0; j < m; j++) {
-            int64_t k = i * m + j;
-            double zr = (double)(e[2 * k + 2] - e[2 * k]) - edr;
-            double zi = (double)(e[2 * k + 3] - e[2 * k + 1]) - edi;
-            tmp[2 * j] = zr * f->q[j];
-            tmp[2 * j + 1] = zi * f->q[j];
-        }
         double hsr, hsi;
-        pw_sum_c128(tmp, 2 * m, &hsr, &hsi);
+        half_symbol(f, i * m, edr, edi, &hsr, &hsi);
         double lv = (double)(i < nt ? tlev[i] : f->levels[i - nt]);
         f->t1[i] = lv * (hsr * ur - hsi * ui);
     }

@@ -24,9 +24,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
+#include "kernel_id.h"
+#include "pairwise.h"
 
 #define NOISE_ABI 1
 
@@ -34,8 +33,7 @@
 #define MEDIAN_DIRECT 16     /* sets this small go to SELECT */
 #endif
 
-int noise_abi(void) { return NOISE_ABI; }
-unsigned long long noise_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(noise, NOISE_ABI)
 
 /* ----------------------------------------------------------------------- selection
  * SELECT(a, n, k): rearrange a[0..n-1] so that a[k] is the k-th smallest (0-based), every
@@ -217,46 +215,10 @@ static double block_var(const double *cr, const double *ci, int64_t n, int64_t L
 }
 
 /* ----------------------------------------------------------------------- row mean
- * numpy's pairwise sum of count complex values (a: interleaved re/im, element i at a[2 i])
- * into (*rr, *ri): fewer than 4 sequentially, up to 64 with four accumulators per component
- * (elements i mod 4) combined as (r0 + r1) + (r2 + r3) then the remainder in order, more split
- * at half rounded down to a multiple of 4 (numpy's CDOUBLE_pairwise_sum, PW_BLOCKSIZE 128
- * scalars). The T loaded values are summed in double (x is converted to complex128 first). */
-#define DEFINE_PAIRWISE(NAME, T)                                                            \
-    static void NAME(const T *a, int64_t count, double *rr, double *ri)                     \
-    {                                                                                       \
-        if (count < 4) {                                                                    \
-            double sr = -0.0, si = -0.0;                                                    \
-            for (int64_t i = 0; i < count; i++) {                                           \
-                sr += (double)a[2 * i];                                                     \
-                si += (double)a[2 * i + 1];                                                 \
-            }                                                                               \
-            *rr = sr; *ri = si;                                                             \
-        } else if (count <= 64) {                                                           \
-            double r[8];                                                                    \
-            for (int q = 0; q < 8; q++) r[q] = (double)a[q];                                \
-            int64_t i = 4, end = count - count % 4;                                         \
-            for (; i < end; i += 4)                                                         \
-                for (int q = 0; q < 8; q++) r[q] += (double)a[2 * i + q];                   \
-            double sr = (r[0] + r[2]) + (r[4] + r[6]);                                      \
-            double si = (r[1] + r[3]) + (r[5] + r[7]);                                      \
-            for (; i < count; i++) {                                                        \
-                sr += (double)a[2 * i];                                                     \
-                si += (double)a[2 * i + 1];                                                 \
-            }                                                                               \
-            *rr = sr; *ri = si;                                                             \
-        } else {                                                                            \
-            int64_t h = count / 2;                                                          \
-            h -= h % 4;                                                                     \
-            double r1, i1, r2, i2;                                                          \
-            NAME(a, h, &r1, &i1);                                                           \
-            NAME(a + 2 * h, count - h, &r2, &i2);                                           \
-            *rr = r1 + r2; *ri = i1 + i2;                                                   \
-        }                                                                                   \
-    }
-
-DEFINE_PAIRWISE(pairwise_f32, float)
-DEFINE_PAIRWISE(pairwise_f64, double)
+ * numpy's pairwise sum of count complex values summed in double (x is converted to
+ * complex128 first; pairwise.h) */
+DEFINE_PAIRWISE_COMPLEX(pairwise_f32, float, double)
+DEFINE_PAIRWISE_COMPLEX(pairwise_f64, double, double)
 
 /* ----------------------------------------------------------------------- entry points */
 

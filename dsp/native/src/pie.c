@@ -17,14 +17,12 @@
 #include <math.h>
 #include <stdint.h>
 
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
+#include "kernel_id.h"
+#include "pairwise.h"
 
 #define PIE_ABI 1
 
-int pie_abi(void) { return PIE_ABI; }
-unsigned long long pie_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(pie, PIE_ABI)
 
 /* Max and min (NaN ignored; NaN when all are) of the nb blocks x[k*B .. (k+1)*B) of x
  * (n samples; the last block may be shorter): np.fmax.reduceat(x, starts) with starts
@@ -189,32 +187,8 @@ int64_t pie_trigger(const float *x, int64_t nx, int64_t xoff, int64_t qlo, int64
     return m;
 }
 
-/* numpy's pairwise_sum of n float32 (float32 accumulators) */
-static float pairwise_f32(const float *a, int64_t n)
-{
-    if (n < 8) {
-        float res = 0.0f;
-        for (int64_t i = 0; i < n; i++)
-            res += a[i];
-        return res;
-    }
-    if (n <= 128) {
-        float r[8];
-        int64_t i;
-        for (int j = 0; j < 8; j++)
-            r[j] = a[j];
-        for (i = 8; i < n - (n % 8); i += 8)
-            for (int j = 0; j < 8; j++)
-                r[j] += a[i + j];
-        float res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        for (; i < n; i++)
-            res += a[i];
-        return res;
-    }
-    int64_t n2 = n / 2;
-    n2 -= n2 % 8;
-    return pairwise_f32(a, n2) + pairwise_f32(a + n2, n - n2);
-}
+/* numpy's pairwise_sum of n float32 (float32 accumulators; pairwise.h) */
+DEFINE_PAIRWISE_REAL(pairwise_f32, float)
 
 /* out[k] = sum of x[s0[k] .. s1[k]) as np.add.reduceat computes it (x[s0] + pairwise sum of
  * the rest, float32), for the ns segments with s0 < s1; segments with s0 >= s1 are left as

@@ -9,17 +9,13 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+#include "kernel_id.h"
 #include "frame_timing.h"
 #include "reply_frame.h"
 
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
-
 #define PRIMITIVE_ABI 5
 
-int primitive_abi(void) { return PRIMITIVE_ABI; }
-unsigned long long primitive_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(primitive, PRIMITIVE_ABI)
 
 /* 0 when every row q < R names a window (sel[q], or q) below W whose span lies inside the
  * nc entries of c, else -1 */

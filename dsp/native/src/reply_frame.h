@@ -10,6 +10,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+#include "early_late.h"
+
 /* dsp.gen2.reply.Primitive.value of one window (complex128 cumulative sums c[0..n] and
  * block sums y[0..n], decimation decim) at position u: c[i] + (v - i) y[i], v = u / decim
  * clipped to [0, n], i = floor(v). out: one complex128. */
@@ -45,6 +47,41 @@ static void chip_z128(const double *c, const double *y, int64_t n, double decim,
     }
 }
 
+/* channel_fit.fit_channel: least-squares fit of z_j = scale (d + h w_j), j < K (z complex
+ * interleaved, w real; cm: the mean of w as the caller's numpy code computes it). out: h (re,
+ * im), d (re, im), the residual variance rss / max(K - 2, 1); h = 0 when w is constant. */
+static void fit_channel_ls(const double *w, const double *z, int64_t K, double cm, double scale, double *out)
+{
+    double den = 0.0, szr = 0.0, szi = 0.0, sr = 0.0, si = 0.0;
+    for (int64_t j = 0; j < K; j++) {
+        double cc = w[j] - cm;
+        den += cc * cc;
+        sr += cc * z[2 * j];
+        si += cc * z[2 * j + 1];
+        szr += z[2 * j];
+        szi += z[2 * j + 1];
+    }
+    double hr, hi, dr, di;
+    if (den <= 0) {
+        hr = hi = 0.0;
+        dr = szr / (double)K / scale;
+        di = szi / (double)K / scale;
+    } else {
+        hr = sr / (scale * den);
+        hi = si / (scale * den);
+        dr = szr / (double)K / scale - hr * cm;
+        di = szi / (double)K / scale - hi * cm;
+    }
+    double rss = 0.0;
+    for (int64_t j = 0; j < K; j++) {
+        double mr = scale * (dr + hr * w[j]), mi = scale * (di + hi * w[j]);
+        double rr = z[2 * j] - mr, ri = z[2 * j + 1] - mi;
+        rss += rr * rr + ri * ri;
+    }
+    out[0] = hr; out[1] = hi; out[2] = dr; out[3] = di;
+    out[4] = rss / (double)(K - 2 > 1 ? K - 2 : 1);
+}
+
 /* _Frame.refit_channel (channel_fit.fit_channel, scalar ell): LS fit of z_k = ell (d + h c_k)
  * over the K chips from the frame start. out: h (re, im), d (re, im), residual variance per
  * chip integral. Returns 0, -1 (K < 2) or -2 (no scratch memory). */
@@ -60,35 +97,8 @@ static int rf_refit(const double *c, const double *y, int64_t n, int64_t decim, 
     double cm = 0.0;
     for (int64_t j = 0; j < K; j++) cm += chips[j];
     cm /= (double)K;
-    double den = 0.0, szr = 0.0, szi = 0.0, sr = 0.0, si = 0.0;
-    for (int64_t j = 0; j < K; j++) {
-        double cc = chips[j] - cm;
-        den += cc * cc;
-        sr += cc * z[2 * j];
-        si += cc * z[2 * j + 1];
-        szr += z[2 * j];
-        szi += z[2 * j + 1];
-    }
-    double hr, hi, dr, di;
-    if (den <= 0) {
-        hr = hi = 0.0;
-        dr = szr / (double)K / ell;
-        di = szi / (double)K / ell;
-    } else {
-        hr = sr / (ell * den);
-        hi = si / (ell * den);
-        dr = szr / (double)K / ell - hr * cm;
-        di = szi / (double)K / ell - hi * cm;
-    }
-    double rss = 0.0;
-    for (int64_t j = 0; j < K; j++) {
-        double mr = ell * (dr + hr * chips[j]), mi = ell * (di + hi * chips[j]);
-        double rr = z[2 * j] - mr, ri = z[2 * j + 1] - mi;
-        rss += rr * rr + ri * ri;
-    }
+    fit_channel_ls(chips, z, K, cm, ell, out);
     free(z);
-    out[0] = hr; out[1] = hi; out[2] = dr; out[3] = di;
-    out[4] = rss / (double)(K - 2 > 1 ? K - 2 : 1);
     return 0;
 }
 
@@ -141,28 +151,7 @@ static int rf_refine(const double *c, const double *y, int64_t n, int64_t decim,
                 C[i][h][1] = acc[h][1];
             }
         }
-        double tau[2];
-        for (int h = 0; h < 2; h++) {
-            double mag = hypot(C[1][h][0], C[1][h][1]);
-            if (mag < 1e-300) mag = 1e-300;
-            double rr = C[1][h][0] / mag, ri = C[1][h][1] / mag;
-            double cm[3];
-            for (int i = 0; i < 3; i++)
-                cm[i] = C[i][h][0] * rr - C[i][h][1] * (-ri);
-            double cmin = cm[0] < cm[2] ? cm[0] : cm[2];
-            if (isnan(cm[0]) || isnan(cm[2])) cmin = NAN;
-            double den = 2.0 * (cm[1] - cmin);
-            double t = den > 0 ? delta * (cm[2] - cm[0]) / den : 0.0;
-            if (t < -delta) t = -delta;
-            if (t > delta) t = delta;
-            tau[h] = t;
-        }
-        double sc = 1.0 + (tau[1] - tau[0]) / (ell * (r_b - r_f));
-        if (sc < 0.9) sc = 0.9;
-        if (sc > 1.1) sc = 1.1;
-        centre = centre + tau[0] - (sc - 1.0) * ell * r_f;
-        ell = ell * sc;
-        delta /= 2.0;
+        early_late_update((const double (*)[2][2])C, r_f, r_b, &centre, &ell, &delta);
     }
     *blf = rate / (2.0 * ell);
     *start = centre - ell * (double)K / 2.0;

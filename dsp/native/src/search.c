@@ -17,15 +17,12 @@
 #include <stdint.h>
 #include <stdlib.h>
 
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
+#include "kernel_id.h"
 
 #define SEARCH_ABI 1
 #define MAX_PEAKS 8
 
-int search_abi(void) { return SEARCH_ABI; }
-unsigned long long search_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(search, SEARCH_ABI)
 
 /* the segment's cumulative sum: c[0] = 0, c[k + 1] = c[k] + x[a + k] (0 outside [0, len)) */
 static void segment_cumsum(const float *x, int64_t len, int64_t a, int64_t L, float *c)

@@ -23,16 +23,12 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "kernel_id.h"
 #include "viterbi_core.h"
-
-#ifndef SRC_HASH
-#define SRC_HASH 0ULL
-#endif
 
 #define VITERBI_ABI 2
 
-int viterbi_abi(void) { return VITERBI_ABI; }
-unsigned long long viterbi_src_hash(void) { return SRC_HASH; }
+DEFINE_KERNEL_ID(viterbi, VITERBI_ABI)
 
 /* Copy the trellis tables out (fm0: 2*2*3 int64, miller: 4*2*3 int64, [state][bit][field]). */
 void viterbi_tables(int64_t *fm0, int64_t *miller)
