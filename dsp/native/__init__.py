@@ -139,8 +139,10 @@ VOIDP = ctypes.c_void_p
 
 
 def c_array(a, dtype) -> np.ndarray:
-    """``a`` as a C-contiguous array of ``dtype`` (no copy when it already is one)."""
-    return np.ascontiguousarray(a, dtype=dtype)
+    """``a`` as a C-contiguous, aligned array of ``dtype`` (no copy when it already is one;
+    a contiguous view at an odd offset into a byte buffer is copied)."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return a if a.flags.aligned else a.copy()
 
 
 def ptr(a: Optional[np.ndarray]) -> Optional[int]:

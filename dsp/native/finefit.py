@@ -16,19 +16,18 @@ otherwise). ``sw``, ``sww``, ``sx``, ``sxw``, ``sxx`` are float64 sequential sum
 pairwise / einsum order differs in the last bits).
 """
 
-import ctypes
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import addresses, c_int64, library
+from . import VOIDP, addresses, c_array, c_int64, library
 
 ABI = 1
 
 # Arrays go by raw address (c_void_p): every one is made C-contiguous and aligned, of the
-# kernel's dtype, by the wrapper itself (_c, or allocated here), so ndpointer's per-argument
+# kernel's dtype, by the wrapper itself (c_array, or allocated here), so ndpointer's per-argument
 # checks (~1.5 us each, as much as the kernel on a small batch) are not needed.
-_P = ctypes.c_void_p
+_P = VOIDP
 _SIGNATURES = {
     "finefit_block_sums": (c_int64, [
         c_int64, c_int64, c_int64, c_int64,                  # R, N, Dk, K
@@ -38,12 +37,6 @@ _SIGNATURES = {
         _P, _P, _P, _P,                                      # wv, segs, sums (sw, sww, sxx), csums (sx, sxw)
     ]),
 }
-
-
-def _c(a, dtype) -> np.ndarray:
-    """``a`` as a C-contiguous, aligned array of ``dtype`` (no copy when it already is)."""
-    a = np.ascontiguousarray(a, dtype=dtype)
-    return a if a.flags.aligned else a.copy()
 
 
 def _lib():
@@ -56,7 +49,7 @@ def available() -> bool:
 
 
 def _int64(a) -> np.ndarray:
-    return _c(a, np.int64)
+    return c_array(a, np.int64)
 
 
 def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.ndarray, ell: np.ndarray,
@@ -87,20 +80,20 @@ def fine_block_sums(xs: Sequence[np.ndarray], prim, rows: np.ndarray, start: np.
     nbk = _int64(nbk)
     if not (rows.shape == start.shape == ell.shape == i0.shape == nbk.shape == (R,)):
         return None
-    start = _c(start, np.float64)
-    ell = _c(ell, np.float64)
-    cum = _c(cum, np.float64)
+    start = c_array(start, np.float64)
+    ell = c_array(ell, np.float64)
+    cum = c_array(cum, np.float64)
     decim = int(prim.decim)
     keep = lens = addr = None
     if decim > 1:
         if R and (rows.min() < 0 or rows.max() >= len(xs)):
             return None
-        keep = [_c(xs[w], np.complex64) for w in rows.tolist()]
+        keep = [c_array(xs[w], np.complex64) for w in rows.tolist()]
         if any(x.ndim != 1 for x in keep):
             return None
         addr = addresses(keep) if R else np.zeros(1, dtype=np.int64)
         lens = np.array([len(x) for x in keep], dtype=np.int64) if R else np.zeros(1, dtype=np.int64)
-    pc = _c(prim.c, np.complex64)
+    pc = c_array(prim.c, np.complex64)
     prows = _int64(prim.rows)
     pns = _int64(prim.ns)
     plo = _int64(prim.lo)

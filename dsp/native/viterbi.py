@@ -23,14 +23,14 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from . import array, c_int, c_int64, library
+from . import VOIDP, array, c_int, c_int64, library
 
 ABI = 2
 
 # decode_batch runs several times per reply batch, often on a few short frames: its arrays go
 # as raw addresses (ndpointer's checks cost about as much as the decoding of a small batch);
 # the wrapper makes every one of them C-contiguous of the right dtype and size itself.
-_VP = ctypes.c_void_p
+_VP = VOIDP
 _SIGNATURES = {
     "viterbi_decode_batch": (c_int, [_VP, _VP, c_int64, c_int64, c_int, c_int, _VP, c_int64, _VP, _VP, _VP]),
     "viterbi_tables": (None, [array(np.int64), array(np.int64)]),
