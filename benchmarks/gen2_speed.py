@@ -13,7 +13,8 @@ module's flowgraph, ``drivers.capture.open_capture``):
   and ``1tag_8db`` (the 1-tag rounds at Eb/N0 8 dB): weak or Miller replies, where more
   windows need the per-window decoder.
 
-Figures: CPU seconds (``process_time``, one thread, BLAS threads pinned to 1), x real time,
+Figures: CPU seconds (``process_time``, one thread, BLAS threads pinned to 1; the least of
+``--repeat`` runs, default 3), x real time,
 input MS/s, and the per-stage split measured *exclusively* inside the one run (time spent in
 each block's ``process``/``finish`` minus the blocks and kernels it called): source (file
 read and graph overhead), command decoder, reply block (``rblock``: windows, carrier removal,
@@ -219,6 +220,28 @@ def run_full(meta, timer=None, no_batch=False, latency=None):
             timer.restore()
 
 
+def best_of(repeat, meta, no_batch, latency, suffix, replay):
+    """The run of ``repeat`` with the least CPU: ``(cpu s, records, its _StageTimer)``. The
+    plain run's first repeat records the reply kernels' results for the "no kernel" rows
+    (which replay them); "numpy" rows run with the compiled kernels off."""
+    best = None
+    for rep in range(max(int(repeat), 1)):
+        timer = _StageTimer()
+        prev_native = native.set_enabled(native.enabled() and suffix != " numpy")
+        if suffix == " no kernel":
+            replay.replay()
+        elif suffix == "" and rep == 0:
+            replay.record()
+        try:
+            cpu, recs = run_full(meta, timer, no_batch, latency)
+        finally:
+            replay.restore()
+            native.set_enabled(prev_native)
+        if best is None or cpu < best[0]:
+            best = (cpu, recs, timer)
+    return best
+
+
 def _child_rss(meta):
     """Run once in this (fresh) process and print the peak RSS in MB."""
     from benchmarks.memory import peak_rss_mb as own_peak
@@ -254,8 +277,13 @@ def main(argv=None):
     p.add_argument("--numpy", action="store_true",
                    help="also run each capture with the compiled kernels (dsp.native) switched off "
                         "('numpy' rows: a machine without a C compiler)")
+    p.add_argument("--repeat", type=int, default=None,
+                   help="runs per row, the least CPU kept (default 3, --quick 1): one run of a "
+                        "short capture is at the mercy of a page fault or a collection")
     p.add_argument("--child-rss", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.repeat is None:
+        a.repeat = 1 if a.quick else 3
     if a.child_rss:
         _child_rss(a.child_rss)
         return
@@ -287,17 +315,7 @@ def main(argv=None):
                     ([(False, None, " numpy")] if a.numpy else [])
                 replay = KernelReplay()
                 for no_batch, latency, suffix in runs:
-                    timer = _StageTimer()
-                    prev_native = native.set_enabled(native.enabled() and suffix != " numpy")
-                    if suffix == " no kernel":
-                        replay.replay()
-                    elif not no_batch and latency is None:
-                        replay.record()
-                    try:
-                        cpu, recs = run_full(base + ".sigmf-meta", timer, no_batch, latency)
-                    finally:
-                        replay.restore()
-                        native.set_enabled(prev_native)
+                    cpu, recs, timer = best_of(a.repeat, base + ".sigmf-meta", no_batch, latency, suffix, replay)
                     tt = dict(timer.totals)
                     tt["rblock"] = tt.get("replies", 0.0) + tt.get("noise", 0.0)
                     read = max(cpu - sum(v for k, v in timer.totals.items()), 0.0)
