@@ -4,7 +4,10 @@ Trials as in gen2_sensitivity.py (2 MS/s, BLF 40 kHz +-4 %, T1 250 us +-10 %, ra
 phase, residual DC of half the channel, nothing known in advance). For every decoded read
 (valid frames only) the phase error arg(h_est / h) and the RSSI error (dBFS) are collected.
 CRB on the phase variance: 1 / (2 N SNR), N = samples spanned by the frame (pilot, preamble,
-data, dummy), SNR = |h|^2 / sigma^2 per sample.
+data, dummy), SNR = |h|^2 / sigma^2 per sample. The channel estimate's error is circular, so the
+relative error of |h| has the same bound, and the RSSI's (20 log10 |h|) standard deviation is
+bounded by 20 / ln 10 times the phase bound ("RSSI CRB"): a 16-bit RN16 at 8 dB cannot be read
+to better than about 0.5 dB by any unbiased estimator.
 
     python benchmarks/gen2_phase_rssi.py           # 200 reads per point
     python benchmarks/gen2_phase_rssi.py --quick   # 50
@@ -27,6 +30,10 @@ from drivers.simulator.gen2_capture import TagModel, reply_window  # noqa: E402
 from benchmarks.gen2_windows import BLF, RATE, decode_all  # noqa: E402
 
 
+#: dB of 20 log10 per unit relative amplitude error (20 / ln 10)
+DB_PER_NEPER = 20.0 / np.log(10.0)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
@@ -42,7 +49,7 @@ def main(argv=None):
     rng = np.random.default_rng(a.seed)
     print(f"Gen2 phase / RSSI accuracy, {n} trials per point, 2 MS/s, BLF 40 kHz +-4 %, decoder {a.decoder}")
     print(f"{'enc':<4}{'frame':>6}{'Eb/N0':>6}{'reads':>6}{'phase std':>10}{'CRB std':>9}{'ratio':>7}"
-          f"{'RSSI bias dB':>13}{'RSSI std dB':>12}{'SNR est err dB':>15}")
+          f"{'RSSI bias dB':>13}{'RSSI std dB':>12}{'RSSI CRB':>9}{'SNR est err dB':>15}")
     for enc in a.encodings.split(","):
         for kind in ("rn16", "epc"):
             for e in [float(v) for v in a.ebn0.split(",")]:
@@ -77,7 +84,7 @@ def main(argv=None):
                 sd = float(np.std(errs))
                 crb = float(np.sqrt(np.mean(crbs)))
                 print(f"{enc:<4}{kind:>6}{e:>6.0f}{len(errs):>6}{sd:>10.4f}{crb:>9.4f}{sd / crb:>7.2f}"
-                      f"{np.mean(drs):>13.3f}{np.std(drs):>12.3f}{np.mean(dsnr):>15.2f}")
+                      f"{np.mean(drs):>13.3f}{np.std(drs):>12.3f}{DB_PER_NEPER * crb:>9.3f}{np.mean(dsnr):>15.2f}")
                 sys.stdout.flush()
 
 
