@@ -63,9 +63,18 @@ def windows(n: int, two_tags: bool, rng):
 
 
 def decode(xs, retry: bool):
+    return decode_with(xs, COLLIDED_RN16_RETRY=retry)
+
+
+def decode_with(xs, **constants):
+    """RN16 decodes of ``xs`` by ``batch.decode_replies`` (50 windows a call, the pre-reply
+    noise as reference) with the given ``dsp.gen2.batch`` constants set for the call:
+    (results, CPU s)."""
     lo = t1_search_range_s(LINK)[0] * RATE
     refs = [noise_stats(x[:int(lo) - 1], RATE / (2 * BLF)) for x in xs]
-    prev, batch.COLLIDED_RN16_RETRY = batch.COLLIDED_RN16_RETRY, retry
+    prev = {k: getattr(batch, k) for k in constants}
+    for k, v in constants.items():
+        setattr(batch, k, v)
     try:
         t = time.process_time()
         out = []
@@ -73,12 +82,17 @@ def decode(xs, retry: bool):
             out += batch.decode_replies(xs[k:k + 50], RATE, LINK, "rn16", refs[k:k + 50])
         return out, time.process_time() - t
     finally:
-        batch.COLLIDED_RN16_RETRY = prev
+        for k, v in prev.items():
+            setattr(batch, k, v)
 
 
 def outcome(r, tr) -> str:
+    """"right" (the stronger tag's RN16), "B" (the weaker one's), "WRONG", "collided", "not
+    decoded", "no payload"; ``tr`` None: a noise-only window ("WRONG" if an RN16 is reported)."""
     if r.rn16 is None:
         return "collided" if r.collided else ("not decoded" if r.status != "ok" else "no payload")
+    if tr is None:
+        return "WRONG"
     return "right" if r.rn16 == tr[0] else ("B" if r.rn16 == tr[1] else "WRONG")
 
 

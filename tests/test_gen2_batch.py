@@ -332,6 +332,21 @@ def test_batched_decode_matches_decode_reply(enc, kind, ebn0, n):
         assert n_fast >= (0.75 if ebn0 >= 10 else 0.5) * n_valid
 
 
+def test_weak_aligned_rn16_frames_stay_on_the_fast_path():
+    """At 8 dB an RN16's eye is mostly below twice its threshold; the frames above 1.5 times it
+    that are as open as their detection statistic predicts (batch.RN16_EYE_FACTOR / _REL) are
+    kept by the batched decoder, with decode_reply's RN16 (none were kept by the old rule on
+    these windows, which all went to decode_reply)."""
+    link, xs, refs, want = _windows("FM0", "rn16", 8.0, 40, seed=80)
+    t = t1_search_range_s(link)
+    fast = batch.decode_replies(xs, RATE, link, "rn16", refs, search_s=t, fallback=False)
+    ref = [decode_reply(x, RATE, link, kind="rn16", search_s=t, noise_ref=nr) for x, nr in zip(xs, refs)]
+    kept = [(f, r, w) for f, r, w in zip(fast, ref, want) if f is not None and f.rn16 is not None]
+    assert len(kept) >= 0.4 * sum(w is not None for w in want)
+    assert all(f.rn16 == r.rn16 == w for f, r, w in kept)
+    assert all(batch.RN16_EYE_FACTOR * f.eye_threshold < f.eye for f, _, _ in kept)
+
+
 @pytest.mark.parametrize("enc", ["FM0", "M4"])
 def test_noise_windows_are_never_decoded(enc):
     """Noise-only windows through the batched path (search, weak-detection rejection, fallbacks):

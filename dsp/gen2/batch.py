@@ -45,9 +45,10 @@ result objects):
 
 A window's fast result is kept only when it is a *confident* frame: detected, complete,
 converged, eye above its threshold (an RN16, which has no CRC: above twice it, the rule by
-which ``decode_reply`` accepts its first candidate), CRC-passing (EPC, RN16+CRC); flagged
+which ``decode_reply`` accepts its first candidate, or above 1.5 times it and as open as the
+detection statistic predicts, ``RN16_EYE_FACTOR``), CRC-passing (EPC, RN16+CRC); flagged
 collided, it is kept as a collided result without payload (``decode_reply``'s rule): an RN16
-always (``COLLIDED_RN16_RETRY``), an EPC or RN16+CRC only with a clearly open eye
+with an eye above twice its threshold (``COLLIDED_RN16_RETRY``), an EPC or RN16+CRC only with a clearly open eye
 (``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing looks collided
 too). Every other detected window (eye test failed, CRC failure, XPC present, truncated
 frame, not converged, masked windows) is decoded again by ``decode_reply``. A window whose
@@ -102,6 +103,20 @@ COLLIDED_EYE_REL = 0.9
 #: threshold) lost 17 + 4 right RN16s of those 2000 + 2000. EPC and RN16+CRC frames keep the
 #: retry (a CRC-passing frame is worth it, and such collisions are rare)
 COLLIDED_RN16_RETRY = False
+#: an RN16 has no CRC: its frame is kept when the eye exceeds this many times its threshold
+#: (the rule by which decode_reply accepts its first candidate), a collided RN16 frame (kept as
+#: collided, no payload) only then ...
+RN16_EYE_CLEAR = 2.0
+#: ... or when the eye exceeds RN16_EYE_FACTOR times the threshold *and* RN16_EYE_REL times the
+#: eye the detection statistic predicts for a frame aligned with the template (a frame decoded
+#: off the reply's timing falls short of it). Any other RN16 goes to decode_reply, which decodes
+#: every candidate and keeps the best (~0.7 ms a window). On 3000-4000 windows per set
+#: (benchmarks/gen2_rn16_eye.py) 1.5 / 0.95 decodes as many RN16s right as the twice-the-
+#: threshold rule alone at 6-10 dB and in two-tag slots, and retries 52 % fewer windows at
+#: 8 dB (57 % at 9 dB, 32 % in two-tag slots); 1.5 without the second test lost 3-5 per 3000
+#: at 8-10 dB
+RN16_EYE_FACTOR = 1.5
+RN16_EYE_REL = 0.95
 #: bits decoded before the first timing refit (``decode_reply``'s shortest first segment)
 FIRST_SEGMENT_BITS = 8
 #: whole-frame timing + channel refits (each followed by a Viterbi pass unless converged)
@@ -1374,10 +1389,11 @@ def _checks_numpy(xs, rate, g: _Frames, kind, n_total, s2, n_noise, max_epc_word
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
             settled: np.ndarray, eye: Optional[np.ndarray] = None, checks: Optional[_Checks] = None):
     """Final fine fit, validity and payload per window; keeps only confident frames: eye above
-    its threshold (an RN16: twice it), complete, CRC-passing (EPC, RN16+CRC). Such a frame that
-    the collision test flags is kept as a collided result (no payload, like ``decode_reply``'s);
-    every other frame (and every frame not ``settled``: not converged) is left to
-    ``decode_reply`` (whose other candidates and gentler segment growth may still decode it).
+    its threshold (an RN16: see ``RN16_EYE_CLEAR``), complete, CRC-passing (EPC, RN16+CRC).
+    Such a frame that the collision test flags is kept as a collided result (no payload, like
+    ``decode_reply``'s); every other frame (and every frame not ``settled``: not converged) is
+    left to ``decode_reply`` (whose other candidates and gentler segment growth may still
+    decode it).
 
     The tests (frame length, CRC, fine fit, collision: :class:`_Checks`) are ``checks`` when
     the caller has them (the compiled frame pipeline computes them), else
@@ -1392,21 +1408,28 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     n_chips = g.kt + g.levels.shape[1] * g.m
     keep = eye >= eye_thr
     keep &= settled
+    c = g.tmpl_chips - g.tmpl_chips.mean()
+    # the eye the detection statistic S predicts for a frame aligned with the template:
+    # sqrt(2 m S / sum c^2), c the mean-removed template chips
+    eye_exp = np.sqrt(2.0 * g.m * np.maximum(best[g.rows], 0.0) / float((c * c).sum()))
     if kind == "rn16":
-        keep &= eye > 2.0 * eye_thr
+        keep &= (eye > RN16_EYE_CLEAR * eye_thr) | \
+            ((eye > RN16_EYE_FACTOR * eye_thr) & (eye >= RN16_EYE_REL * eye_exp))
     if checks is None:
         if not keep.any():
             return
         checks = _checks_numpy(xs, rate, g, kind, n_total, s2, n_noise, max_epc_words, keep)
     keep &= checks.valid
     col, ratio = checks.collided, checks.ratio
+    if kind == "rn16":
+        # a collided verdict without payload stands only with the eye on which the no-retry
+        # rule (COLLIDED_RN16_RETRY) was measured; a weaker collided RN16 goes to decode_reply
+        keep &= ~col | (eye > RN16_EYE_CLEAR * eye_thr)
     if (col & keep).any():
         # a frame decoded at a wrong timing also leaves a large residual: a collided result is
         # kept only with a clearly open eye, or an eye as open as the detection statistic S
         # predicts for a frame aligned with the template (sqrt(2 m S / sum c^2), c the
         # mean-removed template chips); else decode_reply tries its other candidates
-        c = g.tmpl_chips - g.tmpl_chips.mean()
-        eye_exp = np.sqrt(2.0 * g.m * np.maximum(best[g.rows], 0.0) / float((c * c).sum()))
         keep &= ~col | (eye >= COLLIDED_EYE * eye_thr) | (eye >= COLLIDED_EYE_REL * eye_exp) | \
             (kind == "rn16" and not COLLIDED_RN16_RETRY)
     proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
