@@ -56,6 +56,32 @@ static double tap_stat(const float *c, int64_t L, int64_t pos0, const int64_t *o
     return (double)(cr * cr + ci * ci) / den;
 }
 
+/* tap_stat at the four centres pos0 + j D (j = 0..3), every tap inside [0, L] (the caller
+ * checks): the same float32 sums in the same order per centre, four chains interleaved
+ * (the edge loop is latency-bound on one chain). wf: the weights as float32. */
+static void tap_stat4(const float *c, int64_t pos0, int64_t D, const int64_t *off, const float *wf, int64_t E,
+                      double den, double *out)
+{
+    float r0 = 0.0f, i0 = 0.0f, r1 = 0.0f, i1 = 0.0f, r2 = 0.0f, i2 = 0.0f, r3 = 0.0f, i3 = 0.0f;
+    const float *c0 = c + 2 * pos0, *c1 = c0 + 2 * D, *c2 = c1 + 2 * D, *c3 = c2 + 2 * D;
+    for (int64_t e = 0; e < E; e++) {
+        int64_t o = 2 * off[e];
+        float we = wf[e];
+        r0 += c0[o] * we;
+        i0 += c0[o + 1] * we;
+        r1 += c1[o] * we;
+        i1 += c1[o + 1] * we;
+        r2 += c2[o] * we;
+        i2 += c2[o + 1] * we;
+        r3 += c3[o] * we;
+        i3 += c3[o + 1] * we;
+    }
+    out[0] = (double)(r0 * r0 + i0 * i0) / den;
+    out[1] = (double)(r1 * r1 + i1 * i1) / den;
+    out[2] = (double)(r2 * r2 + i2 * i2) / den;
+    out[3] = (double)(r3 * r3 + i3 * i3) / den;
+}
+
 /*
  * Inputs per window w (W of them): addr/lens (complex64 window), a (segment start), u_lo/u_hi
  * (start search range), s2c (noise variance per sample of a chip integral), bn (nominal BLF,
@@ -85,10 +111,13 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
     float *c = (float *)malloc(sizeof(float) * 2 * (size_t)(L + 1));
     double *s = (double *)malloc(sizeof(double) * (size_t)(Fc * Tc));
     int64_t *off = (int64_t *)malloc(sizeof(int64_t) * (size_t)(5 * E));
-    if (!c || !s || !off) {
-        free(c); free(s); free(off);
+    float *wf = (float *)malloc(sizeof(float) * (size_t)E);
+    if (!c || !s || !off || !wf) {
+        free(c); free(s); free(off); free(wf);
         return -1;
     }
+    for (int64_t e = 0; e < E; e++)
+        wf[e] = (float)w[e];
     for (int64_t wi = 0; wi < W; wi++) {
         const float *x = (const float *)(intptr_t)addr[wi];
         segment_cumsum(x, lens[wi], a[wi], L, c);
@@ -99,14 +128,28 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
         for (int64_t f = 0; f < Fc; f++) {
             double den = sw * ell_c[f];
             const int64_t *kf = k_fe + f * E;
-            for (int64_t t = 0; t < Tc; t++) {
-                double st0 = (double)(a[wi] + (H + t) * D) - half * ell_c[f];
-                if (!(st0 >= lo_ok && st0 <= hi_ok)) {
-                    s[f * Tc + t] = -INFINITY;
-                    continue;
-                }
-                s[f * Tc + t] = tap_stat(c, L, t * D, kf, w, E, den);
+            int64_t kmin = kf[0], kmax = kf[0];
+            for (int64_t e = 1; e < E; e++) {
+                if (kf[e] < kmin) kmin = kf[e];
+                if (kf[e] > kmax) kmax = kf[e];
             }
+            double *sf = s + f * Tc, hl = half * ell_c[f];
+            /* the template start of centre t in the search range (monotone in t: an interval) */
+#define COARSE_OK(t) ((double)(a[wi] + (H + (t)) * D) - hl >= lo_ok && (double)(a[wi] + (H + (t)) * D) - hl <= hi_ok)
+            for (int64_t t = 0; t < Tc;) {
+                if (!COARSE_OK(t)) {
+                    sf[t++] = -INFINITY;
+                } else if (kmin >= 0 && t + 3 < Tc && (t + 3) * D + kmax <= L && COARSE_OK(t + 3)) {
+                    /* four centres at once: all in the search range and every tap inside
+                     * the segment (no clipping) */
+                    tap_stat4(c, t * D, D, kf, wf, E, den, sf + t);
+                    t += 4;
+                } else {
+                    sf[t] = tap_stat(c, L, t * D, kf, w, E, den);
+                    t++;
+                }
+            }
+#undef COARSE_OK
         }
         double ctop[MAX_PEAKS];
         int64_t fb[MAX_PEAKS], tb[MAX_PEAKS];
@@ -197,6 +240,6 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
             }
         }
     }
-    free(c); free(s); free(off);
+    free(c); free(s); free(off); free(wf);
     return 0;
 }
