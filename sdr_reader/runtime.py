@@ -21,6 +21,8 @@ The model (see README "Architecture" and ``../shared/docs/architecture.md``):
 Blocks never share mutable state; everything flows through ports.
 """
 
+import gc
+from contextlib import contextmanager
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple
@@ -251,6 +253,25 @@ class _Edge:
     dst_port: str
 
 
+#: first-generation threshold of Python's cyclic garbage collector while a flowgraph runs
+#: (default 700 container allocations): at the default a Gen2 run spent 3-4 % of its CPU in
+#: young-generation collections (about 1 ms each, a few per second of 2 MS/s stream) that
+#: found nothing to free; collections still run, every 10000 allocations
+RUN_GC_GEN0 = 10000
+
+
+@contextmanager
+def gc_threshold(gen0: int):
+    """Within the block, the collector's first-generation threshold is at least ``gen0``
+    (the other thresholds and an explicit ``gc.disable()`` are left alone); restored after."""
+    old = gc.get_threshold()
+    gc.set_threshold(max(int(gen0), old[0]), *old[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+
+
 class Flowgraph:
     """Blocks and the connections between them; runs single-threaded.
 
@@ -407,15 +428,16 @@ class Flowgraph:
                 if on_health is not None:
                     on_health(h)
 
-        try:
-            for chunk in self.source.chunks():
+        with gc_threshold(RUN_GC_GEN0):
+            try:
+                for chunk in self.source.chunks():
+                    drain_health()
+                    self.push(chunk)
+                    if progress is not None:
+                        progress(chunk)
+                    if should_stop is not None and should_stop():
+                        break
                 drain_health()
-                self.push(chunk)
-                if progress is not None:
-                    progress(chunk)
-                if should_stop is not None and should_stop():
-                    break
-            drain_health()
-        finally:
-            self.source.close()
-        self.finish()
+            finally:
+                self.source.close()
+            self.finish()

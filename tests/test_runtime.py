@@ -182,3 +182,41 @@ def test_message_latency_must_fit_the_consumers_history(lag, hist, ok):
     else:
         with pytest.raises(ValueError, match="trail its samples"):
             fg.run()
+
+
+def test_run_raises_the_gc_threshold_and_restores_it():
+    """While a flowgraph runs the collector's first threshold is RUN_GC_GEN0 (the other two
+    and a lower caller setting come back after, also when a block raises)."""
+    import gc
+
+    from sdr_reader import runtime
+
+    class Probe(SyncBlock):
+        ratio = Fraction(1)
+
+        def __init__(self, fail=False):
+            super().__init__()
+            self.seen, self.fail = [], fail
+
+        def work(self, x):
+            self.seen.append(gc.get_threshold())
+            if self.fail:
+                raise RuntimeError("block failed")
+            return x
+
+    old = gc.get_threshold()
+    try:
+        gc.set_threshold(700, 7, 9)
+        for fail in (False, True):
+            probe = Probe(fail)
+            fg = Flowgraph(ListSource([np.ones(4)] * 3, 1))
+            fg.chain(probe, Collector(Stream(np.complex64)))
+            if fail:
+                with pytest.raises(RuntimeError, match="block failed"):
+                    fg.run()
+            else:
+                fg.run()
+            assert probe.seen and all(t == (runtime.RUN_GC_GEN0, 7, 9) for t in probe.seen)
+            assert gc.get_threshold() == (700, 7, 9)
+    finally:
+        gc.set_threshold(*old)
