@@ -21,6 +21,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .indexing import ix
+
 MAD_TO_SIGMA = 1.4826
 
 
@@ -152,7 +154,7 @@ def densest_histogram_sg(values, bin_width: Optional[float] = None, neighbours: 
         return Aggregate(float(np.median(v)), 0.0, n, n)
     lo = float(v.min())
     idx = np.floor((v - lo) / bin_width).astype(np.int64)
-    counts = np.bincount(idx)
+    counts = np.bincount(ix(idx))
     best = int(np.argmax(counts))
     keep = np.abs(idx - best) <= neighbours
     kept = v[keep]

@@ -31,6 +31,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from .indexing import ix
 from .nco import FrequencyShift
 
 STATUS_OK = "ok"
@@ -375,7 +376,7 @@ class DcRemover:
         o0 = self._pos % M
         first = min(n, M - o0)
         starts = np.concatenate([[0], np.arange(first, n, M)]).astype(np.int64)
-        sums = np.add.reduceat(x.astype(np.complex128), starts)
+        sums = np.add.reduceat(x.astype(np.complex128), ix(starts))
         ends = np.append(starts[1:], n)
         lens = ends - starts
         seg_off = np.zeros(len(starts), dtype=np.int64)
@@ -395,7 +396,7 @@ class DcRemover:
             if complete[i]:
                 m2, m1 = m1, seg_sums[i] / M
         # per-sample estimate
-        seg_idx = np.repeat(np.arange(len(starts)), lens)
+        seg_idx = np.repeat(np.arange(len(starts)), ix(lens))
         off = (o0 + np.arange(n)) % M
         est = np.empty(n, dtype=np.complex128)
         h1 = have1[seg_idx]

@@ -50,6 +50,7 @@ import scipy.fft as sfft
 
 from .carrier import phasor
 from .crc import bits_to_int, crc16_ccitt_false, int_to_bits
+from .indexing import ix
 
 try:   # scipy's pocketfft binding: strided input and out= (scipy.fft.fft allocates and copies)
     from scipy.fft._pocketfft.pypocketfft import c2c as _C2C
@@ -601,8 +602,8 @@ def estimate_clock_offset(dm: _Demod, eps: float, tau: float, bits: np.ndarray, 
     y = dm.sums(eps, [tau], nbits, sub)
     T = dm.nb / (1 + eps)
     mq = (np.arange(nbits * sub) + 0.5) * (T / sub)          # sub-interval centres - tau
-    b = np.repeat(np.asarray(bits, dtype=np.int64), sub)
-    phi = np.repeat(_subcarrier_phase(cfg, bits), sub)
+    b = np.repeat(np.asarray(bits, dtype=np.int64), ix(sub))
+    phi = np.repeat(_subcarrier_phase(cfg, bits), ix(sub))
     tot = np.zeros(len(grid))
     if not tones_coherent:
         # each gated line's spectrum by one zero-padded FFT over the (uniform) sub-bit

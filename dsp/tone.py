@@ -23,6 +23,8 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 import scipy.fft as _fft
 
+from .indexing import ix
+
 # --------------------------------------------------------------------------- bounds
 
 
@@ -294,9 +296,9 @@ class PrunedSpectrum:
             if d > 0 and lo // m == hi // m and k[-1] == hi and np.array_equal(k, np.arange(lo, hi + 1, d)):
                 return self._block_run(lo, hi + 1, d)
         k1 = k % m
-        rows = np.take(self._z, k1, axis=0)
-        rows *= np.take(tw, k1, axis=0)
-        return np.einsum("ij,ij->i", rows, np.take(fl, k // m, axis=0))
+        rows = np.take(self._z, ix(k1), axis=0)
+        rows *= np.take(tw, ix(k1), axis=0)
+        return np.einsum("ij,ij->i", rows, np.take(fl, ix(k // m), axis=0))
 
     def _block_run(self, lo: int, hi: int, step: int = 1) -> np.ndarray:
         """Unshifted bins ``lo, lo + step, ... < hi`` with ``0 <= lo < hi <= N`` inside one

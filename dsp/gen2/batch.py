@@ -63,6 +63,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from . import tag_encoding as te
+from ..indexing import ix
 from .channel_fit import LN2
 from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _edge_weights,
                     _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
@@ -226,10 +227,10 @@ class BatchPrimitive:
             v = np.add(u, (r - lo).astype(np.float64).reshape(shape))
             np.minimum(v, (r + n).astype(np.float64).reshape(shape), out=v)
             np.maximum(v, r.astype(np.float64).reshape(shape), out=v)
-        i = v.astype(np.int64)
+        i = v.astype(np.intp)          # take() needs the platform's index type (int32 on 32-bit ARM)
         v -= i
-        c0 = self.c.take(i)
-        out = self.c[1:].take(i)   # at a row's end v - i = 0, so the next row's entry drops out
+        c0 = self.c.take(ix(i))
+        out = self.c[1:].take(ix(i))   # at a row's end v - i = 0, so the next row's entry drops out
         out -= c0
         out *= v.astype(np.float32)
         out += c0
@@ -563,11 +564,11 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     u = cpos[:, None, :, None] + el[:, :, None, None] * rel_e[None, None, None, :]       # (R, 3f, 3t, E)
     v = u - a[ref].astype(np.float64)[:, None, None, None]                               # segment samples
     np.clip(v, 0.0, float(L), out=v)
-    i = np.minimum(v.astype(np.int64), L - 1)
+    i = np.minimum(v.astype(np.intp), L - 1)                 # take() needs the platform's index type
     v -= i
-    i += base[:, None, None, None]
-    c0 = flat.take(i)
-    pv = (flat.take(i + 1) - c0) * v.astype(np.float32) + c0
+    i += base.astype(np.intp)[:, None, None, None]
+    c0 = flat.take(ix(i))
+    pv = (flat.take(ix(i + 1)) - c0) * v.astype(np.float32) + c0
     corr = np.einsum("...e,e->...", pv.astype(np.complex128), w.astype(np.complex128))
     s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[ref, None, None] * el[:, :, None])
     s = s.reshape(len(ref), -1)

@@ -95,6 +95,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from ..indexing import ix
 from ..native import pie as _native
 from .commands import MIN_COMMAND_BITS, BitsLike, as_bits
 from .pie_lowrate import (_LR_BETAS, _LR_NH, _LR_OFF1, _LR_OFFS, _LR_QUIET, _LR_SEL1, _LR_SEL2, _LR_ZERO, LOW_PW,
@@ -563,9 +564,9 @@ class PieDecoder:
         else:
             # block boundaries inside seg
             edges = np.arange(nb + 1, upto_block) * self.B - lo
-            starts = np.concatenate([[0], edges]).astype(np.int64)
-            bmax = np.fmax.reduceat(seg, starts)          # fmax/fmin: NaN samples are ignored
-            bmin = np.fmin.reduceat(seg, starts)
+            starts = np.concatenate([[0], edges]).astype(np.intp)      # reduceat's index type
+            bmax = np.fmax.reduceat(seg, ix(starts))          # fmax/fmin: NaN samples are ignored
+            bmin = np.fmin.reduceat(seg, ix(starts))
         self._bmax = np.concatenate([self._bmax, bmax])
         self._bmin = np.concatenate([self._bmin, bmin])
         self._next_block = upto_block
@@ -704,7 +705,7 @@ class PieDecoder:
                 xs_ = np.concatenate([x, np.zeros(1, x.dtype)])
             else:
                 xs_ = x
-            sums = np.add.reduceat(xs_, idx)[0::2].astype(np.float64)   # float32 sums (a casting reduceat is slow)
+            sums = np.add.reduceat(xs_, ix(idx))[0::2].astype(np.float64)   # float32 sums (a casting reduceat is slow)
         nh, nl = h1 - h0, l1 - l0
         high = np.full(nh.size, np.nan)
         np.divide(sums[0::2], nh, out=high, where=nh > 0)
@@ -1370,7 +1371,7 @@ class PieDecoder:
             s1 = np.minimum(brk[fine] + 1, n)         # through the break pulse (if any)
             idx = np.column_stack([s0, s1]).ravel()
             wz = np.concatenate([w, [np.inf]])
-            wmin_seg = np.minimum.reduceat(wz, idx)[0::2]
+            wmin_seg = np.minimum.reduceat(wz, ix(idx))[0::2]
             f_idx = np.flatnonzero(fine)
             fine[f_idx[wmin_seg < wmin[ci[fine]]]] = False
         few = fine & (nsym < MIN_BITS)
@@ -1381,7 +1382,7 @@ class PieDecoder:
         ci, has_tr, d0, brk, nsym = ci[fine], has_tr[fine], d0[fine], brk[fine], nsym[fine]
         status[ci] = _FAST
         offs = np.concatenate([[0], np.cumsum(nsym)])
-        kk = np.arange(offs[-1]) - np.repeat(offs[:-1] - (d0 + 1), nsym)
+        kk = np.arange(offs[-1]) - np.repeat(offs[:-1] - (d0 + 1), ix(nsym))
         trk = np.where(has_tr, ci + 3, -1)
         return status, (ci, trk, kk, kk - 1, offs)
 
@@ -1484,16 +1485,16 @@ class PieDecoder:
         nf = ci.size
         nsym = offs[1:] - offs[:-1]
         seg = offs[:-1]
-        fid = np.repeat(np.arange(nf), nsym)          # frame of each symbol
+        fid = np.repeat(np.arange(nf), ix(nsym))          # frame of each symbol
         rtcal = 0.5 * ((tf[ci + 2] - tf[ci + 1]) + (tr[ci + 2] - tr[ci + 1]))
         tari_head = tr[ci + 1] - tr[ci]
         sym = 0.5 * ((tf[kk] - tf[pp]) + (tr[kk] - tr[pp]))
         pivot = (0.5 * rtcal)[fid]
         one = sym > pivot
-        n1 = np.add.reduceat(one.astype(np.int64), seg)
+        n1 = np.add.reduceat(one.astype(np.int64), ix(seg))
         nz = nsym - n1
-        s1 = np.add.reduceat(np.where(one, sym, 0.0), seg)
-        sz = np.add.reduceat(np.where(one, 0.0, sym), seg)
+        s1 = np.add.reduceat(np.where(one, sym, 0.0), ix(seg))
+        sz = np.add.reduceat(np.where(one, 0.0, sym), ix(seg))
         tari = np.where(nz > 0, sz / np.maximum(nz, 1), tari_head)
         valid = (2.2 * tari <= rtcal) & (rtcal <= 3.3 * tari)
         if self.check_absolute:
@@ -1501,7 +1502,7 @@ class PieDecoder:
         # data-0 symbols within 0.7-1.35 Tari, data-1 within 1.2-2.5 Tari
         tr_s = tari[fid]
         bad = (sym < np.where(one, 1.2, 0.7) * tr_s) | (sym > np.where(one, 2.5, 1.35) * tr_s)
-        valid &= ~np.logical_or.reduceat(bad, seg)
+        valid &= ~np.logical_or.reduceat(bad, ix(seg))
         mean1 = s1 / np.maximum(n1, 1)
         valid &= (n1 == 0) | (np.abs(mean1 - (rtcal - tari)) <= self.DATA1_TOL * tari)
         # pulse widths, low and high levels over each frame's rows: data-0, RTcal, [TRcal], symbols
@@ -1516,11 +1517,11 @@ class PieDecoder:
         rows[r0] = ci + 1
         rows[r0 + 1] = ci + 2
         rows[r0[has_tr] + 2] = trk[has_tr]
-        rows[np.arange(kk.size) + np.repeat(r0 + hc - seg, nsym)] = kk
+        rows[np.arange(kk.size) + np.repeat(r0 + hc - seg, ix(nsym))] = kk
         w = tr - tf
         wr = w[rows]
-        pw = np.add.reduceat(wr, r0) / cnt
-        valid &= (pw <= 0.8 * tari) & (np.minimum.reduceat(wr, r0) >= 0.4 * pw) & (np.maximum.reduceat(wr, r0) <= 1.8 * pw)
+        pw = np.add.reduceat(wr, ix(r0)) / cnt
+        valid &= (pw <= 0.8 * tari) & (np.minimum.reduceat(wr, ix(r0)) >= 0.4 * pw) & (np.maximum.reduceat(wr, ix(r0)) <= 1.8 * pw)
         delim = w[ci]
         valid &= delim >= self.MIN_DELIM_PW * pw
         if self.check_absolute:
@@ -1529,8 +1530,8 @@ class PieDecoder:
         def level(v):
             vr = v[rows]
             ok = vr == vr
-            den = np.add.reduceat(ok.astype(np.int64), r0)
-            num = np.add.reduceat(np.where(ok, vr, 0.0), r0)
+            den = np.add.reduceat(ok.astype(np.int64), ix(r0))
+            num = np.add.reduceat(np.where(ok, vr, 0.0), ix(r0))
             return np.where(den > 0, num / np.maximum(den, 1), np.nan)
 
         high = level(hi_v)
@@ -1542,7 +1543,7 @@ class PieDecoder:
         spread = (rtcal - 2.0 * tari)[fid]
         dist = np.zeros(sym.size)
         np.divide(np.abs(sym - pivot), spread, out=dist, where=spread > 0)
-        margin = np.minimum.reduceat(dist, seg)
+        margin = np.minimum.reduceat(dist, ix(seg))
         last = kk[offs[1:] - 1]
         chars = (one.astype(np.uint8) + 48).tobytes().decode("ascii")
         ev0 = self._bound_column(tf[ci], delim, tari, rtcal, trcal, pw, high, low, nsym)

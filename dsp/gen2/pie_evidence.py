@@ -15,6 +15,8 @@ from typing import Optional
 
 import numpy as np
 
+from ..indexing import ix
+
 #: frames of at most this many bits get an ``evidence`` value (the commands without a CRC:
 #: QueryRep 4, NAK 8, QueryAdjust 9, ACK 18 bits); longer frames get NaN
 EVIDENCE_MAX_BITS = 18
@@ -44,9 +46,9 @@ def _spans(lo: np.ndarray, hi: np.ndarray, most):
     st = np.maximum(1, -(-cnt // most))
     k = -(-cnt // st)
     tot = int(k.sum())
-    span = np.repeat(np.arange(lo.size), k)
+    span = np.repeat(np.arange(lo.size), ix(k))
     first = np.cumsum(k) - k
-    j = np.arange(tot) - np.repeat(first, k)
+    j = np.arange(tot) - np.repeat(first, ix(k))
     return lo[span] + j * st[span], span
 
 
@@ -185,12 +187,12 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     nh = 2 + has_tr.astype(np.int64)
     ns = nh + nb                                          # symbols per frame
     m = len(sel)
-    fid = np.repeat(np.arange(m), ns)
+    fid = np.repeat(np.arange(m), ix(ns))
     o = np.cumsum(ns) - ns                                # first symbol of each frame
     pos = np.arange(fid.size) - o[fid]                    # symbol number within its frame
     flat_bits = np.frombuffer("".join(bits[i] for i in sel).encode("ascii"), dtype=np.uint8) == 49
     L = np.where(flat_bits[np.maximum(0, np.minimum(flat_bits.size - 1,
-                                                    np.arange(fid.size) - np.repeat(o + nh - (np.cumsum(nb) - nb), ns)))],
+                                                    np.arange(fid.size) - np.repeat(o + nh - (np.cumsum(nb) - nb), ix(ns))))],
                  (rtcal - tari)[fid], tari[fid])
     L = np.where(pos == 0, tari[fid], np.where(pos == 1, rtcal[fid], L))
     L = np.where((pos == 2) & has_tr[fid], np.where(has_tr, trcal, 0.0)[fid], L)
@@ -233,7 +235,7 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     w = okc.astype(np.float64)
     if robust:                            # first pass: median and MAD of each frame's samples
         order = np.lexsort((np.where(okc, xc, np.inf), fc))
-        cnt = np.bincount(fc, weights=w, minlength=m).astype(np.int64)
+        cnt = np.bincount(ix(fc), weights=w, minlength=m).astype(np.int64)
         first = np.searchsorted(fc[order], np.arange(m))
         med = xc[order][np.minimum(first + cnt // 2, xc.size - 1)]
         dev = np.abs(xc - med[fc])
@@ -243,9 +245,9 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
         dv = xc - med[fc]
         w = np.where(okc & (dv >= -EVIDENCE_TRIM[0] * sr) & (dv <= EVIDENCE_TRIM[1] * sr), 1.0, 0.0)
     for _ in range(EVIDENCE_PASSES):      # mean/std, then again without the samples TRIM std off
-        k = np.bincount(fc, weights=w, minlength=m)
-        s1 = np.bincount(fc, weights=w * xc, minlength=m)
-        s2 = np.bincount(fc, weights=w * xc * xc, minlength=m)
+        k = np.bincount(ix(fc), weights=w, minlength=m)
+        s1 = np.bincount(ix(fc), weights=w * xc, minlength=m)
+        s2 = np.bincount(ix(fc), weights=w * xc * xc, minlength=m)
         kk = np.maximum(k, 1.0)
         c = s1 / kk
         var = np.maximum(s2 / kk - c * c, 0.0) * kk / np.maximum(k - 1.0, 1.0)
@@ -257,9 +259,9 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     ov = np.minimum(pr[sp], n_p + 0.5) - np.maximum(pf[sp], n_p - 0.5)
     okp = xp == xp
     ov = np.where(okp, np.maximum(ov, 0.0), 0.0)
-    d = np.bincount(fp, weights=ov * (c[fp] - np.where(okp, xp, 0.0)), minlength=m)
-    v = np.bincount(fp, weights=ov * ov, minlength=m)
-    so = np.bincount(fp, weights=ov, minlength=m)
+    d = np.bincount(ix(fp), weights=ov * (c[fp] - np.where(okp, xp, 0.0)), minlength=m)
+    v = np.bincount(ix(fp), weights=ov * ov, minlength=m)
+    so = np.bincount(ix(fp), weights=ov, minlength=m)
     # var of sum o_n (c_hat - x_n) on a carrier: sigma^2 (sum o^2 + (sum o)^2 / k), c_hat from k samples
     z = d / (sigma * np.sqrt(np.maximum(v + so * so / np.maximum(k, 1.0), 1e-30)))
     search = search_nats(ns, tari, pw, delim_freedom, nb, rtcal, has_tr, tari_span)
@@ -268,6 +270,6 @@ def frame_evidence(buf: np.ndarray, buf0: int, rows: list, bits: list, delim_fre
     out[np.array(sel)] = ev
     if detail:
         return out, {"sel": sel, "c": c, "sigma": sigma, "n_carrier": k, "z": z, "search": search,
-                     "n_pulse": np.bincount(fp, minlength=m), "carrier_idx": n_c, "carrier_span": sc,
+                     "n_pulse": np.bincount(ix(fp), minlength=m), "carrier_idx": n_c, "carrier_span": sc,
                      "carrier_used": w, "pulse_idx": n_p, "pulse_overlap": ov}
     return out

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from ..indexing import ix
 from .commands import MIN_COMMAND_BITS as MIN_BITS
 from .pie_evidence import EVIDENCE_MAX_BITS
 
@@ -30,7 +31,7 @@ _LR_OFFS = np.array([-0.3, 0.0, 0.3])
 # hypothesis rows of the ML step: timing offset, data-0/data-1 of the next pulse, and of the
 # pulse after it (2 = none)
 _LR_OFF1 = np.tile(np.repeat(_LR_OFFS, 3), 2)
-_LR_SEL1 = np.repeat([0, 1], 3 * _LR_OFFS.size)
+_LR_SEL1 = np.repeat([0, 1], ix(3 * _LR_OFFS.size))
 _LR_SEL2 = np.tile([0, 1, 2], 2 * _LR_OFFS.size)
 _LR_NH = 6 * _LR_OFFS.size + 1
 # edge-smoothing widths (samples) the low-rate decoder chooses from
@@ -525,7 +526,7 @@ class _LowrateBatch:
             c[act] = p
             k += 1
         fr = np.concatenate(R_)
-        nb = np.bincount(fr, minlength=A)
+        nb = np.bincount(ix(fr), minlength=A)
         al = self.status[a] == _LR_ALIVE
         al &= (nb >= MIN_BITS) & (nb < maxp)
         if not al.any():
@@ -543,11 +544,11 @@ class _LowrateBatch:
 
         def per_frame(ufunc, v, empty):
             out = np.full(A, empty, dtype=float)
-            out[seg_f] = ufunc.reduceat(v, seg)
+            out[seg_f] = ufunc.reduceat(v, ix(seg))
             return out
 
         fsum = np.zeros((A, 4))
-        fsum[seg_f] = np.add.reduceat(mg[:, 2:], seg, axis=0)
+        fsum[seg_f] = np.add.reduceat(mg[:, 2:], ix(seg), axis=0)
         var = fsum[:, 0] / np.maximum(fsum[:, 1], 1.0)
         al &= (var <= dec.LR_MAX_VAR) & (fsum[:, 2] <= dec.LR_MAX_VAR * np.maximum(fsum[:, 3], 1.0))
         den = np.maximum(mg[:, 1], dec.LR_NOISE_K * var[fr])

@@ -18,6 +18,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
+from dsp.indexing import ix
 from ..records import utc_iso
 
 HELP = "describe a capture (SigMF or raw IQ): format, rate, frequency, duration, segments, power"
@@ -70,7 +71,7 @@ class PowerSummary:
         with np.errstate(divide="ignore"):
             db = 10.0 * np.log10(block_means.astype(np.float64))
         idx = np.clip(np.floor((db - _DB_LO) / _DB_STEP), 0, _NBINS - 1).astype(np.int64)
-        self.hist += np.bincount(idx, minlength=_NBINS)
+        self.hist += np.bincount(ix(idx), minlength=_NBINS)
         self.n_blocks += len(block_means)
 
     def add(self, x: np.ndarray, new_segment: bool = False) -> None:

@@ -93,6 +93,7 @@ from dsp import crc as _crc
 from dsp.gen2 import commands as _cmd
 from dsp.gen2 import timing as _timing
 from dsp.gen2.pie import PieCommand, PieDecoder
+from dsp.indexing import ix
 from dsp.native import pie as _native_pie
 
 from ..records import WarningRecord, make_record
@@ -367,7 +368,7 @@ class Gen2CommandBlock(Block):
                     h += head[j:j + 1]
                 env = np.concatenate([h, env])
         else:
-            env = np.add.reduceat(a[:n], np.arange(0, n, D)) if ng else a[:0].copy()
+            env = np.add.reduceat(a[:n], ix(np.arange(0, n, D))) if ng else a[:0].copy()
             if head is not None:
                 env = np.concatenate([np.add.reduceat(head, [0]), env])
         env *= np.float32(1.0 / D)

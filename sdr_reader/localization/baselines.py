@@ -24,6 +24,7 @@ from typing import List, Optional
 import numpy as np
 from scipy.optimize import least_squares
 
+from dsp.indexing import ix
 from .reads import TWO_PI, TagProblem
 from .refine import RefineResult, evaluate_at, profile_loglik, wrap
 
@@ -71,7 +72,7 @@ def relock(prob: TagProblem, max_step_m: Optional[float] = 0.05, min_reads: int 
     free = prob.free
     nf = int(free.sum())
     npass = len(passes)
-    cnt = np.bincount(pid, minlength=npass).astype(float)
+    cnt = np.bincount(ix(pid), minlength=npass).astype(float)
     center = (prob.lo + prob.hi) / 2
 
     def full(v):
@@ -81,7 +82,7 @@ def relock(prob: TagProblem, max_step_m: Optional[float] = 0.05, min_reads: int 
 
     def fun(v):
         r = u - k * np.linalg.norm(a - full(v), axis=1)
-        off = np.bincount(pid, weights=r, minlength=npass) / cnt
+        off = np.bincount(ix(pid), weights=r, minlength=npass) / cnt
         return r - off[pid]
 
     def jac(v):
@@ -90,7 +91,7 @@ def relock(prob: TagProblem, max_step_m: Optional[float] = 0.05, min_reads: int 
         d = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
         J = -(k / d)[:, None] * diff[:, free]
         for j in range(nf):
-            J[:, j] -= (np.bincount(pid, weights=J[:, j], minlength=npass) / cnt)[pid]
+            J[:, j] -= (np.bincount(ix(pid), weights=J[:, j], minlength=npass) / cnt)[pid]
         return J
 
     grids = [np.linspace(prob.lo[i], prob.hi[i], n_starts + 2)[1:-1] for i in np.nonzero(free)[0]]
@@ -143,7 +144,7 @@ def backpos(prob: TagProblem, n_anchors: int = 7, max_combos: int = 200000) -> R
     (phase differences cancel its offset); 2D when z is fixed, else 3D."""
     free = prob.free
     nf = int(free.sum())
-    g = int(np.argmax(np.bincount(prob.group, minlength=prob.n_groups)))
+    g = int(np.argmax(np.bincount(ix(prob.group), minlength=prob.n_groups)))
     order = prob.order()
     rows = order[prob.group[order] == g]
     if len(rows) < nf + 2:

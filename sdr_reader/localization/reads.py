@@ -28,6 +28,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from dsp.indexing import ix
 from ..errors import InputError
 
 C_LIGHT = 299792458.0
@@ -529,7 +530,7 @@ def aggregate(reads: Reads, decimals: int = 4) -> Tuple[Reads, np.ndarray]:
     m = len(index)
     z = np.zeros(m, dtype=np.complex128)
     np.add.at(z, inv, np.exp(1j * reads.phase_rad))
-    cnt = np.bincount(inv, minlength=m)
+    cnt = np.bincount(ix(inv), minlength=m)
     first = np.zeros(m, dtype=np.int64)
     first[inv[::-1]] = np.arange(len(inv))[::-1]
     t = np.zeros(m)

@@ -25,6 +25,7 @@ from typing import List, Optional
 import numpy as np
 from scipy.optimize import least_squares
 
+from dsp.indexing import ix
 from .reads import TWO_PI, TagProblem
 
 
@@ -77,8 +78,8 @@ def closed_form_offsets(prob: TagProblem, x: np.ndarray) -> np.ndarray:
     if prob.fixed_offsets:
         return np.zeros(prob.n_groups)
     z = np.exp(1j * (prob.phase - TWO_PI * model_cycles(prob, x)))
-    s = np.bincount(prob.group, weights=z.real, minlength=prob.n_groups) + \
-        1j * np.bincount(prob.group, weights=z.imag, minlength=prob.n_groups)
+    s = np.bincount(ix(prob.group), weights=z.real, minlength=prob.n_groups) + \
+        1j * np.bincount(ix(prob.group), weights=z.imag, minlength=prob.n_groups)
     return np.mod(np.angle(s), TWO_PI)
 
 
@@ -367,7 +368,7 @@ def wall_search_and_refine(prob: TagProblem, x0: np.ndarray, walls, radius_m: fl
         for i0 in range(0, len(pts), 256):
             blk = pts[i0:i0 + 256]
             # model phases (blk, n): -arg h^2 for every candidate
-            h = monostatic_channel(np.tile(prob.xyz, (len(blk), 1)), np.repeat(blk, prob.n, axis=0), np.tile(freq, len(blk)),
+            h = monostatic_channel(np.tile(prob.xyz, (len(blk), 1)), np.repeat(blk, ix(prob.n), axis=0), np.tile(freq, len(blk)),
                                    walls=ws).reshape(len(blk), prob.n)
             z = np.exp(1j * (prob.phase[None, :] + np.angle(h)))
             if prob.fixed_offsets:
