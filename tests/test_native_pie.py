@@ -15,6 +15,7 @@ import pytest
 
 from dsp.gen2 import commands as C
 from dsp.gen2.pie import PieDecoder, PieTiming, pie_command_waveform
+from dsp.indexing import ix
 from dsp.native import pie as native_pie
 from sdr_reader.gen2.command_block import Gen2CommandBlock
 from sdr_reader.runtime import Chunk
@@ -113,7 +114,7 @@ def test_segment_sums_are_reduceat():
         k = int(rng.integers(1, 30))
         idx = np.sort(rng.integers(0, n, 2 * k))               # includes empty and long segments
         got = native_pie.segment_sums(x, idx[0::2], idx[1::2])
-        ref = np.add.reduceat(x, idx)[0::2].astype(np.float64)
+        ref = np.add.reduceat(x, ix(idx))[0::2].astype(np.float64)
         full = idx[1::2] > idx[0::2]
         np.testing.assert_array_equal(got[full], ref[full])
         assert np.isnan(got[~full]).all()

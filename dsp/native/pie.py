@@ -149,7 +149,8 @@ def abs_matches_numpy() -> bool:
         z = _abs_probe()
         got = np.empty(z.size, dtype=np.float32)
         lib.pie_envelope(ptr(z), z.size, 1, 1.0, ptr(got))
-        ref = np.abs(z)
+        with np.errstate(over="ignore", invalid="ignore"):     # the probe's huge parts overflow
+            ref = np.abs(z)
         _abs_matches = bool(np.array_equal(got.view(np.uint32)[ref == ref], ref.view(np.uint32)[ref == ref])
                             and np.array_equal(np.isnan(got), np.isnan(ref)))
     return _abs_matches
