@@ -48,7 +48,8 @@ def test_abs_is_numpys_bit_for_bit():
         pytest.skip("this numpy's complex64 abs is not the kernel's formula: the command block keeps np.abs")
     z = native_pie._abs_probe()
     got = native_pie.envelope(z, 1)
-    ref = np.abs(z)
+    with np.errstate(over="ignore", invalid="ignore"):     # the probe's huge parts overflow
+        ref = np.abs(z)
     nan = np.isnan(ref)
     np.testing.assert_array_equal(np.isnan(got), nan)
     np.testing.assert_array_equal(_bits(got)[~nan], _bits(ref)[~nan])
@@ -60,6 +61,22 @@ def test_abs_is_numpys_bit_for_bit():
     nan7 = np.isnan(ref7)
     np.testing.assert_array_equal(np.isnan(got7), nan7)
     np.testing.assert_array_equal(_bits(got7)[~nan7], _bits(ref7)[~nan7])
+
+
+def test_hypotf_formula_is_libms_hypotf():
+    """The kernel's second |x| formula (numpy < 1.25, 32-bit ARM: npy_cabsf -> hypotf) is
+    libm's hypotf, which np.hypot of float32 calls: the same bits on the probe values."""
+    require(native_pie.available)
+    z = native_pie._abs_probe()
+    got = np.empty(z.size, dtype=np.float32)
+    assert native_pie._lib().pie_envelope(native_pie.ptr(z), z.size, 1, 1.0, native_pie.ABS_FORMULAS["hypotf"],
+                                          native_pie.ptr(got)) == 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        ref = np.hypot(z.real, z.imag)
+    nan = np.isnan(ref)
+    np.testing.assert_array_equal(np.isnan(got), nan)
+    np.testing.assert_array_equal(_bits(got)[~nan], _bits(ref)[~nan])
+    assert native_pie._lib().pie_envelope(native_pie.ptr(z), z.size, 1, 1.0, 7, native_pie.ptr(got)) == -1
 
 
 @pytest.mark.parametrize("D", [1, 2, 3, 4, 5, 7, 8, 9, 10, 16, 17, 25, 100, 129, 300])

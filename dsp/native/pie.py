@@ -16,7 +16,7 @@ import numpy as np
 
 from . import VOIDP, c_array, c_double, c_int64, library, ptr
 
-ABI = 1
+ABI = 2
 
 _SIGNATURES = {
     "pie_block_minmax": (ctypes.c_int, [VOIDP, c_int64, c_int64, c_int64, VOIDP, VOIDP]),
@@ -24,7 +24,7 @@ _SIGNATURES = {
                               VOIDP, VOIDP, c_int64, c_int64, c_int64, c_double, VOIDP, c_int64, VOIDP, VOIDP,
                               VOIDP]),
     "pie_segment_sums": (ctypes.c_int, [VOIDP, c_int64, VOIDP, VOIDP, c_int64, VOIDP]),
-    "pie_envelope": (ctypes.c_int, [VOIDP, c_int64, c_int64, ctypes.c_float, VOIDP]),
+    "pie_envelope": (ctypes.c_int, [VOIDP, c_int64, c_int64, ctypes.c_float, ctypes.c_int, VOIDP]),
 }
 
 #: largest group the envelope kernel takes (samples per envelope sample)
@@ -116,7 +116,7 @@ def segment_sums(x: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> Optional[np.n
 
 
 # |x| of complex64 as this numpy computes it, checked once per process (None: not yet)
-_abs_matches: Optional[bool] = None
+_abs_matches: Optional[int] = None          # the formula code found, -1 for none
 
 
 def _abs_probe() -> np.ndarray:
@@ -137,36 +137,53 @@ def _abs_probe() -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([z, sp])).view(np.complex64).ravel()
 
 
-def abs_matches_numpy() -> bool:
-    """True when the kernel's |x| equals ``np.abs`` bit for bit on :func:`_abs_probe` (NaN
-    for NaN): checked once per process (numpy's formula depends on its version and the
-    machine's SIMD; without a match the caller keeps numpy)."""
+#: the kernel's |x| formulas (src/pie.c): numpy's SIMD one, libm's hypotf
+ABS_FORMULAS = {"numpy-simd": 0, "hypotf": 1}
+
+
+def abs_formula() -> Optional[int]:
+    """The kernel's |x| formula that equals ``np.abs`` bit for bit on :func:`_abs_probe` (NaN
+    for NaN), None when neither does (the caller keeps numpy). Found once per process:
+    numpy's formula depends on its version and the machine (numpy >= 1.25 on x86-64 uses
+    its SIMD formula; older numpy, and 32-bit ARM, call hypotf)."""
     global _abs_matches
     lib = _lib()
     if lib is None:
-        return False
+        return None
     if _abs_matches is None:
         z = _abs_probe()
-        got = np.empty(z.size, dtype=np.float32)
-        lib.pie_envelope(ptr(z), z.size, 1, 1.0, ptr(got))
         with np.errstate(over="ignore", invalid="ignore"):     # the probe's huge parts overflow
             ref = np.abs(z)
-        _abs_matches = bool(np.array_equal(got.view(np.uint32)[ref == ref], ref.view(np.uint32)[ref == ref])
-                            and np.array_equal(np.isnan(got), np.isnan(ref)))
-    return _abs_matches
+        ok = ref == ref
+        _abs_matches = -1
+        for code in ABS_FORMULAS.values():
+            got = np.empty(z.size, dtype=np.float32)
+            lib.pie_envelope(ptr(z), z.size, 1, 1.0, code, ptr(got))
+            if np.array_equal(got.view(np.uint32)[ok], ref.view(np.uint32)[ok]) and \
+                    np.array_equal(np.isnan(got), np.isnan(ref)):
+                _abs_matches = code
+                break
+    return None if _abs_matches < 0 else _abs_matches
+
+
+def abs_matches_numpy() -> bool:
+    """True when one of the kernel's |x| formulas is this numpy's (:func:`abs_formula`)."""
+    return abs_formula() is not None
 
 
 def envelope(z: np.ndarray, D: int) -> Optional[np.ndarray]:
     """float32 envelope of complex64 samples ``z`` in groups of ``D``: ``len(z) // D`` means
     of |z| (D = 1: |z| itself), the values of the command block's numpy code (``np.abs``, then
     its group sums times ``float32(1 / D)``). None without the library, for D > MAX_GROUP, or
-    when this numpy's ``np.abs`` is not the kernel's (:func:`abs_matches_numpy`)."""
+    when no formula of the kernel is this numpy's ``np.abs`` (:func:`abs_formula`)."""
     lib = _lib()
     D = int(D)
-    if lib is None or not 1 <= D <= MAX_GROUP or not abs_matches_numpy():
+    formula = abs_formula()
+    if lib is None or not 1 <= D <= MAX_GROUP or formula is None:
         return None
     z = c_array(z, np.complex64).ravel()
     out = np.empty(z.size // D, dtype=np.float32)
     if out.size or D == 1:
-        lib.pie_envelope(ptr(z), z.size if D == 1 else out.size * D, D, float(np.float32(1.0 / D)), ptr(out))
+        lib.pie_envelope(ptr(z), z.size if D == 1 else out.size * D, D, float(np.float32(1.0 / D)), formula,
+                         ptr(out))
     return out

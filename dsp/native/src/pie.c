@@ -20,7 +20,7 @@
 #include "kernel_id.h"
 #include "pairwise.h"
 
-#define PIE_ABI 1
+#define PIE_ABI 2
 
 DEFINE_KERNEL_ID(pie, PIE_ABI)
 
@@ -297,10 +297,20 @@ static int simd_level(void)
 }
 #endif
 
-/* cabs_np of the n complex64 values z (interleaved float pairs) into a */
-static void cabs_block(const float *z, int64_t n, float *a)
+/* |x| formulas (the wrapper finds the one this numpy uses): numpy's SIMD formula (cabs_np),
+ * or libm's hypotf, which numpy < 1.25 and numpy without SIMD complex loops (32-bit ARM)
+ * call through npy_cabsf */
+enum { ABS_NUMPY_SIMD = 0, ABS_HYPOTF = 1 };
+
+/* |z| of the n complex64 values z (interleaved float pairs) into a, by formula */
+static void cabs_block(const float *z, int64_t n, int formula, float *a)
 {
     int64_t i = 0;
+    if (formula == ABS_HYPOTF) {
+        for (; i < n; i++)
+            a[i] = hypotf(z[2 * i], z[2 * i + 1]);
+        return;
+    }
 #ifdef PIE_HAVE_AVX2
     int level = simd_level();
     if (level == 2)
@@ -314,19 +324,19 @@ static void cabs_block(const float *z, int64_t n, float *a)
         a[i] = cabs_np(z[2 * i], z[2 * i + 1]);
 }
 
-/* Envelope of n complex64 samples z in groups of D: out[g] = the group's |z| summed as the
- * command block's numpy code sums it (D < 4: ((a0 + a1) + a2), strided adds; D >= 4:
- * np.add.reduceat, a0 + pairwise sum of the rest), times scale (float32(1 / D)); D = 1: |z|
- * itself. n // D groups are written (a partial last group is ignored). Returns 0, or -1 for
- * D < 1 or D > 4096. */
-int pie_envelope(const float *z, int64_t n, int64_t D, float scale, float *out)
+/* Envelope of n complex64 samples z in groups of D: out[g] = the group's |z| (by formula,
+ * ABS_NUMPY_SIMD or ABS_HYPOTF) summed as the command block's numpy code sums it (D < 4:
+ * ((a0 + a1) + a2), strided adds; D >= 4: np.add.reduceat, a0 + pairwise sum of the rest),
+ * times scale (float32(1 / D)); D = 1: |z| itself. n // D groups are written (a partial last
+ * group is ignored). Returns 0, or -1 for D < 1, D > 4096 or an unknown formula. */
+int pie_envelope(const float *z, int64_t n, int64_t D, float scale, int formula, float *out)
 {
     enum { CH = 4096 };
     float a[CH];
-    if (D < 1)
+    if (D < 1 || (formula != ABS_NUMPY_SIMD && formula != ABS_HYPOTF))
         return -1;
     if (D == 1) {
-        cabs_block(z, n, out);
+        cabs_block(z, n, formula, out);
         return 0;
     }
     if (D > CH)
@@ -335,13 +345,13 @@ int pie_envelope(const float *z, int64_t n, int64_t D, float scale, float *out)
     const int64_t ng = n / D;
     int64_t g0 = 0;
 #ifdef PIE_HAVE_AVX2
-    if (D == 2 && simd_level() == 2)              /* 2 MS/s captures: whole pairs in registers */
+    if (D == 2 && formula == ABS_NUMPY_SIMD && simd_level() == 2)   /* 2 MS/s: pairs in registers */
         for (; g0 + 16 <= ng; g0 += 16)
             pairs16_avx512(z + 4 * g0, scale, out + g0);
 #endif
     for (; g0 < ng; g0 += per) {
         int64_t gn = ng - g0 < per ? ng - g0 : per;
-        cabs_block(z + 2 * g0 * D, gn * D, a);
+        cabs_block(z + 2 * g0 * D, gn * D, formula, a);
         for (int64_t g = 0; g < gn; g++) {
             const float *v = a + g * D;
             float s;
