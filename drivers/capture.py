@@ -150,8 +150,11 @@ class CaptureSource(Source):
 
     def _check_finite(self, x: np.ndarray, abs_start: int, anchor: TimeAnchor, f, plan_i: int,
                       file_start: int) -> None:
-        # fast path: a float sum is finite iff every term is (barring overflow, rechecked)
-        if math.isfinite(float(np.add.reduce(x.view(np.float32)))):
+        # fast path: a float sum is finite iff every term is (barring overflow, rechecked);
+        # a NaN or inf sample is reported below, not as numpy's warning (ARM numpy warns)
+        with np.errstate(invalid="ignore", over="ignore"):
+            total = float(np.add.reduce(x.view(np.float32)))
+        if math.isfinite(total):
             return
         bad = ~np.isfinite(x)
         count = int(np.count_nonzero(bad))
