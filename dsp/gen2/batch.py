@@ -48,9 +48,9 @@ converged, eye above its threshold (an RN16, which has no CRC: above twice it, t
 which ``decode_reply`` accepts its first candidate, or above 1.5 times it and as open as the
 detection statistic predicts, ``RN16_EYE_FACTOR``), CRC-passing (EPC, RN16+CRC); flagged
 collided, it is kept as a collided result without payload (``decode_reply``'s rule): an RN16
-with an eye above twice its threshold (``COLLIDED_RN16_RETRY``), an EPC or RN16+CRC only with a clearly open eye
-(``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing looks collided
-too). Every other detected window (eye test failed, CRC failure, XPC present, truncated
+with an eye above twice its threshold (``COLLIDED_RN16_RETRY``), an EPC or RN16+CRC only with
+a clearly open eye (``COLLIDED_EYE``, ``COLLIDED_EYE_REL``: a frame decoded at a wrong timing
+looks collided too). Every other detected window (eye test failed, CRC failure, XPC present, truncated
 frame, not converged, masked windows) is decoded again by ``decode_reply``. A window whose
 statistic stays below the threshold gets "no_reply" (same threshold as ``decode_reply``).
 
@@ -1387,6 +1387,14 @@ def _checks_numpy(xs, rate, g: _Frames, kind, n_total, s2, n_noise, max_epc_word
     return _Checks(ff.h, ff.d, ratio, col, valid)
 
 
+def _expected_eye(g: "_Frames", best: np.ndarray) -> np.ndarray:
+    """The eye the detection statistic S (``best``, per window) predicts for each frame of
+    ``g`` aligned with the template: sqrt(2 m S / sum c^2), c the mean-removed template chips
+    (a frame decoded off the reply's timing falls short of it)."""
+    c = g.tmpl_chips - g.tmpl_chips.mean()
+    return np.sqrt(2.0 * g.m * np.maximum(best[g.rows], 0.0) / float((c * c).sum()))
+
+
 def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, threshold, max_epc_words,
             settled: np.ndarray, eye: Optional[np.ndarray] = None, checks: Optional[_Checks] = None):
     """Final fine fit, validity and payload per window; keeps only confident frames: eye above
@@ -1409,11 +1417,9 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
     n_chips = g.kt + g.levels.shape[1] * g.m
     keep = eye >= eye_thr
     keep &= settled
-    c = g.tmpl_chips - g.tmpl_chips.mean()
-    # the eye the detection statistic S predicts for a frame aligned with the template:
-    # sqrt(2 m S / sum c^2), c the mean-removed template chips
-    eye_exp = np.sqrt(2.0 * g.m * np.maximum(best[g.rows], 0.0) / float((c * c).sum()))
+    eye_exp = None
     if kind == "rn16":
+        eye_exp = _expected_eye(g, best)
         keep &= (eye > RN16_EYE_CLEAR * eye_thr) | \
             ((eye > RN16_EYE_FACTOR * eye_thr) & (eye >= RN16_EYE_REL * eye_exp))
     if checks is None:
@@ -1428,9 +1434,11 @@ def _finish(res, g: _Frames, xs, rate, link, kind, n_total, s2, n_noise, best, t
         keep &= ~col | (eye > RN16_EYE_CLEAR * eye_thr)
     if (col & keep).any():
         # a frame decoded at a wrong timing also leaves a large residual: a collided result is
-        # kept only with a clearly open eye, or an eye as open as the detection statistic S
-        # predicts for a frame aligned with the template (sqrt(2 m S / sum c^2), c the
-        # mean-removed template chips); else decode_reply tries its other candidates
+        # kept only with a clearly open eye, or an eye as open as the detection statistic
+        # predicts for a frame aligned with the template; else decode_reply tries its other
+        # candidates
+        if eye_exp is None:
+            eye_exp = _expected_eye(g, best)
         keep &= ~col | (eye >= COLLIDED_EYE * eye_thr) | (eye >= COLLIDED_EYE_REL * eye_exp) | \
             (kind == "rn16" and not COLLIDED_RN16_RETRY)
     proto = ReplyDecode(status="ok", kind=kind, encoding=link.encoding, trext=link.trext,
