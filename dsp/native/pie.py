@@ -116,7 +116,7 @@ def segment_sums(x: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> Optional[np.n
 
 
 # |x| of complex64 as this numpy computes it, checked once per process (None: not yet)
-_abs_matches: Optional[int] = None          # the formula code found, -1 for none
+_abs_code: Optional[int] = None       # the formula code found, -1 for none
 
 
 def _abs_probe() -> np.ndarray:
@@ -146,24 +146,24 @@ def abs_formula() -> Optional[int]:
     for NaN), None when neither does (the caller keeps numpy). Found once per process:
     numpy's formula depends on its version and the machine (numpy >= 1.25 on x86-64 uses
     its SIMD formula; older numpy, and 32-bit ARM, call hypotf)."""
-    global _abs_matches
+    global _abs_code
     lib = _lib()
     if lib is None:
         return None
-    if _abs_matches is None:
+    if _abs_code is None:
         z = _abs_probe()
         with np.errstate(over="ignore", invalid="ignore"):     # the probe's huge parts overflow
             ref = np.abs(z)
         ok = ref == ref
-        _abs_matches = -1
+        _abs_code = -1
         for code in ABS_FORMULAS.values():
             got = np.empty(z.size, dtype=np.float32)
             lib.pie_envelope(ptr(z), z.size, 1, 1.0, code, ptr(got))
             if np.array_equal(got.view(np.uint32)[ok], ref.view(np.uint32)[ok]) and \
                     np.array_equal(np.isnan(got), np.isnan(ref)):
-                _abs_matches = code
+                _abs_code = code
                 break
-    return None if _abs_matches < 0 else _abs_matches
+    return None if _abs_code < 0 else _abs_code
 
 
 def abs_matches_numpy() -> bool:
