@@ -112,12 +112,24 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
     double *s = (double *)malloc(sizeof(double) * (size_t)(Fc * Tc));
     int64_t *off = (int64_t *)malloc(sizeof(int64_t) * (size_t)(5 * E));
     float *wf = (float *)malloc(sizeof(float) * (size_t)E);
-    if (!c || !s || !off || !wf) {
-        free(c); free(s); free(off); free(wf);
+    int64_t *kspan = (int64_t *)malloc(sizeof(int64_t) * 2 * (size_t)Fc);
+    if (!c || !s || !off || !wf || !kspan) {
+        free(c); free(s); free(off); free(wf); free(kspan);
         return -1;
     }
     for (int64_t e = 0; e < E; e++)
         wf[e] = (float)w[e];
+    /* smallest and largest coarse tap of each BLF (shared by every window) */
+    for (int64_t f = 0; f < Fc; f++) {
+        const int64_t *kf = k_fe + f * E;
+        int64_t lo = kf[0], hi = kf[0];
+        for (int64_t e = 1; e < E; e++) {
+            if (kf[e] < lo) lo = kf[e];
+            if (kf[e] > hi) hi = kf[e];
+        }
+        kspan[2 * f] = lo;
+        kspan[2 * f + 1] = hi;
+    }
     for (int64_t wi = 0; wi < W; wi++) {
         const float *x = (const float *)(intptr_t)addr[wi];
         segment_cumsum(x, lens[wi], a[wi], L, c);
@@ -128,11 +140,7 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
         for (int64_t f = 0; f < Fc; f++) {
             double den = sw * ell_c[f];
             const int64_t *kf = k_fe + f * E;
-            int64_t kmin = kf[0], kmax = kf[0];
-            for (int64_t e = 1; e < E; e++) {
-                if (kf[e] < kmin) kmin = kf[e];
-                if (kf[e] > kmax) kmax = kf[e];
-            }
+            int64_t kmin = kspan[2 * f], kmax = kspan[2 * f + 1];
             double *sf = s + f * Tc, hl = half * ell_c[f];
             /* the template start of centre t in the search range (monotone in t: an interval) */
 #define COARSE_OK(t) ((double)(a[wi] + (H + (t)) * D) - hl >= lo_ok && (double)(a[wi] + (H + (t)) * D) - hl <= hi_ok)
@@ -240,6 +248,6 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
             }
         }
     }
-    free(c); free(s); free(off); free(wf);
+    free(c); free(s); free(off); free(wf); free(kspan);
     return 0;
 }
