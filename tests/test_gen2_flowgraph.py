@@ -484,3 +484,29 @@ def test_link_from_query_takes_the_first_value_of_each_key():
     assert link.encoding == "M2" and link.trext is False and link.blf_hz == 8.0 / 100e-6
     assert link_from_query(q([("DR", 8.0), ("TRext", 0)])) is None
     assert link_from_query(q([("DR", 8.0), ("M", 1), ("TRext", 0)], trcal=None)) is None
+
+
+@pytest.mark.parametrize("rate", [1e6, 4e5])
+def test_windows_closed_by_a_command_end_before_its_carrier_falls(rate, monkeypatch):
+    """Each empty QueryRep window (the round's closing QueryRep; the next Query follows
+    400 us later) ends before the Query's delimiter starts to fall: its samples hold carrier
+    only, so the batch finds no reply in it and none goes to the per-window decoder (before
+    the close guard, at 1 MS/s a third of them were taken for a reply cut by the Query and
+    decoded twice, one by one). Every EPC is still read, with no warning."""
+    from sdr_reader.gen2 import reply_block
+    cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True, rate=rate)
+    tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
+    x, _ = simulate_inventory(cfg, tags, 20, np.random.default_rng(5))
+    one_by_one = []
+    real = reply_block.Gen2ReplyBlock._decode_one
+
+    def spy(self, v, *a, **k):
+        one_by_one.append(v.cmd.name)
+        return real(self, v, *a, **k)
+    monkeypatch.setattr(reply_block.Gen2ReplyBlock, "_decode_one", spy)
+    recs = _run(ArraySource(x, rate))
+    reads = [r for r in recs if r.TYPE == "gen2"]
+    assert sorted(r.epc for r in reads if r.epc) == ["3034257BF7194E4000001A85"] * 20
+    assert all(r.crc_ok for r in reads if r.epc)
+    assert not [r for r in recs if r.TYPE == "warning" and r.code.startswith("reply")]
+    assert "QueryRep" not in one_by_one

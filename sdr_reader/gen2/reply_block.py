@@ -81,6 +81,14 @@ HISTORY_S = 0.6
 DRAIN_S = 0.5
 NOISE_GAPS = 8
 MASK_GUARD_S = 6e-6
+#: a window closed by the next command ends this long before the command's delimiter
+#: (its mid-level crossing, ``Gen2Command.sample``): times the command's Tari, the half of
+#: Gen2's fall-time limit (t_f <= 0.33 Tari) that precedes the crossing, and at least
+#: CLOSE_GUARD_MIN samples (the sample holding the crossing and the one before it: a receive
+#: filter spreads the edge). Without it the window's last samples hold the carrier falling,
+#: which the presence search takes for a reply cut by the command.
+CLOSE_GUARD_TARI = 0.165
+CLOSE_GUARD_MIN = 2
 #: batched mode: drain on a command message too once this many windows wait (a dense
 #: inventory at 2 MS/s opens ~400 windows per second: ~200 per drain)
 MAX_PENDING = 1024
@@ -402,12 +410,14 @@ class Gen2ReplyBlock(Block):
 
     def _on_command(self, cmd: Gen2Command) -> None:
         # the next command closes the open windows that began before it (open windows are
-        # always the newest: a command closes every earlier open window at once)
+        # always the newest: a command closes every earlier open window at once), a guard
+        # before its delimiter's fall (CLOSE_GUARD_TARI)
+        close = int(cmd.sample) - self._close_guard(cmd)
         for w in reversed(self._pending):
             if w.closed:
                 break
             if cmd.sample > w.start:
-                w.end = min(w.end, int(cmd.sample))
+                w.end = max(w.start, min(w.end, close))
                 w.closed = True
         if cmd.name == "Query" and cmd.crc_ok is not False:
             link = link_from_query(cmd)
@@ -434,6 +444,11 @@ class Gen2ReplyBlock(Block):
             n = lc[2][(kind, words)] = self._span(link, kind, words, lc[1][1])
         start = int(cmd.end_sample)
         self._pending.append(_Window(cmd, kind, link, lc[1], start, start + n, words))
+
+    def _close_guard(self, cmd: Gen2Command) -> int:
+        """Samples a window closed by ``cmd`` stops before ``cmd.sample`` (CLOSE_GUARD_TARI)."""
+        g = CLOSE_GUARD_TARI * (cmd.tari_s or 0.0) * (self.rate or 0.0)
+        return max(CLOSE_GUARD_MIN, int(math.ceil(g)))
 
     def _span(self, link: LinkParams, kind: str, words: int = 0, t_hi: Optional[float] = None) -> int:
         """Window length in samples when no command follows: T1max + the longest reply.
