@@ -33,6 +33,11 @@ FILE_LATENCY_S = DRAIN_S + HISTORY_S
 LIVE_LATENCY_S = 0.25
 #: CarrierMonitor estimates each chunk's median carrier amplitude from every 8th sample
 MEDIAN_STRIDE = 8
+#: CarrierMonitor screens drop-outs on the strided magnitudes only when a drop-out holds at
+#: least this many consecutive strided samples (``dropout_s`` at >= 4 x 8 samples: 640 kS/s
+#: and up at 50 us); at lower rates runs of two strided samples are PIE pulses and the
+#: full-rate scan is the cheaper one
+SCREEN_MIN_STRIDED = 4
 
 
 def add_arguments(group) -> None:
@@ -69,6 +74,16 @@ def _runs(low: np.ndarray):
     """(starts, ends) of the runs of True in a boolean array (end exclusive)."""
     d = np.diff(np.concatenate(([0], low.view(np.int8), [0])))
     return np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+
+
+def _runs_that_matter(runs, n: int, min_len: int):
+    """The runs (starts, ends) of a chunk of ``n`` samples that can change the drop-out state
+    (``CarrierMonitor._track_runs``): one at the chunk's start or end, or longer than
+    ``min_len``. A short run inside the chunk only resets a state that the first run already
+    reset, and at low rates every PIE pulse is such a run (walking them was the monitor's cost)."""
+    starts, ends = runs
+    keep = (starts == 0) | (ends == n) | (ends - starts > min_len)
+    return starts[keep], ends[keep]
 
 
 def _median_f32(a: np.ndarray):
@@ -207,10 +222,10 @@ class CarrierMonitor(Block):
         self._level = med if self._level is None else 0.9 * self._level + 0.1 * med
         thr = self.dropout_frac * self._level
         min_len = int(self.dropout_s * rate)
-        if strided and (min_len + 1) // MEDIAN_STRIDE >= 2:
+        if strided and (min_len + 1) // MEDIAN_STRIDE >= SCREEN_MIN_STRIDED:
             runs = self._low_runs_screened(x, a, thr, min_len)
         else:
-            runs = _runs(np.abs(x) < thr if strided else a < thr)
+            runs = _runs_that_matter(_runs(np.abs(x) < thr if strided else a < thr), n, min_len)
         self._track_runs(chunk, runs, n, min_len, rate)
 
     def _low_runs_screened(self, x: np.ndarray, a_s: np.ndarray, thr: float, min_len: int):

@@ -281,7 +281,7 @@ class _FullRateMonitor(gen2_reader.CarrierMonitor):
                          int(self.dropout_s * rate), rate)
 
 
-def _monitor_events(cls, x, sizes):
+def _monitor_events(cls, x, sizes, rate=2e6):
     mon = cls()
     out = []
 
@@ -296,7 +296,7 @@ def _monitor_events(cls, x, sizes):
             out.append((r.code, r.sample, r.message))
 
     mon._emit = emit
-    anchor = TimeAnchor(0, 2e6)
+    anchor = TimeAnchor(0, rate)
     i = k = 0
     while i < len(x):
         n = int(sizes[k % len(sizes)])
@@ -305,26 +305,29 @@ def _monitor_events(cls, x, sizes):
     return out
 
 
-def test_carrier_monitor_matches_a_full_rate_scan():
-    """Strided screening finds exactly the drop-outs (and clipping, carrier on/off) a scan of
-    every sample finds: runs of 5 us .. 35 ms, some just at the 50 us limit, some across chunk
-    boundaries, chunks of 1000 .. 100000 samples."""
+@pytest.mark.parametrize("rate", [2e6, 4e5])
+def test_carrier_monitor_matches_a_full_rate_scan(rate):
+    """Strided screening (2 MS/s) and the filtered full-rate scan (400 kS/s) find exactly the
+    drop-outs (and clipping, carrier on/off) a scan of every sample finds: at 2 MS/s runs of
+    5 us .. 35 ms, some just at the 50 us limit (at 400 kS/s 25 us .. 175 ms, the limit at
+    20 samples), some across chunk boundaries, chunks of 1000 .. 100000 samples."""
     rng = np.random.default_rng(11)
+    at = int(round(50e-6 * rate))                  # samples in dropout_s
     n_drop = 0
     for trial in range(16):
         N = 300000
         x = (0.5 + 0.02 * (rng.standard_normal(N) + 1j * rng.standard_normal(N))).astype(np.complex64)
         for _ in range(int(rng.integers(3, 12))):
             s = int(rng.integers(0, N))
-            L = int(rng.choice([10, 25, 99, 100, 101, 102, 103, 110, 300, 5000, 70000]))
+            L = int(rng.choice([10, 19, at - 1, at, at + 1, at + 2, at + 3, 110, 300, 5000, 70000]))
             x[s:s + L] *= rng.choice([0.0, 0.05, 0.19])
         if trial % 4 == 0:
             x[1000:1100] = 1.0
         if trial == 5:
             x[100000:200000] = 0
         sizes = [65536] if trial % 2 else rng.choice([65536, 32768, 40000, 100000, 1000, 33333], size=40)
-        want = _monitor_events(_FullRateMonitor, x, sizes)
-        got = _monitor_events(gen2_reader.CarrierMonitor, x, sizes)
+        want = _monitor_events(_FullRateMonitor, x, sizes, rate)
+        got = _monitor_events(gen2_reader.CarrierMonitor, x, sizes, rate)
         assert [(c, s) for c, s, _ in got] == [(c, s) for c, s, _ in want]
         for (c, _, a), (_, _, b) in zip(got, want):
             if c in ("no_carrier", "carrier_back"):
