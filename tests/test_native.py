@@ -232,3 +232,17 @@ def test_stamp_covers_the_headers_a_kernel_includes(tmp_path):
     assert stamp.digest(k) == d0
     (tmp_path / "b.h").write_text("/* b, edited */\n")
     assert stamp.digest(k) != d0
+
+
+def test_ptr_is_the_data_address_of_writable_read_only_empty_and_offset_arrays():
+    """``ptr`` (buffer protocol, with ``__array_interface__`` for what that refuses) gives
+    the address numpy reports, for every kind of array a wrapper passes."""
+    from dsp.native import addresses, ptr
+    a = np.arange(12, dtype=np.complex64)
+    ro = np.arange(5.0)
+    ro.flags.writeable = False
+    arrays = [a, a[3:], ro, np.zeros(0), np.frombuffer(b"\x00" * 16, dtype=np.float64)]
+    want = [x.ctypes.data for x in arrays]
+    assert [ptr(x) for x in arrays] == want
+    assert addresses(arrays).tolist() == want
+    assert ptr(None) is None

@@ -145,17 +145,30 @@ def c_array(a, dtype) -> np.ndarray:
     return a if a.flags.aligned else a.copy()
 
 
+_char_from_buffer = ctypes.c_char.from_buffer
+_addressof = ctypes.addressof
+
+
 def ptr(a: Optional[np.ndarray]) -> Optional[int]:
     """Data address of a C-contiguous array made by :func:`c_array` (or None for NULL). The
     caller must hold the array in a variable until the call returns: ``ptr(f(x))`` of a
-    temporary dangles as soon as ``ptr`` returns."""
-    return None if a is None else a.__array_interface__["data"][0]
+    temporary dangles as soon as ``ptr`` returns.
+
+    Through the buffer protocol (~0.4 us; ``__array_interface__`` builds a dict, ~1.8 us, and
+    a decode can pass thousands of arrays); read-only or empty arrays, which that refuses,
+    through ``__array_interface__``."""
+    if a is None:
+        return None
+    try:
+        return _addressof(_char_from_buffer(a))
+    except (TypeError, ValueError):
+        return a.__array_interface__["data"][0]
 
 
 def addresses(arrays) -> np.ndarray:
     """int64 array of the data addresses of ``arrays`` (each already contiguous, of the
     dtype the kernel expects: the caller keeps them alive for the call)."""
-    return np.array([a.__array_interface__["data"][0] for a in arrays], dtype=np.int64)
+    return np.array([ptr(a) for a in arrays], dtype=np.int64)
 
 
 c_int64 = ctypes.c_int64
