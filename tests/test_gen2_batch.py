@@ -441,3 +441,69 @@ def test_reply_block_batched_and_per_window_give_the_same_reads():
     # fast path keeps its own hypothesis, decode_reply the best of its candidates)
     assert all(any(q.status == r.status and abs(q.sample - r.sample) <= 2 for q in b) for r in a)
     assert any(r.status == "collided" for r in a)
+
+
+@pytest.mark.parametrize("native_frames", [True, False])
+@pytest.mark.parametrize("enc,kind", [("FM0", "rn16"), ("M4", "rn16"), ("FM0", "rn16crc")])
+def test_frames_cut_by_the_window_end_come_back_truncated_with_their_timing(enc, kind, native_frames, monkeypatch):
+    """``truncated=True``: RN16 (and RN16+CRC) windows cut in the middle of the frame (as a
+    reader's early ACK cuts them) get a "truncated" result holding the located reply start
+    and BLF (near the truth, from either frame pipeline), never bits or a payload; without it
+    they are left to decode_reply (None); whole frames decode as before."""
+    monkeypatch.setattr(batch, "NATIVE_FRAMES", native_frames)
+    rng = np.random.default_rng(7 if enc == "FM0" else 8)
+    link = LinkParams(enc, False, 40e3)
+    t_lo, t_hi = t1_search_range_s(link)
+    xs, refs, truth = [], [], []
+    for i in range(8):
+        blf = 40e3 * (1 + rng.uniform(-0.03, 0.03))
+        t1 = rng.uniform(240e-6, 280e-6)
+        bits = rng.integers(0, 2, 16)
+        if kind == "rn16crc":
+            bits = np.concatenate((bits, int_to_bits(crc16_gen2(bits), 16)))
+        x, tr = reply_window(RATE, enc, bits,
+                             0.01 * np.exp(1j * rng.uniform(0, 2 * np.pi)), 14.0, blf, t1, rng,
+                             dc=0.002 + 0.001j)
+        if i % 2 == 0:      # cut about half way through the frame
+            x = x[:int(tr["reply_start"] + 0.5 * tr["n_samples_reply"])]
+        xs.append(x)
+        refs.append(noise_stats(x[:int(t_lo * RATE) - 1], RATE / (2 * 40e3)))
+        truth.append((i % 2 == 0, tr["reply_start"], blf))
+    cut = batch.decode_replies(xs, RATE, link, kind, refs, search_s=(t_lo, t_hi), fallback=False, truncated=True)
+    plain = batch.decode_replies(xs, RATE, link, kind, refs, search_s=(t_lo, t_hi), fallback=False)
+    ell = RATE / (2 * 40e3)
+    n_whole = [0]
+    for r, p, (is_cut, rs, blf) in zip(cut, plain, truth):
+        if is_cut:
+            assert p is None
+            assert r.status == "truncated" and not r.valid and r.bits is None and r.rn16 is None
+            # a Miller frame may be located one chip off (the chip ambiguity a decode resolves)
+            off = abs(r.reply_start - rs)
+            assert min(off, abs(off - ell) if enc != "FM0" else off) < 0.25 * ell
+            assert abs(r.blf_hz / blf - 1) < 0.01
+            assert r.detect_stat > r.detect_threshold
+        elif p is None:             # left to decode_reply either way
+            assert r is None
+        else:
+            assert r.status == p.status == "ok" and r.rn16 == p.rn16 and r.reply_start == p.reply_start
+            n_whole[0] += 1
+    assert n_whole[0] >= 2
+
+
+def test_a_narrowed_blf_search_finds_the_full_searchs_reply_with_a_lower_threshold():
+    """``decode_reply(search_blf=...)``: the BLF grid is the full search's steps inside the
+    given range, so around the located BLF it decodes the same reply with a lower threshold
+    (fewer candidates; its peak may be another point of the flat BLF ridge, no weaker); a
+    range that misses the reply's BLF by 10 % does not decode it."""
+    link, xs, refs, want = _windows("FM0", "epc", 14.0, 4, seed=3, noise_every=99)
+    t = t1_search_range_s(link)
+    for x, nr, w in zip(xs, refs, want):
+        full = decode_reply(x, RATE, link, kind="epc", search_s=t, noise_ref=nr)
+        b = full.blf_hz
+        near = decode_reply(x, RATE, link, kind="epc", search_s=t, noise_ref=nr, search_blf=(0.99 * b, 1.01 * b))
+        off = decode_reply(x, RATE, link, kind="epc", search_s=t, noise_ref=nr, search_blf=(1.09 * b, 1.11 * b))
+        assert full.epc == near.epc == w and near.valid
+        assert near.detect_threshold < full.detect_threshold
+        assert near.detect_stat >= 0.97 * full.detect_stat
+        assert abs(near.start - full.start) < 0.1 * RATE / (2 * b) and abs(near.blf_hz / b - 1) < 2e-3
+        assert off.epc is None

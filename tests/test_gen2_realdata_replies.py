@@ -86,16 +86,27 @@ def test_replies_cut_by_the_ack_are_never_reported_as_rn16(windows):
     assert n_cut >= len(windows) - 10          # 108 of 108 with the current command decoder
 
 
-def test_flowgraph_decodes_the_rn16s_through_the_ack():
+def test_flowgraph_decodes_the_rn16s_through_the_ack(monkeypatch):
     """The reply block re-decodes a reply overlapped by the next command with that command's
     carrier dips masked: every RN16 after a Query decodes (108 of 108), from one tag phase,
-    with an eye hundreds of noise standard deviations open; nothing after the ACKs is valid."""
+    with an eye hundreds of noise standard deviations open; nothing after the ACKs is valid.
+    The batch hands each cut RN16 over as "truncated" with its BLF, so the only per-window
+    decodes are the masked ones, each searching around that BLF."""
     if not REAL.exists():
         pytest.skip(f"real capture not found at {REAL}")
     import argparse
 
     from drivers.capture import open_capture
     from flowgraphs import gen2_reader
+    from sdr_reader.gen2 import reply_block
+
+    one_by_one = []
+    real = reply_block.decode_reply
+
+    def spy(*a, **k):
+        one_by_one.append((k.get("mask") is not None, k.get("search_blf")))
+        return real(*a, **k)
+    monkeypatch.setattr(reply_block, "decode_reply", spy)
 
     p = argparse.ArgumentParser()
     gen2_reader.add_arguments(p)
@@ -111,6 +122,9 @@ def test_flowgraph_decodes_the_rn16s_through_the_ack():
     ph = np.array([r.phase_rad for r in rn16])
     assert np.all(np.abs(np.angle(np.exp(1j * (ph - circular_mean(ph))))) < 0.1)
     assert not any(r.TYPE == "gen2" and r.epc for r in recs)
+    assert len(one_by_one) == len(rn16)
+    assert all(masked and blf is not None and abs(blf[1] / blf[0] - 1.01 / 0.99) < 1e-9
+               for masked, blf in one_by_one)
     # each read's preamble sample lies inside its Query window
     ends = sorted(q.end_sample for q in queries)
     for r in rn16:

@@ -822,7 +822,7 @@ _KINDS = ("rn16", "epc", "rn16crc")
 def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind,
                    noise_refs: Sequence[NoiseStats], search_s=None,
                    pfa: float = 1e-3, blf_range: float = 0.22, max_epc_words: int = 31,
-                   fallback: bool = True) -> List[Optional[ReplyDecode]]:
+                   fallback: bool = True, truncated: bool = False) -> List[Optional[ReplyDecode]]:
     """Decode the windows ``xs`` together; one ``ReplyDecode`` each.
 
     Arguments as :func:`dsp.gen2.reply.decode_reply`, per window: ``kind`` one reply kind for
@@ -835,7 +835,12 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind,
     noise statistics. Windows are batched by encoding, TRext and decimation (whatever their
     kind). A window the fast path is not confident about is decoded by ``decode_reply`` when
     ``fallback`` (else its entry is None; so is the entry of a window without a usable noise
-    reference, for which ``decode_reply`` raises ValueError).
+    reference, for which ``decode_reply`` raises ValueError). ``truncated``: a fixed-length
+    frame (RN16, RN16+CRC) located by the search whose window ends before the frame does gets
+    a "truncated" result (its located ``reply_start``, ``start``, ``blf_hz`` and detection
+    statistic; no bits) instead of going to ``decode_reply``: for a caller that decodes such
+    a window again through what cut it (a reader command), where ``decode_reply``'s
+    candidates in the cut window are wasted work.
     """
     rate = float(rate)
     W = len(xs)
@@ -864,7 +869,8 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind,
         res = _fast([xs[j] for j in idx], rate, links[idx[0]], [kinds[j] for j in idx], decim,
                     np.array([links[j].blf_hz for j in idx]),
                     np.array([search_s[j][0] * rate for j in idx]), np.array([search_s[j][1] * rate for j in idx]),
-                    s2[idx], s2c[idx], np.array([noise_refs[j].n for j in idx]), pfa, blf_range, max_epc_words)
+                    s2[idx], s2c[idx], np.array([noise_refs[j].n for j in idx]), pfa, blf_range, max_epc_words,
+                    truncated)
         for j, r in zip(idx, res):
             out[int(j)] = r
     if fallback:
@@ -875,7 +881,8 @@ def decode_replies(xs: Sequence[np.ndarray], rate: float, links, kind,
     return out
 
 
-def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pfa, blf_range, max_epc_words):
+def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, pfa, blf_range, max_epc_words,
+          truncated=False):
     """Fast path proper (windows of one encoding/TRext, ``kinds`` one reply kind per window):
     one presence search, primitive and first refit for all windows, then each kind's frames
     on their own; None for every window it leaves to ``decode_reply``."""
@@ -914,7 +921,7 @@ def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, p
     lo = np.where(hi > 0, lo, 0)
     prim = BatchPrimitive(xs, decim, lo, hi)
     if NATIVE_FRAMES and _fast_native(res, prim, det, xs, rate, link, k_det, start, blf, s2, s2c, n_noise, best,
-                                      threshold, max_epc_words):
+                                      threshold, max_epc_words, truncated):
         return res
     fr = _Frames(prim, det, link, rate, start[det], blf[det], s2c[det])
     fr.refit_channel()
@@ -928,12 +935,12 @@ def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, p
         if not mine.any():
             continue
         _fast_kind(res, fr if mine.all() else fr.subset(mine), prim, xs, rate, link, kind, s2, n_noise, best,
-                   threshold, max_epc_words)
+                   threshold, max_epc_words, truncated)
     return res
 
 
 def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s2, n_noise, best, threshold,
-               max_epc_words) -> None:
+               max_epc_words, truncated=False) -> None:
     """The frames of one reply kind after the shared first refit: (EPC: the PC, hence the
     frame length) whole-frame Viterbi, final rounds and :func:`_finish` into ``res``."""
     if kind == "epc":
@@ -949,6 +956,10 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
         groups = [(32 if kind == "rn16crc" else 16, fr)]
     for n_total, g in groups:
         ok = prim.limit[g.rows] >= g.needed_end(n_total + 1)
+        if truncated and kind != "epc" and not ok.all():
+            cut = g.subset(~ok)
+            _cut_frames(res, cut.rows, cut.start, cut.blf, cut.ell(), link, kind, s2, best, threshold,
+                        cut.n_pilot_chips)
         g = g.subset(ok)
         if len(g.rows) == 0:
             continue
@@ -965,7 +976,7 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
 
 
 def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_det, start, blf, s2, s2c, n_noise,
-                 best, threshold, max_epc_words) -> bool:
+                 best, threshold, max_epc_words, truncated=False) -> bool:
     """``_fast``'s frame pipeline after the primitive (first refit through ``_fix_chip_slip``,
     every kind, the converged frames' eye and, with ``NATIVE_FINISH``, their :class:`_Checks`) in
     the compiled kernel (:func:`dsp.native.frames.run`, the same schedule and decisions), then
@@ -983,6 +994,11 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
         return False
     fr = _Frames(prim, det, link, rate, got.start, got.blf, s2c[det])
     fr.h, fr.d = got.h, got.d
+    if truncated:
+        cut = np.nonzero((got.outcome == native_frames.SHORT) & (k_det != "epc"))[0]
+        if cut.size:
+            _cut_frames(res, det[cut], got.start[cut], got.blf[cut], rate / (2.0 * got.blf[cut]), link, None, s2,
+                        best, threshold, fr.n_pilot_chips, k_det[cut])
     conv = got.outcome == native_frames.CONVERGED
     for kind in _KINDS:
         mine = conv & (k_det == kind)
@@ -1052,6 +1068,19 @@ def _collided_rows(ratio: np.ndarray, h: np.ndarray, s2: np.ndarray, n_frame: np
         significant = ratio > 1.0 + 4.0 * np.sqrt(1.0 / np.maximum(n_frame, 1.0)) + \
             4.0 * 1.3 / np.sqrt(np.maximum(np.asarray(n_noise, dtype=np.float64), 1.0))
         return np.isfinite(ratio) & significant & (excess > COLLISION_REL * np.abs(h) ** 2)
+
+
+def _cut_frames(res, rows, start, blf, ell, link, kind, s2, best, threshold, n_pilot_chips, kinds=None) -> None:
+    """``decode_replies(truncated=True)``'s result for fixed-length frames whose windows end
+    before them: status "truncated" with the located timing (``reply_start``: the template's
+    first chip, ``start``: the preamble's), BLF and detection statistic, no bits. ``rows``:
+    the windows; ``kind`` one reply kind for all, or ``kinds`` one per frame."""
+    ks = [kind] * len(rows) if kinds is None else list(kinds)
+    for w, s, b, e, k in zip(np.asarray(rows).tolist(), np.asarray(start).tolist(), np.asarray(blf).tolist(),
+                             np.asarray(ell).tolist(), ks):
+        res[w] = ReplyDecode(status="truncated", kind=k, encoding=link.encoding, trext=link.trext,
+                             detect_stat=float(best[w]), detect_threshold=float(threshold[w]), noise_var=float(s2[w]),
+                             reply_start=s, start=s + e * n_pilot_chips, blf_hz=b)
 
 
 def _reply_decode(proto: dict, **fields) -> ReplyDecode:

@@ -581,7 +581,8 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
                  noise: Optional[np.ndarray] = None, pfa: float = 1e-3,
                  blf_range: float = 0.22, max_epc_words: int = 31,
                  max_candidates: int = 4, mask: Optional[np.ndarray] = None,
-                 noise_ref: Optional[NoiseStats] = None, read_words: int = 0) -> ReplyDecode:
+                 noise_ref: Optional[NoiseStats] = None, read_words: int = 0,
+                 search_blf: Optional[Tuple[float, float]] = None) -> ReplyDecode:
     """Detect and decode one tag reply in ``x`` (see module docstring).
 
     ``x``: complex IQ at ``rate`` samples/s, index 0 = end of the command, carrier leakage
@@ -599,7 +600,10 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     ``mask``: optional 0/1 per sample of ``x``; samples at 0 (e.g. inside the carrier dips of
     a reader command that overlaps the reply) are left out of every statistic and fit.
     ``noise_ref``: precomputed :class:`NoiseStats` (e.g. pooled over the gaps of previous
-    windows, each measured once); when given, ``noise`` is not used.
+    windows, each measured once); when given, ``noise`` is not used. ``search_blf``: (lowest,
+    highest) BLF in Hz of the template search instead of the nominal +-``blf_range`` (the
+    same grid step; e.g. around a reply already located, decoded again through a command).
+    The detection threshold follows the grid's size, so a narrower search has a lower one.
     """
     if kind not in ("rn16", "epc", "rn16crc", "read"):
         raise ValueError(f"kind must be 'rn16', 'epc', 'rn16crc' or 'read', got {kind!r}")
@@ -623,7 +627,7 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
     decim = max(int(ell0 // SAMPLES_PER_CHIP_TARGET), 1)
     prim = Primitive(x, decim, mask)
     cands, threshold, best_stat = _search(prim, rate, link, u_lo, u_hi, s2c, pfa, blf_range,
-                                          max_candidates)
+                                          max_candidates, search_blf)
     out.detect_stat = best_stat
     out.detect_threshold = threshold
     if best_stat < threshold or not cands:
@@ -647,8 +651,11 @@ def _rank(r: ReplyDecode) -> Tuple[int, float]:
 
 
 def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: float,
-            s2c: float, pfa: float, blf_range: float, max_candidates: int):
+            s2c: float, pfa: float, blf_range: float, max_candidates: int,
+            search_blf: Optional[Tuple[float, float]] = None):
     """Step 2: template correlation over (BLF, start); returns (candidates, threshold, best).
+    The BLF grid: the nominal BLF times 1 + k step, |k step| <= ``blf_range`` (or the steps
+    inside ``search_blf``, Hz, at least the one nearest its middle).
 
     Candidates are ``(stat, start, blf)`` for up to ``max_candidates`` distinct peaks (more
     than half a chip or one BLF step apart) with at least half the strongest statistic, each
@@ -663,8 +670,15 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     idx, w = _edge_weights(c)
     ell0 = rate / (2.0 * link.blf_hz)
     step_f = min(0.02, 0.25 / kt)
-    nf = int(np.ceil(blf_range / step_f))
-    rels = np.arange(-nf, nf + 1) * step_f
+    if search_blf is None:
+        nf = int(np.ceil(blf_range / step_f))
+        rels = np.arange(-nf, nf + 1) * step_f
+    else:
+        k_lo = int(np.ceil((search_blf[0] / link.blf_hz - 1.0) / step_f))
+        k_hi = int(np.floor((search_blf[1] / link.blf_hz - 1.0) / step_f))
+        if k_hi < k_lo:
+            k_lo = k_hi = int(round((0.5 * (search_blf[0] + search_blf[1]) / link.blf_hz - 1.0) / step_f))
+        rels = np.arange(k_lo, k_hi + 1) * step_f
     blfs = link.blf_hz * (1.0 + rels)
     ells = rate / (2.0 * blfs)
     step_t = ell0 / 6.0

@@ -89,6 +89,11 @@ MASK_GUARD_S = 6e-6
 #: which the presence search takes for a reply cut by the command.
 CLOSE_GUARD_TARI = 0.165
 CLOSE_GUARD_MIN = 2
+#: a reply cut by the next command is decoded again through it (masked) with the template
+#: search's BLF range narrowed to +-MASKED_SEARCH_BLF of the BLF located by the first decode
+#: (the starts still over T1's range). A Miller reply with pilot at 400 kS/s has 157 BLF
+#: steps over +-22 %: 4 ms of search per window otherwise
+MASKED_SEARCH_BLF = 0.01
 #: batched mode: drain on a command message too once this many windows wait (a dense
 #: inventory at 2 MS/s opens ~400 windows per second: ~200 per drain)
 MAX_PENDING = 1024
@@ -157,7 +162,7 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 class _Window:
     __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result", "words",
-                 "figures")
+                 "figures", "located")
 
     def __init__(self, cmd, kind, link, consts, start, end, words=0):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
@@ -169,6 +174,9 @@ class _Window:
         self.result = None
         # (phase_rad, rssi_dbfs, snr_db) of result's ReplyDecode when computed with its batch
         self.figures = None
+        # a masked window: the BLF (Hz) of the reply its first decode located (the masked
+        # decode searches around it, MASKED_SEARCH_BLF)
+        self.located = None
 
 
 class _SampleStore:
@@ -576,7 +584,7 @@ class Gen2ReplyBlock(Block):
             got = decode_replies([xds[k] for k in fast], self.rate, [ws[k].link for k in fast],
                                  [ws[k].kind for k in fast], [refs[k] for k in fast],
                                  search_s=[search[k] for k in fast], pfa=self.pfa, blf_range=self.blf_range,
-                                 max_epc_words=self.max_epc_words, fallback=False)
+                                 max_epc_words=self.max_epc_words, fallback=False, truncated=True)
             for k, r in zip(fast, got):
                 res[k] = r
         for v, xd, dc, ref, sr, r in zip(ws, xds, dcs, refs, search, res):
@@ -596,12 +604,13 @@ class Gen2ReplyBlock(Block):
             for v, f in zip(done, figs):
                 v.figures = f
 
-    def _decode_one(self, v: _Window, xd: np.ndarray, noise_ref: NoiseStats, search, mask=None):
+    def _decode_one(self, v: _Window, xd: np.ndarray, noise_ref: NoiseStats, search, mask=None,
+                    search_blf=None):
         """``decode_reply`` of one window (its error text when it cannot be decoded)."""
         try:
             return decode_reply(xd, self.rate, v.link, kind=v.kind, search_s=search, pfa=self.pfa,
                                 blf_range=self.blf_range, max_epc_words=self.max_epc_words,
-                                mask=mask, noise_ref=noise_ref, read_words=v.words)
+                                mask=mask, noise_ref=noise_ref, read_words=v.words, search_blf=search_blf)
         except ValueError as e:
             return f"after {v.cmd.name}: {e}"
 
@@ -658,7 +667,11 @@ class Gen2ReplyBlock(Block):
         xd, dc, t_lo, t_hi, gap, ell0 = prep
         self.n_windows += 1
         mask = self._mask(self._store.view(w.start, end), w.mask_from, dc)
-        r = self._decode_one(w, xd, self._noise_ref(ell0), (t_lo, t_hi), mask)
+        search_blf = None
+        blf = w.located
+        if blf is not None and math.isfinite(blf) and blf > 0:
+            search_blf = (blf * (1.0 - MASKED_SEARCH_BLF), blf * (1.0 + MASKED_SEARCH_BLF))
+        r = self._decode_one(w, xd, self._noise_ref(ell0), (t_lo, t_hi), mask, search_blf)
         if isinstance(r, str):
             self._warn(w.start, "reply_undecodable", r)
             return
@@ -680,6 +693,7 @@ class Gen2ReplyBlock(Block):
                                  w.start + int(np.ceil(r.reply_start + (dur + 40e-6) * rate)), w.words)
                     w2.closed = True
                     w2.mask_from = w.end - w.start
+                    w2.located = float(r.blf_hz)
                     self._pending.insert(0, w2)
                     return
             if np.isfinite(r.start) and np.isfinite(abs(r.h)):
