@@ -11,7 +11,8 @@ module's flowgraph, ``drivers.capture.open_capture``):
   the densest traffic a reader produces.
 * with ``--cases``: ``4tags_m4`` (the same inventory in Miller-4 at BLF 80 kHz, Eb/N0 12 dB)
   and ``1tag_8db`` (the 1-tag rounds at Eb/N0 8 dB): weak or Miller replies, where more
-  windows need the per-window decoder.
+  windows need the per-window decoder; ``1tag_1m`` and ``1tag_400k``: the 1-tag rounds at
+  1 MS/s and 400 kS/s (a receiver run at a lower rate to save CPU, e.g. on the drone).
 
 Figures: CPU seconds (``process_time``, one thread, BLAS threads pinned to 1; the least of
 ``--repeat`` runs, default 3), x real time,
@@ -63,14 +64,19 @@ CASES = {
     "4tags": "4 tags Q=2",
     "4tags_m4": "4 tags M4 80k 12 dB",
     "1tag_8db": "1 tag FM0 40k 8 dB",
+    "1tag_1m": "1 tag FM0 40k 1 MS/s",
+    "1tag_400k": "1 tag FM0 40k 400 kS/s",
 }
+#: sample rate of each case (the others: 2 MS/s)
+CASE_RATE = {"1tag_1m": 1e6, "1tag_400k": 4e5}
 
 
 def make(path, seconds, case, seed=0):
     """Write the capture of ``case`` ("1tag" / "4tags") lasting about ``seconds``."""
     rng = np.random.default_rng(seed)
-    if case in ("1tag", "1tag_8db"):
-        cfg = Gen2SimConfig(q=0, ebn0_db=15 if case == "1tag" else 8, closing_rep=True)
+    if case in ("1tag", "1tag_8db", "1tag_1m", "1tag_400k"):
+        cfg = Gen2SimConfig(q=0, ebn0_db=8 if case == "1tag_8db" else 15, closing_rep=True,
+                            rate=CASE_RATE.get(case, 2e6))
         tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004,
                          blf_error=0.02, t1_jitter_s=2e-6)]
         per_round = 0.0084
@@ -295,7 +301,7 @@ def main(argv=None):
     cases = a.cases.split(",")
     per_022 = []
     with tempfile.TemporaryDirectory() as d:
-        print("Gen2 process speed, 2 MS/s cf32 SigMF from disk, one thread (noisy under contention); "
+        print("Gen2 process speed, cf32 SigMF from disk (2 MS/s unless the row says), one thread (noisy under contention); "
               f"compiled kernels: {native_status()}")
         print(f"{'capture':<24}{'sec':>6}{'windows':>8}{'EPC ok':>7}{'/truth':>7}{'CPU s':>7}{'x real':>7}"
               f"{'MS/s':>6}{'read':>7}{'cmd':>7}{'rblock':>7}{'noise':>7}{'kernel':>7}{'monitor':>8}"
@@ -325,7 +331,7 @@ def main(argv=None):
                     per = 1e3 * (tt["rblock"] + tt.get("kernel", 0.0)) / max(n_win, 1)
                     name = CASES[case] + suffix
                     print(f"{name:<24}{dur:>6.2f}{n_win:>8}{n_epc:>7}{n_epc_truth:>7}{cpu:>7.2f}{dur / cpu:>7.1f}"
-                          f"{dur * 2 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt['rblock']:>7.3f}"
+                          f"{dur * CASE_RATE.get(case, 2e6) / 1e6 / cpu:>6.1f}{read:>7.3f}{tt.get('commands', 0):>7.3f}{tt['rblock']:>7.3f}"
                           f"{tt.get('noise', 0):>7.3f}{tt.get('kernel', 0):>7.3f}{tt.get('monitor', 0):>8.3f}"
                           f"{per:>10.2f}")
                     sys.stdout.flush()
