@@ -39,12 +39,14 @@ def _windows(enc, kind, n, seed, ebn0=(5.0, 16.0), blf=40e3, two_tags=False, tre
     return link, out
 
 
-def _both(link, windows, kind, monkeypatch):
+def _both(link, windows, kind, monkeypatch, masks=None):
     """decode_reply on every window with the compiled candidate and without it (every other
-    compiled kernel on in both runs, so only the candidate step differs)."""
-    got = [decode_reply(x, RATE, link, kind=kind, noise_ref=ref) for x, ref in windows]
+    compiled kernel on in both runs, so only the candidate step differs); ``masks``: one 0/1
+    mask per window."""
+    masks = masks or [None] * len(windows)
+    got = [decode_reply(x, RATE, link, kind=kind, noise_ref=ref, mask=mk) for (x, ref), mk in zip(windows, masks)]
     monkeypatch.setattr(reply, "_native_candidate", lambda *a, **k: None)
-    want = [decode_reply(x, RATE, link, kind=kind, noise_ref=ref) for x, ref in windows]
+    want = [decode_reply(x, RATE, link, kind=kind, noise_ref=ref, mask=mk) for (x, ref), mk in zip(windows, masks)]
     monkeypatch.undo()
     return got, want
 
@@ -104,11 +106,76 @@ def test_windows_cut_inside_the_frame_are_truncated_as_python(enc, kind, keep, m
         assert g.start == pytest.approx(w.start, abs=1e-7) and g.end == pytest.approx(w.end, abs=1e-6)
 
 
+def _masked(windows, frac, length, seed, hole=12, every=60):
+    """Each window with a reader command's carrier dips over ``length`` samples from ``frac``
+    of the window (holes of ``hole`` samples every ``every``: PIE low pulses with their guard,
+    the carrier pulled down inside them) and the 0/1 mask (uint8) that leaves them out."""
+    rng = np.random.default_rng(seed)
+    out, masks = [], []
+    for x, ref in windows:
+        a = int(frac * len(x))
+        y = x.copy()
+        mk = np.ones(len(y), dtype=np.uint8)
+        for s0 in range(a, min(a + length, len(y)), every):
+            n = len(y[s0:s0 + hole])
+            y[s0:s0 + hole] = (-0.4 + 0.05 * rng.standard_normal(n)).astype(np.complex64)
+            mk[s0:s0 + hole] = 0
+        out.append((y, ref))
+        masks.append(mk)
+    return out, masks
+
+
+@pytest.mark.parametrize("enc,kind,trext,frac,length", [("FM0", "epc", False, 0.6, 1200), ("FM0", "rn16", False, 0.5, 600),
+                                                        ("M4", "rn16", False, 0.55, 900), ("M2", "rn16", True, 0.7, 900),
+                                                        ("M4", "epc", False, 0.5, 2000)])
+def test_masked_windows_decide_as_python(enc, kind, trext, frac, length, monkeypatch):
+    """A window with a command's dips masked (the reply block's re-decode through the next
+    command): the compiled candidate weighs chips by their usable lengths, keeps only whole
+    usable blocks in the sample-level fit and scales the eye by the mean usable length, as
+    the Python code does: the same decisions, fits equal to rounding."""
+    require(native_candidate.available)
+    link, windows = _windows(enc, kind, 8, seed=len(enc) + 10 * length, ebn0=(9.0, 18.0), trext=trext)
+    windows, masks = _masked(windows, frac, length, seed=length)
+    compiled = []
+    real = native_candidate.decode
+    monkeypatch.setattr(native_candidate, "decode",
+                        lambda *a, **k: compiled.append(a[-1] is not None) or real(*a, **k))
+    got, want = _both(link, windows, kind, monkeypatch, masks)
+    assert sum(compiled) >= 7                   # the masked windows took the compiled candidate
+    _assert_same(got, want)
+    assert sum(w.valid for w in want) >= 4
+    assert all(np.count_nonzero(mk == 0) >= 100 for mk in masks)         # the holes are there
+    # the dips are left out: the reads of the windows without them (the noise-only one aside)
+    clean = [decode_reply(x, RATE, link, kind=kind, noise_ref=ref) for x, ref in _windows(
+        enc, kind, 8, seed=len(enc) + 10 * length, ebn0=(9.0, 18.0), trext=trext)[1]]
+    assert sum(g.valid and (g.epc or g.rn16) == (c.epc or c.rn16) for g, c in zip(got, clean) if c.valid) >= \
+        sum(c.valid for c in clean) - 1
+
+
+def test_masked_windows_cut_inside_the_frame_are_truncated_as_python(monkeypatch):
+    require(native_candidate.available)
+    link, windows = _windows("M2", "rn16", 3, seed=9, ebn0=(18.0, 20.0), trext=True)
+    cut = [(x[:int(260e-6 * RATE) + 2200], ref) for x, ref in windows[:2]]
+    cut, masks = _masked(cut, 0.8, 400, seed=2)
+    got, want = _both(link, cut, "rn16", monkeypatch, masks)
+    assert [w.status for w in want] == ["truncated"] * 2
+    for g, w in zip(got, want):
+        assert g.status == w.status and np.array_equal(g.bits, w.bits)
+        assert g.eye == pytest.approx(w.eye, rel=1e-7) and abs(g.h - w.h) <= 1e-7 * abs(w.h)
+
+
 def test_paths_left_to_python_give_none():
-    """A Read is left to the Python code."""
+    """A Read, and a mask of fractional weights, are left to the Python code."""
     require(native_candidate.available)
     link, windows = _windows("FM0", "epc", 1, seed=5, ebn0=(20.0, 20.0))
     x, ref = windows[0]
     prim = reply.Primitive(x, 1)
     assert reply._native_candidate(x, RATE, prim, link, "read", 500.0, 40e3, 1e-6, 8, 31) is None
     assert reply._native_candidate(x, RATE, prim, link, "epc", 520.0, 40e3, 1e-6, 8, 31) is not None
+    weights = np.ones(len(x), dtype=np.float32)
+    weights[3000:3100] = 0.5
+    wprim = reply.Primitive(x, 1, weights)
+    assert reply._native_candidate(x, RATE, wprim, link, "epc", 520.0, 40e3, 1e-6, 8, 31, weights) is None
+    bmask = weights == 1.0
+    bprim = reply.Primitive(x, 1, bmask)
+    assert reply._native_candidate(x, RATE, bprim, link, "epc", 520.0, 40e3, 1e-6, 8, 31, bmask) is not None

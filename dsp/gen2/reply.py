@@ -188,9 +188,10 @@ class Primitive:
         self.y = np.concatenate((y, [0j]))
         self.c = np.concatenate(([0j], np.cumsum(y)))
         self.limit = float(n * d)
-        # the compiled kernels' view of the window (None: numpy only); value() and the template
-        # correlation hold for a masked window too (its c, y leave the masked samples out),
-        # the candidate's fits do not (they weigh chips by their usable lengths)
+        # the compiled kernels' view of the window (None: numpy only); value(), the template
+        # correlation, the timing refit and the compiled candidate (given mc, my and the mask)
+        # hold for a masked window too (its c, y leave the masked samples out); the per-call
+        # fit kernels (native_fits) do not (they would weigh chips by their usable lengths)
         self.native = native_primitive.window128(self.c, self.y, self.n, self.decim)
         self.native_fits = None if self.masked else self.native
 
@@ -315,7 +316,9 @@ class _Frame:
         kf = k // 2
         if kf < 2 or k - kf < 2:
             return
-        win = self.prim.native_fits
+        # the compiled refine reads the primitive's values only, so it holds for a masked
+        # window too (native, not native_fits)
+        win = self.prim.native
         if win is not None:
             got = native_primitive.frame_refine(win, c, self.start, self.blf, self.rate, rounds)
             if got is not None:
@@ -746,14 +749,14 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
                       max_epc_words: int, mask: Optional[np.ndarray] = None,
                       read_words: int = 0) -> ReplyDecode:
     """Steps 3-5 for one timing/BLF hypothesis (steps 3-4 by the compiled kernel when it
-    takes the window: unmasked, no Read, see :func:`_native_candidate`)."""
+    takes the window: no Read, masked or not, see :func:`_native_candidate`)."""
     out = ReplyDecode(status="no_reply", kind=kind, encoding=link.encoding, trext=link.trext,
                       noise_var=s2)
     # first decision-directed segment: the template's BLF error std falls as 1/sqrt(stat),
     # so the span decodable before a timing refit grows as sqrt(stat) (8 bits at stat 20)
     seg = int(8 * 2 ** np.floor(np.log2(max(1.0, np.sqrt(max(stat, 1.0) / 20.0)))))
-    if mask is None and prim.native_fits is not None:
-        got = _native_candidate(x, rate, prim, link, kind, start, blf, s2c, seg, max_epc_words)
+    if prim.native is not None:
+        got = _native_candidate(x, rate, prim, link, kind, start, blf, s2c, seg, max_epc_words, mask)
         if got is not None:
             fr, fine, eye, n_total, n_x, truncated = got
             if truncated:
@@ -824,7 +827,7 @@ def _decode_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
 
 
 def _native_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkParams, kind: str, start: float,
-                      blf: float, s2c: float, seg: int, max_epc_words: int):
+                      blf: float, s2c: float, seg: int, max_epc_words: int, mask: Optional[np.ndarray] = None):
     """Steps 3-4 of :func:`_decode_candidate` by the compiled kernel (``dsp.native.candidate``:
     the same schedule and formulas): ``(frame, sample-level fit or None, eye, n_total, n_x,
     truncated)`` (truncated: the window ends inside the frame, ``frame.bits`` are the bits
@@ -833,8 +836,9 @@ def _native_candidate(x: np.ndarray, rate: float, prim: Primitive, link: LinkPar
     if kind not in native_candidate.KINDS:
         return None
     fr = _Frame(prim, link, rate, start, blf, s2c)
-    got = native_candidate.decode(prim.native_fits, prim.limit, x, rate, kind, fr.m, fr.tmpl_chips, fr.tmpl_levels,
-                                  int(te.preamble_levels(fr.enc)[-1]), start, blf, seg, s2c, max_epc_words)
+    masked = (prim.mc, prim.my, np.asarray(mask)) if prim.masked else None
+    got = native_candidate.decode(prim.native, prim.limit, x, rate, kind, fr.m, fr.tmpl_chips, fr.tmpl_levels,
+                                  int(te.preamble_levels(fr.enc)[-1]), start, blf, seg, s2c, max_epc_words, masked)
     if got is None:
         return None
     fr.start, fr.blf, fr.bits, fr.levels = got.start, got.blf, got.bits, got.levels

@@ -1,10 +1,10 @@
 """Compiled ``dsp.gen2.reply._decode_candidate`` steps 3-4 (``src/candidate.c``): one
-timing/BLF hypothesis decoded on an unmasked window, the same schedule and formulas as the
-Python code (sums sequential where numpy's are pairwise).
+timing/BLF hypothesis decoded on a window (masked or not: a reply decoded through a reader
+command with its carrier dips left out), the same schedule and formulas as the Python code
+(sums sequential where numpy's are pairwise).
 
 :func:`decode` returns a :class:`CandidateFrame` or None: without the library, and for the
-paths the kernel leaves to the Python code (the window ends inside the frame, an XPC, a
-Read reply, a masked window).
+paths the kernel leaves to the Python code (an XPC, a Read reply, a mask that is not 0/1).
 """
 
 from typing import NamedTuple, Optional
@@ -14,12 +14,13 @@ import numpy as np
 from . import VOIDP, c_array, c_double, c_int, c_int64, library, ptr
 from .primitive import Window128
 
-ABI = 2
+ABI = 3
 KINDS = {"rn16": 0, "epc": 1, "rn16crc": 2}
 OK, PYTHON, ERROR, TRUNCATED = 0, 1, -1, 2
 
 _SIGNATURES = {
-    "candidate_decode": (c_int, [VOIDP, VOIDP, c_int64, c_int64, c_double, VOIDP, c_int64, c_double, c_int64,
+    "candidate_decode": (c_int, [VOIDP, VOIDP, c_int64, c_int64, c_double, VOIDP, VOIDP, VOIDP,
+                                 VOIDP, c_int64, c_double, c_int64,
                                  c_int64, VOIDP, c_int64, VOIDP, c_int64, c_int64, c_double, c_double, c_int64,
                                  c_double, c_int64, c_int64, VOIDP, VOIDP, VOIDP, VOIDP]),
 }
@@ -60,14 +61,23 @@ class CandidateFrame(NamedTuple):
 
 def decode(win: Window128, limit: float, x: np.ndarray, rate: float, kind: str, m: int, tmpl_chips: np.ndarray,
            tmpl_levels: np.ndarray, pre_last: int, start: float, blf: float, seg0: int, s2c: float,
-           max_epc_words: int) -> Optional[CandidateFrame]:
+           max_epc_words: int, masked=None) -> Optional[CandidateFrame]:
     """The candidate from the hypothesis (``start``, ``blf``) with first segment ``seg0``
     bits, on the window ``x`` (complex64 samples) whose primitive is ``win``; ``tmpl_chips`` /
-    ``tmpl_levels`` the pilot + preamble, ``pre_last`` the preamble's last level."""
+    ``tmpl_levels`` the pilot + preamble, ``pre_last`` the preamble's last level. ``masked``:
+    ``(mc, my, mask)`` of a masked window (``reply.Primitive``'s usable counts and the 0/1
+    mask per sample of ``x``, uint8 or bool), else None."""
     lib = _lib()
     if lib is None or kind not in KINDS:
         return None
     x = c_array(x, np.complex64)
+    mc = my = mk = None
+    if masked is not None:
+        mc, my, mk = masked
+        if mk.dtype not in (np.uint8, np.bool_) or len(mk) < len(x):
+            return None                         # fractional weights: the Python code
+        mc, my = c_array(mc, np.float64), c_array(my, np.float64)
+        mk = c_array(mk, np.uint8)
     tc = c_array(tmpl_chips, np.float64)
     tl = c_array(tmpl_levels, np.int8)
     cap = 16 + 32 + 16 * int(max_epc_words) + 16 + 1 if kind == "epc" else 33
@@ -75,7 +85,8 @@ def decode(win: Window128, limit: float, x: np.ndarray, rate: float, kind: str, 
     io = np.zeros(4, dtype=np.int64)
     bits = np.empty(cap, dtype=np.uint8)
     levels = np.empty(2 * cap, dtype=np.int8)
-    rc = lib.candidate_decode(win.pc, win.py, win.n, win.decim, float(limit), ptr(x), len(x), float(rate),
+    rc = lib.candidate_decode(win.pc, win.py, win.n, win.decim, float(limit), ptr(mc), ptr(my), ptr(mk), ptr(x),
+                              len(x), float(rate),
                               KINDS[kind], int(m), ptr(tc), len(tc), ptr(tl), len(tl), int(pre_last), float(start),
                               float(blf), int(seg0), float(s2c), int(max_epc_words), cap, ptr(fo), ptr(io),
                               ptr(bits), ptr(levels))

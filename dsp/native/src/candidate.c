@@ -1,6 +1,6 @@
 /* One reply candidate of dsp.gen2.reply.decode_reply (``_decode_candidate``), compiled.
  *
- * From a timing/BLF hypothesis on an unmasked window: the channel fit on the template, the
+ * From a timing/BLF hypothesis on a window (masked or not): the channel fit on the template, the
  * decision-directed decode on doubling segments (``_Frame.grow``), the frame length (EPC: from
  * the PC), the whole-frame refit rounds, the Miller chip-slip step, the final channel refit,
  * the sample-level fit on block means with its short-FIR residual, and the eye. The
@@ -23,7 +23,7 @@
 #include "viterbi_core.h"
 #include "crc16.h"
 
-#define CANDIDATE_ABI 2
+#define CANDIDATE_ABI 3
 #define CAND_OK 0
 #define CAND_PYTHON 1
 #define CAND_ERROR -1
@@ -38,6 +38,8 @@ DEFINE_KERNEL_ID(candidate, CANDIDATE_ABI)
 /* the decoding state of the candidate (reply._Frame) */
 typedef struct {
     const double *c, *y;            /* the window's reply.Primitive */
+    const double *mc, *my;          /* its mask's cumulative / block usable counts (NULL: unmasked) */
+    const uint8_t *mask;            /* 0/1 per input sample (NULL: unmasked) */
     int64_t n, decim;
     double limit;                   /* last position covered (input samples) */
     double rate;
@@ -69,11 +71,106 @@ static int64_t chips_all(frame_t *f)
     return k;
 }
 
+/* reply.Primitive.lengths's count at position u (input samples): mc[i] + (v - i) my[i],
+ * v = u / decim clipped to [0, n] (value128_at's real twin) */
+static double usable_at(const frame_t *f, double u)
+{
+    double v = u / (double)f->decim;
+    if (v < 0.0) v = 0.0;
+    if (v > (double)f->n) v = (double)f->n;
+    int64_t i = (int64_t)v;
+    return f->mc[i] + (v - (double)i) * f->my[i];
+}
+
+/* usable length L[j] of chips k0 .. k0 + k - 1 (reply.Primitive.lengths of a masked window) */
+static void chip_lengths(const frame_t *f, double start, double ell, int64_t k0, int64_t k, double *L)
+{
+    double prev = usable_at(f, start + ell * (double)k0);
+    for (int64_t j = 0; j < k; j++) {
+        double cur = usable_at(f, start + ell * (double)(k0 + j + 1));
+        L[j] = cur - prev;
+        prev = cur;
+    }
+}
+
+/* channel_fit.fit_channel with one usable length per chip: the normal equations of
+ * min sum |z - L d - L c h|^2 in (d, h); out as fit_channel_ls */
+static int refit_masked(const frame_t *f, int64_t K, double *out)
+{
+    if (K < 2)
+        return -1;
+    double *z = (double *)malloc(sizeof(double) * 3 * (size_t)K);
+    if (!z)
+        return -2;
+    double *L = z + 2 * K, ell = ell_of(f);
+    chip_z128(f->c, f->y, f->n, (double)f->decim, f->start, ell, 0, K, z);
+    chip_lengths(f, f->start, ell, 0, K, L);
+    const double *c = f->chips;
+    double s11 = 0.0, s12 = 0.0, s22 = 0.0, b1r = 0.0, b1i = 0.0, b2r = 0.0, b2i = 0.0;
+    for (int64_t j = 0; j < K; j++) {
+        double ll = L[j] * L[j], lc = L[j] * c[j];
+        s11 += ll;
+        s12 += ll * c[j];
+        s22 += ll * c[j] * c[j];
+        b1r += L[j] * z[2 * j];
+        b1i += L[j] * z[2 * j + 1];
+        b2r += lc * z[2 * j];
+        b2i += lc * z[2 * j + 1];
+    }
+    double det = s11 * s22 - s12 * s12, m = s11 * s22 > 1e-300 ? s11 * s22 : 1e-300;
+    double hr, hi, dr, di;
+    if (det <= 1e-12 * m) {
+        hr = hi = 0.0;
+        dr = s11 > 0 ? b1r / s11 : 0.0;
+        di = s11 > 0 ? b1i / s11 : 0.0;
+    } else {
+        dr = (s22 * b1r - s12 * b2r) / det;
+        di = (s22 * b1i - s12 * b2i) / det;
+        hr = (s11 * b2r - s12 * b1r) / det;
+        hi = (s11 * b2i - s12 * b1i) / det;
+    }
+    double rss = 0.0;
+    for (int64_t j = 0; j < K; j++) {
+        double rr = z[2 * j] - L[j] * (dr + hr * c[j]), ri = z[2 * j + 1] - L[j] * (di + hi * c[j]);
+        rss += rr * rr + ri * ri;
+    }
+    out[0] = hr; out[1] = hi; out[2] = dr; out[3] = di;
+    out[4] = rss / (double)(K - 2 > 1 ? K - 2 : 1);
+    free(z);
+    return 0;
+}
+
+/* _Frame.half_stats of a masked window: rf_half_stats with the DC removed per usable length */
+static int half_stats_masked(const frame_t *f, int64_t n_bits)
+{
+    int64_t k = 2 * f->m * n_bits, m = f->m;
+    double *z = (double *)malloc(sizeof(double) * 3 * (size_t)(k > 0 ? k : 1));
+    if (!z)
+        return -2;
+    double *L = z + 2 * (k > 0 ? k : 1), ell = ell_of(f);
+    chip_z128(f->c, f->y, f->n, (double)f->decim, f->start, ell, f->kt, k, z);
+    chip_lengths(f, f->start, ell, f->kt, k, L);
+    for (int64_t hsi = 0; hsi < 2 * n_bits; hsi++) {
+        double sr = 0.0, si = 0.0;
+        for (int64_t j = 0; j < m; j++) {
+            int64_t idx = hsi * m + j;
+            double zr = z[2 * idx] - L[idx] * f->d[0], zi = z[2 * idx + 1] - L[idx] * f->d[1];
+            sr += zr * f->q[j];
+            si += zi * f->q[j];
+        }
+        double v = sr * f->h[0] - si * (-f->h[1]);
+        if (hsi % 2) f->b[hsi / 2] = v; else f->a[hsi / 2] = v;
+    }
+    free(z);
+    return 0;
+}
+
 static int refit(frame_t *f)
 {
     int64_t K = chips_all(f);
     double out[5];
-    int rc = rf_refit(f->c, f->y, f->n, f->decim, f->start, ell_of(f), f->chips, K, out);
+    int rc = f->mc ? refit_masked(f, K, out)
+                   : rf_refit(f->c, f->y, f->n, f->decim, f->start, ell_of(f), f->chips, K, out);
     if (rc)
         return rc;
     f->h[0] = out[0]; f->h[1] = out[1]; f->d[0] = out[2]; f->d[1] = out[3]; f->rv = out[4];
@@ -89,8 +186,9 @@ static int refine(frame_t *f)
 /* _Frame.decode: Viterbi over the first nb bits (the last one forced to 1 when final) */
 static int decode(frame_t *f, int64_t nb, int final)
 {
-    int rc = rf_half_stats(f->c, f->y, f->n, f->decim, f->start, ell_of(f), f->kt, f->m, nb, f->q,
-                           f->d[0], f->d[1], f->h[0], f->h[1], f->a, f->b);
+    int rc = f->mc ? half_stats_masked(f, nb)
+                   : rf_half_stats(f->c, f->y, f->n, f->decim, f->start, ell_of(f), f->kt, f->m, nb, f->q,
+                                   f->d[0], f->d[1], f->h[0], f->h[1], f->a, f->b);
     if (rc)
         return rc;
     if (f->m == 1)
@@ -292,7 +390,8 @@ static double fir_residual(const double *seg, const double *wv, int64_t nb, int6
 
 /* reply._sample_level_fit of the frame's K chips on the window x (complex64, len_x samples):
  * out h, d (complex), residual variance per input sample; 0, 1 (fewer than 4 blocks: no fit),
- * or -1 (no memory) */
+ * or -1 (no memory). A masked window keeps the blocks whose samples are all usable (n_blocks:
+ * those kept). */
 static int sample_level_fit(const frame_t *f, const float *x, int64_t len_x, int64_t K, double *out,
                             int64_t *n_blocks)
 {
@@ -337,6 +436,28 @@ static int sample_level_fit(const frame_t *f, const float *x, int64_t len_x, int
         prev = prim;
     }
     double fit[5];
+    if (f->mask) {
+        int64_t kept = 0;
+        for (int64_t j = 0; j < nb; j++) {
+            const uint8_t *mb = f->mask + i0 + j * D;
+            int all = 1;
+            for (int64_t i = 0; i < D; i++) all &= mb[i] != 0;
+            if (!all)
+                continue;
+            seg[2 * kept] = seg[2 * j];
+            seg[2 * kept + 1] = seg[2 * j + 1];
+            wv[kept++] = wv[j];
+        }
+        /* wv sits after seg: move it next to the compacted block means */
+        memmove(seg + 2 * kept, wv, sizeof(double) * (size_t)kept);
+        wv = seg + 2 * kept;
+        nb = kept;
+        *n_blocks = nb;
+        if (nb < 4) {
+            free(seg);
+            return 1;
+        }
+    }
     fit_channel_ls(wv, seg, nb, mean_d(wv, nb), 1.0, fit);    /* channel_fit.fit_channel(seg, wv, 1.0) */
     double half = ceil(ell / (double)D / 2.0);
     int64_t L = (int64_t)(half < 16.0 ? half : 16.0);
@@ -360,15 +481,29 @@ static double eye_of(frame_t *f, const int8_t *tmpl_levels, int64_t n_tl, double
     if (!z)
         return NAN;
     chip_z128(f->c, f->y, f->n, (double)f->decim, f->start, ell, 0, nl * m, z);
+    double *L = NULL;
+    if (f->mc) {
+        L = (double *)malloc(sizeof(double) * (size_t)(nl * m > 0 ? nl * m : 1));
+        if (!L) {
+            free(z);
+            return NAN;
+        }
+        chip_lengths(f, f->start, ell, 0, nl * m, L);
+    }
     double ur = f->h[0] / ah, ui = -f->h[1] / ah, acc = 0.0;
     for (int64_t i = 0; i < nl; i++) {
         double hr = 0.0, hi = 0.0;
         for (int64_t j = 0; j < m; j++) {
-            hr += (z[2 * (i * m + j)] - ell * f->d[0]) * f->q[j];
-            hi += (z[2 * (i * m + j) + 1] - ell * f->d[1]) * f->q[j];
+            double lk = L ? L[i * m + j] : ell;
+            hr += (z[2 * (i * m + j)] - lk * f->d[0]) * f->q[j];
+            hi += (z[2 * (i * m + j) + 1] - lk * f->d[1]) * f->q[j];
         }
         double l = (double)(i < n_tl ? tmpl_levels[i] : f->levels[i - n_tl]);
         acc += l * (hr * ur - hi * ui);
+    }
+    if (L) {                                  /* the mean usable chip length (reply._Frame.stats) */
+        ell = mean_d(L, nl * m);
+        free(L);
     }
     free(z);
     return acc / (double)nl / sqrt((double)m * s2 * ell / 2.0);
@@ -392,8 +527,8 @@ static int64_t truncate_frame(frame_t *f)
 }
 
 /*
- * Inputs: the window's reply.Primitive (c, y, n, decim, limit) and samples x (complex64,
- * len_x); rate; kind (KIND_*); m; the template (tmpl_chips kt, tmpl_levels n_tl); pre_last
+ * Inputs: the window's reply.Primitive (c, y, n, decim, limit; mc, my, mask of a masked window,
+ * else NULL) and samples x (complex64, len_x); rate; kind (KIND_*); m; the template (tmpl_chips kt, tmpl_levels n_tl); pre_last
  * (the preamble's last level: Miller's data levels start from it); start, blf (the
  * hypothesis); seg0 (the first segment, from the detection statistic); s2c (chip-integral
  * noise variance per sample); max_words (EPC); max_bits (capacity of bits_out).
@@ -404,6 +539,7 @@ static int64_t truncate_frame(frame_t *f)
  * bits_out (n_total + 1 bits), levels_out (2 (n_total + 1)).
  */
 int candidate_decode(const double *c, const double *y, int64_t n, int64_t decim, double limit,
+                     const double *mc, const double *my, const uint8_t *mask,
                      const float *x, int64_t len_x, double rate, int64_t kind, int64_t m,
                      const double *tmpl_chips, int64_t kt, const int8_t *tmpl_levels, int64_t n_tl, int64_t pre_last,
                      double start, double blf, int64_t seg0, double s2c, int64_t max_words, int64_t max_bits,
@@ -415,7 +551,9 @@ int candidate_decode(const double *c, const double *y, int64_t n, int64_t decim,
         return CAND_ERROR;                                  /* the trellis tables disagree */
     frame_t f;
     memset(&f, 0, sizeof f);
-    f.c = c; f.y = y; f.n = n; f.decim = decim; f.limit = limit; f.rate = rate; f.m = m; f.kt = kt;
+    if ((mc == NULL) != (my == NULL) || (mc == NULL) != (mask == NULL))
+        return CAND_ERROR;
+    f.c = c; f.y = y; f.mc = mc; f.my = my; f.mask = mask; f.n = n; f.decim = decim; f.limit = limit; f.rate = rate; f.m = m; f.kt = kt;
     f.tmpl_chips = tmpl_chips; f.start = start; f.blf = blf;
     for (int64_t j = 0; j < m; j++) f.q[j] = (j % 2 == 0) ? 1.0 : -1.0;
     int64_t cap = max_bits;
