@@ -507,3 +507,34 @@ def test_a_narrowed_blf_search_finds_the_full_searchs_reply_with_a_lower_thresho
         assert near.detect_stat >= 0.97 * full.detect_stat
         assert abs(near.start - full.start) < 0.1 * RATE / (2 * b) and abs(near.blf_hz / b - 1) < 2e-3
         assert off.epc is None
+
+
+@pytest.mark.parametrize("native_search", [True, False])
+def test_search_resolves_the_blf_with_few_samples_per_chip(native_search, monkeypatch):
+    """FM0 at 400 kS/s (5 samples per chip): the local stages' whole-sample taps leave the BLF
+    unresolved by ~2 %, so the exact stage spans +-2 BLF steps there (EXACT_DRS_LOW): every
+    located BLF is within 3 % of the tag's (5.6 % with the 3 x 3 grid) and the batch keeps
+    every EPC (36 of 40 before, the rest went to decode_reply)."""
+    if not native_search:
+        monkeypatch.setattr(batch.native_search, "locate", lambda *a, **k: None)
+    rate = 4e5
+    rng = np.random.default_rng(1)
+    link = LinkParams("FM0", False, 40e3)
+    t_lo, t_hi = t1_search_range_s(link)
+    xs, refs, truth = [], [], []
+    for _ in range(40):
+        epc = "%024X" % int(rng.integers(0, 2 ** 62))
+        blf = 40e3 * (1 + rng.uniform(-0.04, 0.04))
+        x, tr = reply_window(rate, "FM0", TagModel(epc=epc).epc_reply_bits(), 0.01 * np.exp(1j * rng.uniform(0, 6.3)),
+                             15.0, blf, rng.uniform(240e-6, 280e-6), rng, dc=0.002 + 0.001j)
+        xs.append(x)
+        refs.append(noise_stats(x[:int(t_lo * rate) - 1], rate / (2 * 40e3)))
+        truth.append((epc, blf))
+    W = len(xs)
+    _, s2c = batch.noise_estimates_rows(refs, np.full(W, rate / (2 * 40e3)))
+    *_, blf, status = batch.batch_search(batch.window_limits(xs, 1), xs, rate, link, np.full(W, 40e3),
+                                         np.full(W, t_lo * rate), np.full(W, t_hi * rate), s2c, 1e-3, 0.22)
+    assert np.all(status == 1)
+    assert np.all(np.abs(blf / np.array([b for _, b in truth]) - 1) < 0.03)
+    res = batch.decode_replies(xs, rate, link, "epc", refs, search_s=(t_lo, t_hi), fallback=False)
+    assert [r.epc if r is not None else None for r in res] == [e for e, _ in truth]

@@ -493,9 +493,10 @@ def test_link_from_query_takes_the_first_value_of_each_key():
 def test_windows_closed_by_a_command_end_before_its_carrier_falls(rate, monkeypatch):
     """Each empty QueryRep window (the round's closing QueryRep; the next Query follows
     400 us later) ends before the Query's delimiter starts to fall: its samples hold carrier
-    only, so the batch finds no reply in it and none goes to the per-window decoder (before
-    the close guard, at 1 MS/s a third of them were taken for a reply cut by the Query and
-    decoded twice, one by one). Every EPC is still read, with no warning."""
+    only, so the batch finds no reply in it (before the close guard, at 1 MS/s a third of them
+    were taken for a reply cut by the Query and decoded twice, one by one). With the search's
+    wide exact stage at 400 kS/s (batch.EXACT_DRS_LOW) no window at all goes to the
+    per-window decoder. Every EPC is still read, with no warning."""
     from sdr_reader.gen2 import reply_block
     cfg = Gen2SimConfig(q=0, ebn0_db=15, closing_rep=True, rate=rate)
     tags = [TagModel(epc="3034257BF7194E4000001A85", h=0.01 * np.exp(0.7j), h0=0.004, blf_error=0.02)]
@@ -512,4 +513,4 @@ def test_windows_closed_by_a_command_end_before_its_carrier_falls(rate, monkeypa
     assert sorted(r.epc for r in reads if r.epc) == ["3034257BF7194E4000001A85"] * 20
     assert all(r.crc_ok for r in reads if r.epc)
     assert not [r for r in recs if r.TYPE == "warning" and r.code.startswith("reply")]
-    assert "QueryRep" not in one_by_one
+    assert one_by_one == []

@@ -15,7 +15,8 @@ result objects):
    ``COARSE_BLF_STEPS``-th BLF, template centres every 1/3 chip, taps at the nearest sample:
    one strided slice per (BLF, edge)), local grids around the strongest distinct coarse
    peaks down to one sample and a quarter BLF step, then the exact (interpolated) statistic on
-   a 3 x 3 grid. Windows whose coarse peak stays below ``REFINE_FRACTION`` x threshold are
+   a 3 x 3 grid (3 x 33 over +-2 BLF steps below ``EXACT_LOW_SPC`` samples per chip). Windows
+   whose coarse peak stays below ``REFINE_FRACTION`` x threshold are
    "no_reply" at once.
 2. Only the detected replies get a decoding primitive (:class:`BatchPrimitive`: complex64
    cumulative sums back to back, from a few chips before the reply to its longest possible
@@ -81,6 +82,16 @@ COARSE_STEPS_PER_CHIP = 3.0
 #: coarse search: BLF step in steps of decode_reply's BLF grid (the 12-chip FM0 template's
 #: statistic falls by about 15 % at 4 % BLF error: the coarse pass only has to find the ridge)
 COARSE_BLF_STEPS = 4
+#: the search's exact stage: centre offsets (input samples) x BLF offsets (BLF steps); with
+#: fewer than EXACT_LOW_SPC samples per chip the local stages' taps, rounded to whole samples,
+#: leave the BLF unresolved by about 0.5 / (half the template x the chip length) (FM0 at
+#: 400 kS/s: 1.7 %, and the stages' ties drift it further), so the exact stage spans +-2
+#: steps there (FM0 at 400 kS/s, 15 dB: BLF error max 5.6 -> 2.6 %, 36 -> 40 of 40 EPCs kept
+#: by the batch)
+EXACT_DTS = (-0.5, 0.0, 0.5)
+EXACT_DRS = (-0.125, 0.0, 0.125)
+EXACT_LOW_SPC = 8.0
+EXACT_DRS_LOW = tuple(k / 8.0 for k in range(-16, 17))
 #: windows whose coarse peak reaches this fraction of the threshold are refined to the exact
 #: peak, per encoding: the coarse statistic loses to the centre (up to D/2 off), the BLF (up to
 #: half a coarse step off) and the nearest-sample taps; measured coarse/exact >= 0.58 for FM0
@@ -405,7 +416,8 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
        sample), each spanning +-1 step of the previous grid, down to one sample and a quarter
        BLF step;
     3. the exact statistic (float32 cumulative sum, interpolated between samples) on a 3 x 3
-       grid (+-0.5 sample, +-1/8 BLF step) around each; the window keeps its strongest.
+       grid (+-0.5 sample, +-1/8 BLF step; +-2 steps in 1/8 steps below ``EXACT_LOW_SPC``
+       samples per chip, ``EXACT_DRS_LOW``) around each; the window keeps its strongest.
 
     Windows whose coarse peak stays below ``REFINE_FRACTION`` x threshold are not refined
     (``best`` is then the coarse peak). ``status`` per window: 0 = no reply (``decode_reply``'s
@@ -489,9 +501,10 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
         nxt = max(1, int(np.ceil(stp / 4.0)))
         stages.append((np.arange(-stp, stp + 1, nxt), step_f * fstep * half5))
         stp, fstep = nxt, fstep / 2.0
+    exact_drs = EXACT_DRS_LOW if ell_ref < EXACT_LOW_SPC else EXACT_DRS
     got = native_search.locate(xs, a, L, D, H, Tc, u_lo, u_hi, s2c, blf_nom, REFINE_FRACTION[enc] * threshold,
                                rate, half, ec, rel_e, w, k_fe, ells_ref[fsel], rels[fsel], K, sup_f, sup_t,
-                               stages, step_f)
+                               stages, step_f, exact_drs, EXACT_DTS)
     if got is not None:
         return got
     seg = _stack_segments(xs, a, L)
@@ -554,9 +567,9 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
         fa, tb = np.divmod(k, len(dts))
         rel = rr[np.arange(len(ref)), fa]
         ctr = ctr + dts[tb]
-    # ---- 3. exact statistic (complex128, interpolated), +-0.5 sample, +-1/8 BLF step
-    dts = np.array([-0.5, 0.0, 0.5])
-    drs = step_f * np.array([-0.125, 0.0, 0.125])
+    # ---- 3. exact statistic (complex128, interpolated) on the EXACT_DTS x exact_drs grid
+    dts = np.array(EXACT_DTS)
+    drs = step_f * np.array(exact_drs)
     rr = rel[:, None] + drs[None, :]
     bl3 = bn[:, None] * (1.0 + rr)
     el = rate / (2.0 * bl3)
@@ -573,7 +586,7 @@ def _locate(xs, rate, blf_nom, u_lo, u_hi, s2c, idx, w, kt, ec, rels, step_f, th
     s = (corr.real ** 2 + corr.imag ** 2) / (ec * s2c[ref, None, None] * el[:, :, None])
     s = s.reshape(len(ref), -1)
     k = np.argmax(s, axis=1)
-    fa, tb = np.divmod(k, 3)
+    fa, tb = np.divmod(k, len(dts))
     R = np.arange(len(ref))
     sk = s[R, k]
     # best candidate per window: sort candidate rows by (window, exact statistic)

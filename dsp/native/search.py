@@ -11,7 +11,7 @@ import numpy as np
 
 from . import addresses, array, c_double, c_int, c_int64, library
 
-ABI = 1
+ABI = 2
 MAX_PEAKS = 8
 
 _f8, _i8 = array(np.float64), array(np.int64)
@@ -25,7 +25,7 @@ _SIGNATURES = {
          c_int64, _i8, _f8, _f8,                          # Fc, k_fe, ell_c, rel_c
          c_int64, c_int64, c_int64,                       # K, sup_f, sup_t
          c_int64, _i8, _i8, _f8,                          # n_st, st_n, st_dts, st_drs
-         c_double,                                        # step_f
+         c_double, c_int64, _f8, c_int64, _f8,            # step_f, exact grid r3, d3
          _f8, _f8, _f8, _f8]),                            # top0, top1, start, blf
 }
 
@@ -48,11 +48,13 @@ def _i64(x) -> np.ndarray:
 
 def locate(xs: Sequence[np.ndarray], a: np.ndarray, L: int, D: int, H: int, Tc: int, u_lo, u_hi, s2c, blf_nom,
            thr_ref, rate: float, half: float, ec: float, rel_e, w, k_fe, ell_c, rel_c, K: int, sup_f: int,
-           sup_t: int, stages, step_f: float) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+           sup_t: int, stages, step_f: float, exact_drs, exact_dts) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """``_locate``'s result (top (W, 2), start, blf) from its grid constants (see
     ``dsp.gen2.batch._locate``: ``a`` segment starts, ``L`` segment length, ``D`` coarse centre
     step, ``H`` guard steps, ``Tc`` coarse centres, ``k_fe`` (Fc, E) coarse taps, ``stages`` a
-    list of (centre offsets int, 5 relative BLF offsets)); None without the library."""
+    list of (centre offsets int, 5 relative BLF offsets), ``exact_drs`` the exact stage's BLF
+    offsets in steps of ``step_f``, ``exact_dts`` its centre offsets in samples); None without
+    the library."""
     lib = _lib()
     if lib is None:
         return None
@@ -66,12 +68,13 @@ def locate(xs: Sequence[np.ndarray], a: np.ndarray, L: int, D: int, H: int, Tc: 
     st_n = np.array([len(t) for t, _ in stages], dtype=np.int64)
     st_dts = _i64(np.concatenate([t for t, _ in stages])) if stages else np.zeros(0, np.int64)
     st_drs = _f64(np.concatenate([d for _, d in stages])) if stages else np.zeros(0)
+    r3, d3 = _f64(exact_drs), _f64(exact_dts)
     top0, top1, start, blf = (np.empty(W) for _ in range(4))
     rc = lib.search_locate(addresses(xs), lens, W, _i64(a), int(L), int(D), int(H), int(Tc), _f64(u_lo),
                            _f64(u_hi), _f64(s2c), _f64(blf_nom), _f64(thr_ref), float(rate), float(half),
                            float(ec), E, _f64(rel_e), _f64(w), Fc, k_fe, _f64(ell_c), _f64(rel_c), int(K),
                            int(sup_f), int(sup_t), len(stages), st_n, st_dts, st_drs, float(step_f),
-                           top0, top1, start, blf)
+                           len(r3), r3, len(d3), d3, top0, top1, start, blf)
     if rc != 0:
         return None
     return np.stack((top0, top1), axis=1), start, blf

@@ -6,7 +6,8 @@
  *   2. the K strongest distinct coarse peaks (suppressing +-sup_f BLFs x +-sup_t centres
  *      around each), of which those >= thr_ref and >= half the strongest are refined through
  *      local grids (nearest taps) ...
- *   3. ... and the exact statistic (interpolated primitive, complex128 sums) on a 3 x 3 grid;
+ *   3. ... and the exact statistic (interpolated primitive, complex128 sums) on a small grid
+ *      (3 x 3; a wider BLF span below batch.EXACT_LOW_SPC samples per chip);
  *      the window keeps its strongest candidate (the first one on ties).
  * Positions are template centres in input samples; a window's search segment is its samples
  * a[w] .. a[w] + L - 1 (zeros outside the window) and P is its float32 cumulative sum.
@@ -19,7 +20,7 @@
 
 #include "kernel_id.h"
 
-#define SEARCH_ABI 1
+#define SEARCH_ABI 2
 #define MAX_PEAKS 8
 
 DEFINE_KERNEL_ID(search, SEARCH_ABI)
@@ -91,7 +92,8 @@ static void tap_stat4(const float *c, int64_t pos0, int64_t D, const int64_t *of
  * segment taps incl. H D, ell_c (Fc) chip lengths, rel_c (Fc) relative BLF offsets), Tc
  * centres from segment sample H D every D; K peaks, sup_f, sup_t; local stages: n_st stages,
  * stage s with st_n[s] centre offsets (st_dts, concatenated) and 5 BLF offsets st_drs[5 s ..];
- * exact stage BLF step step_f.
+ * exact stage BLF step step_f, its grid n_r3 BLF offsets r3 (in steps) x n_d3 centre offsets d3
+ * (samples).
  * Outputs: top0 (coarse peak), top1 (exact peak, NaN where not refined), start (reply start,
  * input samples), blf (Hz); NaN start/blf where not refined. Returns 0, or -1 on a bad size or
  * allocation failure (outputs then undefined).
@@ -103,10 +105,11 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
                   int64_t Fc, const int64_t *k_fe, const double *ell_c, const double *rel_c,
                   int64_t K, int64_t sup_f, int64_t sup_t,
                   int64_t n_st, const int64_t *st_n, const int64_t *st_dts, const double *st_drs,
-                  double step_f,
+                  double step_f, int64_t n_r3, const double *r3, int64_t n_d3, const double *d3,
                   double *top0, double *top1, double *start, double *blf)
 {
-    if (W < 0 || L < 1 || D < 1 || Tc < 1 || E < 1 || Fc < 1 || K < 1 || K > MAX_PEAKS || n_st < 0)
+    if (W < 0 || L < 1 || D < 1 || Tc < 1 || E < 1 || Fc < 1 || K < 1 || K > MAX_PEAKS || n_st < 0 || n_r3 < 1 ||
+        n_d3 < 1)
         return -1;
     float *c = (float *)malloc(sizeof(float) * 2 * (size_t)(L + 1));
     double *s = (double *)malloc(sizeof(double) * (size_t)(Fc * Tc));
@@ -208,17 +211,15 @@ int search_locate(const int64_t *addr, const int64_t *lens, int64_t W, const int
                 ctr += dt_b;
                 dts += nt;
             }
-            /* exact: +-0.5 sample, +-1/8 BLF step, interpolated primitive, complex128 sums */
-            static const double d3[3] = {-0.5, 0.0, 0.5};
-            static const double r3[3] = {-0.125, 0.0, 0.125};
+            /* exact: the r3 x d3 grid, interpolated primitive, complex128 sums */
             double sk = 0.0, bl_k = 0.0, st_k = 0.0;
             int first = 1;
-            for (int64_t fi = 0; fi < 3; fi++) {
+            for (int64_t fi = 0; fi < n_r3; fi++) {
                 double rr = rel + step_f * r3[fi];
                 double bl3 = bn[wi] * (1.0 + rr);
                 double el = rate / (2.0 * bl3);
                 double den = sw * el;
-                for (int64_t ti = 0; ti < 3; ti++) {
+                for (int64_t ti = 0; ti < n_d3; ti++) {
                     double cpos = (double)(a[wi] + ctr) + d3[ti];
                     double cr = 0.0, ci = 0.0;
                     for (int64_t e = 0; e < E; e++) {
