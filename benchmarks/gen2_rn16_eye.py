@@ -18,8 +18,14 @@ weaker one's), to a wrong one (the reader's ACK then goes unanswered), collided,
 windows whose outcome differs from the file default's; windows sent to ``decode_reply``
 ("retried"; the cost, deterministic) and CPU seconds (noisy).
 
+With ``--accept``, also the per-window decoder's own RN16 rule (``reply.RN16_ACCEPT_EYE``:
+a candidate whose eye exceeds that many times its threshold is taken without decoding the
+others) at each factor given, beside the file default batch rule; "retried" is then the
+candidates the per-window decoder decoded.
+
     python benchmarks/gen2_rn16_eye.py            # 1000 windows per set
     python benchmarks/gen2_rn16_eye.py --quick    # 200
+    python benchmarks/gen2_rn16_eye.py --rules 1.5:0.95 --accept 2,1.5 --ebn0 8 --windows 3000
 """
 
 import argparse
@@ -34,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from dsp.gen2 import batch  # noqa: E402
+from dsp.gen2 import batch, reply  # noqa: E402
 from drivers.simulator import channel as ch  # noqa: E402
 from drivers.simulator.gen2_capture import reply_window  # noqa: E402
 
@@ -83,6 +89,8 @@ def main(argv=None):
                    help="RN16_EYE_FACTOR:RN16_EYE_REL pairs, comma-separated (2:0 = twice the threshold only)")
     p.add_argument("--ebn0", default="4,6,8,10", help="one-tag sets, Eb/N0 dB")
     p.add_argument("--seed", type=int, default=11)
+    p.add_argument("--accept", default=None,
+                   help="comma-separated reply.RN16_ACCEPT_EYE factors to run as well (e.g. 2,1.5)")
     a = p.parse_args(argv)
     n = a.windows or (200 if a.quick else 1000)
     rules = [tuple(float(u) for u in v.split(":")) for v in a.rules.split(",")]
@@ -102,6 +110,21 @@ def main(argv=None):
             cnt = Counter(oc)
             changed = Counter((x, y) for x, y in zip(base, oc) if x != y)
             print(f"{name:<14}{f'{f:g}:{rel:g}':>8}" + "".join(f"{cnt.get(c, 0):>12}" for c in cols)
+                  + f"{sum(changed.values()):>9}{calls[0]:>9}{cpu:>8.2f}"
+                  + ("   " + ", ".join(f"{x} -> {y}: {m}" for (x, y), m in changed.items()) if changed else ""))
+            sys.stdout.flush()
+        for acc in ([float(v) for v in a.accept.split(",")] if a.accept else []):
+            prev = reply.RN16_ACCEPT_EYE
+            reply.RN16_ACCEPT_EYE = acc
+            try:
+                with counting(reply, "_decode_candidate") as calls:
+                    got, cpu = decode_with(xs)
+            finally:
+                reply.RN16_ACCEPT_EYE = prev
+            oc = [outcome(r, t) for r, t in zip(got, truth)]
+            cnt = Counter(oc)
+            changed = Counter((x, y) for x, y in zip(base, oc) if x != y)
+            print(f"{name:<14}{f'acc {acc:g}':>8}" + "".join(f"{cnt.get(c, 0):>12}" for c in cols)
                   + f"{sum(changed.values()):>9}{calls[0]:>9}{cpu:>8.2f}"
                   + ("   " + ", ".join(f"{x} -> {y}: {m}" for (x, y), m in changed.items()) if changed else ""))
             sys.stdout.flush()

@@ -641,11 +641,18 @@ def decode_reply(x: np.ndarray, rate: float, link: LinkParams, kind: str = "rn16
         r = _decode_candidate(x, rate, prim, link, kind, stat, start, blf, s2, s2c, noise_ref.n,
                               max_epc_words, mask, read_words)
         r.detect_stat, r.detect_threshold = best_stat, threshold
-        if r.valid and (kind != "rn16" or r.eye > 2.0 * r.eye_threshold):
+        if r.valid and (kind != "rn16" or r.eye > RN16_ACCEPT_EYE * r.eye_threshold):
             return r
         if best is None or _rank(r) > _rank(best):
             best = r
     return best
+
+
+#: an RN16 (no CRC) candidate is accepted at once when its eye exceeds this many times the
+#: eye threshold; else every candidate is decoded and the best kept. 1.5 would decode a third
+#: of the candidates at 8 dB but gets fewer RN16s right, mostly in two-tag slots
+#: (``benchmarks/gen2_rn16_eye.py --accept 2,1.5``)
+RN16_ACCEPT_EYE = 2.0
 
 
 def _rank(r: ReplyDecode) -> Tuple[int, float]:
