@@ -81,6 +81,21 @@ def counting(module, name: str):
         setattr(module, name, f)
 
 
+COLS = ("right", "B", "WRONG", "collided", "not decoded")
+
+
+def _print_row(name: str, label: str, base, got, truth, retried: int, cpu: float) -> None:
+    """One table row: outcome counts of ``got``, windows whose outcome differs from ``base``
+    (the file default's), per-window decodes and CPU seconds."""
+    oc = [outcome(r, t) for r, t in zip(got, truth)]
+    cnt = Counter(oc)
+    changed = Counter((x, y) for x, y in zip(base, oc) if x != y)
+    print(f"{name:<14}{label:>8}" + "".join(f"{cnt.get(c, 0):>12}" for c in COLS)
+          + f"{sum(changed.values()):>9}{retried:>9}{cpu:>8.2f}"
+          + ("   " + ", ".join(f"{x} -> {y}: {m}" for (x, y), m in changed.items()) if changed else ""))
+    sys.stdout.flush()
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--windows", type=int, default=None, help="windows per set (default 1000)")
@@ -96,23 +111,16 @@ def main(argv=None):
     rules = [tuple(float(u) for u in v.split(":")) for v in a.rules.split(",")]
     sets = [(f"1 tag {float(e):g} dB", lambda rng, e=float(e): one_tag(n, e, rng)) for e in a.ebn0.split(",")]
     sets += [("two tags", lambda rng: windows(n, True, rng)), ("noise", lambda rng: noise_only(n, rng))]
-    cols = ("right", "B", "WRONG", "collided", "not decoded")
     print(f"RN16 windows, FM0, 2 MS/s, BLF 40 kHz, {n} per set (file default rule "
           f"{batch.RN16_EYE_FACTOR:g}:{batch.RN16_EYE_REL:g}); decoded to:")
-    print(f"{'set':<14}{'rule':>8}" + "".join(f"{c:>12}" for c in cols) + f"{'changed':>9}{'retried':>9}{'CPU s':>8}")
+    print(f"{'set':<14}{'rule':>8}" + "".join(f"{c:>12}" for c in COLS) + f"{'changed':>9}{'retried':>9}{'CPU s':>8}")
     for k, (name, make) in enumerate(sets):
         xs, truth = make(np.random.default_rng(a.seed + k))
         base = [outcome(r, t) for r, t in zip(decode_with(xs)[0], truth)]
         for f, rel in rules:
             with counting(batch, "decode_reply") as calls:
                 got, cpu = decode_with(xs, RN16_EYE_FACTOR=f, RN16_EYE_REL=rel)
-            oc = [outcome(r, t) for r, t in zip(got, truth)]
-            cnt = Counter(oc)
-            changed = Counter((x, y) for x, y in zip(base, oc) if x != y)
-            print(f"{name:<14}{f'{f:g}:{rel:g}':>8}" + "".join(f"{cnt.get(c, 0):>12}" for c in cols)
-                  + f"{sum(changed.values()):>9}{calls[0]:>9}{cpu:>8.2f}"
-                  + ("   " + ", ".join(f"{x} -> {y}: {m}" for (x, y), m in changed.items()) if changed else ""))
-            sys.stdout.flush()
+            _print_row(name, f"{f:g}:{rel:g}", base, got, truth, calls[0], cpu)
         for acc in ([float(v) for v in a.accept.split(",")] if a.accept else []):
             prev = reply.RN16_ACCEPT_EYE
             reply.RN16_ACCEPT_EYE = acc
@@ -121,13 +129,7 @@ def main(argv=None):
                     got, cpu = decode_with(xs)
             finally:
                 reply.RN16_ACCEPT_EYE = prev
-            oc = [outcome(r, t) for r, t in zip(got, truth)]
-            cnt = Counter(oc)
-            changed = Counter((x, y) for x, y in zip(base, oc) if x != y)
-            print(f"{name:<14}{f'acc {acc:g}':>8}" + "".join(f"{cnt.get(c, 0):>12}" for c in cols)
-                  + f"{sum(changed.values()):>9}{calls[0]:>9}{cpu:>8.2f}"
-                  + ("   " + ", ".join(f"{x} -> {y}: {m}" for (x, y), m in changed.items()) if changed else ""))
-            sys.stdout.flush()
+            _print_row(name, f"acc {acc:g}", base, got, truth, calls[0], cpu)
 
 
 if __name__ == "__main__":
