@@ -34,7 +34,7 @@ LIVE_LATENCY_S = 0.25
 #: CarrierMonitor estimates each chunk's median carrier amplitude from every 8th sample
 MEDIAN_STRIDE = 8
 #: CarrierMonitor screens drop-outs on the strided magnitudes only when a drop-out holds at
-#: least this many consecutive strided samples (``dropout_s`` at >= 4 x 8 samples: 640 kS/s
+#: least this many consecutive strided samples (``dropout_s`` at >= 4 x 8 samples: 620 kS/s
 #: and up at 50 us); at lower rates runs of two strided samples are PIE pulses and the
 #: full-rate scan is the cheaper one
 SCREEN_MIN_STRIDED = 4

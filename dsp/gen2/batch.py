@@ -971,8 +971,8 @@ def _fast_kind(res, fr: "_Frames", prim: BatchPrimitive, xs, rate, link, kind, s
         ok = prim.limit[g.rows] >= g.needed_end(n_total + 1)
         if truncated and kind != "epc" and not ok.all():
             cut = g.subset(~ok)
-            _cut_frames(res, cut.rows, cut.start, cut.blf, cut.ell(), link, kind, s2, best, threshold,
-                        cut.n_pilot_chips)
+            _cut_frames(res, cut.rows, cut.start, cut.blf, cut.ell(), link, [kind] * len(cut.rows), s2, best,
+                        threshold, cut.n_pilot_chips)
         g = g.subset(ok)
         if len(g.rows) == 0:
             continue
@@ -1010,8 +1010,8 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
     if truncated:
         cut = np.nonzero((got.outcome == native_frames.SHORT) & (k_det != "epc"))[0]
         if cut.size:
-            _cut_frames(res, det[cut], got.start[cut], got.blf[cut], rate / (2.0 * got.blf[cut]), link, None, s2,
-                        best, threshold, fr.n_pilot_chips, k_det[cut])
+            _cut_frames(res, det[cut], got.start[cut], got.blf[cut], rate / (2.0 * got.blf[cut]), link, k_det[cut],
+                        s2, best, threshold, fr.n_pilot_chips)
     conv = got.outcome == native_frames.CONVERGED
     for kind in _KINDS:
         mine = conv & (k_det == kind)
@@ -1083,14 +1083,13 @@ def _collided_rows(ratio: np.ndarray, h: np.ndarray, s2: np.ndarray, n_frame: np
         return np.isfinite(ratio) & significant & (excess > COLLISION_REL * np.abs(h) ** 2)
 
 
-def _cut_frames(res, rows, start, blf, ell, link, kind, s2, best, threshold, n_pilot_chips, kinds=None) -> None:
+def _cut_frames(res, rows, start, blf, ell, link, kinds, s2, best, threshold, n_pilot_chips) -> None:
     """``decode_replies(truncated=True)``'s result for fixed-length frames whose windows end
     before them: status "truncated" with the located timing (``reply_start``: the template's
     first chip, ``start``: the preamble's), BLF and detection statistic, no bits. ``rows``:
-    the windows; ``kind`` one reply kind for all, or ``kinds`` one per frame."""
-    ks = [kind] * len(rows) if kinds is None else list(kinds)
+    the windows, ``kinds`` their reply kinds."""
     for w, s, b, e, k in zip(np.asarray(rows).tolist(), np.asarray(start).tolist(), np.asarray(blf).tolist(),
-                             np.asarray(ell).tolist(), ks):
+                             np.asarray(ell).tolist(), list(kinds)):
         res[w] = ReplyDecode(status="truncated", kind=k, encoding=link.encoding, trext=link.trext,
                              detect_stat=float(best[w]), detect_threshold=float(threshold[w]), noise_var=float(s2[w]),
                              reply_start=s, start=s + e * n_pilot_chips, blf_hz=b)

@@ -162,7 +162,7 @@ def link_from_query(cmd: Gen2Command) -> Optional[LinkParams]:
 
 class _Window:
     __slots__ = ("cmd", "kind", "link", "consts", "start", "end", "closed", "mask_from", "result", "words",
-                 "figures", "located")
+                 "figures", "located_blf")
 
     def __init__(self, cmd, kind, link, consts, start, end, words=0):
         self.cmd, self.kind, self.link, self.start, self.end = cmd, kind, link, start, end
@@ -176,7 +176,7 @@ class _Window:
         self.figures = None
         # a masked window: the BLF (Hz) of the reply its first decode located (the masked
         # decode searches around it, MASKED_SEARCH_BLF)
-        self.located = None
+        self.located_blf = None
 
 
 class _SampleStore:
@@ -668,7 +668,7 @@ class Gen2ReplyBlock(Block):
         self.n_windows += 1
         mask = self._mask(self._store.view(w.start, end), w.mask_from, dc)
         search_blf = None
-        blf = w.located
+        blf = w.located_blf
         if blf is not None and math.isfinite(blf) and blf > 0:
             search_blf = (blf * (1.0 - MASKED_SEARCH_BLF), blf * (1.0 + MASKED_SEARCH_BLF))
         r = self._decode_one(w, xd, self._noise_ref(ell0), (t_lo, t_hi), mask, search_blf)
@@ -693,7 +693,7 @@ class Gen2ReplyBlock(Block):
                                  w.start + int(np.ceil(r.reply_start + (dur + 40e-6) * rate)), w.words)
                     w2.closed = True
                     w2.mask_from = w.end - w.start
-                    w2.located = float(r.blf_hz)
+                    w2.located_blf = float(r.blf_hz)
                     self._pending.insert(0, w2)
                     return
             if np.isfinite(r.start) and np.isfinite(abs(r.h)):
