@@ -75,6 +75,8 @@ static int64_t chips_all(frame_t *f)
  * v = u / decim clipped to [0, n] (value128_at's real twin) */
 static double usable_at(const frame_t *f, double u)
 {
+    if (isnan(u))
+        return NAN;
     double v = u / (double)f->decim;
     if (v < 0.0) v = 0.0;
     if (v > (double)f->n) v = (double)f->n;
@@ -140,31 +142,6 @@ static int refit_masked(const frame_t *f, int64_t K, double *out)
     return 0;
 }
 
-/* _Frame.half_stats of a masked window: rf_half_stats with the DC removed per usable length */
-static int half_stats_masked(const frame_t *f, int64_t n_bits)
-{
-    int64_t k = 2 * f->m * n_bits, m = f->m;
-    double *z = (double *)malloc(sizeof(double) * 3 * (size_t)(k > 0 ? k : 1));
-    if (!z)
-        return -2;
-    double *L = z + 2 * (k > 0 ? k : 1), ell = ell_of(f);
-    chip_z128(f->c, f->y, f->n, (double)f->decim, f->start, ell, f->kt, k, z);
-    chip_lengths(f, f->start, ell, f->kt, k, L);
-    for (int64_t hsi = 0; hsi < 2 * n_bits; hsi++) {
-        double sr = 0.0, si = 0.0;
-        for (int64_t j = 0; j < m; j++) {
-            int64_t idx = hsi * m + j;
-            double zr = z[2 * idx] - L[idx] * f->d[0], zi = z[2 * idx + 1] - L[idx] * f->d[1];
-            sr += zr * f->q[j];
-            si += zi * f->q[j];
-        }
-        double v = sr * f->h[0] - si * (-f->h[1]);
-        if (hsi % 2) f->b[hsi / 2] = v; else f->a[hsi / 2] = v;
-    }
-    free(z);
-    return 0;
-}
-
 static int refit(frame_t *f)
 {
     int64_t K = chips_all(f);
@@ -186,9 +163,17 @@ static int refine(frame_t *f)
 /* _Frame.decode: Viterbi over the first nb bits (the last one forced to 1 when final) */
 static int decode(frame_t *f, int64_t nb, int final)
 {
-    int rc = f->mc ? half_stats_masked(f, nb)
-                   : rf_half_stats(f->c, f->y, f->n, f->decim, f->start, ell_of(f), f->kt, f->m, nb, f->q,
-                                   f->d[0], f->d[1], f->h[0], f->h[1], f->a, f->b);
+    double *L = NULL;                       /* a masked window: the data chips' usable lengths */
+    if (f->mc) {
+        int64_t k = 2 * f->m * nb;
+        L = (double *)malloc(sizeof(double) * (size_t)(k > 0 ? k : 1));
+        if (!L)
+            return -2;
+        chip_lengths(f, f->start, ell_of(f), f->kt, k, L);
+    }
+    int rc = rf_half_stats(f->c, f->y, f->n, f->decim, f->start, ell_of(f), f->kt, f->m, nb, f->q,
+                           f->d[0], f->d[1], f->h[0], f->h[1], f->a, f->b, L);
+    free(L);
     if (rc)
         return rc;
     if (f->m == 1)

@@ -193,5 +193,5 @@ int frame128_half_stats(const double *c, const double *y, int64_t n, int64_t dec
                         int64_t kt, int64_t m, int64_t n_bits, const double *q, double dr, double di, double hr,
                         double hi, double *a, double *b)
 {
-    return rf_half_stats(c, y, n, decim, start, ell, kt, m, n_bits, q, dr, di, hr, hi, a, b);
+    return rf_half_stats(c, y, n, decim, start, ell, kt, m, n_bits, q, dr, di, hr, hi, a, b, NULL);
 }

@@ -160,11 +160,12 @@ static int rf_refine(const double *c, const double *y, int64_t n, int64_t decim,
 }
 
 /* _Frame.half_stats: the Viterbi inputs of the first n_bits data bits. The chip integrals from
- * template chip kt (2 m n_bits of them, DC ell d removed) summed per half-symbol with the
- * pattern q (m values) and projected on conj(h): a[i] (first half of bit i), b[i] (second). */
+ * template chip kt (2 m n_bits of them, DC ell d removed; a masked window: L[j] d, L the chips'
+ * usable lengths, else NULL) summed per half-symbol with the pattern q (m values) and
+ * projected on conj(h): a[i] (first half of bit i), b[i] (second). */
 static int rf_half_stats(const double *c, const double *y, int64_t n, int64_t decim, double start, double ell,
                         int64_t kt, int64_t m, int64_t n_bits, const double *q, double dr, double di, double hr,
-                        double hi, double *a, double *b)
+                        double hi, double *a, double *b, const double *L)
 {
     int64_t k = 2 * m * n_bits;
     double *z = (double *)malloc(sizeof(double) * 2 * (size_t)(k > 0 ? k : 1));
@@ -175,7 +176,8 @@ static int rf_half_stats(const double *c, const double *y, int64_t n, int64_t de
         double sr = 0.0, si = 0.0;
         for (int64_t j = 0; j < m; j++) {
             int64_t idx = hsi * m + j;
-            double zr = z[2 * idx] - ell * dr, zi = z[2 * idx + 1] - ell * di;
+            double lk = L ? L[idx] : ell;
+            double zr = z[2 * idx] - lk * dr, zi = z[2 * idx + 1] - lk * di;
             sr += zr * q[j];
             si += zi * q[j];
         }
