@@ -67,7 +67,8 @@ test-min:
 	else echo "test-min: no Python 3.9 interpreter found, skipped"; fi
 
 bench: setup
-	@for b in benchmarks/*.py; do echo "== $$b --quick"; $(PY) $$b --quick || exit $$?; done
+	@# the scripts (helpers imported by them, such as gen2_windows.py, have no __main__)
+	@for b in $$(grep -l '__name__ == "__main__"' benchmarks/*.py); do echo "== $$b --quick"; $(PY) $$b --quick || exit $$?; done
 
 clean:
 	rm -f dsp/native/_*.so
