@@ -91,7 +91,7 @@ def test_flowgraph_decodes_the_rn16s_through_the_ack(monkeypatch):
     carrier dips masked: every RN16 after a Query decodes (108 of 108), from one tag phase,
     with an eye hundreds of noise standard deviations open; nothing after the ACKs is valid.
     The batch hands each cut RN16 over as "truncated" with its BLF, so the only per-window
-    decodes are the masked ones, each searching around that BLF."""
+    decodes are the masked ones, each searching the template's BLF ridge around that BLF."""
     if not REAL.exists():
         pytest.skip(f"real capture not found at {REAL}")
     import argparse
@@ -123,7 +123,8 @@ def test_flowgraph_decodes_the_rn16s_through_the_ack(monkeypatch):
     assert np.all(np.abs(np.angle(np.exp(1j * (ph - circular_mean(ph))))) < 0.1)
     assert not any(r.TYPE == "gen2" and r.epc for r in recs)
     assert len(one_by_one) == len(rn16)
-    assert all(masked and blf is not None and abs(blf[1] / blf[0] - 1.01 / 0.99) < 1e-9
+    span = reply_block.MASKED_SEARCH_STEPS * reply_block.template_blf_step(reply_block.LinkParams("M2", True, 40e3))
+    assert all(masked and blf is not None and abs(blf[1] / blf[0] - (1 + span) / (1 - span)) < 1e-9
                for masked, blf in one_by_one)
     # each read's preamble sample lies inside its Query window
     ends = sorted(q.end_sample for q in queries)

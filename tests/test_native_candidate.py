@@ -9,7 +9,7 @@ import pytest
 from dsp.gen2 import reply
 from dsp.gen2.reply import LinkParams, decode_reply, noise_stats, t1_search_range_s
 from dsp.native import candidate as native_candidate
-from drivers.simulator.gen2_capture import TagModel, reply_window
+from drivers.simulator.gen2_capture import TagModel, command_dips, reply_window
 from tests.native_util import require
 
 RATE = 2e6
@@ -108,18 +108,11 @@ def test_windows_cut_inside_the_frame_are_truncated_as_python(enc, kind, keep, m
 
 def _masked(windows, frac, length, seed, hole=12, every=60):
     """Each window with a reader command's carrier dips over ``length`` samples from ``frac``
-    of the window (holes of ``hole`` samples every ``every``: PIE low pulses with their guard,
-    the carrier pulled down inside them) and the 0/1 mask (uint8) that leaves them out."""
+    of the window (``command_dips``: holes of ``hole`` samples every ``every``) and its mask."""
     rng = np.random.default_rng(seed)
     out, masks = [], []
     for x, ref in windows:
-        a = int(frac * len(x))
-        y = x.copy()
-        mk = np.ones(len(y), dtype=np.uint8)
-        for s0 in range(a, min(a + length, len(y)), every):
-            n = len(y[s0:s0 + hole])
-            y[s0:s0 + hole] = (-0.4 + 0.05 * rng.standard_normal(n)).astype(np.complex64)
-            mk[s0:s0 + hole] = 0
+        y, mk = command_dips(x, int(frac * len(x)), length, hole, every, rng)
         out.append((y, ref))
         masks.append(mk)
     return out, masks

@@ -162,6 +162,21 @@ class TimedReply:
     blf_hz: float
 
 
+def command_dips(x: np.ndarray, start: int, length: int, hole: int, every: int, rng: np.random.Generator,
+                 level: float = -0.4) -> Tuple[np.ndarray, np.ndarray]:
+    """A window ``x`` overlapped by a reader command from sample ``start`` for ``length``
+    samples, as a decoder sees it after carrier removal: holes of ``hole`` samples every
+    ``every`` (PIE low pulses with their guard) where the carrier is pulled down (``level``
+    plus a little noise); returns (the samples, the uint8 mask that is 0 in the holes)."""
+    y = np.array(x, dtype=np.complex64, copy=True)
+    mask = np.ones(len(y), dtype=np.uint8)
+    for s0 in range(int(start), min(int(start) + int(length), len(y)), int(every)):
+        n = len(y[s0:s0 + hole])
+        y[s0:s0 + hole] = (level + 0.05 * rng.standard_normal(n)).astype(np.complex64)
+        mask[s0:s0 + hole] = 0
+    return y, mask
+
+
 def command_truth(cmd, t_s: float, rate: float, timing: PieTiming) -> Tuple[Dict[str, Any], float]:
     """Truth entry of a command whose delimiter falls at ``t_s`` (s): name, bits, ``sample``
     (delimiter fall, rounded to the capture rate) and ``end`` (fractional sample of the last

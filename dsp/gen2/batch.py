@@ -67,7 +67,7 @@ from . import tag_encoding as te
 from ..indexing import ix
 from .channel_fit import LN2
 from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _edge_weights,
-                    _eye_threshold, _hex, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
+                    _eye_threshold, _hex, blf_step, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 from ..native import finefit as native_finefit
 from ..native import frames as native_frames
@@ -431,7 +431,7 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
     ec = float((c * c).sum())
     idx, w = _edge_weights(c)
     ell0 = rate / (2.0 * blf_nom)                                     # (W,)
-    step_f = min(0.02, 0.25 / kt)
+    step_f = blf_step(kt)
     nf = int(np.ceil(blf_range / step_f))
     rels = np.arange(-nf, nf + 1) * step_f
     F = len(rels)

@@ -660,6 +660,19 @@ def _rank(r: ReplyDecode) -> Tuple[int, float]:
     return (int(r.valid), order.get(r.status, 0), r.eye if np.isfinite(r.eye) else -1.0)
 
 
+def blf_step(kt: int) -> float:
+    """Relative BLF step of the template search (``_search``, ``batch.batch_search``) for a
+    template of ``kt`` chips: the template's last chip moves by a quarter chip per step (at
+    most 2 %)."""
+    return min(0.02, 0.25 / kt)
+
+
+def template_blf_step(link: LinkParams) -> float:
+    """:func:`blf_step` of the link's template (pilot, if any, and preamble)."""
+    lv = np.concatenate((te.pilot_levels(link.encoding, link.trext), te.preamble_levels(link.encoding)))
+    return blf_step(len(te.levels_to_chips(link.encoding, lv)))
+
+
 def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: float,
             s2c: float, pfa: float, blf_range: float, max_candidates: int,
             search_blf: Optional[Tuple[float, float]] = None):
@@ -679,7 +692,7 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     ec = float((c * c).sum())
     idx, w = _edge_weights(c)
     ell0 = rate / (2.0 * link.blf_hz)
-    step_f = min(0.02, 0.25 / kt)
+    step_f = blf_step(kt)
     if search_blf is None:
         nf = int(np.ceil(blf_range / step_f))
         rels = np.arange(-nf, nf + 1) * step_f

@@ -60,7 +60,7 @@ import numpy as np
 from dsp.gen2 import tag_encoding as te
 from dsp.gen2.batch import decode_replies, noise_stats_batch
 from dsp.gen2.reply import (READ_ERROR_BITS, LinkParams, NoiseStats, ReplyDecode, decode_reply, noise_stats,
-                            pool_noise_stats, read_frame_bits, t1_search_range_s)
+                            pool_noise_stats, read_frame_bits, t1_search_range_s, template_blf_step)
 from ..records import WarningRecord, make_record
 from ..runtime import Block, Chunk, Messages, Stream
 from .records import Gen2Command, Gen2Read
@@ -90,10 +90,14 @@ MASK_GUARD_S = 6e-6
 CLOSE_GUARD_TARI = 0.165
 CLOSE_GUARD_MIN = 2
 #: a reply cut by the next command is decoded again through it (masked) with the template
-#: search's BLF range narrowed to +-MASKED_SEARCH_BLF of the BLF located by the first decode
-#: (the starts still over T1's range). A Miller reply with pilot at 400 kS/s has 157 BLF
-#: steps over +-22 %: 4 ms of search per window otherwise
-MASKED_SEARCH_BLF = 0.01
+#: search's BLF range narrowed to +-MASKED_SEARCH_STEPS BLF steps (``reply.template_blf_step``:
+#: 1.5 / template chips) around the BLF located by the first decode, the starts still over
+#: T1's range. The search's candidates lie along the template's BLF ridge, about 1 / template
+#: chips wide, so a narrower band loses RN16s; this one keeps those of the full search
+#: (``benchmarks/gen2_masked.py``: FM0 at 6 dB, 190 windows: +-2 steps 148 right, +-6 163, full
+#: 160) at a third of its cost for Miller (a Miller-2 reply with pilot at 400 kS/s searches 13
+#: of 157 BLF steps)
+MASKED_SEARCH_STEPS = 6
 #: batched mode: drain on a command message too once this many windows wait (a dense
 #: inventory at 2 MS/s opens ~400 windows per second: ~200 per drain)
 MAX_PENDING = 1024
@@ -175,7 +179,7 @@ class _Window:
         # (phase_rad, rssi_dbfs, snr_db) of result's ReplyDecode when computed with its batch
         self.figures = None
         # a masked window: the BLF (Hz) of the reply its first decode located (the masked
-        # decode searches around it, MASKED_SEARCH_BLF)
+        # decode searches around it, MASKED_SEARCH_STEPS)
         self.located_blf = None
 
 
@@ -670,7 +674,8 @@ class Gen2ReplyBlock(Block):
         search_blf = None
         blf = w.located_blf
         if blf is not None and math.isfinite(blf) and blf > 0:
-            search_blf = (blf * (1.0 - MASKED_SEARCH_BLF), blf * (1.0 + MASKED_SEARCH_BLF))
+            span = MASKED_SEARCH_STEPS * template_blf_step(w.link)
+            search_blf = (blf * (1.0 - span), blf * (1.0 + span))
         r = self._decode_one(w, xd, self._noise_ref(ell0), (t_lo, t_hi), mask, search_blf)
         if isinstance(r, str):
             self._warn(w.start, "reply_undecodable", r)
