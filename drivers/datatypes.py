@@ -74,7 +74,10 @@ class DataType:
             flat[1::2] = 0.0
             target = flat[0::2]
         if self.is_float:
-            np.copyto(target, raw, casting="unsafe")
+            # a float64 value beyond float32's range becomes inf without numpy's warning: the
+            # capture reader's non-finite check reports it (nonfinite="error" / "zero")
+            with np.errstate(over="ignore", invalid="ignore"):
+                np.copyto(target, raw, casting="unsafe")
         elif self.offset:
             np.subtract(raw, np.float32(self.offset), out=target, casting="unsafe")
             target *= np.float32(self.scale)

@@ -186,3 +186,19 @@ def test_real_usrp_capture():
     # README check run: carrier off for the first ~10.7 ms (|x|~0.468), CW |x| median ~6.318
     assert np.median(a[:4000]) == pytest.approx(0.468, rel=0.1)
     assert np.median(a[a > 4]) == pytest.approx(6.318, rel=0.02)
+
+
+def test_cf64_beyond_float32_range_is_reported_as_nonfinite_without_a_numpy_warning(tmp_path):
+    """A cf64 value beyond float32's range becomes inf on reading: the reader's one-line error
+    (or, with nonfinite="zero", a zeroed sample) reports it, and numpy's cast warning does not
+    leak to the user."""
+    import warnings
+    x = np.zeros(2000, dtype=np.complex128)
+    x[777] = 1e300 + 0j
+    (tmp_path / "big.cf64").write_bytes(x.tobytes())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match=r"1 NaN/Inf samples \(first at sample 777\)"):
+            read_capture(tmp_path / "big.cf64", rate=1e6)
+        y, _ = read_capture(tmp_path / "big.cf64", rate=1e6, nonfinite="zero")
+    assert y[777] == 0 and np.all(np.isfinite(y))
