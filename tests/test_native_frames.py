@@ -264,7 +264,7 @@ def test_kernel_refuses_frames_outside_the_primitive():
     require(native_frames.available)
     link, xs, refs = _windows("FM0", "rn16", 12.0, 2, seed=3)
     prim = batch.BatchPrimitive(xs, 1)
-    levels, chips, _ = batch._template(link)
+    levels, chips, _ = batch.template(link)
     sched = (8, 3, 32, 0.1, 0.02)
 
     def run(sel, start=1.0, q=np.ones(1)):

@@ -67,7 +67,8 @@ from . import tag_encoding as te
 from ..indexing import ix
 from .channel_fit import LN2
 from .reply import (COLLISION_REL, SAMPLES_PER_CHIP_TARGET, LinkParams, NoiseStats, ReplyDecode, _edge_weights,
-                    _eye_threshold, _hex, blf_step, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats, t1_search_range_s)
+                    _eye_threshold, _hex, blf_step, template, FINE_BLOCKS_PER_CHIP, decode_reply, noise_stats,
+                    t1_search_range_s)
 from .viterbi import viterbi_decode_batch
 from ..native import finefit as native_finefit
 from ..native import frames as native_frames
@@ -374,13 +375,6 @@ def noise_stats_batch(gaps, ell0s) -> List[NoiseStats]:
 
 
 # --------------------------------------------------------------------------- search
-def _template(link: LinkParams):
-    pil = te.pilot_levels(link.encoding, link.trext)
-    lv = np.concatenate((pil, te.preamble_levels(link.encoding))).astype(np.int8)
-    chips = te.levels_to_chips(link.encoding, lv).astype(np.float64)
-    return lv, chips, len(pil) * te.miller_m(link.encoding)
-
-
 def _stack_segments(xs: Sequence[np.ndarray], a: np.ndarray, length: int) -> np.ndarray:
     """(W, length) complex64: ``xs[w][a[w] : a[w] + length]``, zeros outside the window."""
     out = np.zeros((len(xs), length), dtype=np.complex64)
@@ -425,7 +419,7 @@ def batch_search(limit: np.ndarray, xs: Sequence[np.ndarray], rate: float, link:
     ``threshold``), 2 = no start fits in the window ("truncated").
     """
     W = len(limit)
-    _, chips, _ = _template(link)
+    _, chips, _ = template(link)
     c = chips - chips.mean()
     kt = len(c)
     ec = float((c * c).sum())
@@ -613,7 +607,7 @@ class _Frames:
         self.q = te.half_symbol_pattern(link.encoding).astype(np.float64)
         self.start = start.astype(np.float64).copy()
         self.blf = blf.astype(np.float64).copy()
-        self.tmpl_levels, self.tmpl_chips, self.n_pilot_chips = _template(link)
+        self.tmpl_levels, self.tmpl_chips, self.n_pilot_chips = template(link)
         self.kt = len(self.tmpl_chips)
         self.s2c = s2c
         W = len(rows)
@@ -925,7 +919,7 @@ def _fast(xs, rate, link, kinds, decim, blf_nom, u_lo, u_hi, s2, s2c, n_noise, p
     lo = np.full(W, 0, dtype=np.int64)
     hi = np.zeros(W, dtype=np.int64)
     lo[det] = np.floor(start[det] - PRIM_GUARD_CHIPS * ell_max[det]).astype(np.int64)
-    kt = len(_template(link)[1])
+    kt = len(template(link)[1])
     k_det = kinds[det]
     n_bits = np.where(k_det == "rn16crc", 32, 16)
     hi_short = np.ceil(start[det] + (kt + 2 * m * (n_bits + 1) + PRIM_GUARD_CHIPS) * ell_max[det]).astype(np.int64) \
@@ -996,7 +990,7 @@ def _fast_native(res, prim: BatchPrimitive, det: np.ndarray, xs, rate, link, k_d
     :func:`_finish` on its converged frames, grouped by kind and frame length;
     frames it does not take (window too short, XPC, not converged) stay None (left to
     ``decode_reply``), as on the numpy path. False (nothing done) without the library."""
-    tmpl_levels, tmpl_chips, _ = _template(link)
+    tmpl_levels, tmpl_chips, _ = template(link)
     m = te.miller_m(link.encoding)
     got = native_frames.run(prim, det, k_det, start[det], blf[det], s2c[det], rate, m,
                             te.half_symbol_pattern(link.encoding).astype(np.float64), tmpl_levels, tmpl_chips,

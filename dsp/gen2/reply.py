@@ -260,10 +260,7 @@ class _Frame:
         self.q = te.half_symbol_pattern(link.encoding).astype(np.float64)
         self.start = start          # reply start (first template chip), samples
         self.blf = blf
-        pil = te.pilot_levels(link.encoding, link.trext)
-        self.tmpl_levels = np.concatenate((pil, te.preamble_levels(link.encoding))).astype(np.int8)
-        self.n_pilot_chips = len(pil) * self.m
-        self.tmpl_chips = te.levels_to_chips(link.encoding, self.tmpl_levels).astype(np.float64)
+        self.tmpl_levels, self.tmpl_chips, self.n_pilot_chips = template(link)
         self.kt = len(self.tmpl_chips)
         self.s2 = sigma_z2_per_sample     # chip-integral noise variance per sample of chip length
         self.fit: Optional[ChannelFit] = None
@@ -667,10 +664,17 @@ def blf_step(kt: int) -> float:
     return min(0.02, 0.25 / kt)
 
 
+def template(link: LinkParams) -> Tuple[np.ndarray, np.ndarray, int]:
+    """The link's reply template (pilot, if any, and preamble): (half-symbol levels int8,
+    chips float64, pilot chips)."""
+    pil = te.pilot_levels(link.encoding, link.trext)
+    lv = np.concatenate((pil, te.preamble_levels(link.encoding))).astype(np.int8)
+    return lv, te.levels_to_chips(link.encoding, lv).astype(np.float64), len(pil) * te.miller_m(link.encoding)
+
+
 def template_blf_step(link: LinkParams) -> float:
-    """:func:`blf_step` of the link's template (pilot, if any, and preamble)."""
-    lv = np.concatenate((te.pilot_levels(link.encoding, link.trext), te.preamble_levels(link.encoding)))
-    return blf_step(len(te.levels_to_chips(link.encoding, lv)))
+    """:func:`blf_step` of the link's template."""
+    return blf_step(len(template(link)[1]))
 
 
 def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: float,
@@ -684,10 +688,8 @@ def _search(prim: Primitive, rate: float, link: LinkParams, u_lo: float, u_hi: f
     than half a chip or one BLF step apart) with at least half the strongest statistic, each
     refined on a local grid; ``None`` when the window is too short for any template.
     """
-    m = te.miller_m(link.encoding)
-    pil = te.pilot_levels(link.encoding, link.trext)
-    chips = te.levels_to_chips(link.encoding, np.concatenate((pil, te.preamble_levels(link.encoding))))
-    c = chips.astype(np.float64) - chips.mean()
+    chips = template(link)[1]
+    c = chips - chips.mean()
     kt = len(c)
     ec = float((c * c).sum())
     idx, w = _edge_weights(c)

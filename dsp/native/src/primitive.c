@@ -146,28 +146,21 @@ void primitive_value128(const double *c, const double *y, int64_t n, int64_t dec
 /* The template correlation of reply._search: corr[f, t] = sum_e w[e] P(taus[t] + ells[f] idx[e])
  * over F chip lengths ells, T starts taus and E edges (idx chips, weights w), P the window's
  * reply.Primitive (complex128 c, y with n + 1 entries each). out: F*T complex128 (NaN where a
- * position is NaN; all NaN without scratch memory). Each (f, t) sum runs over e in order, held
- * in registers (the loops f, t, e: no store per term). */
+ * position is NaN). Each (f, t) sum runs over e in order, held in registers (the loops f, t,
+ * e: no store per term). */
 void primitive_template_corr128(const double *c, const double *y, int64_t n, int64_t decim, const double *taus,
                                 int64_t T, const double *ells, int64_t F, const double *idx, const double *w,
                                 int64_t E, double *out)
 {
     double dn = (double)n, dd = (double)decim;
-    double *off = (double *)malloc(sizeof(double) * (size_t)(E > 0 ? E : 1));
-    if (!off) {                                   /* no scratch: the sums without the offsets table */
-        for (int64_t k = 0; k < 2 * F * T; k++) out[k] = NAN;
-        return;
-    }
     for (int64_t f = 0; f < F; f++) {
         double *o = out + 2 * f * T;
-        for (int64_t e = 0; e < E; e++)
-            off[e] = ells[f] * idx[e];
         /* one (f, t) at a time, its terms summed over e in order in registers */
         for (int64_t t = 0; t < T; t++) {
             double sr = 0.0, si = 0.0;
             int nan_pos = 0;
             for (int64_t e = 0; e < E; e++) {
-                double u = taus[t] + off[e];
+                double u = taus[t] + ells[f] * idx[e];
                 double v = decim > 1 ? u / dd : u;
                 if (v < 0.0) v = 0.0;
                 if (v > dn) v = dn;
@@ -184,7 +177,6 @@ void primitive_template_corr128(const double *c, const double *y, int64_t n, int
             o[2 * t + 1] = nan_pos ? NAN : si;
         }
     }
-    free(off);
 }
 
 /* ---- one reply candidate (dsp.gen2.reply._Frame): see reply_frame.h */
